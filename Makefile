@@ -1,0 +1,14 @@
+# Two entry points (see README "Quick start"); both set themselves up.
+.PHONY: demo test bootstrap bench
+
+bootstrap:
+	@./scripts/bootstrap.sh
+
+demo: bootstrap
+	.venv/bin/python -m cellctl.demo
+
+test: bootstrap
+	.venv/bin/python -m pytest -q
+
+bench: bootstrap
+	.venv/bin/python bench/boxes.py
