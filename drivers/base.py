@@ -7,23 +7,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused  # noqa: F401
 from cellctl.frame import Frame
-
-
-class DeviceError(Exception):
-    """Base of all driver errors."""
-
-
-class DeviceUnavailable(DeviceError):
-    """Retryable: the device is not reachable now (connection refused, timeout, busy)."""
-
-
-class DeviceFault(DeviceError):
-    """Unrecoverable without operator action (wrong identity, protective stop, e-stop, fault)."""
-
-
-class MotionRefused(DeviceError):
-    """A motion command was refused before being sent (workspace, limits, robot state)."""
 
 
 class SafetyState(str, enum.Enum):

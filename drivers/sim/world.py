@@ -61,6 +61,7 @@ class World:
         self._lock = threading.RLock()
         self._vacuum = False
         self._carried: tuple[SimBox, np.ndarray] | None = None   # box, T_tool_box
+        self._T_base_tool = np.eye(4)
         self.version = 0
 
     # ------------------------------------------------------------ construction
@@ -99,6 +100,7 @@ class World:
         """Called by the fake robot every cycle with the suction-cup pose and the vacuum output."""
         with self._lock:
             T_base_tool = np.asarray(T_base_tool, dtype=float)
+            self._T_base_tool = T_base_tool.copy()
             if vacuum and not self._vacuum:
                 self._try_grasp(T_base_tool)
             elif not vacuum and self._vacuum:
@@ -168,7 +170,8 @@ class World:
             return {"floor_z": self.floor_z, "pallet_center": list(self.pallet_center),
                     "pallet_size": list(self.pallet_size), "pallet_yaw": self.pallet_yaw,
                     "boxes": [b.to_json() for b in self.boxes], "vacuum": self._vacuum,
-                    "holding": self._carried is not None, "version": self.version, "extra": self.extra}
+                    "holding": self._carried is not None, "T_base_tool": self._T_base_tool.tolist(),
+                    "version": self.version, "extra": self.extra}
 
     @classmethod
     def from_snapshot(cls, s: dict) -> "World":
