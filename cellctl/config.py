@@ -156,10 +156,14 @@ class HansConfig(Strict):
     type: Literal["hans"]
     host: str = "127.0.0.1"
     port: int = Field(10003, ge=1, le=65535)
-    robot_id: int = Field(0, ge=0, le=1)
-    tcp_name: str = "TCP"
-    ucs_name: str = "Base"
+    robot_id: int = Field(0, ge=0, le=1, description="arm on the box: 0, or 1 for the second arm of an S30")
+    tcp_name: str = Field("TCP", pattern=r"^[A-Za-z0-9_]{1,32}$")
+    ucs_name: str = Field("Base", pattern=r"^[A-Za-z0-9_]{1,32}$")
     connect_timeout: float = Field(5.0, gt=0)
+    reply_timeout: float = Field(2.0, gt=0, le=30, description="s to wait for one command reply")
+    enable_timeout: float = Field(10.0, gt=0, description="s from GrpPowerOn to StandBy")
+    move_timeout: float = Field(300.0, gt=0, description="s a blocking move may take")
+    blend_radius_mm: float = Field(0.0, ge=0, le=500)
     limits: MotionLimits = Field(default_factory=MotionLimits)
     poll_period: float = Field(0.02, gt=0, le=1.0)
 
