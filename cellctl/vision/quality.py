@@ -1,0 +1,105 @@
+"""Pose quality of a model-to-scene registration: fitness, inlier RMSE, overlap, confidence, ambiguity.
+
+Public API (stable):
+
+- ``fitness_rmse(model, scene, T_scene_model, distance) -> (fitness, rmse)``
+- ``overlap(model, scene, T_scene_model, distance) -> float``
+- ``confidence(fitness, overlap, *, model_is_complete) -> float`` in [0, 1]
+- ``ambiguous(best, alternatives, *, ratio=0.97, min_angle_deg=5, min_distance=...) -> (bool, n)``
+- ``assess(model, scene, T_scene_model, distance, *, candidates=(), model_is_complete=True) -> dict``
+
+Distances in metres.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cellctl.vision.preprocess import points_of
+
+
+def fitness_rmse(model, scene, T_scene_model, distance: float) -> tuple[float, float]:
+    """Fraction of model points (mapped by T) with a scene point within ``distance``, and the RMSE
+    (metres) of those inlier distances (inf when there is none)."""
+    from scipy.spatial import cKDTree
+
+    m = points_of(model)
+    s = points_of(scene)
+    if len(m) == 0 or len(s) == 0:
+        return 0.0, math.inf
+    T = np.asarray(T_scene_model, dtype=float)
+    d, _ = cKDTree(s).query(m @ T[:3, :3].T + T[:3, 3], distance_upper_bound=distance)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return 0.0, math.inf
+    return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2)))
+
+
+def overlap(model, scene, T_scene_model, distance: float) -> float:
+    """Of the scene points inside the model's bounding box (in the model frame, grown by
+    ``distance``), the fraction lying within ``distance`` of a model point. Near 1 when what the
+    scene shows where the model sits is the model; low for a pose in clutter. 0 when the box is empty."""
+    from scipy.spatial import cKDTree
+
+    m = points_of(model)
+    s = points_of(scene)
+    if len(m) == 0 or len(s) == 0:
+        return 0.0
+    T = np.asarray(T_scene_model, dtype=float)
+    s_m = (s - T[:3, 3]) @ T[:3, :3]                 # scene points in the model frame
+    lo, hi = m.min(0) - distance, m.max(0) + distance
+    inside = np.all((s_m >= lo) & (s_m <= hi), axis=1)
+    if not inside.any():
+        return 0.0
+    d, _ = cKDTree(m).query(s_m[inside], distance_upper_bound=distance)
+    return float(np.isfinite(d).mean())
+
+
+def confidence(fitness: float, overlap_: float, *, model_is_complete: bool) -> float:
+    """Score in [0, 1]: fitness normalised by what one view can show (a complete model shows at
+    most about half its surface to one camera, so 0.45 counts as full; a scan used as model 0.8),
+    times the overlap."""
+    full = 0.45 if model_is_complete else 0.8
+    return float(max(0.0, min(1.0, fitness / full)) * max(0.0, min(1.0, overlap_)))
+
+
+def ambiguous(best, alternatives, *, ratio: float = 0.97, min_angle_deg: float = 5.0,
+              min_distance: float = 0.0) -> tuple[bool, int]:
+    """Whether other poses fit about as well as the best (symmetric parts).
+
+    ``best`` = (T, fitness); ``alternatives`` = [(T, fitness), ...]. Counts alternatives that differ
+    from the best by more than ``min_angle_deg`` or ``min_distance`` (metres) and whose fitness is at
+    least ``ratio`` x the best. Returns (ambiguous, number of such poses)."""
+    from cellctl.geometry import rotation_angle
+
+    Tb, fb = best
+    n = 0
+    for T, f in alternatives:
+        if f < ratio * fb:
+            continue
+        ang = math.degrees(rotation_angle(np.asarray(Tb)[:3, :3], np.asarray(T)[:3, :3]))
+        dist = float(np.linalg.norm(np.asarray(Tb)[:3, 3] - np.asarray(T)[:3, 3]))
+        if ang > min_angle_deg or dist > max(min_distance, 1e-9):
+            n += 1
+    return n > 0, n
+
+
+def assess(model, scene, T_scene_model, distance: float, *, candidates=(),
+           model_is_complete: bool = True, min_distance: float | None = None) -> dict:
+    """All quality figures of a pose as a plain dict: fitness, rmse (metres), overlap, confidence,
+    ambiguous (bool), equivalent_poses (count of other poses fitting as well).
+
+    ``candidates`` = [(T, score), ...] — the poses tried (the chosen one among them), all scored
+    the same way; the ambiguity test runs on them (see ``ambiguous``)."""
+    fit, rmse = fitness_rmse(model, scene, T_scene_model, distance)
+    ov = overlap(model, scene, T_scene_model, distance)
+    conf = confidence(fit, ov, model_is_complete=model_is_complete)
+    md = min_distance if min_distance is not None else 10 * distance
+    amb, n = False, 0
+    cands = [(np.asarray(T), float(f)) for T, f in candidates]
+    if cands:
+        j = int(np.argmax([f for _, f in cands]))
+        amb, n = ambiguous(cands[j], cands[:j] + cands[j + 1:], min_distance=md)
+    return {"fitness": fit, "rmse": rmse, "overlap": ov, "confidence": conf, "ambiguous": amb,
+            "equivalent_poses": n}

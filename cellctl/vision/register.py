@@ -1,0 +1,504 @@
+"""Rigid registration: coarse (FPFH + RANSAC, fast global registration, keypoint constellations)
+and fine (point-to-point / point-to-plane / generalized ICP, multi-scale, robust kernels).
+
+Convention: every result's ``T`` is T_target_source (p_target = T @ p_source), metres.
+
+Public API (stable):
+
+- ``Registration`` — T, fitness, rmse, method, info.
+- ``prepare_features(pcd, voxel, *, normal_radius=None, feature_radius=None, orient="auto",
+  viewpoint=(0,0,0), max_nn=100) -> Features`` — voxel-downsampled cloud with normals + FPFH.
+- ``coarse_ransac(src, dst, distance, *, mutual=True, max_iterations=100000, confidence=0.999,
+  edge_length=0.9, normal_angle_deg=None, seed=0) -> Registration``
+- ``coarse_fgr(src, dst, distance, *, iterations=64, seed=0) -> Registration``
+- ``coarse_constellation(src_kp, dst_kp, *, tolerance, n_subsets=..., top_k=15, src_verify=None,
+  dst_verify=None, seed=0) -> list[Registration]`` — the keypoint-constellation matcher.
+- ``refine_icp(src, dst, T_init, distance, *, method="point_to_plane", kernel="tukey",
+  kernel_scale=None, max_iterations=50) -> Registration``
+- ``refine_multiscale(src, dst, T_init, voxels, *, method="point_to_plane", kernel="tukey",
+  iterations=(50, 30, 20)) -> Registration``
+- ``evaluate(src, dst, T, distance) -> (fitness, rmse)``
+- ``kabsch(a, b) -> 4x4`` — least-squares rigid transform mapping points a onto b.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cellctl.vision.features import fpfh, to_o3d_feature
+from cellctl.vision.io import _o3d
+from cellctl.vision.preprocess import as_pcd, estimate_normals, points_of, voxel_down
+
+
+@dataclass
+class Registration:
+    """A rigid registration result: ``T`` = T_target_source (4x4), ``fitness`` = fraction of
+    source points with a target point within the inlier distance, ``rmse`` = inlier RMSE (metres)."""
+
+    T: np.ndarray
+    fitness: float = 0.0
+    rmse: float = math.inf
+    method: str = ""
+    info: dict = field(default_factory=dict)
+
+
+@dataclass
+class Features:
+    """A cloud prepared for feature matching: ``pcd`` (downsampled, oriented normals), ``fpfh``
+    (N x 33), the ``voxel`` used (metres)."""
+
+    pcd: object
+    fpfh: np.ndarray
+    voxel: float
+
+    def o3d_feature(self):
+        return to_o3d_feature(self.fpfh)
+
+
+def orient_auto(pcd):
+    """Pick a normal orientation rule for a cloud: towards the origin when the origin lies outside
+    the cloud's bounding box (a scan in its camera frame), else outwards from the centroid
+    (an object-centred model or scan)."""
+    p = points_of(pcd)
+    lo, hi = p.min(0), p.max(0)
+    pad = 0.05 * (hi - lo)
+    inside = bool(np.all(lo - pad <= 0.0) and np.all(hi + pad >= 0.0))
+    return "outward" if inside else "viewpoint"
+
+
+def prepare_features(pcd, voxel: float, *, normal_radius: float | None = None,
+                     feature_radius: float | None = None, orient: str = "auto",
+                     viewpoint=(0.0, 0.0, 0.0), max_nn: int = 100, downsample: bool = True) -> Features:
+    """Downsample at ``voxel`` (metres), estimate normals (radius default 2 voxels, oriented by
+    ``orient``: "auto" (see orient_auto), "viewpoint", "outward", "consistent", or "keep" to use
+    the cloud's own normals), compute FPFH (radius default 5 voxels)."""
+    pcd = as_pcd(pcd)
+    down = voxel_down(pcd, voxel) if downsample else pcd
+    nr = normal_radius or 2.0 * voxel
+    if orient == "keep" and down.has_normals():
+        n = np.asarray(down.normals)
+        nn = np.linalg.norm(n, axis=1, keepdims=True)
+        down.normals = _o3d().utility.Vector3dVector(n / np.maximum(nn, 1e-12))
+    else:
+        mode = orient_auto(down) if orient in ("auto", "keep") else orient
+        down = estimate_normals(down, nr, orient=mode, viewpoint=viewpoint)
+    f = fpfh(down, feature_radius or 5.0 * voxel, max_nn=max_nn)
+    return Features(pcd=down, fpfh=f, voxel=float(voxel))
+
+
+def evaluate(src, dst, T, distance: float) -> tuple[float, float]:
+    """(fitness, inlier RMSE in metres) of source mapped by T against target, inlier distance in metres."""
+    o3d = _o3d()
+    r = o3d.pipelines.registration.evaluate_registration(as_pcd(src), as_pcd(dst), float(distance),
+                                                         np.asarray(T, dtype=float))
+    rmse = float(r.inlier_rmse) if r.fitness > 0 else math.inf
+    return float(r.fitness), rmse
+
+
+def coarse_ransac(src: Features, dst: Features, distance: float, *, mutual: bool = True,
+                  max_iterations: int = 100000, confidence: float = 0.999, edge_length: float = 0.9,
+                  normal_angle_deg: float | None = None, seed: int = 0, ransac_n: int = 3) -> Registration:
+    """FPFH correspondences + RANSAC with pre-rejection (Open3D's edge-length, distance and optional
+    normal checkers reject a sample before it is scored). Seeded for reproducibility."""
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(float(edge_length)),
+                reg.CorrespondenceCheckerBasedOnDistance(float(distance))]
+    if normal_angle_deg is not None:
+        checkers.append(reg.CorrespondenceCheckerBasedOnNormal(math.radians(normal_angle_deg)))
+    o3d.utility.random.seed(int(seed))
+    r = reg.registration_ransac_based_on_feature_matching(
+        src.pcd, dst.pcd, src.o3d_feature(), dst.o3d_feature(), bool(mutual), float(distance),
+        reg.TransformationEstimationPointToPoint(False), int(ransac_n), checkers,
+        reg.RANSACConvergenceCriteria(int(max_iterations), float(confidence)))
+    return Registration(np.asarray(r.transformation).copy(), float(r.fitness),
+                        float(r.inlier_rmse) if r.fitness > 0 else math.inf, "ransac",
+                        {"correspondences": len(r.correspondence_set)})
+
+
+def coarse_fgr(src: Features, dst: Features, distance: float, *, iterations: int = 64,
+               seed: int = 0) -> Registration:
+    """Fast global registration (Zhou 2016) on FPFH correspondences (mutual and tuple tests)."""
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(int(seed))
+    opt = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=float(distance),
+                                           iteration_number=int(iterations), use_absolute_scale=True,
+                                           seed=int(seed))
+    r = reg.registration_fgr_based_on_feature_matching(src.pcd, dst.pcd, src.o3d_feature(),
+                                                       dst.o3d_feature(), opt)
+    return Registration(np.asarray(r.transformation).copy(), float(r.fitness),
+                        float(r.inlier_rmse) if r.fitness > 0 else math.inf, "fgr")
+
+
+def kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least-squares rigid transform T (4x4, no scale) with b ≈ T @ a, for K x 3 point sets (K >= 3)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ca, cb = a.mean(0), b.mean(0)
+    H = (a - ca).T @ (b - cb)
+    U, _, Vt = np.linalg.svd(H)
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    R = Vt.T @ S @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cb - R @ ca
+    return T
+
+
+def coarse_constellation(src_kp: np.ndarray, dst_kp: np.ndarray, *, tolerance: float,
+                         subset_size: int | None = None, n_subsets: int = 200, top_k: int = 15,
+                         src_verify=None, dst_verify=None, verify_distance: float | None = None,
+                         seed: int = 0) -> list[Registration]:
+    """Keypoint-constellation matcher for parts with few strong corners (the welding seed's method).
+
+    ``src_kp`` (model keypoints, M x 3) and ``dst_kp`` (scene keypoints, K x 3), metres. Pairwise
+    distances are the features: for subsets of the scene's keypoint pairs (leaving out the pairs of
+    one keypoint at a time, so a badly placed keypoint cannot veto the match), every assignment of
+    scene keypoints to model keypoints whose pairwise distances agree within ``tolerance`` gets a
+    vote. The ``top_k`` most voted assignments are turned into poses (Kabsch) and ranked by
+    residual: the keypoint residual, or with ``src_verify``/``dst_verify`` clouds the point-cloud
+    fit — which separates symmetric duplicates that have equal keypoint distances.
+    Returns Registrations T_dst_src, best first (empty when nothing matches)."""
+    P = np.asarray(src_kp, dtype=float).reshape(-1, 3)
+    Q = np.asarray(dst_kp, dtype=float).reshape(-1, 3)
+    if len(P) < 3 or len(Q) < 3:
+        return []
+    rng = np.random.default_rng(seed)
+    k = min(len(Q), subset_size or min(len(Q), 6))
+    DP = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    DQ = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
+    votes: dict[tuple, int] = {}
+
+    def assignments(qidx):
+        # depth-first search over model keypoints consistent with every pairwise distance so far
+        out = []
+
+        def dfs(i, chosen):
+            if i == len(qidx):
+                out.append(tuple(chosen))
+                return
+            for m in range(len(P)):
+                if m in chosen:
+                    continue
+                if all(abs(DP[m, chosen[j]] - DQ[qidx[i], qidx[j]]) <= tolerance for j in range(i)):
+                    chosen.append(m)
+                    dfs(i + 1, chosen)
+                    chosen.pop()
+                    if len(out) > 2000:
+                        return
+
+        dfs(0, [])
+        return out
+
+    subsets = set()
+    all_idx = list(range(len(Q)))
+    if math.comb(len(Q), k) <= n_subsets:
+        subsets = set(itertools.combinations(all_idx, k))
+    else:
+        while len(subsets) < n_subsets:
+            subsets.add(tuple(sorted(rng.choice(len(Q), k, replace=False).tolist())))
+    for sub in sorted(subsets):
+        # leave-one-out sub-constellations tolerate one misplaced keypoint
+        for drop in [None, *sub] if k > 3 else [None]:
+            q = [i for i in sub if i != drop]
+            for a in assignments(q):
+                key = tuple(sorted(zip(q, a)))
+                votes[key] = votes.get(key, 0) + 1
+    if not votes:
+        return []
+    ranked = sorted(votes.items(), key=lambda kv: (-kv[1], kv[0]))[: max(top_k * 4, top_k)]
+    results: list[Registration] = []
+    seen = []
+    for key, v in ranked:
+        qi = [a for a, _ in key]
+        mi = [b for _, b in key]
+        T = kabsch(P[mi], Q[qi])
+        res = float(np.sqrt(np.mean(np.sum((P[mi] @ T[:3, :3].T + T[:3, 3] - Q[qi]) ** 2, axis=1))))
+        if any(np.allclose(T, s, atol=1e-6) for s in seen):
+            continue
+        seen.append(T)
+        r = Registration(T, 0.0, res, "constellation", {"votes": v, "pairs": len(key), "kp_residual": res})
+        results.append(r)
+        if len(results) >= top_k:
+            break
+    if src_verify is not None and dst_verify is not None:
+        dist = verify_distance or tolerance
+        for r in results:
+            r.fitness, r.rmse = evaluate(src_verify, dst_verify, r.T, dist)
+        results.sort(key=lambda r: (-round(r.fitness, 3), r.rmse))
+    else:
+        results.sort(key=lambda r: (r.rmse, -r.info["votes"]))
+    return results
+
+
+_METHODS = ("point_to_point", "point_to_plane", "gicp")
+
+
+def _kernel(name: str | None, scale: float):
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    if name in (None, "none", "l2"):
+        return None
+    kernels = {"tukey": reg.TukeyLoss, "huber": reg.HuberLoss, "cauchy": reg.CauchyLoss,
+               "gm": reg.GMLoss, "l1": None}
+    if name == "l1":
+        return reg.L1Loss()
+    if name not in kernels:
+        raise ValueError(f"unknown robust kernel {name!r}; known: none, l1, tukey, huber, cauchy, gm")
+    return kernels[name](k=float(scale))
+
+
+def refine_icp(src, dst, T_init, distance: float, *, method: str = "point_to_plane",
+               kernel: str | None = "tukey", kernel_scale: float | None = None,
+               max_iterations: int = 50, relative_rmse: float = 1e-7) -> Registration:
+    """ICP from ``T_init`` with max correspondence ``distance`` (metres).
+
+    ``method``: "point_to_point", "point_to_plane" (target normals; estimated when missing) or
+    "gicp" (generalized ICP). ``kernel``: robust loss ("tukey", "huber", "cauchy", "gm", "l1",
+    None) with scale ``kernel_scale`` (default distance / 2)."""
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    if method not in _METHODS:
+        raise ValueError(f"unknown ICP method {method!r}; known: {', '.join(_METHODS)}")
+    src = as_pcd(src)
+    dst = as_pcd(dst)
+    k = _kernel(kernel, kernel_scale or distance / 2.0)
+    if method == "point_to_point":
+        est = reg.TransformationEstimationPointToPoint(False)
+    elif method == "point_to_plane":
+        if not dst.has_normals():
+            dst = estimate_normals(dst, 3.0 * distance, orient="none")
+        est = reg.TransformationEstimationPointToPlane(k) if k is not None else reg.TransformationEstimationPointToPlane()
+    else:
+        for c in (src, dst):
+            if not c.has_normals():
+                c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * distance, max_nn=30))
+        est = (reg.TransformationEstimationForGeneralizedICP(k) if k is not None
+               else reg.TransformationEstimationForGeneralizedICP())
+    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=relative_rmse,
+                                      max_iteration=int(max_iterations))
+    fn = reg.registration_generalized_icp if method == "gicp" else reg.registration_icp
+    r = fn(src, dst, float(distance), np.asarray(T_init, dtype=float), est, crit)
+    return Registration(np.asarray(r.transformation).copy(), float(r.fitness),
+                        float(r.inlier_rmse) if r.fitness > 0 else math.inf, f"icp-{method}")
+
+
+def refine_multiscale(src, dst, T_init, voxels, *, method: str = "point_to_plane",
+                      kernel: str | None = "tukey", iterations=(50, 30, 20),
+                      distance_factor: float = 1.5) -> Registration:
+    """Coarse-to-fine ICP: at each voxel size v (metres, largest first; 0 = full resolution) both
+    clouds are downsampled at v and ICP runs with correspondence distance ``distance_factor`` x v
+    (full resolution uses the previous level's distance / 2)."""
+    T = np.asarray(T_init, dtype=float)
+    src = as_pcd(src)
+    dst = as_pcd(dst)
+    r = Registration(T, 0.0, math.inf, f"icp-{method}")
+    prev = None
+    for i, v in enumerate(voxels):
+        its = iterations[min(i, len(iterations) - 1)]
+        if v > 0:
+            s, d = voxel_down(src, v), voxel_down(dst, v)
+            dist = distance_factor * v
+        else:
+            s, d = src, dst
+            dist = (prev or 0.01) / 2.0
+        if method != "point_to_point" and not d.has_normals():
+            d = estimate_normals(d, max(2.0 * v, dist * 2), orient="none")
+        r = refine_icp(s, d, T, dist, method=method, kernel=kernel, max_iterations=its)
+        T = r.T
+        prev = dist
+    return r
+
+
+# ---------------------------------------------------------------- model-to-scene localization
+@dataclass
+class LocateOptions:
+    """Settings of ``locate`` (metres; None = derived from the model diameter D).
+
+    voxel: coarse voxel (default D / voxel_divisor); fine_voxel: voxel of the final ICP (default
+    D / 120, never below the scene spacing); inlier_distance: distance for the reported fitness and
+    RMSE (default 1.5 fine voxels); hypotheses: RANSAC runs with seeds seed..seed+n-1, each refined
+    and scored, the best kept; coarse: "ransac", "fgr", "ransac+fgr" or "constellation"."""
+
+    voxel: float | None = None
+    voxel_divisor: float = 25.0
+    fine_voxel: float | None = None
+    inlier_distance: float | None = None
+    feature_radius_voxels: float = 5.0
+    normal_radius_voxels: float = 2.0
+    remove_planes: bool = True
+    max_planes: int = 2
+    coarse: str = "ransac"
+    ransac_iterations: int = 40000
+    ransac_confidence: float = 0.999
+    hypotheses: int = 3
+    icp_method: str = "point_to_plane"
+    kernel: str | None = "tukey"
+    seed: int = 0
+    viewpoint: tuple | None = None
+
+
+@dataclass
+class LocateResult:
+    """Pose of the model in the scene: ``T_scene_model`` (p_scene = T @ p_model), ``fitness``
+    (fraction of model points with a scene point within ``inlier_distance``), ``rmse`` (metres,
+    scene points near the model to the model surface), ``quality`` (see vision.quality), the
+    alternative poses scored, timings (s)."""
+
+    T_scene_model: np.ndarray
+    fitness: float
+    rmse: float
+    inlier_distance: float
+    quality: dict
+    alternatives: list
+    timings: dict
+    info: dict
+
+
+def _pose_close(Ta, Tb, ang_deg, dist):
+    from cellctl.geometry import rotation_angle
+
+    return (rotation_angle(Ta[:3, :3], Tb[:3, :3]) <= math.radians(ang_deg)
+            and np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) <= dist)
+
+
+def locate(model, scene, *, model_has_normals: bool | None = None,
+           options: LocateOptions | None = None) -> LocateResult:
+    """Find the rigid pose of ``model`` (PointCloud / N x 3, metres; a template from
+    vision.models or a scan) in ``scene`` (PointCloud / N x 3, metres). The model may be a small
+    part of a cluttered scene, in any pose.
+
+    Steps: coarse voxel from the model diameter; the scene's large planes (wider than 1.5 model
+    diameters: tables, floors, walls) removed for matching; normals + FPFH; several seeded RANSAC
+    (and/or FGR) hypotheses, each refined by a point-to-plane ICP; the best by fitness; final
+    multi-scale ICP of the scene around the pose onto the dense model (robust kernel); quality
+    (fitness, RMSE, overlap, confidence, ambiguity). Identical inputs give identical results."""
+    import time
+
+    from cellctl.vision import quality as Q
+    from cellctl.vision.preprocess import diameter, remove_statistical_outliers, resolution
+    from cellctl.vision.segment import remove_planes
+
+    o3d = _o3d()
+    opt = options or LocateOptions()
+    t0 = time.perf_counter()
+    tm: dict = {}
+    M = as_pcd(model)
+    S = as_pcd(scene)
+    if len(M.points) < 10 or len(S.points) < 10:
+        raise ValueError("locate needs at least 10 model and 10 scene points")
+    D = diameter(M)
+    v = opt.voxel or D / opt.voxel_divisor
+    keep_normals = M.has_normals() if model_has_normals is None else model_has_normals
+    # coarse stage: downsample, remove big planes, features
+    Sd = voxel_down(S, v)
+    Sd = remove_statistical_outliers(Sd, 16, 2.5)
+    planes_removed = 0
+    if opt.remove_planes and len(Sd.points) > 50:
+        rest, planes = remove_planes(Sd, 0.8 * v, max_planes=opt.max_planes, min_inliers=0.08,
+                                     min_extent=1.5 * D, seed=opt.seed)
+        if planes and len(rest) >= 0.3 * len(voxel_down(M, v).points):
+            Sd = Sd.select_by_index(rest.tolist())
+            planes_removed = len(planes)
+    tm["scene_prep"] = time.perf_counter() - t0
+    vp = opt.viewpoint if opt.viewpoint is not None else (0.0, 0.0, 0.0)
+    fr, nr = opt.feature_radius_voxels * v, opt.normal_radius_voxels * v
+    mf = prepare_features(M, v, normal_radius=nr, feature_radius=fr, orient="keep" if keep_normals else "auto")
+    sf = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="auto", viewpoint=vp,
+                          downsample=False)
+    tm["features"] = time.perf_counter() - t0 - tm["scene_prep"]
+    # hypotheses
+    t1 = time.perf_counter()
+    hyps: list[Registration] = []
+    if opt.coarse in ("ransac", "ransac+fgr"):
+        for k in range(max(1, opt.hypotheses)):
+            hyps.append(coarse_ransac(mf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
+                                      confidence=opt.ransac_confidence, seed=opt.seed + k))
+    if opt.coarse in ("fgr", "ransac+fgr"):
+        hyps.append(coarse_fgr(mf, sf, 1.5 * v, seed=opt.seed))
+    if opt.coarse == "constellation":
+        from cellctl.vision.features import harris3d_keypoints
+
+        kp_m = harris3d_keypoints(mf.pcd, 2.5 * v, rel_threshold=0.3, cluster_radius=2 * v, max_keypoints=20)
+        kp_s = harris3d_keypoints(sf.pcd, 2.5 * v, rel_threshold=0.3, cluster_radius=2 * v, max_keypoints=12)
+        hyps.extend(coarse_constellation(kp_m, kp_s, tolerance=1.5 * v, top_k=15, src_verify=mf.pcd,
+                                         dst_verify=sf.pcd, verify_distance=1.5 * v, seed=opt.seed))
+    if opt.coarse not in ("ransac", "fgr", "ransac+fgr", "constellation"):
+        raise ValueError(f"unknown coarse method {opt.coarse!r}")
+    tm["coarse"] = time.perf_counter() - t1
+    # refine every hypothesis at the coarse scale; score by fitness, then RMSE
+    t2 = time.perf_counter()
+    scored = []
+    for h in hyps:
+        if not np.all(np.isfinite(h.T)):
+            continue
+        r = refine_icp(mf.pcd, sf.pcd, h.T, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
+                       max_iterations=30)
+        scored.append((r.fitness, -r.rmse, r, h.method))
+    scored.sort(key=lambda s: (-round(s[0], 4), -s[1]))
+    distinct: list = []
+    for fit, negr, r, meth in scored:
+        if not any(_pose_close(r.T, d[2].T, 5.0, 0.05 * D) for d in distinct):
+            distinct.append((fit, negr, r, meth))
+    if not distinct:
+        raise ValueError("no registration hypothesis")
+    # symmetry probes: the best pose turned 180 deg about each principal axis and +-90 deg about
+    # each; a probe that fits better replaces the best, one that fits as well marks ambiguity
+    mp = points_of(mf.pcd)
+    c = mp.mean(0)
+    _, axes = np.linalg.eigh(np.cov((mp - c).T))
+    probes = []
+    for ax in axes.T:
+        for ang in (math.pi, math.pi / 2, -math.pi / 2):
+            Rp = Rotation.from_rotvec(ax * ang).as_matrix()
+            P = np.eye(4)
+            P[:3, :3] = Rp
+            P[:3, 3] = c - Rp @ c
+            r = refine_icp(mf.pcd, sf.pcd, distinct[0][2].T @ P, 1.5 * v, method="point_to_plane",
+                           kernel=opt.kernel, max_iterations=20)
+            probes.append((r.fitness, -r.rmse, r, "probe"))
+    pool = sorted(distinct + probes, key=lambda s: (-round(s[0], 4), -s[1]))
+    distinct = []
+    for item in pool:
+        if not any(_pose_close(item[2].T, d[2].T, 5.0, 0.05 * D) for d in distinct):
+            distinct.append(item)
+    candidates = [(d[2].T, d[0]) for d in distinct]
+    tm["verify"] = time.perf_counter() - t2
+    best = distinct[0][2]
+    # fine stage: scene crop around the pose onto the dense model (model as ICP target)
+    t3 = time.perf_counter()
+    res_s = resolution(S)
+    vf = opt.fine_voxel or max(D / 120.0, 0.7 * res_s)
+    d_in = opt.inlier_distance or 1.5 * vf
+    Mc = M if keep_normals else estimate_normals(M, max(2 * vf, 2.5 * resolution(M)), orient="none")
+    Mf = voxel_down(Mc, vf) if resolution(Mc) < 0.7 * vf else Mc
+    centre = best.T[:3, :3] @ np.asarray(M.get_axis_aligned_bounding_box().get_center()) + best.T[:3, 3]
+    sp = points_of(S)
+    near = np.flatnonzero(np.linalg.norm(sp - centre, axis=1) <= 0.6 * D + 3 * v)
+    crop = S.select_by_index(near.tolist())
+    crop_f = voxel_down(crop, vf) if len(near) else crop
+    T_ms = np.linalg.inv(best.T)
+    for dist, its in ((1.5 * v, 30), (0.5 * v, 30), (max(2.0 * vf, 3 * d_in / 2), 40)):
+        if len(crop_f.points) < 3:
+            break
+        r = refine_icp(crop_f, Mf, T_ms, dist, method=opt.icp_method, kernel=opt.kernel,
+                       max_iterations=its)
+        T_ms = r.T
+    T = np.linalg.inv(T_ms)
+    tm["fine"] = time.perf_counter() - t3
+    # quality
+    _, rmse = evaluate(crop_f, Mf, T_ms, d_in) if len(crop_f.points) else (0.0, math.inf)
+    alts = [{"T": d[2].T, "fitness": d[0], "rmse": -d[1], "method": d[3]} for d in distinct[:5]]
+    qual = Q.assess(Mf, crop if len(near) else S, T, d_in, candidates=candidates,
+                    model_is_complete=keep_normals, min_distance=0.05 * D)
+    tm["total"] = time.perf_counter() - t0
+    info = {"voxel": v, "fine_voxel": vf, "diameter": D, "planes_removed": planes_removed,
+            "scene_coarse_points": len(sf.pcd.points), "model_coarse_points": len(mf.pcd.points),
+            "hypotheses": len(hyps), "coarse_method": distinct[0][3]}
+    return LocateResult(T_scene_model=T, fitness=qual["fitness"], rmse=rmse, inlier_distance=d_in, quality=qual,
+                        alternatives=alts, timings=tm, info=info)
