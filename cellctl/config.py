@@ -192,12 +192,26 @@ class URToolIOConfig(Strict):
 class RobotiqConfig(Strict):
     type: Literal["robotiq_rtu"]
     port: str = Field(..., min_length=1, description="serial device or socket://host:port")
-    baudrate: int = 115200
+    baudrate: Literal[9600, 19200, 38400, 57600, 115200] = 115200
     device_id: int = Field(9, ge=1, le=247)
     speed: int = Field(255, ge=0, le=255)
     force: int = Field(150, ge=0, le=255)
     activation_timeout: float = Field(10.0, gt=0)
-    timeout: float = Field(5.0, gt=0)
+    timeout: float = Field(5.0, gt=0, description="s a finger motion may take")
+    reply_timeout: float = Field(0.5, gt=0, le=10, description="s to wait for one Modbus reply")
+    poll_period: float = Field(0.02, gt=0, le=1.0)
+
+    @field_validator("port")
+    @classmethod
+    def _port(cls, v: str) -> str:
+        import re
+        if "://" in v:
+            if re.fullmatch(r"(socket|rfc2217)://[A-Za-z0-9_.\-]+:\d{1,5}", v) or v.startswith(("loop://", "spy://")):
+                return v
+            raise ValueError("serial URL must be socket://HOST:PORT or rfc2217://HOST:PORT")
+        if v.startswith("/") or re.fullmatch(r"COM\d+", v):
+            return v
+        raise ValueError("port must be a device path (/dev/ttyUSB0), COMn, or socket://HOST:PORT")
 
 
 GripperConfig = Annotated[Union[URToolIOConfig, RobotiqConfig], Field(discriminator="type")]
