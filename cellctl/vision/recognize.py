@@ -1,0 +1,495 @@
+"""Multi-instance recognition of a known model in a cluttered scene (bin picking, tabletop clutter).
+
+Pipeline: sample the model and the scene at a step tied to the model diameter; remove large
+support planes from the search set; generate pose hypotheses with point-pair-feature voting
+(Drost et al. 2010), FPFH matching with geometric-consistency grouping and/or SHOT-like
+descriptors with Hough voting in local reference frames; refine each with ICP; verify each
+against the whole scene (explained model surface, free-space violations along the camera rays,
+occlusion is not penalised); keep the best non-conflicting hypotheses (symmetric equivalents
+explain the same scene points, so they count once).
+
+Conventions: metres inside; a pose ``T_scene_model`` maps model coordinates to the scene
+(p_scene = T @ p_model). The scene is a single view whose camera centre is ``viewpoint``
+(the origin for a cloud in the camera frame; estimated from the pixel grid of an organized cloud).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import minimum_filter
+from scipy.spatial import ConvexHull, cKDTree
+
+from cellctl.vision import recognize_ppf as ppf
+from cellctl.vision import recognize_shot as shot
+from cellctl.vision.preprocess import estimate_normals, voxel_down
+
+log = logging.getLogger(__name__)
+
+METHODS = ("ppf", "fpfh", "shot")
+
+
+@dataclass
+class RecognitionParams:
+    """Tuning of ``recognize``; lengths relative to the model diameter unless stated."""
+
+    methods: tuple[str, ...] = ("ppf",)
+    sample_rel: float = 0.04          # sampling step / model diameter
+    sample_step: float | None = None  # absolute sampling step (metres), overrides sample_rel
+    max_refs: int = 700               # PPF scene reference points (at most)
+    max_hypotheses: int = 30          # hypotheses refined and verified
+    max_instances: int = 10
+    min_score: float = 0.35           # confidence needed to report an instance
+    remove_planes: int = 2            # support planes removed from the search set (not from verification)
+    icp: bool = True
+    viewpoint: tuple[float, float, float] | None = None
+    seed: int = 0
+
+
+@dataclass
+class Instance:
+    """One recognised instance. ``score``: confidence in [0, 1] (explained visible surface minus
+    free-space violations); ``fitness``: fraction of the expected-visible model surface with a
+    scene point within the inlier distance; ``rmse`` metres over those inliers."""
+
+    T_scene_model: np.ndarray
+    score: float
+    fitness: float
+    rmse: float
+    method: str
+    support: int
+    violations: float = 0.0
+
+    def to_json(self) -> dict:
+        return {"T_scene_model": np.asarray(self.T_scene_model, dtype=float).round(9).tolist(),
+                "score": round(float(self.score), 6), "fitness": round(float(self.fitness), 6),
+                "rmse": round(float(self.rmse), 9), "method": self.method, "support": int(self.support)}
+
+
+@dataclass
+class PreparedModel:
+    """A model sampled for recognition (build once, reuse for every scene)."""
+
+    points: np.ndarray            # sampled points (metres)
+    normals: np.ndarray           # outward (mesh) or outward-oriented estimated normals
+    dense: np.ndarray             # denser sample used for verification
+    dense_normals: np.ndarray
+    diameter: float
+    step: float
+    centre: np.ndarray
+    _cache: dict = field(default_factory=dict)
+
+    def ppf_table(self) -> ppf.PPFModel:
+        if "ppf" not in self._cache:
+            self._cache["ppf"] = ppf.build_model(self.points, self.normals, dist_step=self.step)
+        return self._cache["ppf"]
+
+
+def _o3d():
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    return o3d
+
+
+def hull_diameter(points: np.ndarray) -> float:
+    """Largest distance between two points (metres), over the convex hull vertices."""
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) < 2:
+        return 0.0
+    try:
+        V = P[ConvexHull(P).vertices]
+    except Exception:
+        V = P[np.random.default_rng(0).choice(len(P), min(len(P), 2000), replace=False)]
+    if len(V) > 3000:
+        V = V[np.random.default_rng(0).choice(len(V), 3000, replace=False)]
+    d2 = ((V[:, None, :] - V[None, :, :]) ** 2).sum(-1)
+    return float(np.sqrt(d2.max()))
+
+
+def prepare_model(points: np.ndarray | None = None, normals: np.ndarray | None = None, *, mesh=None,
+                  params: RecognitionParams | None = None) -> PreparedModel:
+    """Sample a model given as a cloud (N x 3 metres, optional normals) or an Open3D triangle mesh.
+
+    Mesh normals are used as they are; cloud normals are estimated and oriented outwards from the
+    centroid when absent. Raises ValueError for a model with fewer than 10 points."""
+    o3d = _o3d()
+    params = params or RecognitionParams()
+    if mesh is not None:
+        mesh = o3d.geometry.TriangleMesh(mesh)
+        mesh.compute_triangle_normals()
+        area = mesh.get_surface_area()
+        diam = hull_diameter(np.asarray(mesh.vertices))
+        step = params.sample_step or params.sample_rel * diam
+        n = int(np.clip(8 * area / (step / 2) ** 2, 2000, 200000))
+        pcd = mesh.sample_points_uniformly(number_of_points=n, use_triangle_normal=True)
+    else:
+        P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        P = P[np.isfinite(P).all(1)]
+        if len(P) < 10:
+            raise ValueError(f"model has {len(P)} finite points; need at least 10")
+        diam = hull_diameter(P)
+        step = params.sample_step or params.sample_rel * diam
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+        if normals is not None and len(normals) == len(P):
+            pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+        else:
+            pcd = estimate_normals(voxel_down(pcd, step / 3) if len(P) > 20000 else pcd,
+                                   radius=1.5 * step, max_nn=40, orient="outward")
+    if diam <= 0:
+        raise ValueError("model has zero extent")
+    coarse = voxel_down(pcd, step)
+    fine = voxel_down(pcd, step / 2)
+    if not coarse.has_normals():
+        coarse = estimate_normals(coarse, radius=2 * step, orient="outward")
+        fine = estimate_normals(fine, radius=step, orient="outward")
+    pts = np.asarray(coarse.points)
+    nrm = _unit(np.asarray(coarse.normals))
+    return PreparedModel(points=pts, normals=nrm, dense=np.asarray(fine.points),
+                         dense_normals=_unit(np.asarray(fine.normals)), diameter=diam, step=step,
+                         centre=pts.mean(0))
+
+
+def _unit(n: np.ndarray) -> np.ndarray:
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def estimate_viewpoint(points: np.ndarray, grid_index: np.ndarray, shape: tuple[int, int]) -> np.ndarray | None:
+    """Camera centre of an organized cloud (pixel grid known) by a DLT fit of the projection.
+
+    ``points`` N x 3 (metres) with their row-major ``grid_index`` in an H x W grid. Returns the
+    centre (3,) or None when the fit is poor (a cloud that is not a pinhole image)."""
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) < 50 or grid_index is None:
+        return None
+    H, W = shape
+    v, u = np.divmod(np.asarray(grid_index), W)
+    sel = np.random.default_rng(0).choice(len(P), min(len(P), 5000), replace=False)
+    X, uu, vv = P[sel], u[sel].astype(float) + 0.5, v[sel].astype(float) + 0.5
+    mu, sd = X.mean(0), X.std() or 1.0
+    Xn = (X - mu) / sd
+    Xh = np.c_[Xn, np.ones(len(Xn))]
+    un, vn = (uu - W / 2) / W, (vv - H / 2) / W
+    A = np.zeros((2 * len(Xn), 12))
+    A[0::2, 0:4] = Xh
+    A[0::2, 8:12] = -un[:, None] * Xh
+    A[1::2, 4:8] = Xh
+    A[1::2, 8:12] = -vn[:, None] * Xh
+    _, _, Vt = np.linalg.svd(A, full_matrices=False)
+    Pm = Vt[-1].reshape(3, 4)
+    proj = Xh @ Pm.T
+    err = np.hypot(proj[:, 0] / proj[:, 2] - un, proj[:, 1] / proj[:, 2] - vn) * W
+    if not np.isfinite(err).all() or np.median(err) > 2.0:
+        return None
+    _, _, Vc = np.linalg.svd(Pm)
+    c = Vc[-1]
+    if abs(c[3]) < 1e-12:
+        return None
+    return c[:3] / c[3] * sd + mu
+
+
+class _ZBuffer:
+    """Angular range image of a point set seen from ``viewpoint`` (for visibility tests)."""
+
+    def __init__(self, viewpoint: np.ndarray, axis: np.ndarray, bin_rad: float):
+        self.c = np.asarray(viewpoint, dtype=np.float64)
+        z = _unit(np.asarray(axis, dtype=np.float64)[None])[0]
+        x = np.cross([0.0, 1.0, 0.0], z) if abs(z[1]) < 0.9 else np.cross([1.0, 0.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        self.B = np.stack([x, np.cross(z, x), z])   # rows: camera-like axes
+        self.bin = bin_rad
+
+    def coords(self, pts: np.ndarray):
+        d = (pts - self.c) @ self.B.T
+        r = np.linalg.norm(d, axis=1)
+        a = np.arctan2(d[:, 0], d[:, 2])
+        b = np.arctan2(d[:, 1], np.hypot(d[:, 0], d[:, 2]))
+        return np.floor(a / self.bin).astype(np.int64), np.floor(b / self.bin).astype(np.int64), r
+
+    def build(self, pts: np.ndarray, pad: int = 2):
+        iu, iv, r = self.coords(pts)
+        self.u0, self.v0 = iu.min() - pad, iv.min() - pad
+        self.shape = (int(iu.max() - self.u0 + pad + 1), int(iv.max() - self.v0 + pad + 1))
+        if self.shape[0] * self.shape[1] > 9_000_000:
+            raise ValueError("scene too wide for the visibility buffer")
+        img = np.full(self.shape, np.inf)
+        np.minimum.at(img, (iu - self.u0, iv - self.v0), r)
+        self.raw = img
+        self.img = minimum_filter(img, size=3, mode="constant", cval=np.inf)
+        return self
+
+    def lookup(self, pts: np.ndarray):
+        iu, iv, r = self.coords(pts)
+        iu, iv = iu - self.u0, iv - self.v0
+        inside = (iu >= 0) & (iv >= 0) & (iu < self.shape[0]) & (iv < self.shape[1])
+        zs = np.full(len(pts), np.inf)
+        zs[inside] = self.img[iu[inside], iv[inside]]
+        return zs, r
+
+
+@dataclass
+class PreparedScene:
+    """A scene sampled for one model: search set (planes removed) and verification set."""
+
+    points: np.ndarray            # search set at the model step, normals towards the viewpoint
+    normals: np.ndarray
+    tree: cKDTree
+    fine: np.ndarray              # whole scene at half the step (verification)
+    fine_tree: cKDTree
+    viewpoint: np.ndarray | None
+    zbuf: _ZBuffer | None
+    all_points: np.ndarray = None     # whole scene at the model step (planes kept), for the clutter test
+    all_normals: np.ndarray = None
+    all_tree: cKDTree = None
+
+
+def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: RecognitionParams | None = None,
+                  viewpoint=None) -> PreparedScene:
+    """Sample a scene (N x 3 metres) for ``model``; ``viewpoint`` the camera centre (None: origin,
+    checked for single-view consistency; the free-space test is dropped when it fails)."""
+    o3d = _o3d()
+    params = params or RecognitionParams()
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    P = P[np.isfinite(P).all(1)]
+    if len(P) < 10:
+        raise ValueError(f"scene has {len(P)} finite points; need at least 10")
+    step = model.step
+    vp_given = viewpoint is not None
+    vp = np.asarray(viewpoint if vp_given else (0.0, 0.0, 0.0), dtype=np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    fine = voxel_down(pcd, step / 2)
+    coarse = estimate_normals(voxel_down(pcd, step), radius=2 * step, max_nn=40, orient="viewpoint",
+                              viewpoint=vp)
+    fine_pts = np.asarray(fine.points)
+    # remove large support planes from the search set
+    keep = np.ones(len(coarse.points), dtype=bool)
+    work = coarse
+    idx = np.arange(len(coarse.points))
+    o3d.utility.random.seed(params.seed)
+    for _ in range(max(0, params.remove_planes)):
+        if len(work.points) < 100:
+            break
+        _, inl = work.segment_plane(distance_threshold=0.6 * step, ransac_n=3, num_iterations=300)
+        inl = np.asarray(inl)
+        if len(inl) < max(0.15 * len(coarse.points), 1.5 * len(model.points)):
+            break
+        keep[idx[inl]] = False
+        rest = np.setdiff1d(np.arange(len(work.points)), inl)
+        work = work.select_by_index(rest)
+        idx = idx[rest]
+    S = np.asarray(coarse.points)[keep]
+    N = _unit(np.asarray(coarse.normals)[keep])
+    if len(S) < 10:
+        S, N = np.asarray(coarse.points), _unit(np.asarray(coarse.normals))
+    # visibility buffer from the viewpoint, if the scene looks like one view from it
+    zbuf = None
+    axis = fine_pts.mean(0) - vp
+    if np.linalg.norm(axis) > 1e-6:
+        rng_med = float(np.median(np.linalg.norm(fine_pts - vp, axis=1)))
+        try:
+            zb = _ZBuffer(vp, axis, 0.6 * step / max(rng_med, 1e-6)).build(fine_pts)
+            iu, iv, r = zb.coords(fine_pts)
+            behind = float(np.mean(r > zb.raw[iu - zb.u0, iv - zb.v0] + 3 * step))
+            if behind < 0.1:
+                zbuf = zb
+            else:
+                log.warning("scene is not a single view from viewpoint %s (%.0f%% of points hidden); "
+                            "free-space test disabled", vp.round(3).tolist(), 100 * behind)
+        except ValueError as e:
+            log.warning("visibility buffer not built: %s", e)
+    A, AN = np.asarray(coarse.points), _unit(np.asarray(coarse.normals))
+    return PreparedScene(points=S, normals=N, tree=cKDTree(S), fine=fine_pts, fine_tree=cKDTree(fine_pts),
+                         viewpoint=vp if zbuf is not None else None, zbuf=zbuf,
+                         all_points=A, all_normals=AN, all_tree=cKDTree(A))
+
+
+def _hypotheses_ppf(model: PreparedModel, scene: PreparedScene, params: RecognitionParams):
+    table = model.ppf_table()
+    n = len(scene.points)
+    step = max(1, int(np.ceil(n / params.max_refs)))
+    refs = np.arange(np.random.default_rng(params.seed).integers(step), n, step)
+    R, t, v = ppf.vote(table, scene.points, scene.normals, refs, tree=scene.tree, peaks_per_ref=1)
+    keep = np.argsort(-v)[: 4000]
+    return [(Ri, ti, s, "ppf") for Ri, ti, s in
+            ppf.cluster_poses(R[keep], t[keep], v[keep], model.centre, dist_thresh=0.1 * model.diameter,
+                              angle_thresh=np.radians(25), max_clusters=params.max_hypotheses)]
+
+
+def _fpfh(pts, nrm, radius):
+    o3d = _o3d()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.normals = o3d.utility.Vector3dVector(nrm)
+    f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=100))
+    return np.asarray(f.data).T.copy()
+
+
+def _hypotheses_fpfh(model: PreparedModel, scene: PreparedScene, params: RecognitionParams):
+    r = 5 * model.step
+    if "fpfh" not in model._cache:
+        model._cache["fpfh"] = _fpfh(model.points, model.normals, r)
+    fm = model._cache["fpfh"]
+    fs = _fpfh(scene.points, scene.normals, r)
+    s_idx, m_idx, _ = shot.match_features(fs, fm, ratio=0.95, max_matches=1500)
+    groups = shot.geometric_consistency_groups(scene.points, model.points, s_idx, m_idx,
+                                               gc_size=1.0 * model.step, min_size=6,
+                                               max_groups=params.max_hypotheses)
+    return [(R, t, s, "fpfh") for R, t, s in groups]
+
+
+def _hypotheses_shot(model: PreparedModel, scene: PreparedScene, params: RecognitionParams):
+    rad = 6 * model.step
+    if "shot" not in model._cache:
+        mt = cKDTree(model.dense)
+        lrf = shot.local_reference_frames(model.points, model.dense, rad, mt)
+        desc = shot.shot_descriptors(model.points, lrf, model.dense, model.dense_normals, rad, mt)
+        model._cache["shot"] = (lrf, desc)
+    m_lrf, m_desc = model._cache["shot"]
+    # scene support: the fine cloud near the search set, normals towards the viewpoint
+    o3d = _o3d()
+    vp = scene.viewpoint if scene.viewpoint is not None else np.zeros(3)
+    near = scene.tree.query(scene.fine, k=1, distance_upper_bound=model.step)[0] < np.inf
+    sup = estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.fine[near])),
+                           radius=2 * model.step, max_nn=40, orient="viewpoint", viewpoint=vp)
+    sp, sn = np.asarray(sup.points), _unit(np.asarray(sup.normals))
+    st = cKDTree(sp)
+    s_lrf = shot.local_reference_frames(scene.points, sp, rad, st)
+    s_desc = shot.shot_descriptors(scene.points, s_lrf, sp, sn, rad, st)
+    s_idx, m_idx, _ = shot.match_features(s_desc, m_desc, ratio=0.95, max_matches=2000)
+    groups = shot.hough_lrf_groups(scene.points, s_lrf, model.points, m_lrf, s_idx, m_idx, model.centre,
+                                   bin_size=0.1 * model.diameter, min_votes=5,
+                                   max_groups=params.max_hypotheses)
+    return [(R, t, s, "shot") for R, t, s in groups]
+
+
+def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
+    o3d = _o3d()
+    c = T[:3, :3] @ model.centre + T[:3, 3]
+    near = scene.tree.query_ball_point(c, r=0.75 * model.diameter + 2 * model.step)
+    if len(near) < 10:
+        return T
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points[near]))
+    tgt.normals = o3d.utility.Vector3dVector(scene.normals[near])
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
+    reg = o3d.pipelines.registration
+    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=model.step))
+    for dist, it in ((2.0 * model.step, 20), (0.8 * model.step, 20)):
+        res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(max_iteration=it))
+        T = res.transformation
+    return np.asarray(T)
+
+
+def _clutter(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float) -> float:
+    """Scene surface that continues smoothly past the placed model without being explained by it
+    (a model slid along a wall or a table), per explained scene point."""
+    mt = cKDTree(P)
+    near = scene.all_tree.query_ball_point(P, r=2.0 * model.step, return_sorted=False)
+    cand = np.unique(np.concatenate([np.asarray(x, dtype=np.int64) for x in near])) if len(near) else np.zeros(0, np.int64)
+    if len(cand) == 0:
+        return 0.0
+    dm, _ = mt.query(scene.all_points[cand], k=1)
+    explained = cand[dm < thr]
+    loose = cand[dm >= 1.5 * thr]
+    if len(explained) < 5 or len(loose) == 0:
+        return 0.0
+    et = cKDTree(scene.all_points[explained])
+    _, j = et.query(scene.all_points[loose], k=1)
+    e = explained[j]
+    n_e = scene.all_normals[e]
+    parallel = np.abs(np.einsum("ij,ij->i", n_e, scene.all_normals[loose])) > 0.9
+    in_plane = np.abs(np.einsum("ij,ij->i", n_e, scene.all_points[loose] - scene.all_points[e])) < thr
+    return float((parallel & in_plane).sum()) / len(explained)
+
+
+def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
+    """Explained visible surface, free-space violations and supporting scene points of a pose."""
+    P = model.dense @ T[:3, :3].T + T[:3, 3]
+    thr = 0.75 * model.step
+    if scene.zbuf is not None:
+        # visible model points: nearest to the camera in their (splatted) bin, facing it
+        zb = scene.zbuf
+        iu, iv, r = zb.coords(P)
+        iu, iv = iu - iu.min() + 1, iv - iv.min() + 1
+        img = np.full((iu.max() + 2, iv.max() + 2), np.inf)
+        np.minimum.at(img, (iu, iv), r)
+        img = minimum_filter(img, size=3, mode="constant", cval=np.inf)
+        vis = r <= img[iu, iv] + thr
+        Nw = model.dense_normals @ T[:3, :3].T
+        facing = np.einsum("ij,ij->i", Nw, zb.c - P) / np.maximum(r, 1e-9)
+        vis &= facing > -0.2
+        zs, rr = zb.lookup(P)
+    else:
+        vis = np.ones(len(P), dtype=bool)
+        zs, rr = np.full(len(P), np.inf), np.zeros(len(P))
+    nvis = int(vis.sum())
+    if nvis < 5:
+        return 0.0, 0.0, 0.0, 0.0, np.zeros(0, np.int64)
+    d, nn = scene.fine_tree.query(P[vis], k=1, distance_upper_bound=thr)
+    sup = d < thr
+    viol = (~sup) & np.isfinite(zs[vis]) & (rr[vis] < zs[vis] - 2 * thr)
+    fitness = float(sup.mean())
+    vfrac = float(viol.mean())
+    clutter = _clutter(model, scene, P, thr)
+    # a pose that shows only a sliver of the model is weak evidence however well it fits
+    evidence = min(1.0, nvis / (0.2 * len(P)))
+    score = max(0.0, fitness - 2.0 * vfrac - clutter) * evidence
+    rmse = float(np.sqrt(np.mean(d[sup] ** 2))) if sup.any() else 0.0
+    return score, fitness, rmse, vfrac, np.unique(nn[sup])
+
+
+def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
+              params: RecognitionParams | None = None, viewpoint=None,
+              scene: PreparedScene | None = None, max_instances: int | None = None) -> list[Instance]:
+    """Every instance of ``model`` in the scene (N x 3 metres in the scene frame), best first.
+
+    Each instance carries ``T_scene_model`` (4 x 4), a confidence ``score`` in [0, 1], the
+    ``fitness`` and the ICP ``rmse`` (metres). An empty list means nothing credible was found."""
+    params = params or RecognitionParams()
+    t0 = time.perf_counter()
+    if scene is None:
+        vp = viewpoint if viewpoint is not None else params.viewpoint
+        scene = prepare_scene(scene_points, model, params=params, viewpoint=vp)
+    for m in params.methods:
+        if m not in METHODS:
+            raise ValueError(f"unknown recognition method {m!r}; known: {', '.join(METHODS)}")
+    gen = {"ppf": _hypotheses_ppf, "fpfh": _hypotheses_fpfh, "shot": _hypotheses_shot}
+    hyps = []
+    for m in params.methods:
+        th = time.perf_counter()
+        h = gen[m](model, scene, params)
+        log.info("%s: %d hypotheses in %.0f ms", m, len(h), 1000 * (time.perf_counter() - th))
+        hyps.extend(h)
+    tv = time.perf_counter()
+    verified = []
+    for R, t, _, method in hyps:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        if params.icp:
+            T = _icp(model, scene, T)
+        score, fit, rmse, vfrac, support = _verify(model, scene, T)
+        if score > 0:
+            verified.append(Instance(T, score, fit, rmse, method, len(support), vfrac))
+            verified[-1]._support = support  # type: ignore[attr-defined]
+    log.info("verified %d hypotheses in %.0f ms", len(hyps), 1000 * (time.perf_counter() - tv))
+    # greedy selection: best first, no two instances explaining the same scene points
+    verified.sort(key=lambda x: -x.score)
+    claimed = np.zeros(len(scene.fine), dtype=bool)
+    centres: list[np.ndarray] = []
+    out: list[Instance] = []
+    limit = max_instances if max_instances is not None else params.max_instances
+    for inst in verified:
+        if len(out) >= limit or inst.score < params.min_score:
+            break
+        sup = inst._support  # type: ignore[attr-defined]
+        if len(sup) == 0 or claimed[sup].mean() > 0.3:
+            continue
+        c = inst.T_scene_model[:3, :3] @ model.centre + inst.T_scene_model[:3, 3]
+        if any(np.linalg.norm(c - c2) < 0.15 * model.diameter for c2 in centres):
+            continue
+        claimed[sup] = True
+        centres.append(c)
+        del inst._support  # type: ignore[attr-defined]
+        out.append(inst)
+    log.info("recognize: %d instances in %.0f ms", len(out), 1000 * (time.perf_counter() - t0))
+    return out

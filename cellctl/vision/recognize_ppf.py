@@ -1,0 +1,238 @@
+"""Point-pair-feature (Drost-style) model table and vectorized Hough voting for recognition.
+
+Features are made invariant to the sign of the normals (each model reference point is stored
+with both normal signs), so models and scenes whose normals are oriented differently (a cloud
+model cut from another view, a scene whose viewpoint is unknown) still match.
+All lengths are metres, angles radians.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def align_to_x(n: np.ndarray) -> np.ndarray:
+    """Rotations (N x 3 x 3) that take each unit vector of ``n`` (N x 3) onto +x."""
+    n = np.asarray(n, dtype=np.float64)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    # axis = n x e_x = (0, n_z, -n_y); Rodrigues with cos = n_x, sin = |axis|
+    ax = np.stack([np.zeros(len(n)), n[:, 2], -n[:, 1]], axis=1)
+    s = np.linalg.norm(ax, axis=1)
+    c = n[:, 0]
+    k = ax / np.maximum(s, 1e-12)[:, None]
+    K = np.zeros((len(n), 3, 3))
+    K[:, 0, 1], K[:, 0, 2] = -k[:, 2], k[:, 1]
+    K[:, 1, 0], K[:, 1, 2] = k[:, 2], -k[:, 0]
+    K[:, 2, 0], K[:, 2, 1] = -k[:, 1], k[:, 0]
+    R = np.eye(3)[None] + s[:, None, None] * K + (1 - c)[:, None, None] * (K @ K)
+    flip = (s < 1e-9) & (c < 0)          # n = -x: half turn about z
+    R[flip] = np.diag([-1.0, -1.0, 1.0])
+    R[(s < 1e-9) & (c >= 0)] = np.eye(3)
+    return R
+
+
+def _rot_x(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros((len(a), 3, 3))
+    R[:, 0, 0] = 1
+    R[:, 1, 1], R[:, 1, 2] = c, -s
+    R[:, 2, 1], R[:, 2, 2] = s, c
+    return R
+
+
+@dataclass
+class PPFModel:
+    """Hash table of the model's point pairs: sorted keys with (signed reference, alpha)."""
+
+    points: np.ndarray        # M x 3 sampled model points (metres)
+    normals: np.ndarray       # M x 3
+    dist_step: float          # metres
+    angle_bins: int           # bins over [0, pi/2] for each angle feature
+    alpha_bins: int           # bins over [0, 2 pi) for the rotation about the normal
+    diameter: float
+    keys: np.ndarray          # sorted pair keys
+    ref: np.ndarray           # signed model reference index (2 * i + sign_bit) per entry
+    alpha: np.ndarray         # alpha_m per entry (radians)
+    R_ref: np.ndarray         # 2M x 3 x 3 alignment rotations of the signed references
+
+
+def _keys(d: np.ndarray, n_r: np.ndarray, n_i: np.ndarray, dist_step: float, angle_bins: int):
+    dist = np.linalg.norm(d, axis=1)
+    du = d / np.maximum(dist, 1e-12)[:, None]
+    f2 = np.abs(np.einsum("ij,ij->i", n_r, du))
+    f3 = np.abs(np.einsum("ij,ij->i", n_i, du))
+    f4 = np.abs(np.einsum("ij,ij->i", n_r, n_i))
+    q = angle_bins / (np.pi / 2)
+    a2 = np.minimum((np.arccos(np.clip(f2, 0, 1)) * q).astype(np.int64), angle_bins - 1)
+    a3 = np.minimum((np.arccos(np.clip(f3, 0, 1)) * q).astype(np.int64), angle_bins - 1)
+    a4 = np.minimum((np.arccos(np.clip(f4, 0, 1)) * q).astype(np.int64), angle_bins - 1)
+    db = (dist / dist_step).astype(np.int64)
+    return ((db * angle_bins + a2) * angle_bins + a3) * angle_bins + a4
+
+
+def _alpha(R_ref: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Angle of d (rotated by R_ref) about x, in [-pi, pi]."""
+    p = np.einsum("nij,nj->ni", R_ref, d)
+    return np.arctan2(p[:, 2], p[:, 1])
+
+
+def build_model(points: np.ndarray, normals: np.ndarray, *, dist_step: float,
+                angle_bins: int = 15, alpha_bins: int = 30) -> PPFModel:
+    """PPF table of all ordered pairs of the sampled model (points/normals M x 3, metres)."""
+    P = np.asarray(points, dtype=np.float64)
+    N = np.asarray(normals, dtype=np.float64)
+    N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    M = len(P)
+    i, j = np.nonzero(~np.eye(M, dtype=bool))
+    d = P[j] - P[i]
+    key = _keys(d, N[i], N[j], dist_step, angle_bins)
+    R_pos = align_to_x(N)
+    R_neg = align_to_x(-N)
+    R_ref = np.empty((2 * M, 3, 3))
+    R_ref[0::2], R_ref[1::2] = R_pos, R_neg
+    a_pos = _alpha(R_pos[i], d)
+    a_neg = _alpha(R_neg[i], d)
+    keys = np.concatenate([key, key])
+    ref = np.concatenate([2 * i, 2 * i + 1])
+    alpha = np.concatenate([a_pos, a_neg])
+    order = np.argsort(keys, kind="stable")
+    diam = float(np.sqrt((d ** 2).sum(1).max())) if len(d) else 0.0
+    return PPFModel(P, N, dist_step, angle_bins, alpha_bins, diam, keys[order], ref[order],
+                    alpha[order], R_ref)
+
+
+def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx: np.ndarray, *,
+         tree: cKDTree | None = None, peaks_per_ref: int = 2, max_pairs: int = 3_000_000,
+         max_bucket: int = 30, max_chunk: int = 32):
+    """Hough voting over (model reference, alpha) for each scene reference point.
+
+    Returns (R, t, votes): candidate poses (K x 3 x 3, K x 3, p_scene = R p_model + t) and their
+    vote counts. ``ref_idx`` indexes the scene reference points; each pairs with every scene point
+    within the model diameter. Buckets with more than ``max_bucket`` model entries (flat areas)
+    are subsampled so that they do not drown the vote."""
+    S = np.asarray(scene_pts, dtype=np.float64)
+    Ns = np.asarray(scene_nrm, dtype=np.float64)
+    Ns = Ns / np.maximum(np.linalg.norm(Ns, axis=1, keepdims=True), 1e-12)
+    tree = tree or cKDTree(S)
+    n_ref_signed = len(model.R_ref)
+    A = model.alpha_bins
+    cells = n_ref_signed * A
+    R_s_all = align_to_x(Ns[ref_idx])
+    neigh = tree.query_ball_point(S[ref_idx], r=model.diameter, return_sorted=False)
+    counts = np.fromiter((len(x) for x in neigh), dtype=np.int64, count=len(neigh))
+    out_R, out_t, out_v = [], [], []
+    # model entry weights: a bucket with many entries votes with less weight per entry
+    ukeys, ustart, ucount = np.unique(model.keys, return_index=True, return_counts=True)
+    stats_total = [0]
+    start = 0
+    while start < len(ref_idx):
+        # chunk the references so the pair count and accumulator stay bounded
+        stop = start + 1
+        tot = counts[start]
+        while stop < len(ref_idx) and tot + counts[stop] < max_pairs // 8 and (stop - start) < max_chunk:
+            tot += counts[stop]
+            stop += 1
+        loc = np.repeat(np.arange(stop - start), counts[start:stop])
+        nb = np.concatenate([np.asarray(x, dtype=np.int64) for x in neigh[start:stop]]) if tot else np.zeros(0, np.int64)
+        r_glob = ref_idx[start:stop][loc]
+        keep = nb != r_glob
+        loc, nb, r_glob = loc[keep], nb[keep], r_glob[keep]
+        d = S[nb] - S[r_glob]
+        key = _keys(d, Ns[r_glob], Ns[nb], model.dist_step, model.angle_bins)
+        a_s = _alpha(R_s_all[start:stop][loc], d)
+        pos = np.searchsorted(ukeys, key)
+        pos = np.minimum(pos, len(ukeys) - 1)
+        hit = ukeys[pos] == key
+        loc, a_s, pos = loc[hit], a_s[hit], pos[hit]
+        cnt = np.minimum(ucount[pos], max_bucket)
+        total = int(cnt.sum())
+        stats_total[0] += total
+        if total > max_pairs:
+            # too many matches: keep a random subset of scene pairs
+            rng = np.random.default_rng(start)
+            sel = rng.random(len(cnt)) < max_pairs / total
+            loc, a_s, pos, cnt = loc[sel], a_s[sel], pos[sel], cnt[sel]
+            total = int(cnt.sum())
+        if total:
+            rep = np.repeat(np.arange(len(cnt)), cnt)
+            offs = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            # spread picks over large buckets instead of always the first entries
+            stride = np.maximum(ucount[pos] // cnt, 1)
+            entry = ustart[pos][rep] + offs * stride[rep]
+            w = (1.0 / np.maximum(ucount[pos] / cnt, 1.0))[rep]
+            ab = np.floor(((a_s[rep] - model.alpha[entry]) % (2 * np.pi)) / (2 * np.pi) * A).astype(np.int64) % A
+            idx = loc[rep] * cells + model.ref[entry] * A + ab
+            acc = np.bincount(idx, weights=w, minlength=(stop - start) * cells).reshape(stop - start, cells)
+            if peaks_per_ref == 1:
+                top = acc.argmax(axis=1)[:, None]
+            else:
+                top = np.argpartition(-acc, peaks_per_ref - 1, axis=1)[:, :peaks_per_ref]
+            rows = np.repeat(np.arange(stop - start), top.shape[1])
+            flat = top.ravel()
+            v = acc[rows, flat]
+            ok = v > 0
+            rows, flat, v = rows[ok], flat[ok], v[ok]
+            m_ref = flat // A
+            alpha = (flat % A + 0.5) * (2 * np.pi / A)
+            R_s = R_s_all[start:stop][rows]
+            R_m = model.R_ref[m_ref]
+            R = np.transpose(R_s, (0, 2, 1)) @ _rot_x(alpha) @ R_m
+            p_m = model.points[m_ref // 2]
+            p_s = S[ref_idx[start:stop][rows]]
+            t = p_s - np.einsum("nij,nj->ni", R, p_m)
+            out_R.append(R)
+            out_t.append(t)
+            out_v.append(v)
+        start = stop
+    vote.last_matches = stats_total[0]
+    if not out_R:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
+    return np.concatenate(out_R), np.concatenate(out_t), np.concatenate(out_v)
+
+
+def cluster_poses(R: np.ndarray, t: np.ndarray, votes: np.ndarray, centre: np.ndarray, *,
+                  dist_thresh: float, angle_thresh: float, max_clusters: int = 50):
+    """Greedy pose clustering (Drost): poses whose transformed model centre lie within
+    ``dist_thresh`` metres and whose rotations differ by less than ``angle_thresh`` radians join.
+
+    Returns a list of (R, t, score) sorted by score, the pose of the strongest member refined by
+    averaging the members' centres and quaternion-free rotation averaging (SVD of the sum)."""
+    if len(votes) == 0:
+        return []
+    order = np.argsort(-votes, kind="stable")
+    c_all = np.einsum("nij,j->ni", R, centre) + t
+    cos_thr = np.cos(angle_thresh)
+    reps_R: list[np.ndarray] = []
+    reps_c: list[np.ndarray] = []
+    members: list[list[int]] = []
+    score: list[float] = []
+    rep_R_arr = np.zeros((0, 3, 3))
+    rep_c_arr = np.zeros((0, 3))
+    for k in order[: 20 * max_clusters + 2000]:
+        if len(reps_R):
+            dc = np.linalg.norm(rep_c_arr - c_all[k], axis=1)
+            # trace(Ra^T Rb) = 1 + 2 cos(angle)
+            tr = np.einsum("nij,ij->n", rep_R_arr, R[k])
+            ok = (dc < dist_thresh) & ((tr - 1) / 2 > cos_thr)
+            if ok.any():
+                j = int(np.flatnonzero(ok)[np.argmin(dc[ok])])
+                members[j].append(k)
+                score[j] += float(votes[k])
+                continue
+        reps_R.append(R[k])
+        reps_c.append(c_all[k])
+        members.append([k])
+        score.append(float(votes[k]))
+        rep_R_arr = np.asarray(reps_R)
+        rep_c_arr = np.asarray(reps_c)
+    out = []
+    for j in np.argsort(-np.asarray(score))[:max_clusters]:
+        mem = np.asarray(members[j])
+        w = votes[mem]
+        U, _, Vt = np.linalg.svd((w[:, None, None] * R[mem]).sum(0))
+        Ra = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+        ca = (w[:, None] * c_all[mem]).sum(0) / w.sum()
+        out.append((Ra, ca - Ra @ centre, float(score[j])))
+    return out
