@@ -1,0 +1,278 @@
+"""Hand-eye calibration: board poses per sample, the OpenCV solvers, the joint refinement, residuals.
+
+Eye-in-hand (camera on the tool, board fixed in the cell): solves T_tool_camera and T_base_target.
+Eye-to-hand (camera fixed, board on the tool): solves T_base_camera and T_tool_target.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cellctl.frame import Intrinsics
+from cellctl.geometry import T_to_json, inv_T, rotation_angle
+
+from .dataset import Dataset
+from .intrinsics import calibrate_intrinsics
+from .refine import RefineResult, refine_handeye
+from .targets import BoardObservation, Detector, QualityLimits, observe, resolve_dictionary
+
+log = logging.getLogger(__name__)
+
+MODES = ("eye-in-hand", "eye-to-hand")
+HANDEYE_METHODS = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK,
+                   "horaud": cv2.CALIB_HAND_EYE_HORAUD, "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
+                   "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS}
+RWHE_METHODS = {"rwhe_shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "rwhe_li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
+
+
+class CalibrationFailed(RuntimeError):
+    """Not enough good samples, or no solver gave a credible result."""
+
+
+def names_for(mode: str) -> tuple[str, str]:
+    """Names of (X, Y) for a mode."""
+    return ("T_tool_camera", "T_base_target") if mode == "eye-in-hand" else ("T_base_camera", "T_tool_target")
+
+
+def motion(T_base_tool: np.ndarray, mode: str) -> np.ndarray:
+    """M_i of the chain T_cam_target = X^-1 M_i Y."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    return inv_T(T_base_tool) if mode == "eye-in-hand" else np.asarray(T_base_tool, float)
+
+
+def _split(Ts):
+    return [T[:3, :3].copy() for T in Ts], [T[:3, 3].reshape(3, 1).copy() for T in Ts]
+
+
+def _T(R, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R, float)
+    T[:3, 3] = np.asarray(t, float).ravel()
+    return T
+
+
+def mean_transform(Ts: list[np.ndarray]) -> np.ndarray:
+    """Rotation mean (chordal) and translation mean of rigid transforms."""
+    R = Rotation.from_matrix(np.stack([T[:3, :3] for T in Ts])).mean().as_matrix()
+    return _T(R, np.mean([T[:3, 3] for T in Ts], axis=0))
+
+
+def solve_opencv(M: list[np.ndarray], C: list[np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every OpenCV solver on motions M_i and board poses C_i = T_cam_target_i. Returns
+    method -> (X, Y); a solver that fails or returns non-finite values is left out."""
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    Rg, tg = _split([inv_T(m) for m in M])
+    Rc, tc = _split(C)
+    for name, flag in HANDEYE_METHODS.items():
+        try:
+            R, t = cv2.calibrateHandEye(Rg, tg, Rc, tc, method=flag)
+        except cv2.error as e:
+            log.warning("%s failed: %s", name, e)
+            continue
+        X = _T(R, t)
+        if not np.all(np.isfinite(X)) or abs(np.linalg.det(X[:3, :3]) - 1) > 1e-3:
+            continue
+        Y = mean_transform([inv_T(m) @ X @ c for m, c in zip(M, C)])
+        out[name] = (X, Y)
+    Rw, tw = _split(C)
+    Rb, tb = _split(M)
+    for name, flag in RWHE_METHODS.items():
+        try:
+            R_bw, t_bw, R_gc, t_gc = cv2.calibrateRobotWorldHandEye(Rw, tw, Rb, tb, method=flag)
+        except cv2.error as e:
+            log.warning("%s failed: %s", name, e)
+            continue
+        X, Y = inv_T(_T(R_gc, t_gc)), inv_T(_T(R_bw, t_bw))
+        if np.all(np.isfinite(X)) and np.all(np.isfinite(Y)):
+            out[name] = (X, Y)
+    return out
+
+
+def pose_residuals(X: np.ndarray, Y: np.ndarray, M: list[np.ndarray], C: list[np.ndarray],
+                   center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample: angle (deg) between the predicted and the observed board pose, and distance
+    (mm) between the predicted and the observed board centre (camera frame)."""
+    Xi = inv_T(X)
+    rot, tr = [], []
+    for m, c in zip(M, C):
+        P = Xi @ m @ Y
+        rot.append(np.degrees(rotation_angle(P[:3, :3], c[:3, :3])))
+        tr.append(1000 * np.linalg.norm((P[:3, :3] @ center + P[:3, 3]) - (c[:3, :3] @ center + c[:3, 3])))
+    return np.array(rot), np.array(tr)
+
+
+def reprojection_rms(X, Y, M, obs: list[BoardObservation], intr: Intrinsics) -> np.ndarray:
+    """Per-sample RMS reprojection error (px) of the chain X^-1 M_i Y."""
+    K, D = intr.K(), np.zeros(5) if intr.dist is None else np.asarray(intr.dist, float)
+    out = []
+    for m, o in zip(M, obs):
+        T = inv_T(X) @ m @ Y
+        pr, _ = cv2.projectPoints(o.detection.object_points, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, D)
+        out.append(np.sqrt(np.mean(np.sum((pr.reshape(-1, 2) - o.detection.image_points) ** 2, axis=1))))
+    return np.array(out)
+
+
+@dataclass
+class HandEyeResult:
+    mode: str
+    X: np.ndarray
+    Y: np.ndarray
+    method: str
+    intrinsics: Intrinsics
+    intrinsics_source: str
+    per_method: dict
+    residuals: dict
+    per_sample: list[dict]
+    uncertainty: dict
+    samples_used: int
+    rejected: list[dict] = field(default_factory=list)
+    board: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        xn, yn = names_for(self.mode)
+        return {"mode": self.mode, xn: T_to_json(self.X), yn: T_to_json(self.Y), "method": self.method,
+                "residuals": self.residuals, "uncertainty": self.uncertainty, "samples_used": self.samples_used,
+                "samples_rejected": self.rejected, "per_sample": self.per_sample, "per_method": self.per_method,
+                "intrinsics": self.intrinsics.to_json(), "intrinsics_source": self.intrinsics_source,
+                "board": self.board}
+
+
+def _summ(rot, tr, rms_px) -> dict:
+    return {"rotation_deg_rms": float(np.sqrt(np.mean(rot ** 2))), "translation_mm_rms": float(np.sqrt(np.mean(tr ** 2))),
+            "reprojection_px_rms": float(np.sqrt(np.mean(np.asarray(rms_px) ** 2)))}
+
+
+def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | None = None,
+                      refine_intrinsics: bool | None = None, min_samples: int = 3,
+                      bootstrap: int = 0, seed: int = 0, robot_sigma_mm: float = 0.1,
+                      robot_sigma_deg: float = 0.01) -> HandEyeResult:
+    """Full hand-eye calibration of a dataset.
+
+    Steps: detect corners in every image; calibrate the intrinsics from the same images when the
+    dataset gives none; board pose per sample by PnP and the sample checks (rejected samples carry
+    their reasons); every OpenCV solver; joint refinement from the best of them (lowest
+    reprojection error); samples whose reprojection error is far above the others are dropped once
+    and the refinement repeated. refine_intrinsics: default True when the intrinsics came from the
+    images. robot_sigma_mm / robot_sigma_deg: accuracy of the reported robot poses (1 sigma per
+    axis) used by the refinement. bootstrap: number of resamplings of the samples for a bootstrap uncertainty (0 = off).
+    Raises CalibrationFailed with fewer than ``min_samples`` good samples.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    limits = limits or QualityLimits()
+    images = [s.image() for s in dataset.samples]
+    spec = resolve_dictionary(dataset.board, images)
+    detector = Detector(spec)
+    dets = [detector.detect(im) for im in images]
+    rejected: list[dict] = []
+    intr, intr_src = dataset.intrinsics, "given"
+    if intr is None:
+        h, w = images[0].shape[:2]
+        try:
+            intr, rms = calibrate_intrinsics(dets, (w, h))
+        except ValueError as e:
+            raise CalibrationFailed(f"intrinsics: {e}") from None
+        intr_src = f"calibrated from the images (rms {rms:.3f} px)"
+        if refine_intrinsics is None:
+            refine_intrinsics = True
+    refine_intrinsics = bool(refine_intrinsics)
+
+    good: list[tuple[int, BoardObservation]] = []
+    for i, (s, im, d) in enumerate(zip(dataset.samples, images, dets)):
+        if d is None:
+            rejected.append({"sample": s.name, "reasons": ["board not found"]})
+            continue
+        o = observe(im, d, intr, spec, limits)
+        if not o.ok:
+            rejected.append({"sample": s.name, "reasons": o.reasons})
+            continue
+        good.append((i, o))
+    if len(good) < min_samples:
+        raise CalibrationFailed(f"only {len(good)} good samples (need {min_samples}); rejected: "
+                                + "; ".join(f"{r['sample']}: {', '.join(r['reasons'])}" for r in rejected))
+
+    for _round in range(2):
+        idx = [i for i, _ in good]
+        obs = [o for _, o in good]
+        M = [motion(dataset.samples[i].T_base_tool, mode) for i in idx]
+        C = [o.T_cam_target for o in obs]
+        sols = solve_opencv(M, C)
+        if not sols:
+            raise CalibrationFailed("no OpenCV hand-eye solver returned a result")
+        per_method = {}
+        for name, (X, Y) in sols.items():
+            rot, tr = pose_residuals(X, Y, M, C, spec.center())
+            rp = reprojection_rms(X, Y, M, obs, intr)
+            per_method[name] = {names_for(mode)[0]: T_to_json(X), names_for(mode)[1]: T_to_json(Y),
+                                "residuals": _summ(rot, tr, rp)}
+        best = min(per_method, key=lambda k: per_method[k]["residuals"]["reprojection_px_rms"])
+        X0, Y0 = sols[best]
+        ref = refine_handeye([o.detection.object_points for o in obs], [o.detection.image_points for o in obs],
+                             [dataset.samples[i].T_base_tool for i in idx], mode, X0, Y0, intr,
+                             refine_intrinsics=refine_intrinsics, robot_sigma_mm=robot_sigma_mm,
+                             robot_sigma_deg=robot_sigma_deg)
+        med = float(np.median(ref.per_sample_rms_px))
+        bad = [k for k, e in enumerate(ref.per_sample_rms_px) if e > max(4 * med, 2 * limits.max_reprojection_px)]
+        if _round == 0 and bad and len(good) - len(bad) >= min_samples:
+            for k in bad:
+                rejected.append({"sample": dataset.samples[idx[k]].name,
+                                 "reasons": [f"inconsistent with the other samples (hand-eye reprojection "
+                                             f"{ref.per_sample_rms_px[k]:.2f} px vs median {med:.2f} px)"]})
+            good = [g for k, g in enumerate(good) if k not in bad]
+            continue
+        break
+
+    intr_final = ref.intrinsics if refine_intrinsics else intr
+    if refine_intrinsics:
+        # board poses re-estimated with the refined intrinsics for the pose residuals
+        C = [observe(images[i], o.detection, intr_final, spec, QualityLimits(0, 1e9, 1e9, 90)).T_cam_target
+             for i, o in good]
+    rot, tr = pose_residuals(ref.X, ref.Y, M, C, spec.center())
+    residuals = _summ(rot, tr, ref.per_sample_rms_px)
+    per_method["refined"] = {names_for(mode)[0]: T_to_json(ref.X), names_for(mode)[1]: T_to_json(ref.Y),
+                             "residuals": residuals, "initial": best}
+    per_sample = [{"sample": dataset.samples[i].name, "corners": o.detection.count,
+                   "reprojection_px_rms": float(e), "rotation_deg": float(a), "translation_mm": float(b),
+                   "view_angle_deg": float(o.view_angle_deg),
+                   "edge_width_px": None if o.edge_width_px is None else float(o.edge_width_px)}
+                  for (i, o), e, a, b in zip(good, ref.per_sample_rms_px, rot, tr)]
+    unc = _uncertainty(ref)
+    if bootstrap > 0:
+        unc["bootstrap"] = _bootstrap(ref, good, [dataset.samples[i].T_base_tool for i, _ in good], mode, intr,
+                                      refine_intrinsics, bootstrap, seed, robot_sigma_mm, robot_sigma_deg)
+    return HandEyeResult(mode, ref.X, ref.Y, f"joint refinement (from {best})", intr_final, intr_src, per_method,
+                         residuals, per_sample, unc, len(good), rejected, spec.to_dict())
+
+
+def _uncertainty(ref: RefineResult) -> dict:
+    rx, tx = ref.sigma_X()
+    ry, ty = ref.sigma_Y()
+    return {"method": "covariance from the Jacobian (Huber-weighted, clustered by sample), 1 sigma",
+            "rotation_deg": [float(v) for v in rx], "translation_mm": [float(v) for v in tx],
+            "rotation_deg_total": float(np.linalg.norm(rx)), "translation_mm_total": float(np.linalg.norm(tx)),
+            "target_rotation_deg": [float(v) for v in ry], "target_translation_mm": [float(v) for v in ty]}
+
+
+def _bootstrap(ref: RefineResult, good, T_bt, mode, intr, refine_intrinsics, n: int, seed: int,
+               sig_mm: float, sig_deg: float) -> dict:
+    rng = np.random.default_rng(seed)
+    dr, dt = [], []
+    m = len(good)
+    for _ in range(n):
+        pick = rng.integers(0, m, m)
+        if len(set(pick.tolist())) < 3:
+            continue
+        obs = [good[k][1] for k in pick]
+        r = refine_handeye([o.detection.object_points for o in obs], [o.detection.image_points for o in obs],
+                           [T_bt[k] for k in pick], mode, ref.X, ref.Y, intr, refine_intrinsics=refine_intrinsics,
+                           robot_sigma_mm=sig_mm, robot_sigma_deg=sig_deg)
+        dr.append(Rotation.from_matrix(r.X[:3, :3] @ ref.X[:3, :3].T).as_rotvec())
+        dt.append(r.X[:3, 3] - ref.X[:3, 3])
+    dr, dt = np.degrees(np.array(dr)), 1000 * np.array(dt)
+    return {"resamples": len(dr), "rotation_deg": [float(v) for v in dr.std(0)],
+            "translation_mm": [float(v) for v in dt.std(0)]}

@@ -1,0 +1,181 @@
+"""Joint nonlinear hand-eye refinement over all corner reprojections (scipy least_squares).
+
+Model, for sample i with robot motion M_i and corner P_j (board frame):
+    T_cam_target_i = X^-1 @ M_i @ Y,   pixel_ij = project(K, dist, T_cam_target_i @ P_j)
+eye-in-hand: X = T_tool_camera, Y = T_base_target, M_i = T_base_tool_i^-1;
+eye-to-hand: X = T_base_camera, Y = T_tool_target, M_i = T_base_tool_i.
+Unknowns: X and Y (rotation as a left perturbation, translation in metres), optionally the
+intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3), and a small correction of every reported robot
+pose held by a prior of the robot's accuracy. A robust (Huber) loss limits the pull of bad
+corners. The uncertainty is a covariance from the Jacobian, clustered by sample so that errors
+shared by all corners of one view (robot pose error) are counted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from cellctl.frame import Intrinsics
+
+
+def project(P_cam: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """OpenCV pinhole + Brown-Conrady projection. P_cam N x 3 (m), k = [fx, fy, cx, cy, k1, k2, p1, p2, k3]."""
+    z = P_cam[:, 2]
+    x, y = P_cam[:, 0] / z, P_cam[:, 1] / z
+    r2 = x * x + y * y
+    radial = 1 + k[4] * r2 + k[5] * r2 * r2 + k[8] * r2 * r2 * r2
+    xd = x * radial + 2 * k[6] * x * y + k[7] * (r2 + 2 * x * x)
+    yd = y * radial + k[6] * (r2 + 2 * y * y) + 2 * k[7] * x * y
+    return np.stack([k[0] * xd + k[2], k[1] * yd + k[3]], axis=1)
+
+
+def intr_vector(intr: Intrinsics) -> np.ndarray:
+    d = list(intr.dist or ()) + [0.0] * 5
+    return np.array([intr.fx, intr.fy, intr.cx, intr.cy, *d[:5]], dtype=float)
+
+
+def _apply(T0: np.ndarray, p: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(p[:3]).as_matrix() @ T0[:3, :3]
+    T[:3, 3] = T0[:3, 3] + p[3:6]
+    return T
+
+
+@dataclass
+class RefineResult:
+    X: np.ndarray
+    Y: np.ndarray
+    intrinsics: Intrinsics
+    per_sample_rms_px: np.ndarray
+    rms_px: float
+    cov: np.ndarray            # covariance of [rot X (rad), t X (m), rot Y, t Y, (intrinsics)]
+    iterations: int
+
+    def sigma_X(self) -> tuple[np.ndarray, np.ndarray]:
+        """1-sigma of X: (rotation about the parent frame's x, y, z in degrees, translation in mm)."""
+        s = np.sqrt(np.clip(np.diag(self.cov)[:6], 0, None))
+        return np.degrees(s[:3]), s[3:6] * 1000.0
+
+    def sigma_Y(self) -> tuple[np.ndarray, np.ndarray]:
+        s = np.sqrt(np.clip(np.diag(self.cov)[6:12], 0, None))
+        return np.degrees(s[:3]), s[3:6] * 1000.0
+
+
+def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarray], T_base_tool: list[np.ndarray],
+                   mode: str, X0: np.ndarray, Y0: np.ndarray, intr: Intrinsics, *, refine_intrinsics: bool = False,
+                   robot_sigma_mm: float = 0.1, robot_sigma_deg: float = 0.01,
+                   pixel_sigma: float | None = None, huber: float = 2.5) -> RefineResult:
+    """Refine X and Y (and optionally the intrinsics) by minimising all corner reprojection errors.
+
+    object_points[i]: N_i x 3 board corners (m); image_points[i]: N_i x 2 observed pixels;
+    T_base_tool[i]: reported robot pose of sample i; mode: "eye-in-hand" | "eye-to-hand";
+    X0, Y0: initial guesses. Each sample also gets a small correction of its robot pose, held to
+    robot_sigma_mm / robot_sigma_deg (1 sigma per axis) by a prior, so robot pose errors are not
+    forced into X and Y. pixel_sigma: corner noise in px (estimated from the data when None).
+    huber: Huber threshold in sigmas.
+    """
+    n = len(T_base_tool)
+    P = np.concatenate([np.asarray(o, float) for o in object_points])
+    uv = np.concatenate([np.asarray(u, float) for u in image_points])
+    idx = np.concatenate([np.full(len(o), i) for i, o in enumerate(object_points)])
+    TR = np.stack([np.asarray(T, float)[:3, :3] for T in T_base_tool])
+    Tt = np.stack([np.asarray(T, float)[:3, 3] for T in T_base_tool])
+    eye_in_hand = mode == "eye-in-hand"
+    k0 = intr_vector(intr)
+    k_scale = np.array([k0[0], k0[1], k0[0], k0[1], 1, 1, 1, 1, 1], dtype=float) * np.array([1e-3] * 4 + [1] * 5)
+    nk = 9 if refine_intrinsics else 0
+    o_rob = 12 + nk
+    sr, st = np.radians(robot_sigma_deg), robot_sigma_mm / 1000.0
+    prior_scale = np.tile(np.r_[[sr] * 3, [st] * 3], n)
+
+    def unpack(p):
+        X = _apply(X0, p[0:6])
+        Y = _apply(Y0, p[6:12])
+        k = k0 + (p[12:12 + nk] * k_scale if nk else 0.0)
+        d = p[o_rob:].reshape(n, 6) * prior_scale.reshape(n, 6)
+        return X, Y, k, d
+
+    def reproj(p):
+        X, Y, k, d = unpack(p)
+        Xi = np.linalg.inv(X)
+        R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ TR            # corrected robot poses
+        t = Tt + d[:, 3:]
+        if eye_in_hand:                                                # M = T_base_tool^-1
+            MR = np.transpose(R, (0, 2, 1))
+            Mt = -np.einsum("nij,nj->ni", MR, t)
+        else:
+            MR, Mt = R, t
+        pY = P @ Y[:3, :3].T + Y[:3, 3]
+        pB = np.einsum("nij,nj->ni", MR[idx], pY) + Mt[idx]
+        pC = pB @ Xi[:3, :3].T + Xi[:3, 3]
+        return (project(pC, k) - uv).ravel()
+
+    def residuals(p, sig):
+        return np.concatenate([reproj(p) / sig, p[o_rob:]])
+
+    # sparsity: robot corrections of sample i touch only its corners and its own prior rows
+    m_r = 2 * len(P)
+    S = np.zeros((m_r + 6 * n, o_rob + 6 * n), dtype=np.int8)
+    S[:m_r, :o_rob] = 1
+    rows = np.repeat(idx, 2)
+    for i in range(n):
+        S[np.nonzero(rows == i)[0], o_rob + 6 * i: o_rob + 6 * i + 6] = 1
+    S[m_r:, o_rob:] = np.eye(6 * n, dtype=np.int8)
+
+    p = np.zeros(o_rob + 6 * n)
+    sig = pixel_sigma or 0.3
+    for _pass in range(1 if pixel_sigma else 2):
+        res = least_squares(residuals, p, args=(sig,), method="trf", loss="huber", f_scale=huber,
+                            jac_sparsity=S, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200)
+        p = res.x
+        if pixel_sigma is None:
+            e = np.abs(reproj(p))
+            sig = max(1.4826 * float(np.median(e)), 0.02)
+    res = least_squares(residuals, p, args=(sig,), method="trf", loss="huber", f_scale=huber,
+                        jac_sparsity=S, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+    X, Y, k, _d = unpack(res.x)
+    p_nominal = res.x.copy()
+    p_nominal[o_rob:] = 0.0                       # residuals at the reported robot poses
+    r_px = reproj(p_nominal)
+    e2 = (r_px.reshape(-1, 2) ** 2).sum(1)
+    per = np.array([np.sqrt(e2[idx == i].mean()) for i in range(n)])
+
+    # covariance: Huber-weighted Gauss-Newton; the larger of the classic and the sample-clustered
+    # (sandwich) variance on the diagonal
+    f = lambda q: residuals(q, sig)
+    r = f(res.x)
+    J = _jacobian(f, res.x)
+    a = np.abs(r)
+    w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))
+    Jw = J * np.sqrt(w)[:, None]
+    rw = r * np.sqrt(w)
+    H = Jw.T @ Jw
+    Hinv = np.linalg.pinv(H)
+    npar = len(res.x)
+    s2 = max(float(rw @ rw) / max(len(r) - npar, 1), 1.0)
+    cov_classic = s2 * Hinv
+    rows_all = np.r_[rows, np.repeat(np.arange(n), 6)]
+    meat = np.zeros_like(H)
+    for i in range(n):
+        g = Jw[rows_all == i].T @ rw[rows_all == i]
+        meat += np.outer(g, g)
+    cov_cluster = Hinv @ meat @ Hinv * (n / max(n - 1, 1))
+    q = o_rob
+    cov = cov_cluster[:q, :q].copy()
+    np.fill_diagonal(cov, np.maximum(np.diag(cov_classic)[:q], np.diag(cov_cluster)[:q]))
+    kk = [float(v) for v in k]
+    intr_out = Intrinsics(intr.width, intr.height, kk[0], kk[1], kk[2], kk[3], tuple(kk[4:9]))
+    return RefineResult(X, Y, intr_out, per, float(np.sqrt(e2.mean())), cov, int(res.nfev))
+
+
+def _jacobian(f, x: np.ndarray, h: float = 1e-7) -> np.ndarray:
+    f0 = f(x)
+    J = np.empty((len(f0), len(x)))
+    for j in range(len(x)):
+        dx = np.zeros_like(x)
+        dx[j] = h
+        J[:, j] = (f(x + dx) - f(x - dx)) / (2 * h)
+    return J

@@ -1,0 +1,100 @@
+"""Synthetic hand-eye datasets with known truth: photographic board images (rendered through a
+distorted camera with blur, noise and uneven lighting) and robot poses with repeatability noise.
+Used by the tests and bench/handeye.py.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cellctl.drivers.sim.board import add_photographic_effects, render_board_intensity
+from cellctl.frame import Intrinsics
+from cellctl.geometry import inv_T, make_T
+
+from .dataset import write_board, write_intrinsics, write_sample
+from .plan import board_views
+from .targets import BoardSpec
+
+DEFAULT_BOARD = BoardSpec("charuco", 9, 6, 0.04, 0.03, "DICT_5X5_100")
+DEFAULT_INTRINSICS = Intrinsics(1280, 960, 1150.0, 1148.0, 645.0, 478.0, (-0.12, 0.09, 0.0006, -0.0004, -0.02))
+
+
+@dataclass
+class SyntheticTruth:
+    mode: str
+    X: np.ndarray                 # T_tool_camera (eye-in-hand) or T_base_camera (eye-to-hand)
+    Y: np.ndarray                 # T_base_target or T_tool_target
+    intrinsics: Intrinsics
+    names: list[str] = field(default_factory=list)
+
+
+def _noisy(T: np.ndarray, rng, trans_m: float, rot_rad: float) -> np.ndarray:
+    dR = Rotation.from_rotvec(rng.normal(0, rot_rad, 3)).as_matrix()
+    return make_T(dR @ T[:3, :3], T[:3, 3] + rng.normal(0, trans_m, 3))
+
+
+def make_synthetic_dataset(root: str | Path, mode: str, *, n: int = 15, seed: int = 0,
+                           board: BoardSpec = DEFAULT_BOARD, intr: Intrinsics = DEFAULT_INTRINSICS,
+                           write_intrinsics_file: bool = True, robot_noise_mm: float = 0.1,
+                           robot_noise_deg: float = 0.01, photographic: bool = True, distance=(0.45, 0.75),
+                           max_tilt_deg: float = 35.0, bad_samples: dict[int, str] | None = None) -> SyntheticTruth:
+    """Write a dataset in the project layout under ``root`` and return the truth.
+
+    The reported robot poses carry robot_noise_mm / robot_noise_deg (1 sigma per axis) of
+    repeatability noise. photographic: optical blur, sensor noise, uneven lighting and contrast
+    spread; views are partly outside the image when the view lands there. bad_samples: sample index ->
+    "blur" | "edge-on" | "no-board" to plant known bad samples.
+    """
+    rng = np.random.default_rng(seed)
+    rot = lambda rv: Rotation.from_rotvec(rv).as_matrix()
+    if mode == "eye-in-hand":
+        X = make_T(rot([0.02, -0.03, 1.57]) , [0.045, -0.012, 0.065])                 # T_tool_camera
+        Y = make_T(rot([np.pi, 0, 0.3]) @ rot(rng.normal(0, 0.05, 3)), [0.55, -0.12, 0.02])  # T_base_target
+    elif mode == "eye-to-hand":
+        X = make_T(rot([np.pi - 0.35, 0.1, 0.2]), [0.65, 0.05, 1.15])                  # T_base_camera
+        Y = make_T(rot([0.03, 0.02, 0.4]), [0.01, -0.02, 0.09])                        # T_tool_target
+    else:
+        raise ValueError(mode)
+    views = board_views(n, board.center(), distance=distance, max_tilt_deg=max_tilt_deg, seed=seed + 7)
+    bad = bad_samples or {}
+    spec = {**board.to_dict()}
+    write_board(root, board)
+    if write_intrinsics_file:
+        write_intrinsics(root, intr)
+    names = []
+    for k, V in enumerate(views):
+        if bad.get(k) == "edge-on":
+            V = V @ make_T(rot([np.radians(78), 0, 0]))
+            V[:3, 3] = board.center() - V[:3, 2] * 0.55
+        if mode == "eye-in-hand":
+            T_base_cam = Y @ V
+            T_base_tool = T_base_cam @ inv_T(X)
+            T_base_board = Y
+        else:
+            T_base_cam = X
+            T_cam_target = inv_T(V)
+            T_base_tool = X @ T_cam_target @ inv_T(Y)
+            T_base_board = T_base_tool @ Y
+        img, _ = render_board_intensity(spec, T_base_board, T_base_cam, intr, background=int(rng.integers(40, 160)))
+        if bad.get(k) == "no-board":
+            img[:] = 100
+        if photographic:
+            img = add_photographic_effects(img, rng, blur_sigma_px=rng.uniform(0.5, 1.2), noise_sigma=rng.uniform(1, 3),
+                                           lighting=rng.uniform(0.1, 0.5), contrast=rng.uniform(0.6, 1.0))
+        if bad.get(k) == "blur":
+            img = add_photographic_effects(img, rng, motion_blur_px=12, motion_angle_rad=0.4)
+        reported = _noisy(T_base_tool, rng, robot_noise_mm / 1000, np.radians(robot_noise_deg))
+        name = f"s{k:02d}"
+        write_sample(root, name, img, reported)
+        names.append(name)
+    return SyntheticTruth(mode, X, Y, intr, names)
+
+
+def transform_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(rotation error deg, translation error mm) between two transforms."""
+    dR = T_est[:3, :3].T @ T_true[:3, :3]
+    ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    return float(ang), float(1000 * np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))

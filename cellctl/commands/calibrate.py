@@ -1,0 +1,312 @@
+"""cellctl calibrate plan|collect|handeye|verify: hand-eye calibration from the command line."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("cellctl.calibrate")
+
+
+def _pose_arg(s: str) -> np.ndarray:
+    """'x,y,z,rx,ry,rz' (m, rotation vector rad) or a JSON 4x4 / a file holding one -> 4x4."""
+    from cellctl.geometry import T_from_json, ur_pose_to_T
+    p = Path(s)
+    if p.exists():
+        s = p.read_text()
+    s = s.strip()
+    if s.startswith("["):
+        return T_from_json(json.loads(s))
+    v = [float(x) for x in s.split(",")]
+    if len(v) != 6:
+        raise ValueError("pose must be x,y,z,rx,ry,rz (m, rad) or a 4x4 JSON")
+    return ur_pose_to_T(v)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="calib_cmd", metavar="STEP")
+
+    h = sub.add_parser("handeye", help="solve hand-eye from a dataset directory")
+    h.add_argument("--dataset", required=True, help="dataset directory (board.yaml + samples/, or franka layout)")
+    h.add_argument("--mode", required=True, choices=["eye-in-hand", "eye-to-hand"])
+    h.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    h.add_argument("--output", help="write the result YAML (for the daemon) here")
+    h.add_argument("--camera-serial", help="camera serial stored with the result")
+    h.add_argument("--robot", help="robot name/model stored with the result")
+    h.add_argument("--robot-sigma-mm", type=float, default=0.1, help="robot pose accuracy, mm (1 sigma)")
+    h.add_argument("--robot-sigma-deg", type=float, default=0.01, help="robot rotation accuracy, deg (1 sigma)")
+    h.add_argument("--refine-intrinsics", choices=["auto", "yes", "no"], default="auto",
+                   help="refine the intrinsics jointly (auto: only when calibrated from the images)")
+    h.add_argument("--bootstrap", type=int, default=0, help="bootstrap resamplings for the uncertainty (0 = off)")
+    h.add_argument("--min-corners", type=int, default=6)
+    h.add_argument("--max-reprojection-px", type=float, default=1.5)
+    h.add_argument("--max-edge-width-px", type=float, default=4.0, help="motion-blur limit")
+    h.add_argument("--max-view-angle-deg", type=float, default=70.0, help="edge-on limit")
+
+    pl = sub.add_parser("plan", help="plan robot poses around the board")
+    pl.add_argument("--mode", required=True, choices=["eye-in-hand", "eye-to-hand"])
+    pl.add_argument("--config", help="cell config for the workspace limits (embedded sim.yaml by default)")
+    pl.add_argument("--count", type=int, default=15)
+    pl.add_argument("--board", help="board.yaml (for the board centre)")
+    pl.add_argument("--board-pose", help="eye-in-hand: approximate T_base_target (x,y,z,rx,ry,rz or 4x4 JSON)")
+    pl.add_argument("--camera-mount", help="eye-in-hand: approximate T_tool_camera")
+    pl.add_argument("--camera-pose", help="eye-to-hand: approximate T_base_camera")
+    pl.add_argument("--board-mount", help="eye-to-hand: approximate T_tool_target")
+    pl.add_argument("--distance", type=float, nargs=2, default=[0.35, 0.6], metavar=("MIN", "MAX"), help="m")
+    pl.add_argument("--max-tilt-deg", type=float, default=35.0)
+    pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--output", help="write the poses JSON here (also printed with --json)")
+    pl.add_argument("--json", action="store_true")
+
+    c = sub.add_parser("collect", help="move through planned poses and capture board images")
+    c.add_argument("--config", help="cell config (embedded sim.yaml by default)")
+    c.add_argument("--camera", help="camera name in the config (the only/first one by default)")
+    c.add_argument("--poses", required=True, help="poses JSON from 'calibrate plan'")
+    c.add_argument("--board", required=True, help="board.yaml")
+    c.add_argument("--out", required=True, help="dataset directory to write")
+    c.add_argument("--speed", type=float, default=0.1, help="m/s")
+    c.add_argument("--settle", type=float, default=0.3, help="s to wait before capturing")
+    c.add_argument("--json", action="store_true")
+
+    v = sub.add_parser("verify", help="compare a calibration's predictions with observed board poses")
+    v.add_argument("--calibration", required=True, help="result YAML from 'calibrate handeye --output'")
+    v.add_argument("--dataset", help="dataset of new poses (offline check)")
+    v.add_argument("--config", help="cell config: move and capture online (with --poses)")
+    v.add_argument("--camera")
+    v.add_argument("--poses", help="poses JSON for the online check")
+    v.add_argument("--board", help="board.yaml for the online check")
+    v.add_argument("--out", help="where the online check writes its images (a temp dir by default)")
+    v.add_argument("--max-translation-mm", type=float, default=2.0, help="fail (exit 3) above this rms")
+    v.add_argument("--max-rotation-deg", type=float, default=0.5, help="fail (exit 3) above this rms")
+    v.add_argument("--json", action="store_true")
+
+
+def _emit(obj: dict, as_json: bool, text: str) -> None:
+    if as_json:
+        print(json.dumps(obj))
+    else:
+        print(text)
+
+
+def run(args) -> int:
+    cmd = getattr(args, "calib_cmd", None)
+    if cmd is None:
+        print("cellctl calibrate: give a step: plan, collect, handeye, verify", file=sys.stderr)
+        return 2
+    return {"handeye": _handeye, "plan": _plan, "collect": _collect, "verify": _verify}[cmd](args)
+
+
+# ---------------------------------------------------------------- handeye
+def _reference(ds, he) -> dict | None:
+    """Comparison with a reference result shipped with the dataset (franka layout)."""
+    ref = ds.meta.get("author_result")
+    if not ref:
+        return None
+    from cellctl.calibration.synthetic import transform_error
+    try:
+        A = np.asarray(json.loads(Path(ref).read_text())["T_cam_gripper"], float)
+    except (OSError, KeyError, ValueError):
+        return None
+    rot, tr = transform_error(he.X, A)
+    return {"source": ref, "T_tool_camera": A.tolist(), "rotation_deg": rot, "translation_mm": tr,
+            "note": "the author's cv2.calibrateHandEye (Daniilidis) result: a reference, not ground truth"}
+
+
+def _handeye(args) -> int:
+    from cellctl.calibration.dataset import DatasetError, load_dataset
+    from cellctl.calibration.handeye import CalibrationFailed, calibrate_handeye
+    from cellctl.calibration.store import result_from_handeye, save_calibration
+    from cellctl.calibration.targets import QualityLimits, TargetError
+
+    try:
+        ds = load_dataset(args.dataset)
+    except (DatasetError, TargetError) as e:
+        print(f"cellctl calibrate handeye: {e}", file=sys.stderr)
+        return 2
+    limits = QualityLimits(args.min_corners, args.max_reprojection_px, args.max_edge_width_px, args.max_view_angle_deg)
+    refine = {"auto": None, "yes": True, "no": False}[args.refine_intrinsics]
+    try:
+        he = calibrate_handeye(ds, args.mode, limits=limits, refine_intrinsics=refine, bootstrap=args.bootstrap,
+                               robot_sigma_mm=args.robot_sigma_mm, robot_sigma_deg=args.robot_sigma_deg)
+    except CalibrationFailed as e:
+        print(f"cellctl calibrate handeye: {e}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"error": str(e)}))
+        return 3
+    except (DatasetError, TargetError, ValueError) as e:
+        print(f"cellctl calibrate handeye: {e}", file=sys.stderr)
+        return 2
+    out = he.to_json()
+    ref = _reference(ds, he)
+    if ref:
+        out["reference"] = ref
+        log.warning("vs the author's result: %.3f deg, %.2f mm", ref["rotation_deg"], ref["translation_mm"])
+    if args.output:
+        p = save_calibration(result_from_handeye(he, camera_serial=args.camera_serial, robot=args.robot), args.output)
+        out["output"] = str(p)
+    xn = "T_tool_camera" if args.mode == "eye-in-hand" else "T_base_camera"
+    lines = [f"{xn} ({he.method}, {he.samples_used} samples):"]
+    lines += ["  " + " ".join(f"{v:+.6f}" for v in row) for row in he.X]
+    r, u = he.residuals, he.uncertainty
+    lines.append(f"residuals: {r['rotation_deg_rms']:.3f} deg, {r['translation_mm_rms']:.2f} mm, "
+                 f"{r['reprojection_px_rms']:.3f} px rms")
+    lines.append(f"uncertainty (1 sigma): {u['rotation_deg_total']:.3f} deg, {u['translation_mm_total']:.2f} mm")
+    lines.append("per method (pose residual rms):")
+    for k, m in he.per_method.items():
+        lines.append(f"  {k:12s} {m['residuals']['rotation_deg_rms']:.3f} deg {m['residuals']['translation_mm_rms']:.2f} mm"
+                     f" {m['residuals']['reprojection_px_rms']:.3f} px")
+    for rj in he.rejected:
+        lines.append(f"rejected {rj['sample']}: {', '.join(rj['reasons'])}")
+    if ref:
+        lines.append(f"vs reference: {ref['rotation_deg']:.3f} deg, {ref['translation_mm']:.2f} mm")
+    _emit(out, args.json, "\n".join(lines))
+    return 0
+
+
+# ---------------------------------------------------------------- plan
+def _load_cfg(path):
+    from cellctl.config import ConfigError, load_config
+    try:
+        return load_config(path)
+    except ConfigError as e:
+        print(f"cellctl calibrate: {e}", file=sys.stderr)
+        return None
+
+
+def _plan(args) -> int:
+    from cellctl.calibration.plan import PlanLimits, plan_poses, rotation_diversity
+    from cellctl.calibration.targets import TargetError, load_board
+    from cellctl.geometry import T_to_json
+
+    cfg = _load_cfg(args.config)
+    if cfg is None:
+        return 2
+    try:
+        center = load_board(args.board).center() if args.board else np.zeros(3)
+        kw = {}
+        for name, attr in (("T_base_target", "board_pose"), ("T_tool_camera", "camera_mount"),
+                           ("T_base_camera", "camera_pose"), ("T_tool_target", "board_mount")):
+            if getattr(args, attr):
+                kw[name] = _pose_arg(getattr(args, attr))
+        if args.count < 3:
+            raise ValueError("--count must be at least 3")
+        poses = plan_poses(args.count, args.mode, board_center=center, limits=PlanLimits.from_workspace(cfg.workspace),
+                           distance=tuple(args.distance), max_tilt_deg=args.max_tilt_deg, seed=args.seed, **kw)
+    except (TargetError, ValueError, OSError) as e:
+        print(f"cellctl calibrate plan: {e}", file=sys.stderr)
+        return 2
+    out = {"mode": args.mode, "poses": [T_to_json(T) for T in poses], "diversity": rotation_diversity(poses)}
+    if args.output:
+        Path(args.output).write_text(json.dumps(out, indent=1))
+    d = out["diversity"]
+    _emit(out, args.json, f"{len(poses)} poses; rotation-axis spread {', '.join(f'{s:.1f}' for s in d['axis_spread_deg'])} deg"
+          + (f"; written to {args.output}" if args.output else ""))
+    return 0
+
+
+# ---------------------------------------------------------------- collect / verify online
+def _read_poses(path) -> list[np.ndarray]:
+    from cellctl.geometry import T_from_json
+    d = json.loads(Path(path).read_text())
+    poses = d["poses"] if isinstance(d, dict) else d
+    if not poses:
+        raise ValueError("no poses in the file")
+    return [T_from_json(T) for T in poses]
+
+
+def _drivers(cfg, camera_name):
+    from cellctl.drivers import make_camera, make_robot
+    if cfg.robot is None:
+        raise ValueError("the config has no robot")
+    if not cfg.cameras:
+        raise ValueError("the config has no camera")
+    name = camera_name or next(iter(cfg.cameras))
+    if name not in cfg.cameras:
+        raise ValueError(f"unknown camera {name!r}; cameras: {sorted(cfg.cameras)}")
+    return make_robot("robot", cfg.robot), make_camera(name, cfg.cameras[name]), name
+
+
+def _run_collect(cfg, camera_name, poses, board, out, speed, settle) -> list[str]:
+    from cellctl.calibration.collect import collect
+    robot, camera, _name = _drivers(cfg, camera_name)
+    try:
+        robot.configure()
+        camera.configure()
+        robot.activate()
+        camera.activate()
+        return collect(robot, camera, poses, out, board, speed=speed, settle=settle)
+    finally:
+        for d in (camera, robot):
+            d.shutdown()
+
+
+def _collect(args) -> int:
+    from cellctl.calibration.targets import TargetError, load_board
+    from cellctl.errors import DeviceError
+
+    cfg = _load_cfg(args.config)
+    if cfg is None:
+        return 2
+    try:
+        board = load_board(args.board)
+        poses = _read_poses(args.poses)
+        _drivers(cfg, args.camera)   # checks names before anything moves
+    except (TargetError, ValueError, OSError, KeyError) as e:
+        print(f"cellctl calibrate collect: {e}", file=sys.stderr)
+        return 2
+    try:
+        names = _run_collect(cfg, args.camera, poses, board, args.out, args.speed, args.settle)
+    except DeviceError as e:
+        print(f"cellctl calibrate collect: device error: {e}", file=sys.stderr)
+        return 3
+    _emit({"dataset": str(args.out), "samples": names}, args.json, f"{len(names)} samples written to {args.out}")
+    return 0
+
+
+def _verify(args) -> int:
+    import tempfile
+
+    from cellctl.calibration.dataset import DatasetError, load_dataset
+    from cellctl.calibration.store import CalibrationFileError, load_calibration
+    from cellctl.calibration.targets import TargetError, load_board
+    from cellctl.calibration.verify import verify_dataset
+    from cellctl.errors import DeviceError
+
+    try:
+        cal = load_calibration(args.calibration)
+        if args.dataset:
+            ds_dir = args.dataset
+        else:
+            if not (args.poses and args.board):
+                raise ValueError("give --dataset, or --poses and --board (with --config) for the online check")
+            cfg = _load_cfg(args.config)
+            if cfg is None:
+                return 2
+            board = load_board(args.board)
+            poses = _read_poses(args.poses)
+            ds_dir = args.out or tempfile.mkdtemp(prefix="cellctl-verify-")
+            try:
+                _run_collect(cfg, args.camera, poses, board, ds_dir, 0.1, 0.3)
+            except DeviceError as e:
+                print(f"cellctl calibrate verify: device error: {e}", file=sys.stderr)
+                return 3
+        ds = load_dataset(ds_dir)
+        intr = None
+        if ds.intrinsics is None and cal.intrinsics:
+            from cellctl.frame import Intrinsics
+            intr = Intrinsics.from_json(cal.intrinsics)
+        out = verify_dataset(cal, ds, intr=intr)
+    except (CalibrationFileError, DatasetError, TargetError, ValueError, OSError) as e:
+        print(f"cellctl calibrate verify: {e}", file=sys.stderr)
+        return 2
+    ok = out["samples_checked"] > 0 and out["translation_mm_rms"] <= args.max_translation_mm \
+        and out["rotation_deg_rms"] <= args.max_rotation_deg
+    out["pass"] = bool(ok)
+    text = (f"{out['samples_checked']} samples: " + (f"{out['rotation_deg_rms']:.3f} deg, {out['translation_mm_rms']:.2f} mm rms"
+            if out["samples_checked"] else "board not found in any") + (" PASS" if ok else " FAIL"))
+    _emit(out, args.json, text)
+    return 0 if ok else 3
