@@ -1,0 +1,74 @@
+"""`cellctl segment`: split a scene into object clusters (planes removed, touching objects split)."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scene", help="scene cloud (.pcd/.ply)")
+    p.add_argument("--out", required=True, help="directory for cluster_NNN.ply files and summary.json")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
+    p.add_argument("--units", choices=("m", "mm", "auto"), default="auto", help="file units (default auto)")
+    p.add_argument("--voxel", type=float, default=0.005, help="sampling step, metres (default 0.005)")
+    p.add_argument("--tolerance", type=float, default=0.015, help="Euclidean clustering gap, metres (default 0.015)")
+    p.add_argument("--plane-distance", type=float, default=0.01, help="plane inlier band, metres (default 0.01)")
+    p.add_argument("--planes", type=int, default=2, help="support planes to remove at most (default 2)")
+    p.add_argument("--min-points", type=int, default=50, help="smallest cluster, in sampled points (default 50)")
+    p.add_argument("--no-split", action="store_true", help="plain Euclidean clustering (no split of touching objects)")
+
+
+def _fail(args, msg: str) -> int:
+    print(f"cellctl segment: {msg}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"error": msg}))
+    return 2
+
+
+def run(args) -> int:
+    from cellctl.vision import io as vio
+    from cellctl.vision.regions import SegmentationParams, segment_scene
+
+    t0 = time.perf_counter()
+    for name in ("voxel", "tolerance", "plane_distance"):
+        if not getattr(args, name) > 0:
+            return _fail(args, f"--{name.replace('_', '-')} must be > 0 (metres)")
+    if args.planes < 0 or args.min_points < 1:
+        return _fail(args, "--planes must be >= 0 and --min-points >= 1")
+    try:
+        with vio.quiet_stdout():
+            cloud = vio.read_cloud(args.scene, args.units)
+    except vio.CloudIOError as e:
+        return _fail(args, str(e))
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        return _fail(args, f"{out}: exists and is not a directory")
+    params = SegmentationParams(voxel=args.voxel, tolerance=args.tolerance, plane_distance=args.plane_distance,
+                                max_planes=args.planes, min_points=args.min_points, split=not args.no_split)
+    try:
+        with vio.quiet_stdout():
+            segs, _labels, planes = segment_scene(cloud.points, params)
+    except ValueError as e:
+        return _fail(args, str(e))
+    out.mkdir(parents=True, exist_ok=True)
+    clusters = []
+    with vio.quiet_stdout():
+        for k, s in enumerate(segs):
+            f = out / f"cluster_{k:03d}.ply"
+            cols = cloud.colors[s.indices] if cloud.colors is not None else None
+            vio.write_cloud(f, cloud.points[s.indices], colors=cols)
+            clusters.append({"file": str(f), **s.to_json()})
+    summary = {"clusters": clusters,
+               "planes": [{"normal": pl.normal.round(6).tolist(), "d": round(pl.d, 6),
+                           "points": int(len(pl.inliers))} for pl in planes],
+               "time_ms": round(1000 * (time.perf_counter() - t0), 1)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{len(clusters)} cluster(s), {len(planes)} plane(s) removed -> {out}")
+        for c in clusters:
+            print(f"  {Path(c['file']).name}: {c['points']} points, extent {c['extent']}")
+    return 0
