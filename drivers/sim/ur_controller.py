@@ -210,6 +210,7 @@ class URSim:
         self.hang = False
         self.messages: list[str] = []
         self.tick_count = 0
+        self.motion_commands = 0
         self.serial = "2018300001" if not self.e_series else "20205500001"
 
     # ------------------------------------------------------------ derived state
@@ -432,6 +433,7 @@ class URSim:
         d = self.in_double
         is_async = self.in_int[1] == 1
         if cmd in (CMD_MOVEJ, CMD_MOVEL_FK, CMD_MOVEJ_IK, CMD_MOVEL):
+            self.motion_commands += 1
             v, a = d[6], d[7]
             if cmd in (CMD_MOVEJ, CMD_MOVEL_FK):
                 q = d[0:6]
@@ -633,7 +635,7 @@ class URSim:
             if low == "get serial number":
                 return self.serial
             if low == "get robot model":
-                return self.model_name.upper().replace("E", "") if not self.e_series else "UR10"
+                return self.model_name.rstrip("e").upper()
             if low == "is in remote control":
                 return "true"
             if low == "robotmode":
@@ -729,7 +731,8 @@ class URSim:
                     "runtime_state": self.runtime_state, "script": self.script, "moving": self.motion is not None,
                     "tool_do": self.tool_do, "tool_di": self.tool_di, "std_do": self.std_do,
                     "tcp_offset": T_to_ur_pose(self.T_flange_tcp), "payload": self.payload,
-                    "hang": self.hang, "ticks": self.tick_count, "messages": self.messages[-10:]}
+                    "hang": self.hang, "ticks": self.tick_count,
+                    "motion_commands": self.motion_commands, "messages": self.messages[-10:]}
 
 
 # ---------------------------------------------------------------- RTDE server
@@ -1013,10 +1016,11 @@ class FakeURController:
             sock.close()
 
     # ------------------------------------------------------------ fault injection
-    def drop_connections(self) -> int:
+    def drop_connections(self, everything: bool = False) -> int:
+        """Close the RTDE client connections (and, with everything=True, dashboard and script ones)."""
         with self._lock:
             conns = list(self._conns)
-            others = list(self._other_socks)
+            others = list(self._other_socks) if everything else []
         for c in conns:
             c.close()
         for s in others:
@@ -1081,7 +1085,7 @@ class FakeURController:
                 s.close()
             except OSError:
                 pass
-        self.drop_connections()
+        self.drop_connections(everything=True)
         if self.world_server:
             self.world_server.close()
 
