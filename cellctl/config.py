@@ -89,6 +89,20 @@ class BlazeAravisConfig(Strict):
         return self
 
 
+def _check_intrinsics_dict(v):
+    """An intrinsics override must be a valid {width,height,fx,fy,cx,cy[,dist]} mapping."""
+    if v is not None:
+        from cellctl.frame import Intrinsics
+        Intrinsics.from_json(v)
+    return v
+
+
+_FeatureValue = Union[bool, int, float, str]
+# pixel formats the structured-light drivers convert (cellctl.drivers.camera.structured_light)
+SL_PIXEL_FORMATS = ("Coord3D_ABC32f", "Coord3D_ABC32f_Planar", "Coord3D_ABC16", "Coord3D_ABC16_Planar",
+                    "Coord3D_C16", "Coord3D_C32f", "Coord3D_C8")
+
+
 class XtionConfig(Strict):
     type: Literal["xtion_openni2"]
     uri: str | None = Field(None, description="OpenNI2 device URI; 'Dummy' for the test device; first device if unset")
@@ -96,26 +110,75 @@ class XtionConfig(Strict):
     color: bool = True
     register_depth_to_color: bool = True
     mirror: bool = False
+    depth_mode: Annotated[list[int], Field(min_length=3, max_length=3)] | None = Field(
+        None, description="[width, height, fps] of the depth stream; the device default if unset")
+    color_mode: Annotated[list[int], Field(min_length=3, max_length=3)] | None = Field(
+        None, description="[width, height, fps] of the color stream; the device default if unset")
+    fov_deg: Annotated[list[float], Field(min_length=2, max_length=2)] = Field(
+        default_factory=lambda: [58.0, 45.0],
+        description="[horizontal, vertical] field of view, deg, used when the device does not report it")
+    intrinsics: dict[str, Any] | None = Field(None, description="override {width,height,fx,fy,cx,cy}")
+    max_invalid_fraction: float = Field(0.95, ge=0, le=1, description="flag frames with more invalid pixels")
     timeout: float = Field(5.0, gt=0)
+
+    @field_validator("intrinsics")
+    @classmethod
+    def _intr(cls, v):
+        return _check_intrinsics_dict(v)
+
+    @field_validator("fov_deg")
+    @classmethod
+    def _fov(cls, v):
+        if not all(0 < a < 180 for a in v):
+            raise ValueError("field of view angles must be in (0, 180) deg")
+        return v
 
 
 class GenICam3DConfig(Strict):
     type: Literal["genicam3d_aravis"]
     serial: str | None = None
-    address: str | None = None
-    pixel_format: str = "Coord3D_ABC32f"
+    user_id: str | None = Field(None, description="DeviceUserID")
+    address: str | None = Field(None, description="camera IP; found by discovery otherwise")
+    pixel_format: Literal[SL_PIXEL_FORMATS] = "Coord3D_ABC32f"
+    features: dict[str, _FeatureValue] = Field(
+        default_factory=dict, description="GenICam features written in order at configure, e.g. ExposureTime")
+    packet_size: int | None = Field(None, ge=576, le=9000, description="GigE Vision packet size, bytes")
     timeout: float = Field(5.0, gt=0)
-    intrinsics: dict[str, Any] | None = None
+    intrinsics: dict[str, Any] | None = Field(None, description="override {width,height,fx,fy,cx,cy}")
+    max_invalid_fraction: float = Field(0.95, ge=0, le=1, description="flag frames with more invalid pixels")
+
+    @field_validator("intrinsics")
+    @classmethod
+    def _intr(cls, v):
+        return _check_intrinsics_dict(v)
+
+    @model_validator(mode="after")
+    def _identity(self):
+        if not (self.serial or self.user_id or self.address):
+            raise ValueError("give at least one of serial, user_id, address")
+        return self
 
 
 class GenTLConfig(Strict):
     type: Literal["gentl"]
     cti: str = Field(..., min_length=1, description="path of the GenTL producer .cti")
     serial: str | None = None
-    index: int = Field(0, ge=0)
+    index: int = Field(0, ge=0, description="device index when no serial is given")
+    pixel_format: str | None = Field(None, description="PixelFormat to set (2D or Coord3D); the device's if unset")
+    components: list[Literal["intensity", "range", "confidence"]] | None = Field(
+        None, description="components to enable through ComponentSelector/ComponentEnable")
+    mono_as: Literal["depth", "intensity"] = Field(
+        "depth", description="a plain Mono8/Mono16 image (no Coord3D part) is depth x depth_scale_m, or intensity")
+    features: dict[str, _FeatureValue] = Field(default_factory=dict, description="GenICam features written at configure")
     timeout: float = Field(5.0, gt=0)
     depth_scale_m: float = Field(0.001, gt=0, description="metres per depth unit")
     intrinsics: dict[str, Any] | None = None
+    max_invalid_fraction: float = Field(0.95, ge=0, le=1, description="flag frames with more invalid pixels")
+
+    @field_validator("intrinsics")
+    @classmethod
+    def _intr(cls, v):
+        return _check_intrinsics_dict(v)
 
 
 class ReplayConfig(Strict):
@@ -123,6 +186,17 @@ class ReplayConfig(Strict):
     path: str = Field(..., min_length=1, description="directory of depth PNG (mm) / PLY / PCD frames")
     loop: bool = True
     intrinsics: dict[str, Any] | None = None
+    depth_scale_m: float = Field(0.001, gt=0, description="metres per depth PNG unit")
+    intrinsics_file: str = Field("intrinsics.json", min_length=1, description="in the directory")
+    extrinsics_file: str = Field("extrinsics.json", min_length=1, description="in the directory, optional")
+    extrinsics_key: str = Field("T_base_camera", min_length=1, description="key of the 4x4 in extrinsics_file")
+    cloud_units: Literal["m", "mm", "auto"] = Field("auto", description="units of PLY/PCD files")
+    max_invalid_fraction: float = Field(0.95, ge=0, le=1, description="flag frames with more invalid pixels")
+
+    @field_validator("intrinsics")
+    @classmethod
+    def _intr(cls, v):
+        return _check_intrinsics_dict(v)
 
 
 CameraConfig = Annotated[Union[BlazeAravisConfig, XtionConfig, GenICam3DConfig, GenTLConfig, ReplayConfig],
