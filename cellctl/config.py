@@ -81,11 +81,27 @@ class BlazeAravisConfig(Strict):
     components: list[Literal["range", "intensity", "confidence"]] = Field(default_factory=lambda: ["range", "intensity", "confidence"])
     intrinsics: dict[str, Any] | None = Field(None, description="override {width,height,fx,fy,cx,cy}")
     timeout: float = Field(5.0, gt=0)
+    trigger: Literal["software", "free_run"] = Field("software", description="software: one frame per capture; "
+                                                     "free_run: stream at frame_rate, capture takes the next frame")
+    min_confidence: int | None = Field(None, ge=0, le=65535,
+                                       description="driver-side filter: pixels with lower confidence are invalid")
+    max_invalid_fraction: float = Field(0.95, gt=0, le=1.0,
+                                        description="frames with more invalid pixels are flagged")
+    buffers: int = Field(8, ge=2, le=64, description="stream buffers")
 
     @model_validator(mode="after")
     def _identity(self):
         if not (self.serial or self.user_id or self.address):
             raise ValueError("give at least one of serial, user_id, address")
+        if not self.components:
+            raise ValueError("components must name at least one of range, intensity, confidence")
+        if len(set(self.components)) != len(self.components):
+            raise ValueError("components lists a component twice")
+        if self.depth_min_mm is not None and self.depth_max_mm is not None and self.depth_min_mm >= self.depth_max_mm:
+            raise ValueError("depth_min_mm must be below depth_max_mm")
+        if self.intrinsics is not None:
+            from cellctl.frame import Intrinsics
+            Intrinsics.from_json(self.intrinsics)
         return self
 
 
@@ -378,11 +394,18 @@ class SimCameraConfig(Strict):
     T_base_camera: Matrix4 = Field(default_factory=lambda: [[0.0, -1.0, 0.0, 0.75], [-1.0, 0.0, 0.0, 0.0],
                                                              [0.0, 0.0, -1.0, 1.6], [0.0, 0.0, 0.0, 1.0]])
     noise: bool = True
+    T_tool_camera: Matrix4 | None = Field(None, description="eye-in-hand mount: the camera rides on the tool "
+                                                          "(T_base_camera = T_base_tool @ T_tool_camera)")
 
     @field_validator("T_base_camera")
     @classmethod
     def _rigid(cls, v):
         return _check_rigid(v)
+
+    @field_validator("T_tool_camera")
+    @classmethod
+    def _rigid_tool(cls, v):
+        return None if v is None else _check_rigid(v)
 
 
 class SimConfig(Strict):
