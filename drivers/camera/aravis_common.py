@@ -1,0 +1,270 @@
+"""Shared Aravis (GenICam over GigE Vision / USB3 Vision) helpers for camera drivers: loading the
+library, finding a device by serial / user id / IP, typed feature access, buffers and stream
+statistics. Nothing here is specific to one camera model."""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellctl.errors import DeviceFault, DeviceUnavailable
+
+# PFNC pixel formats by name (the ones 3D camera drivers meet)
+PIXEL_FORMATS = {
+    "Mono8": 0x01080001,
+    "Mono12": 0x01100005,
+    "Mono16": 0x01100007,
+    "Coord3D_A16": 0x011000B6,
+    "Coord3D_B16": 0x011000B7,
+    "Coord3D_C16": 0x011000B8,
+    "Coord3D_A32f": 0x012000BD,
+    "Coord3D_B32f": 0x012000BE,
+    "Coord3D_C32f": 0x012000BF,
+    "Coord3D_ABC16": 0x023000B9,
+    "Coord3D_ABC32f": 0x026000C0,
+    "Confidence1": 0x010800C4,
+    "Confidence8": 0x010800C6,
+    "Confidence16": 0x011000C7,
+    "Confidence32f": 0x012000C8,
+}
+PIXEL_FORMAT_NAMES = {v: k for k, v in PIXEL_FORMATS.items()}
+
+_lock = threading.Lock()
+_aravis = None
+
+
+def pixel_format_name(value: int) -> str:
+    return PIXEL_FORMAT_NAMES.get(int(value), f"0x{int(value):08x}")
+
+
+def bits_per_pixel(value: int) -> int:
+    """PFNC: bits 16..23 of the pixel format code hold the bits per pixel."""
+    return (int(value) >> 16) & 0xFF
+
+
+def aravis():
+    """The Aravis 0.8 GI module. Raises DeviceUnavailable when PyGObject or the typelib is missing."""
+    global _aravis
+    with _lock:
+        if _aravis is None:
+            try:
+                import gi
+                gi.require_version("Aravis", "0.8")
+                from gi.repository import Aravis
+            except (ImportError, ValueError) as e:
+                raise DeviceUnavailable(f"Aravis 0.8 is not available (PyGObject + gir1.2-aravis-0.8): {e}") from None
+            _aravis = Aravis
+        return _aravis
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """One discovered device."""
+
+    id: str
+    address: str
+    serial: str
+    vendor: str
+    model: str
+    protocol: str
+
+
+def discover() -> list[DeviceInfo]:
+    """Broadcast discovery on every interface (GigE Vision) and USB enumeration; takes about 1 s."""
+    Aravis = aravis()
+    with _lock:
+        Aravis.update_device_list()
+        out = []
+        for i in range(Aravis.get_n_devices()):
+            out.append(DeviceInfo(Aravis.get_device_id(i) or "", Aravis.get_device_address(i) or "",
+                                  Aravis.get_device_serial_nbr(i) or "", Aravis.get_device_vendor(i) or "",
+                                  Aravis.get_device_model(i) or "", Aravis.get_device_protocol(i) or ""))
+    return out
+
+
+def _new_camera(ident: str):
+    Aravis = aravis()
+    from gi.repository import GLib
+    try:
+        return Aravis.Camera.new(ident)
+    except GLib.Error as e:
+        raise DeviceUnavailable(str(e.message)) from None
+
+
+def describe(serial=None, user_id=None, address=None) -> str:
+    parts = [f"serial {serial}" if serial else "", f"user id {user_id}" if user_id else "",
+             f"address {address}" if address else ""]
+    return ", ".join(p for p in parts if p)
+
+
+def open_camera(*, serial: str | None = None, user_id: str | None = None, address: str | None = None,
+                timeout: float = 5.0):
+    """Open a camera and check its identity. ``address`` is tried directly (unicast GVCP, no
+    broadcast); otherwise discovery finds the device whose serial or user id matches.
+    Returns (Aravis.Camera, DeviceInfo-like dict). Raises DeviceUnavailable when no such device
+    answers, DeviceFault when the device at ``address`` has another serial / user id."""
+    who = describe(serial, user_id, address)
+    t0 = time.monotonic()
+    if address:
+        try:
+            cam = _new_camera(address)
+        except DeviceUnavailable as e:
+            raise DeviceUnavailable(f"no camera answers at {address}: {e}") from None
+        feats = Features(cam.get_device())
+        got_serial = feats.get_or("DeviceSerialNumber", "") or feats.get_or("DeviceID", "")
+        got_user = feats.get_or("DeviceUserID", "")
+        if serial and got_serial != serial:
+            raise DeviceFault(f"camera at {address} has serial {got_serial!r}, expected {serial!r}")
+        if user_id and got_user != user_id:
+            raise DeviceFault(f"camera at {address} has user id {got_user!r}, expected {user_id!r}")
+        return cam, {"serial": got_serial, "user_id": got_user, "address": address,
+                     "vendor": feats.get_or("DeviceVendorName", ""), "model": feats.get_or("DeviceModelName", "")}
+    while True:
+        devices = discover()
+        cands = [d for d in devices if not serial or d.serial == serial]
+        for d in cands:
+            if time.monotonic() - t0 > timeout:
+                break
+            try:
+                cam = _new_camera(d.address or d.id)
+            except DeviceUnavailable:
+                continue
+            feats = Features(cam.get_device())
+            got_user = feats.get_or("DeviceUserID", "")
+            if user_id and got_user != user_id:
+                del cam
+                continue
+            return cam, {"serial": d.serial, "user_id": got_user, "address": d.address, "vendor": d.vendor,
+                         "model": d.model}
+        if time.monotonic() - t0 + 1.0 > timeout:
+            seen = ", ".join(f"{d.serial}@{d.address}" for d in devices) or "none"
+            raise DeviceUnavailable(f"no camera with {who} found within {timeout:.1f} s (devices seen: {seen})")
+
+
+class FeatureMissing(DeviceFault):
+    """The device has no such GenICam feature (or it is not available now)."""
+
+
+class Features:
+    """Typed GenICam feature access on an Aravis.Device; errors name the feature."""
+
+    def __init__(self, device):
+        self.dev = device
+        self.Aravis = aravis()
+
+    def has(self, name: str) -> bool:
+        try:
+            return bool(self.dev.is_feature_available(name))
+        except Exception:
+            return self.dev.get_feature(name) is not None
+
+    def _node(self, name: str):
+        node = self.dev.get_feature(name)
+        if node is None:
+            raise FeatureMissing(f"device has no feature {name}")
+        return node
+
+    def get(self, name: str):
+        """Value of a feature as str (enumeration, string), float, int or bool."""
+        from gi.repository import GLib
+        A = self.Aravis
+        node = self._node(name)
+        try:
+            if isinstance(node, A.GcEnumeration) or isinstance(node, A.GcString):
+                return self.dev.get_string_feature_value(name)
+            if isinstance(node, A.GcBoolean):
+                return bool(self.dev.get_boolean_feature_value(name))
+            if isinstance(node, A.GcFloat):
+                return float(self.dev.get_float_feature_value(name))
+            if isinstance(node, A.GcInteger):
+                return int(self.dev.get_integer_feature_value(name))
+        except GLib.Error as e:
+            raise DeviceUnavailable(f"reading {name}: {e.message}") from None
+        raise FeatureMissing(f"feature {name} has an unsupported type {type(node).__name__}")
+
+    def get_or(self, name: str, default=None):
+        if not self.has(name):
+            return default
+        try:
+            return self.get(name)
+        except FeatureMissing:
+            return default
+
+    def set(self, name: str, value) -> None:
+        """Write a feature, converting to its type; enumeration values by entry name."""
+        from gi.repository import GLib
+        A = self.Aravis
+        node = self._node(name)
+        try:
+            if isinstance(node, A.GcEnumeration):
+                entries = list(self.dev.dup_available_enumeration_feature_values_as_strings(name) or [])
+                if entries and str(value) not in entries:
+                    raise DeviceFault(f"{name}: {value!r} is not one of {', '.join(entries)}")
+                self.dev.set_string_feature_value(name, str(value))
+            elif isinstance(node, A.GcBoolean):
+                self.dev.set_boolean_feature_value(name, bool(value))
+            elif isinstance(node, A.GcFloat):
+                self.dev.set_float_feature_value(name, float(value))
+            elif isinstance(node, A.GcInteger):
+                self.dev.set_integer_feature_value(name, int(round(float(value))))
+            elif isinstance(node, A.GcString):
+                self.dev.set_string_feature_value(name, str(value))
+            else:
+                raise FeatureMissing(f"feature {name} has an unsupported type {type(node).__name__}")
+        except GLib.Error as e:
+            raise DeviceFault(f"writing {name} = {value!r}: {e.message}") from None
+
+    def execute(self, name: str) -> None:
+        from gi.repository import GLib
+        self._node(name)
+        try:
+            self.dev.execute_command(name)
+        except GLib.Error as e:
+            raise DeviceUnavailable(f"{name}: {e.message}") from None
+
+
+def buffer_array(data: bytes, pixel_format: int, width: int, height: int) -> np.ndarray:
+    """Copy of one image's pixels as H x W (x channels) numpy array in the format's native type."""
+    name = pixel_format_name(pixel_format)
+    if name.endswith("32f"):
+        dtype = np.dtype("<f4")
+    elif bits_per_pixel(pixel_format) in (16, 48) or name in ("Mono12",):
+        dtype = np.dtype("<u2")
+    elif bits_per_pixel(pixel_format) == 8:
+        dtype = np.dtype("u1")
+    else:
+        raise DeviceFault(f"pixel format {name} is not supported")
+    ch = 3 if name.startswith("Coord3D_ABC") else 1
+    n = width * height * ch
+    a = np.frombuffer(data, dtype=dtype, count=n) if len(data) >= n * dtype.itemsize else None
+    if a is None:
+        raise DeviceUnavailable(f"short buffer: {len(data)} bytes for {width}x{height} {name}")
+    a = a.reshape((height, width, ch) if ch > 1 else (height, width))
+    return a.astype(dtype.newbyteorder("="), copy=True)
+
+
+STREAM_COUNTERS = ("n_completed_buffers", "n_failures", "n_underruns", "n_timeouts", "n_aborted",
+                   "n_missing_frames", "n_size_mismatch_errors", "n_received_packets", "n_missing_packets",
+                   "n_error_packets", "n_ignored_packets", "n_resend_requests", "n_resent_packets",
+                   "n_duplicated_packets", "n_transferred_bytes")
+
+
+def stream_statistics(stream) -> dict:
+    """Aravis stream counters (buffers, packets, resends) as plain ints."""
+    out = {}
+    if stream is None:
+        return out
+    try:
+        names = [stream.get_info_name(i) for i in range(stream.get_n_infos())]
+        for i, n in enumerate(names):
+            if n in STREAM_COUNTERS:
+                out[n] = int(stream.get_info_uint64(i))
+    except Exception:
+        try:
+            done, failed, under = stream.get_statistics()
+            out = {"n_completed_buffers": int(done), "n_failures": int(failed), "n_underruns": int(under)}
+        except Exception:
+            pass
+    return out
