@@ -263,9 +263,10 @@ class ModbusRobotConfig(Strict):
     host: str = "127.0.0.1"
     port: int = Field(502, ge=1, le=65535)
     device_id: int = Field(1, ge=0, le=247)
-    register_map: str = Field(..., min_length=1, description="YAML register map file")
+    register_map: str = Field(..., min_length=1, description="YAML register map file (relative: to the config file)")
     limits: MotionLimits = Field(default_factory=MotionLimits)
-    timeout: float = Field(2.0, gt=0)
+    timeout: float = Field(2.0, gt=0, description="s to wait for one Modbus reply")
+    poll_period: float = Field(0.02, gt=0, le=1.0, description="s between status reads while waiting")
 
 
 RobotConfig = Annotated[Union[URConfig, HansConfig, ModbusRobotConfig], Field(discriminator="type")]
@@ -490,7 +491,32 @@ def _clean_loc(loc: tuple) -> tuple:
     return tuple(p for p in loc if not (isinstance(p, str) and (p.startswith("function-") or "[" in p)))
 
 
-def parse_config(text: str, source: str = "<string>", base_dir: Path | None = None) -> Config:
+def _apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
+    """Apply ``a.b.c=VALUE`` overrides (VALUE parsed as YAML) to the raw document."""
+    for ov in overrides:
+        key, sep, val = ov.partition("=")
+        if not sep or not key:
+            raise ConfigError([f"--set {ov!r}: expected KEY.PATH=VALUE"])
+        try:
+            value = yaml.safe_load(val)
+        except yaml.YAMLError as e:
+            raise ConfigError([f"--set {ov!r}: value is not valid YAML: {e}"]) from None
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            nxt = node.get(part) if isinstance(node, dict) else None
+            if nxt is None:
+                nxt = {}
+                node[part] = nxt
+            if not isinstance(nxt, dict):
+                raise ConfigError([f"--set {ov!r}: {part} is not a mapping in {source}"])
+            node = nxt
+        node[parts[-1]] = value
+    return data
+
+
+def parse_config(text: str, source: str = "<string>", base_dir: Path | None = None,
+                 overrides: list[str] | None = None) -> Config:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
@@ -501,6 +527,8 @@ def parse_config(text: str, source: str = "<string>", base_dir: Path | None = No
         data = {}
     if not isinstance(data, dict):
         raise ConfigError([f"{source}: top level must be a mapping, got {type(data).__name__}"])
+    if overrides:
+        data = _apply_overrides(data, overrides, source)
     lines = _lines_of(text)
     try:
         cfg = Config.model_validate(data)
@@ -543,10 +571,11 @@ def default_config_text() -> str:
     return resources.files("cellctl.shipped_config").joinpath("sim.yaml").read_text()
 
 
-def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a config file (the embedded config/sim.yaml when path is None)."""
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load and validate a config file (the embedded config/sim.yaml when path is None).
+    ``overrides``: ``KEY.PATH=VALUE`` strings applied before validation."""
     if path is None:
-        return parse_config(default_config_text(), "config/sim.yaml (embedded)", Path.cwd())
+        return parse_config(default_config_text(), "config/sim.yaml (embedded)", Path.cwd(), overrides)
     p = Path(path)
     try:
         text = p.read_text()
@@ -554,7 +583,7 @@ def load_config(path: str | Path | None = None) -> Config:
         raise ConfigError([f"{p}: config file not found"]) from None
     except OSError as e:
         raise ConfigError([f"{p}: cannot read: {e.strerror}"]) from None
-    cfg = parse_config(text, str(p), p.parent.resolve())
+    cfg = parse_config(text, str(p), p.parent.resolve(), overrides)
     # referenced files must exist too
     problems = []
     for i, c in enumerate(cfg.calibration):
@@ -568,3 +597,13 @@ def load_config(path: str | Path | None = None) -> Config:
     if problems:
         raise ConfigError(problems)
     return cfg
+
+
+def dump_config(cfg: Config) -> str:
+    """The effective config as YAML (relative paths made absolute, so it can be read elsewhere)."""
+    data = cfg.model_dump(mode="json")
+    data["journal"]["path"] = str(cfg.resolve(cfg.journal.path).resolve())
+    for c in data.get("calibration", []):
+        if c.get("file"):
+            c["file"] = str(cfg.resolve(c["file"]).resolve())
+    return yaml.safe_dump(data, sort_keys=False)

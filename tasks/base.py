@@ -25,7 +25,8 @@ class TaskContext:
     report: Callable[[dict], None] | None = None      # append one item to the task result
     cancelled: Callable[[], bool] = lambda: False
     state: dict = field(default_factory=dict)         # per-task scratch kept across perceive/execute
-    acquire: Callable[[], Any] | None = None          # capture a frame (sets machine state ACQUIRING)
+    acquire: Callable[[], Any] | None = None          # capture a fresh frame now (also sets ctx.frame)
+    frame: Any = None                                 # the frame the daemon captured for this cycle (ACQUIRING)
 
 
 @dataclass
