@@ -53,12 +53,14 @@ def fk(q_rad) -> np.ndarray:
     return T
 
 
-def ik(T_goal: np.ndarray, q_seed_rad) -> np.ndarray | None:
-    """Joints (radians) reaching T_goal, nearest the seed; None when out of reach."""
+def ik(T_goal: np.ndarray, q_seed_rad, fk_fn=None) -> np.ndarray | None:
+    """Joints (radians) reaching T_goal, nearest the seed; None when out of reach. ``fk_fn``
+    (joints -> 4x4) defaults to this arm's forward kinematics."""
+    fk_fn = fk_fn or fk
     rv_goal = Rotation.from_matrix(T_goal[:3, :3])
 
     def resid(q):
-        T = fk(q)
+        T = fk_fn(q)
         dr = (rv_goal * Rotation.from_matrix(T[:3, :3]).inv()).as_rotvec()
         return np.concatenate([T[:3, 3] - T_goal[:3, 3], 0.2 * dr])
 
