@@ -90,6 +90,54 @@ def prepare_features(pcd, voxel: float, *, normal_radius: float | None = None,
     return Features(pcd=down, fpfh=f, voxel=float(voxel))
 
 
+def fibonacci_directions(n: int) -> np.ndarray:
+    """``n`` unit vectors spread evenly over the sphere."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    th = np.pi * (1 + 5 ** 0.5) * i
+    return np.c_[np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)]
+
+
+def multiview_features(points, normals, voxel: float, *, n_views: int = 16, feature_radius: float | None = None,
+                       max_nn: int = 100) -> Features:
+    """FPFH of a complete model as cameras see it: for ``n_views`` viewpoints around the model,
+    the points visible from there (hidden-point removal, normals facing the camera) are thinned
+    at ``voxel`` and described with neighbours from that view only — so thin walls and
+    self-occlusion give the same descriptors as in a single-view scan. Returns the stacked
+    view points (model frame, with normals) and their FPFH."""
+    from cellctl.vision.features import uniform_keypoints
+    from cellctl.vision.io import to_o3d
+
+    P = np.asarray(points, dtype=np.float64)
+    N = np.asarray(normals, dtype=np.float64)
+    keep = uniform_keypoints(P, voxel / 2.0)
+    P, N = P[keep], N[keep]
+    c = P.mean(0)
+    D = float(np.linalg.norm(P.max(0) - P.min(0)))
+    full = to_o3d(P, N)
+    out_p, out_n, out_f = [], [], []
+    for d in fibonacci_directions(n_views):
+        eye = c + 3.0 * D * d
+        try:
+            _, vis = full.hidden_point_removal(eye, 300.0 * D)
+        except RuntimeError:
+            continue
+        vis = np.asarray(vis, dtype=np.int64)
+        vis = vis[np.sum(N[vis] * (eye - P[vis]), axis=1) > 0]
+        if len(vis) < 20:
+            continue
+        vp, vn = P[vis], N[vis]
+        sel = uniform_keypoints(vp, voxel)
+        view = to_o3d(vp[sel], vn[sel])
+        f = fpfh(view, feature_radius or 5.0 * voxel, max_nn=max_nn)
+        out_p.append(vp[sel])
+        out_n.append(vn[sel])
+        out_f.append(f)
+    if not out_p:
+        raise ValueError("multiview_features: no view saw the model")
+    return Features(pcd=to_o3d(np.vstack(out_p), np.vstack(out_n)), fpfh=np.vstack(out_f), voxel=float(voxel))
+
+
 def evaluate(src, dst, T, distance: float) -> tuple[float, float]:
     """(fitness, inlier RMSE in metres) of source mapped by T against target, inlier distance in metres."""
     o3d = _o3d()
@@ -127,8 +175,7 @@ def coarse_fgr(src: Features, dst: Features, distance: float, *, iterations: int
     reg = o3d.pipelines.registration
     o3d.utility.random.seed(int(seed))
     opt = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=float(distance),
-                                           iteration_number=int(iterations), use_absolute_scale=True,
-                                           seed=int(seed))
+                                           iteration_number=int(iterations), use_absolute_scale=True)
     r = reg.registration_fgr_based_on_feature_matching(src.pcd, dst.pcd, src.o3d_feature(),
                                                        dst.o3d_feature(), opt)
     return Registration(np.asarray(r.transformation).copy(), float(r.fitness),
@@ -323,7 +370,8 @@ class LocateOptions:
     voxel: coarse voxel (default D / voxel_divisor); fine_voxel: voxel of the final ICP (default
     D / 120, never below the scene spacing); inlier_distance: distance for the reported fitness and
     RMSE (default 1.5 fine voxels); hypotheses: RANSAC runs with seeds seed..seed+n-1, each refined
-    and scored, the best kept; coarse: "ransac", "fgr", "ransac+fgr" or "constellation"."""
+    and scored, the best kept; clusters: up to that many object-sized scene clusters matched on
+    their own as extra hypotheses; coarse: "ransac", "fgr", "ransac+fgr" or "constellation"."""
 
     voxel: float | None = None
     voxel_divisor: float = 25.0
@@ -337,6 +385,7 @@ class LocateOptions:
     ransac_iterations: int = 40000
     ransac_confidence: float = 0.999
     hypotheses: int = 3
+    clusters: int = 8
     icp_method: str = "point_to_plane"
     kernel: str | None = "tukey"
     seed: int = 0
@@ -367,8 +416,23 @@ def _pose_close(Ta, Tb, ang_deg, dist):
             and np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) <= dist)
 
 
-def locate(model, scene, *, model_has_normals: bool | None = None,
-           options: LocateOptions | None = None) -> LocateResult:
+def prepare_fine_model(model, fine_voxel: float, *, has_normals: bool):
+    """The dense model used by the final ICP: thinned to ``fine_voxel`` (metres) with normals
+    (the model's own when ``has_normals``, else estimated, unoriented)."""
+    M = as_pcd(model)
+    from cellctl.vision.preprocess import resolution
+
+    if not has_normals:
+        M = estimate_normals(M, max(2 * fine_voxel, 2.5 * resolution(M)), orient="none")
+    if resolution(M) < 0.7 * fine_voxel:
+        from cellctl.vision.features import uniform_keypoints
+
+        M = M.select_by_index(uniform_keypoints(M, fine_voxel).tolist())
+    return M
+
+
+def locate(model, scene, *, model_has_normals: bool | None = None, model_features: Features | None = None,
+           fine_model=None, options: LocateOptions | None = None) -> LocateResult:
     """Find the rigid pose of ``model`` (PointCloud / N x 3, metres; a template from
     vision.models or a scan) in ``scene`` (PointCloud / N x 3, metres). The model may be a small
     part of a cluttered scene, in any pose.
@@ -408,7 +472,8 @@ def locate(model, scene, *, model_has_normals: bool | None = None,
     tm["scene_prep"] = time.perf_counter() - t0
     vp = opt.viewpoint if opt.viewpoint is not None else (0.0, 0.0, 0.0)
     fr, nr = opt.feature_radius_voxels * v, opt.normal_radius_voxels * v
-    mf = prepare_features(M, v, normal_radius=nr, feature_radius=fr, orient="keep" if keep_normals else "auto")
+    mf = model_features if model_features is not None else prepare_features(
+        M, v, normal_radius=nr, feature_radius=fr, orient="keep" if keep_normals else "auto")
     sf = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="auto", viewpoint=vp,
                           downsample=False)
     tm["features"] = time.perf_counter() - t0 - tm["scene_prep"]
@@ -419,6 +484,22 @@ def locate(model, scene, *, model_has_normals: bool | None = None,
         for k in range(max(1, opt.hypotheses)):
             hyps.append(coarse_ransac(mf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
                                       confidence=opt.ransac_confidence, seed=opt.seed + k))
+        # segmentation-first: each object-sized Euclidean cluster of the plane-free scene is
+        # matched on its own (far fewer wrong correspondences than the whole cluttered scene)
+        if opt.clusters > 0:
+            from cellctl.vision.segment import euclidean_clusters
+
+            sp = points_of(sf.pcd)
+            n_min = max(10, int(0.05 * len(mf.pcd.points)))
+            cands = [c for c in euclidean_clusters(sp, 2.0 * v, min_points=n_min)
+                     if 0.25 * D <= np.linalg.norm(sp[c].max(0) - sp[c].min(0)) <= 3.0 * D]
+            if len(cands) > 1 or (cands and len(cands[0]) < 0.9 * len(sp)):
+                for j, c in enumerate(cands[: opt.clusters]):
+                    sub = Features(pcd=sf.pcd.select_by_index(c.tolist()), fpfh=sf.fpfh[c], voxel=v)
+                    h = coarse_ransac(mf, sub, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations // 2,
+                                      confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
+                    h.method = "ransac-cluster"
+                    hyps.append(h)
     if opt.coarse in ("fgr", "ransac+fgr"):
         hyps.append(coarse_fgr(mf, sf, 1.5 * v, seed=opt.seed))
     if opt.coarse == "constellation":
@@ -431,27 +512,43 @@ def locate(model, scene, *, model_has_normals: bool | None = None,
     if opt.coarse not in ("ransac", "fgr", "ransac+fgr", "constellation"):
         raise ValueError(f"unknown coarse method {opt.coarse!r}")
     tm["coarse"] = time.perf_counter() - t1
-    # refine every hypothesis at the coarse scale; score by fitness, then RMSE
+    # refine every hypothesis at the coarse scale; score by normal-consistent fitness, then RMSE
     t2 = time.perf_counter()
+    from scipy.spatial import cKDTree
+
+    s_pts, s_nrm = points_of(sf.pcd), np.asarray(sf.pcd.normals)
+    s_tree = cKDTree(s_pts)
+    m_pts, m_nrm = points_of(mf.pcd), np.asarray(mf.pcd.normals)
+
+    def score(T):
+        # fraction of model points with a scene point within 1.5 voxels whose normal agrees
+        q = m_pts @ T[:3, :3].T + T[:3, 3]
+        d, j = s_tree.query(q, distance_upper_bound=1.5 * v)
+        ok = np.isfinite(d)
+        jj = np.minimum(j, len(s_pts) - 1)
+        agree = np.sum((m_nrm @ T[:3, :3].T) * s_nrm[jj], axis=1) > 0.3
+        return float(np.mean(ok & agree))
+
+    def refined(T0, its):
+        r = refine_icp(mf.pcd, sf.pcd, T0, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
+                       max_iterations=its)
+        return (score(r.T), -r.rmse, r)
+
     scored = []
     for h in hyps:
-        if not np.all(np.isfinite(h.T)):
-            continue
-        r = refine_icp(mf.pcd, sf.pcd, h.T, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
-                       max_iterations=30)
-        scored.append((r.fitness, -r.rmse, r, h.method))
+        if np.all(np.isfinite(h.T)):
+            scored.append((*refined(h.T, 30), h.method))
     scored.sort(key=lambda s: (-round(s[0], 4), -s[1]))
     distinct: list = []
-    for fit, negr, r, meth in scored:
-        if not any(_pose_close(r.T, d[2].T, 5.0, 0.05 * D) for d in distinct):
-            distinct.append((fit, negr, r, meth))
+    for item in scored:
+        if not any(_pose_close(item[2].T, d[2].T, 5.0, 0.05 * D) for d in distinct):
+            distinct.append(item)
     if not distinct:
         raise ValueError("no registration hypothesis")
-    # symmetry probes: the best pose turned 180 deg about each principal axis and +-90 deg about
-    # each; a probe that fits better replaces the best, one that fits as well marks ambiguity
-    mp = points_of(mf.pcd)
-    c = mp.mean(0)
-    _, axes = np.linalg.eigh(np.cov((mp - c).T))
+    # symmetry probes: the best pose turned 180 deg and +-90 deg about each principal axis;
+    # a probe that fits better replaces the best, one that fits as well marks ambiguity
+    c = m_pts.mean(0)
+    _, axes = np.linalg.eigh(np.cov((m_pts - c).T))
     probes = []
     for ax in axes.T:
         for ang in (math.pi, math.pi / 2, -math.pi / 2):
@@ -459,9 +556,7 @@ def locate(model, scene, *, model_has_normals: bool | None = None,
             P = np.eye(4)
             P[:3, :3] = Rp
             P[:3, 3] = c - Rp @ c
-            r = refine_icp(mf.pcd, sf.pcd, distinct[0][2].T @ P, 1.5 * v, method="point_to_plane",
-                           kernel=opt.kernel, max_iterations=20)
-            probes.append((r.fitness, -r.rmse, r, "probe"))
+            probes.append((*refined(distinct[0][2].T @ P, 20), "probe"))
     pool = sorted(distinct + probes, key=lambda s: (-round(s[0], 4), -s[1]))
     distinct = []
     for item in pool:
@@ -470,29 +565,39 @@ def locate(model, scene, *, model_has_normals: bool | None = None,
     candidates = [(d[2].T, d[0]) for d in distinct]
     tm["verify"] = time.perf_counter() - t2
     best = distinct[0][2]
-    # fine stage: scene crop around the pose onto the dense model (model as ICP target)
+    # fine stage: scene crop around the pose onto the dense model (model as ICP target), the
+    # model restricted to the side facing the scene's normals (thin walls cannot flip sides)
     t3 = time.perf_counter()
-    res_s = resolution(S)
-    vf = opt.fine_voxel or max(D / 120.0, 0.7 * res_s)
-    d_in = opt.inlier_distance or 1.5 * vf
-    Mc = M if keep_normals else estimate_normals(M, max(2 * vf, 2.5 * resolution(M)), orient="none")
-    Mf = voxel_down(Mc, vf) if resolution(Mc) < 0.7 * vf else Mc
     centre = best.T[:3, :3] @ np.asarray(M.get_axis_aligned_bounding_box().get_center()) + best.T[:3, 3]
     sp = points_of(S)
     near = np.flatnonzero(np.linalg.norm(sp - centre, axis=1) <= 0.6 * D + 3 * v)
     crop = S.select_by_index(near.tolist())
+    res_s = resolution(crop) if len(near) > 1 else 0.0
+    vf = opt.fine_voxel or max(D / 120.0, 0.7 * res_s)
+    d_in = opt.inlier_distance or 1.5 * vf
+    if fine_model is None:
+        fine_model = prepare_fine_model(M, vf, has_normals=keep_normals)
+    Mf = fine_model
+    mf_pts, mf_nrm = points_of(Mf), np.asarray(Mf.normals)
     crop_f = voxel_down(crop, vf) if len(near) else crop
     T_ms = np.linalg.inv(best.T)
     for dist, its in ((1.5 * v, 30), (0.5 * v, 30), (max(2.0 * vf, 3 * d_in / 2), 40)):
         if len(crop_f.points) < 3:
             break
-        r = refine_icp(crop_f, Mf, T_ms, dist, method=opt.icp_method, kernel=opt.kernel,
+        T_sm = np.linalg.inv(T_ms)
+        q = mf_pts @ T_sm[:3, :3].T + T_sm[:3, 3]
+        d, j = s_tree.query(q, distance_upper_bound=2.0 * v)
+        jj = np.minimum(j, len(s_pts) - 1)
+        facing = np.isfinite(d) & (np.sum((mf_nrm @ T_sm[:3, :3].T) * s_nrm[jj], axis=1) > 0.0)
+        target = Mf.select_by_index(np.flatnonzero(facing).tolist()) if facing.sum() >= 10 else Mf
+        r = refine_icp(crop_f, target, T_ms, dist, method=opt.icp_method, kernel=opt.kernel,
                        max_iterations=its)
         T_ms = r.T
     T = np.linalg.inv(T_ms)
     tm["fine"] = time.perf_counter() - t3
     # quality
     _, rmse = evaluate(crop_f, Mf, T_ms, d_in) if len(crop_f.points) else (0.0, math.inf)
+    crop = crop_f
     alts = [{"T": d[2].T, "fitness": d[0], "rmse": -d[1], "method": d[3]} for d in distinct[:5]]
     qual = Q.assess(Mf, crop if len(near) else S, T, d_in, candidates=candidates,
                     model_is_complete=keep_normals, min_distance=0.05 * D)
