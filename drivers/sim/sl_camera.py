@@ -81,14 +81,14 @@ class SimSLCamera:
     """A GigE Vision structured-light camera on ``host`` (an address of a local interface).
 
     ``depth_m`` (the noise-free rendered depth, metres) is the ground truth of every frame when
-    ``noise_mm`` is 0. ``c16_scale_mm`` / ``c16_offset_mm`` define Coord3D_C16 raw values:
+    ``noise_mm`` is 0 (pixels beyond ``max_depth_m``, when set, are 0 = no measurement). ``c16_scale_mm`` / ``c16_offset_mm`` define Coord3D_C16 raw values:
     z_mm = raw * scale + offset.
     """
 
     def __init__(self, host: str, serial: str, *, intrinsics: Intrinsics, T_base_camera, world=None,
                  depth_m: np.ndarray | None = None, intensity: np.ndarray | None = None,
                  c16_scale_mm: float = 0.1, c16_offset_mm: float = 0.0, noise_mm: float = 0.0,
-                 frame_rate: float = 10.0, seed: int = 1, user_id: str = ""):
+                 frame_rate: float = 10.0, seed: int = 1, user_id: str = "", max_depth_m: float = 0.0):
         if len(serial) >= 16 or not serial:
             raise ValueError("serial must have 1..15 characters")
         self.host, self.serial, self.intr = host, serial, intrinsics
@@ -96,7 +96,9 @@ class SimSLCamera:
             if world is None:
                 raise ValueError("give a world or a depth map")
             depth_m, intensity = render_scene(world, T_base_camera, intrinsics)
-        self.depth_m = np.asarray(depth_m, np.float32)
+        self.depth_m = np.asarray(depth_m, np.float32).copy()
+        if max_depth_m > 0:   # beyond the working range there is no measurement
+            self.depth_m[self.depth_m > max_depth_m] = 0.0
         if self.depth_m.shape != (intrinsics.height, intrinsics.width):
             raise ValueError("depth map shape does not match the intrinsics")
         self.intensity = (np.asarray(intensity, np.float32) if intensity is not None
@@ -211,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--c16-offset-mm", type=float, default=0.0, help="Coord3D_C16 offset, mm")
     p.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian depth noise sigma, mm")
     p.add_argument("--frame-rate", type=float, default=10.0)
+    p.add_argument("--max-depth-m", type=float, default=0.0, help="no measurement beyond this depth (0: no limit)")
     p.add_argument("--truth-out", help="write the noise-free depth (metres, .npy) here")
     a = p.parse_args(argv)
     if not (16 <= a.width <= 4096 and 16 <= a.height <= 4096 and a.fx > 0 and a.c16_scale_mm > 0
@@ -232,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
                       a.cx if a.cx is not None else (a.width - 1) / 2, a.cy if a.cy is not None else (a.height - 1) / 2)
     cam = SimSLCamera(a.host, a.serial, intrinsics=intr, T_base_camera=T, world=World.from_config(cfg.sim.world),
                       c16_scale_mm=a.c16_scale_mm, c16_offset_mm=a.c16_offset_mm, noise_mm=a.noise_mm,
-                      frame_rate=a.frame_rate, user_id=a.user_id)
+                      frame_rate=a.frame_rate, user_id=a.user_id, max_depth_m=a.max_depth_m)
     if a.truth_out:
         np.save(a.truth_out, cam.depth_m)
     try:

@@ -52,3 +52,58 @@ def synthetic_depth(h=48, w=64, seed=0) -> np.ndarray:
     d[h // 4:h // 2, w // 4:w // 2] -= 0.25
     d[rng.random((h, w)) < 0.05] = 0.0
     return (np.round(d * 1000) / 1000).astype(np.float32)
+
+
+def loopback_address(host: str) -> str:
+    """Make sure ``host`` (one of this area's 127.0.0.50-69) is an address of lo, so that Aravis'
+    fake camera can bind its GVCP port there; skip when it cannot be added (no CAP_NET_ADMIN)."""
+    import shutil
+    import subprocess
+
+    ip = shutil.which("ip")
+    if ip is None:
+        pytest.skip("the `ip` tool is missing: cannot put a loopback address for the GigE Vision fake")
+    have = subprocess.run([ip, "-o", "-4", "addr", "show", "dev", "lo"], capture_output=True, text=True).stdout
+    if f" {host}/" not in have:
+        r = subprocess.run([ip, "addr", "add", f"{host}/32", "dev", "lo"], capture_output=True, text=True)
+        if r.returncode != 0 and "File exists" not in r.stderr:
+            pytest.skip(f"cannot add {host} to lo for the GigE Vision fake: {r.stderr.strip()}")
+    return host
+
+
+class FakeProcess:
+    """A simulated device in its own process; ready when it prints a JSON line with "ready"."""
+
+    def __init__(self, argv: list[str], ready_timeout: float = 60.0):
+        import select
+        import subprocess
+        import sys
+        import time
+
+        self.argv = argv
+        self.proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True)
+        deadline = time.monotonic() + ready_timeout
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.5)
+            if r:
+                line = self.proc.stdout.readline()
+                if not line:
+                    break
+                if '"ready"' in line:
+                    self.info = json.loads(line)
+                    return
+            elif self.proc.poll() is not None:
+                break
+        err = self.proc.stderr.read() if self.proc.poll() is not None else ""
+        self.stop()
+        raise RuntimeError(f"fake did not start: {' '.join(argv)}\n{err}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except Exception:
+                self.proc.kill()
+                self.proc.wait(5)

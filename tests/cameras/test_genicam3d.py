@@ -1,0 +1,135 @@
+"""GenICam 3D camera over Aravis against the simulated structured-light camera (GigE Vision on loopback)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from conftest import FakeProcess, loopback_address, run_cli, write_yaml
+
+from cellctl.config import GenICam3DConfig, ReplayConfig
+from cellctl.drivers import make_camera
+from cellctl.errors import DeviceFault, DeviceUnavailable
+from cellctl.frame import Intrinsics, depth_to_points
+
+pytest.importorskip("gi")
+
+W, H, FX = 160, 120, 140.0
+C16_SCALE_MM, C16_OFFSET_MM = 0.1, 500.0
+HOST_MAIN, HOST_VANISH, HOST_ABSENT = "127.0.0.50", "127.0.0.51", "127.0.0.69"
+
+
+def _fake_argv(host, serial, truth):
+    return ["-m", "cellctl.drivers.sim.sl_camera", "--host", host, "--serial", serial, "--width", str(W),
+            "--height", str(H), "--fx", str(FX), "--max-depth-m", "2.0", "--c16-scale-mm", str(C16_SCALE_MM),
+            "--c16-offset-mm", str(C16_OFFSET_MM), "--frame-rate", "20", "--truth-out", str(truth)]
+
+
+@pytest.fixture(scope="module")
+def fake(tmp_path_factory):
+    host = loopback_address(HOST_MAIN)
+    truth = tmp_path_factory.mktemp("sl") / "truth.npy"
+    fp = FakeProcess(_fake_argv(host, "SL50", truth))
+    fp.truth = np.load(truth)
+    fp.intr = Intrinsics.from_json(fp.info["intrinsics"])
+    yield fp
+    fp.stop()
+
+
+def _cam(**kw):
+    cam = make_camera("sl", GenICam3DConfig(type="genicam3d_aravis", **kw))
+    cam.configure()
+    cam.activate()
+    return cam
+
+
+def test_point_cloud_matches_the_rendered_world(fake):
+    cam = _cam(address=HOST_MAIN, pixel_format="Coord3D_ABC32f")
+    try:
+        f = cam.capture(timeout=3.0)
+    finally:
+        cam.shutdown()
+    truth = fake.truth
+    assert f.intrinsics == fake.intr                                   # from Scan3dFocalLength / PrincipalPoint
+    np.testing.assert_allclose(f.depth, truth, atol=1e-6)
+    assert len(f.points) == int((truth > 0).sum())
+    np.testing.assert_allclose(f.points, depth_to_points(truth, fake.intr), atol=1e-5)   # 0.01 mm
+    assert abs(f.meta["invalid_fraction"] - float((truth == 0).mean())) < 1e-9
+    assert f.camera_id == "sl" and abs(f.stamp - time.time()) < 10
+
+
+def test_depth_map_scaling_is_right_to_a_tenth_of_a_millimetre(fake):
+    """Coord3D_C16 with Scan3dCoordinateScale 0.1 mm and Offset 500 mm, found by serial (discovery)."""
+    cam = _cam(serial="SL50", pixel_format="Coord3D_C16")
+    try:
+        f = cam.capture(timeout=3.0)
+        st = cam.status()
+    finally:
+        cam.shutdown()
+    ok = fake.truth > 0
+    np.testing.assert_array_equal(f.depth > 0, ok)
+    assert np.abs(f.depth[ok] - fake.truth[ok]).max() <= C16_SCALE_MM / 2 / 1000 + 1e-6
+    assert st["serial"] == "SL50" and st["frames"] == 1 and st["intrinsics_source"] == "device"
+
+
+def test_too_many_invalid_pixels_are_flagged(fake):
+    cam = _cam(address=HOST_MAIN, pixel_format="Coord3D_C32f", max_invalid_fraction=0.2)
+    try:
+        f = cam.capture(timeout=3.0)
+        assert f.meta["too_many_invalid"] and cam.status()["frames_flagged_invalid"] == 1
+    finally:
+        cam.shutdown()
+
+
+def test_wrong_identity_and_bad_intrinsics_fail_at_configure(fake):
+    with pytest.raises(DeviceFault, match="serial"):
+        _cam(address=HOST_MAIN, serial="OTHER")
+    with pytest.raises(DeviceFault, match="intrinsics"):
+        _cam(address=HOST_MAIN, intrinsics={"width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 320, "cy": 240})
+    with pytest.raises(DeviceFault, match="no feature"):
+        _cam(address=HOST_MAIN, features={"NoSuchFeature": 3})
+
+
+def test_absent_camera_is_unavailable_naming_the_address():
+    t0 = time.monotonic()
+    with pytest.raises(DeviceUnavailable, match=HOST_ABSENT.replace(".", r"\.")):
+        _cam(address=HOST_ABSENT)
+    assert time.monotonic() - t0 < 6.0
+
+
+def test_capture_command_then_replay_gives_the_same_cloud(fake, tmp_path, capsys):
+    cfg = write_yaml(tmp_path / "cell.yaml", f"cameras:\n  sl:\n    type: genicam3d_aravis\n"
+                     f"    address: {HOST_MAIN}\n    pixel_format: Coord3D_ABC32f\n")
+    out = tmp_path / "cap"
+    rc, doc, _ = run_cli(["capture", "--config", str(cfg), "--camera", "sl", "--out", str(out), "--count", "2",
+                          "--json"], capsys)
+    assert rc == 0 and doc["ok"] and doc["intrinsics"] == fake.intr.to_json()
+    rp = make_camera("rp", ReplayConfig(type="replay", path=str(out)))
+    rp.configure()
+    rp.activate()
+    f = rp.capture()
+    np.testing.assert_allclose(f.points, depth_to_points(fake.truth, fake.intr), atol=1e-5)
+    np.testing.assert_allclose(f.depth, fake.truth, atol=0.0005)           # PNG keeps whole millimetres
+
+
+def test_camera_vanishing_mid_stream_then_coming_back(tmp_path):
+    host = loopback_address(HOST_VANISH)
+    truth = tmp_path / "t.npy"
+    fp = FakeProcess(_fake_argv(host, "SL51", truth))
+    cam = make_camera("sl", GenICam3DConfig(type="genicam3d_aravis", address=host, serial="SL51"))
+    try:
+        cam.configure()
+        cam.activate()
+        assert len(cam.capture(timeout=3.0).points) > 0
+        fp.stop()
+        t0 = time.monotonic()
+        with pytest.raises(DeviceUnavailable, match=host.replace(".", r"\.")):
+            cam.capture(timeout=1.5)
+        assert time.monotonic() - t0 < 4.0
+        fp = FakeProcess(_fake_argv(host, "SL51", truth))
+        f = cam.capture(timeout=3.0)                   # reconnects, then streams again
+        assert len(f.points) == int((np.load(truth) > 0).sum())
+        assert cam.status()["reconnects"] >= 1
+    finally:
+        cam.shutdown()
+        fp.stop()
