@@ -614,9 +614,15 @@ class URRobot:
         self._fail_if_blocked()
         self._moving.set()
         try:
-            if not send(self._ctrl):
+            for attempt in range(4):
+                if send(self._ctrl):
+                    break
                 self._fail_if_blocked()
-                raise DeviceFault(f"{self.name}: controller rejected the move")
+                if attempt == 3:
+                    raise DeviceFault(f"{self.name}: controller rejected the move")
+                # after a link loss ur-rtde re-uploads its script in the background: wait and retry
+                time.sleep(0.5)
+                self._ensure_program()
             t0 = time.monotonic()
             deadline = t0 + 3.0 * est + 5.0
             while True:
