@@ -254,6 +254,8 @@ def fit_pinhole(xyz: np.ndarray, max_rms_px: float = 1.0) -> Intrinsics | None:
     ok = np.isfinite(xyz).all(axis=-1) & (z > 0)
     if ok.sum() < 10:
         return None
+    if np.ptp(z[ok]) < 0.01 * float(np.median(z[ok])):
+        return None     # one fronto-parallel plane: a scaled orthographic grid fits any focal length
     v, u = np.nonzero(ok)
     a = xyz[..., 0][ok] / z[ok]
     b = xyz[..., 1][ok] / z[ok]

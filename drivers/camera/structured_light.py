@@ -572,10 +572,19 @@ class GenTLCamera:
                 raise DeviceFault(f"{self.name}: components given but the device has no ComponentSelector")
             names = {"intensity": "Intensity", "range": "Range", "confidence": "Confidence"}
             offered = list(sel.symbolics)
-            for want in names.values():
-                if want in offered:
-                    self._set("ComponentSelector", want)
-                    self._set("ComponentEnable", any(names[k] == want for k in c.components))
+            for key, want in names.items():
+                if want not in offered:
+                    continue
+                self._set("ComponentSelector", want)
+                on = key in c.components
+                if self._get("ComponentEnable") == on:
+                    continue
+                try:
+                    self._node("ComponentEnable").value = on
+                except Exception as e:
+                    if on:
+                        raise DeviceFault(f"{self.name}: cannot enable component {key}: {e}") from None
+                    log.info("%s: component %s cannot be disabled; its part is ignored", self.name, key)
             missing = [k for k in c.components if names[k] not in offered]
             if missing:
                 raise DeviceFault(f"{self.name}: the device has no component {missing[0]} (offers {offered})")
