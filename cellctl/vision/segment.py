@@ -58,6 +58,19 @@ def fit_plane(pcd, distance: float, *, axis=None, max_angle_deg: float | None = 
     rng = np.random.default_rng(seed)
     ev = pts if len(pts) <= eval_sample else pts[rng.choice(len(pts), eval_sample, replace=False)]
     tri = rng.integers(0, len(pts), size=(int(iterations), 3))
+    # half of the samples take their 2nd and 3rd point from the 1st point's grid cell (1/8 of the
+    # extent): small planes (walls, faces) get sampled even in a big cloud
+    ext = np.maximum(pts.max(0) - pts.min(0), 1e-9)
+    cell = np.floor((pts - pts.min(0)) / (ext / 8.0)).clip(0, 7).astype(np.int64)
+    key = cell[:, 0] * 64 + cell[:, 1] * 8 + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    _, start, count = np.unique(key[order], return_index=True, return_counts=True)
+    inv = np.searchsorted(key[order][start], key)
+    half = np.arange(len(tri)) % 2 == 1
+    a0 = tri[half, 0]
+    for col in (1, 2):
+        off = (rng.random(half.sum()) * count[inv[a0]]).astype(np.int64)
+        tri[half, col] = order[start[inv[a0]] + off]
     a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
     n = np.cross(b - a, c - a)
     nn = np.linalg.norm(n, axis=1)
