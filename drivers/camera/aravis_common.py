@@ -245,6 +245,39 @@ def buffer_array(data: bytes, pixel_format: int, width: int, height: int) -> np.
     return a.astype(dtype.newbyteorder("="), copy=True)
 
 
+def release_in_background(*objects) -> None:
+    """Drop Aravis objects of a device that stopped answering. Their finalizers wait out GVCP
+    timeouts (seconds); run through ctypes in a daemon thread, they do so without holding the GIL.
+    The caller must drop its own references right after this call."""
+    import ctypes
+
+    gobject = ctypes.CDLL("libgobject-2.0.so.0")
+    gobject.g_object_ref.argtypes = [ctypes.c_void_p]
+    gobject.g_object_ref.restype = ctypes.c_void_p
+    gobject.g_object_unref.argtypes = [ctypes.c_void_p]
+    api = ctypes.pythonapi
+    api.PyCapsule_GetPointer.restype = ctypes.c_void_p
+    api.PyCapsule_GetPointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+    ptrs = []
+    for o in objects:
+        if o is not None and hasattr(o, "__gpointer__"):
+            p = api.PyCapsule_GetPointer(o.__gpointer__, None)
+            gobject.g_object_ref(p)
+            ptrs.append(p)
+
+    def unref():
+        # wait until the Python wrappers are gone (GObject.ref_count follows the type pointer),
+        # so that the last, slow unref happens here and not in the caller's thread
+        for p in ptrs:
+            count = ctypes.c_uint.from_address(p + ctypes.sizeof(ctypes.c_void_p))
+            t0 = time.monotonic()
+            while count.value > 1 and time.monotonic() - t0 < 30:
+                time.sleep(0.05)
+            gobject.g_object_unref(p)
+
+    threading.Thread(target=unref, name="aravis-release", daemon=True).start()
+
+
 STREAM_COUNTERS = ("n_completed_buffers", "n_failures", "n_underruns", "n_timeouts", "n_aborted",
                    "n_missing_frames", "n_size_mismatch_errors", "n_received_packets", "n_missing_packets",
                    "n_error_packets", "n_ignored_packets", "n_resend_requests", "n_resent_packets",

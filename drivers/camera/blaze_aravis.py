@@ -289,9 +289,15 @@ class BlazeCamera:
         keys = set(now) | set(self._stats_before)
         return {k: self._stats_before.get(k, 0) + now.get(k, 0) for k in keys}
 
-    def _release(self) -> None:
+    def _release(self, gone: bool = False) -> None:
+        """Drop the camera. ``gone``: it no longer answers, so skip the stop command and let the
+        GVCP timeouts of Aravis' own clean-up run out in a background thread."""
         self._stats_before = self._stream_stats()
-        self._stop()
+        if gone:
+            self._acquiring = False
+            ac.release_in_background(self._stream, self._cam)
+        else:
+            self._stop()
         self._stream = None
         self._feats = None
         self._dev = None
@@ -299,7 +305,7 @@ class BlazeCamera:
 
     def _lose(self, why: str) -> DeviceUnavailable:
         self.last_error = why
-        self._release()
+        self._release(gone=True)
         return DeviceUnavailable(why)
 
     # ------------------------------------------------------------ capture
@@ -341,23 +347,26 @@ class BlazeCamera:
         want = self._components
         group: dict = {}
         expect_id = None
-        retriggered = False
+        last_activity = time.monotonic()
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or self._lost:
                 return self._timed_out()
             b = st.timeout_pop_buffer(int(min(left, 0.25) * 1e6))
             if b is None:
+                if self._software_trigger and time.monotonic() - last_activity > 1.0:
+                    self._trigger()          # a trigger can merge with one in flight: ask again
+                    last_activity = time.monotonic()
                 continue
+            last_activity = time.monotonic()
             try:
                 status = b.get_status()
                 A = ac.aravis()
                 if status != A.BufferStatus.SUCCESS:
                     self.incomplete += 1
                     group, expect_id = {}, None
-                    if self._software_trigger and not retriggered:
-                        retriggered = True
-                        self._trigger()
+                    if self._software_trigger:
+                        self._trigger()      # ask again for a complete frame
                     continue
                 if b.get_payload_type() in (A.BufferPayloadType.MULTIPART,) or b.get_n_parts() > 1:
                     parts = self._multipart(b)

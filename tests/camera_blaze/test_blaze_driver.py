@@ -30,7 +30,7 @@ def _truth(world_config):
 
 @pytest.fixture
 def cam(shared_fake):
-    c = BlazeCamera("overhead", _cfg(serial="SIMT31", address="127.0.0.31"))
+    c = BlazeCamera("overhead", _cfg(serial="SIMT31", address="127.0.0.31", confidence_threshold=300))
     c.configure()
     c.activate()
     yield c
@@ -106,3 +106,138 @@ def test_wrong_serial_at_address_is_a_fault(shared_fake):
     c = BlazeCamera("x", _cfg(serial="OTHER", address="127.0.0.31"))
     with pytest.raises(DeviceFault, match="SIMT31"):
         c.configure()
+
+
+def test_confidence_threshold_filters_weak_returns(shared_fake, world_config):
+    _, _, _, truth = _truth(world_config)
+    floor, box_tops = truth > 2.05, (truth > 0) & (truth < 1.5)
+    c = BlazeCamera("c", _cfg(address="127.0.0.31", confidence_threshold=5000))
+    try:
+        c.configure()
+        assert c.status()["features"]["ConfidenceThreshold"] == 5000
+        f = c.capture(timeout=5)
+    finally:
+        c.shutdown()
+    # the dark floor returns less light than the threshold, the cardboard tops more
+    assert np.all(f.depth[floor] == 0)
+    assert np.mean(f.depth[box_tops] > 0) > 0.99
+    assert np.all(f.confidence[box_tops] >= 5000)
+
+
+def test_driver_side_min_confidence(shared_fake, world_config):
+    _, _, _, truth = _truth(world_config)
+    c = BlazeCamera("c", _cfg(address="127.0.0.31", confidence_threshold=0, min_confidence=5000))
+    try:
+        c.configure()
+        f = c.capture(timeout=5)
+    finally:
+        c.shutdown()
+    assert np.all(f.depth[truth > 2.05] == 0)
+    assert np.all((f.depth > 0) <= (f.confidence >= 5000))
+
+
+def test_long_range_scale_and_offset(fake_blaze, shared_fake, world_config):
+    """A second camera at once, with another C16 scale (LongRange) and a non-zero offset."""
+    fake_blaze("127.0.0.34", "SIMT34", "--no-noise", "--c16-offset-mm", "500")
+    _, _, _, truth = _truth(world_config)
+    a = BlazeCamera("a", _cfg(serial="SIMT34", address="127.0.0.34", operating_mode="LongRange",
+                              depth_max_mm=2000, frame_rate=5))
+    b = BlazeCamera("b", _cfg(address="127.0.0.31", confidence_threshold=300, components=["range"]))
+    try:
+        a.configure()
+        b.configure()
+        assert a.status()["features"]["OperatingMode"] == "LongRange"
+        assert a._scale_mm == 0.25 and a._offset_mm == 500
+        fa, fb = a.capture(timeout=5), b.capture(timeout=5)
+    finally:
+        a.shutdown()
+        b.shutdown()
+    near = (truth > 0) & (truth <= 1.999)
+    assert np.mean(fa.depth[near] > 0) > 0.99
+    assert np.abs(fa.depth[near] - truth[near]).max() < 0.001
+    assert np.all(fa.depth[truth > 2.001] == 0)          # beyond DepthMax
+    assert fb.intensity is None and fb.depth is not None
+    assert np.abs(fb.depth[near] - truth[near]).max() < 0.001
+
+
+def test_camera_killed_and_restarted_reconnects(fake_blaze):
+    fake = fake_blaze("127.0.0.32", "SIMT32", "--no-noise")
+    c = BlazeCamera("r", _cfg(serial="SIMT32", address="127.0.0.32", components=["range"], timeout=2.0))
+    try:
+        c.configure()
+        c.activate()
+        assert c.capture(timeout=5).depth is not None
+        fake.kill()
+        t0 = time.monotonic()
+        with pytest.raises(DeviceUnavailable):
+            c.capture(timeout=2.0)
+        assert time.monotonic() - t0 < 8
+        with pytest.raises(DeviceUnavailable, match="127.0.0.32"):
+            c.capture(timeout=2.0)
+        assert not c.status()["connected"]
+        fake.start()
+        f = c.capture(timeout=8.0)
+        assert f.depth is not None and np.count_nonzero(f.depth) > 0
+        s = c.status()
+        assert s["connected"] and s["reconnects"] == 1
+    finally:
+        c.shutdown()
+
+
+STOCK_FAKE = """
+import sys, time, gi
+gi.require_version("Aravis", "0.8")
+from gi.repository import Aravis
+cam = Aravis.GvFakeCamera.new_full(sys.argv[1], "STOCK36", None)
+print("READY" if cam.is_running() else "FAILED", flush=True)
+time.sleep(60)
+"""
+
+
+def test_device_lacking_features_is_reported(world_config):
+    import subprocess
+    import sys
+
+    from conftest import ensure_address, _aravis_ok
+
+    if not _aravis_ok():
+        pytest.skip("Aravis 0.8 GI bindings not available")
+    ensure_address("127.0.0.36")
+    p = subprocess.Popen([sys.executable, "-c", STOCK_FAKE, "127.0.0.36"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "READY"
+        c = BlazeCamera("s", _cfg(address="127.0.0.36", operating_mode="ShortRange", confidence_threshold=10))
+        with pytest.raises(DeviceFault, match="OperatingMode.*ConfidenceThreshold|operating_mode"):
+            c.configure()
+        c = BlazeCamera("s", _cfg(address="127.0.0.36", components=["range"], trigger="free_run"))
+        with pytest.raises(DeviceFault, match="Mono8 cannot be converted"):
+            c.configure()
+    finally:
+        p.kill()
+        p.wait(5)
+
+
+def test_renders_the_live_world_from_the_world_server(fake_blaze, world_config):
+    from cellctl.drivers.sim.world import WorldServer
+
+    world, T_base_camera, intr, _ = _truth(world_config)
+    srv = WorldServer(world).start()
+    try:
+        fake_blaze("127.0.0.37", "SIMT37", "--no-noise", "--world", f"127.0.0.1:{srv.address[1]}")
+        c = BlazeCamera("w", _cfg(address="127.0.0.37", components=["range"]))
+        c.configure()
+        try:
+            before = c.capture(timeout=5).depth
+            top = max(world.boxes, key=lambda b: b.top_center()[2])
+            with world._lock:
+                world.boxes.remove(top)
+                world.version += 1
+            after = c.capture(timeout=5).depth
+        finally:
+            c.shutdown()
+    finally:
+        srv.close()
+    p = np.linalg.inv(T_base_camera) @ np.append(top.top_center(), 1.0)
+    u, v = int(round(intr.fx * p[0] / p[2] + intr.cx)), int(round(intr.fy * p[1] / p[2] + intr.cy))
+    assert abs(before[v, u] - p[2]) < 0.001
+    assert abs(after[v, u] - before[v, u] - top.size[2]) < 0.002   # now sees the box below
