@@ -46,6 +46,13 @@ RECEIVE_VARIABLES = ["timestamp", "actual_q", "actual_qd", "actual_TCP_pose", "a
                      "actual_digital_input_bits", "actual_digital_output_bits", "speed_scaling"]
 
 
+def _keep_forever(obj) -> None:
+    """Never destroy obj: a ur-rtde receive interface whose link died must not be disconnected (its
+    destructor does that), since 1.6.5 then segfaults or blocks. A few kB leaked per lost link."""
+    import ctypes
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
+
+
 class MotionStopped(DeviceError):
     """A move ended before its target because stop() was called."""
 
@@ -151,6 +158,114 @@ class Dashboard:
             self.close_locked()
 
 
+# The control worker: RTDEControlInterface and RTDEIOInterface live in a child process, so that a
+# constructor blocked on a silent peer, ur-rtde's own reconnect loop after a dropped link, or an abort
+# inside ur-rtde can be ended by killing the process, never taking the cell controller with it.
+WORKER_CODE = r"""
+import json, os, sys
+proto = os.fdopen(os.dup(1), "w", buffering=1)
+os.dup2(2, 1)                       # ur-rtde's own prints go to stderr, the protocol keeps stdout
+import rtde_control, rtde_io
+ctrl = io = None
+for line in sys.stdin:
+    req = json.loads(line)
+    m, a = req["m"], req.get("a", [])
+    try:
+        if m == "connect":
+            ctrl = rtde_control.RTDEControlInterface(a[0], a[1])
+            io = rtde_io.RTDEIOInterface(a[0])
+            r = True
+        elif m.startswith("io."):
+            r = getattr(io, m[3:])(*a)
+        else:
+            r = getattr(ctrl, m)(*a)
+        out = {"id": req["id"], "ok": True, "r": r}
+    except Exception as e:
+        out = {"id": req["id"], "ok": False, "e": type(e).__name__ + ": " + str(e)}
+    proto.write(json.dumps(out) + "\n")
+os._exit(0)
+"""
+
+
+class _ControlWorker:
+    """A child process owning the ur-rtde control and IO interfaces; one JSON request line, one reply."""
+
+    def __init__(self, name: str, host: str, freq: float, connect_timeout: float):
+        import subprocess
+        import sys
+        self.name = name
+        self.proc = subprocess.Popen([sys.executable, "-c", WORKER_CODE], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, bufsize=1)
+        self._replies: queue.Queue = queue.Queue()
+        self._id = 0
+        threading.Thread(target=self._read, name=f"{name}-worker-reader", daemon=True).start()
+        try:
+            self.call("connect", host, freq, timeout=connect_timeout + 15.0)
+        except DeviceError:
+            self.kill()
+            raise
+
+    def _read(self) -> None:
+        import json
+        for line in self.proc.stdout:
+            try:
+                self._replies.put(json.loads(line))
+            except ValueError:
+                continue
+        self._replies.put(None)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def call(self, method: str, *args, timeout: float = 10.0):
+        import json
+        if not self.alive():
+            raise DeviceUnavailable(f"{self.name}: control worker is not running")
+        self._id += 1
+        rid = self._id
+        try:
+            self.proc.stdin.write(json.dumps({"id": rid, "m": method, "a": list(args)}) + "\n")
+            self.proc.stdin.flush()
+        except (OSError, ValueError):
+            self.kill()
+            raise DeviceUnavailable(f"{self.name}: control worker is gone") from None
+        t_end = time.monotonic() + timeout
+        while True:
+            try:
+                rep = self._replies.get(timeout=max(0.0, t_end - time.monotonic()))
+            except queue.Empty:
+                self.kill()
+                raise DeviceUnavailable(f"{self.name}: controller did not answer {method} within {timeout:.1f} s") from None
+            if rep is None:
+                self._replies.put(None)
+                raise DeviceUnavailable(f"{self.name}: control worker ended during {method}")
+            if rep.get("id") != rid:
+                continue                    # a late reply to an earlier, timed-out call
+            if not rep["ok"]:
+                raise DeviceUnavailable(f"{self.name}: {method}: {rep['e']}")
+            return rep["r"]
+
+    def kill(self) -> None:
+        if self.alive():
+            try:
+                self.proc.kill()
+                self.proc.wait(2.0)
+            except Exception:  # already gone
+                pass
+
+
+class _Proxy:
+    """Calls methods of the worker's control ("") or IO ("io.") interface by name."""
+
+    def __init__(self, worker: _ControlWorker, prefix: str = ""):
+        self._w, self._prefix = worker, prefix
+
+    def __getattr__(self, name):
+        def call(*args, timeout: float = 10.0):
+            return self._w.call(self._prefix + name, *args, timeout=timeout)
+        return call
+
+
 @dataclass(order=True)
 class _Job:
     priority: int
@@ -174,6 +289,7 @@ class URRobot:
         self._rcv = None
         self._ctrl = None
         self._io = None
+        self._worker: _ControlWorker | None = None
         self._dash = Dashboard(cfg.host, timeout=min(cfg.connect_timeout, 5.0))
         self._jobs: queue.PriorityQueue[_Job] = queue.PriorityQueue()
         self._seq = 0
@@ -198,7 +314,6 @@ class URRobot:
         self._last_ts = (None, 0.0)
         self._shutdown_done = False
         self._identity: dict = {}
-        self._graveyard: list = []      # interfaces that must not be disconnected (see _reconnect)
         self._lock = threading.RLock()
 
     # ------------------------------------------------------------ connection
@@ -266,32 +381,25 @@ class URRobot:
         raise DeviceUnavailable(f"{self.name}: robot mode {self._rcv.getRobotMode()} did not reach {sorted(modes)}")
 
     def _connect_control(self) -> None:
-        """(control thread) Build the control and IO interfaces, set TCP and payload."""
-        import rtde_control
-        import rtde_io
+        """(control thread) Start a control worker (control + IO interfaces), set TCP and payload."""
         self._drop_control()
         probe_controller(self.cfg.host, self.cfg.connect_timeout)
         if not self.safety().motion_allowed or self._rcv.getRobotMode() != ROBOT_RUNNING:
             raise DeviceUnavailable(f"{self.name}: robot not ready for the control script "
                                     f"(mode {self._rcv.getRobotMode()}, safety {self.safety().value})")
-        try:
-            self._ctrl = rtde_control.RTDEControlInterface(self.cfg.host, 1.0 / self._period)
-            self._io = rtde_io.RTDEIOInterface(self.cfg.host)
-        except RuntimeError as e:
-            raise DeviceUnavailable(f"{self.name}: RTDE control at {self.cfg.host}: {e}") from None
+        self._worker = _ControlWorker(self.name, self.cfg.host, 1.0 / self._period, self.cfg.connect_timeout)
+        self._ctrl, self._io = _Proxy(self._worker), _Proxy(self._worker, "io.")
         if not self._ctrl.setTcp(list(self.cfg.tcp_offset)):
             raise DeviceFault(f"{self.name}: controller refused the TCP offset")
         if self.cfg.payload_kg > 0 and not self._ctrl.setPayload(self.cfg.payload_kg, [0.0, 0.0, 0.0]):
             raise DeviceFault(f"{self.name}: controller refused the payload")
 
     def _drop_control(self) -> None:
-        for obj in (self._ctrl, self._io):
-            if obj is not None:
-                try:
-                    obj.disconnect()
-                except Exception:  # a dead link: nothing more to release
-                    pass
+        """End the control worker (killing it is safe whatever state ur-rtde is in)."""
+        w, self._worker = self._worker, None
         self._ctrl, self._io = None, None
+        if w is not None:
+            w.kill()
 
     def deactivate(self) -> None:
         """Stop motion and the control script; keep monitoring."""
@@ -308,10 +416,10 @@ class URRobot:
         self._ctrl_thread = None
 
     def _stop_script(self) -> None:
-        if self._ctrl is not None:
+        if self._ctrl is not None and self._link_ok:
             try:
-                self._ctrl.stopScript()
-            except Exception:
+                self._ctrl.stopScript(timeout=2.0)
+            except DeviceError:
                 pass
         self._drop_control()
 
@@ -323,7 +431,7 @@ class URRobot:
                 if self._rcv.isConnected() and self._rcv_advancing(0.2):
                     self._rcv.disconnect()
                 else:
-                    self._graveyard.append(self._rcv)
+                    _keep_forever(self._rcv)
             except Exception:
                 pass
         self._rcv = None
@@ -433,15 +541,7 @@ class URRobot:
 
     def _ensure_program(self) -> None:
         """(control thread) Make sure the control script runs: reconnect or re-upload when safe."""
-        if self._ctrl is None:
-            self._connect_control()
-            return
-        t_end = time.monotonic() + 3.0
-        while not self._ctrl.isConnected() and time.monotonic() < t_end:
-            time.sleep(0.05)        # ur-rtde's own reader thread is reconnecting
-        if not self._ctrl.isConnected():
-            self._graveyard.extend(o for o in (self._ctrl, self._io) if o is not None)
-            self._ctrl, self._io = None, None
+        if self._worker is None or not self._worker.alive():
             self._connect_control()
             return
         if int(self._rcv.getRuntimeState()) != RUNTIME_PLAYING or not self._ctrl.isProgramRunning():
@@ -699,7 +799,7 @@ class URRobot:
             raise ValueError(f"tool digital output must be 0 or 1, got {n!r}")
 
         def do():
-            if self._io is None:
+            if self._worker is None or not self._worker.alive():
                 self._connect_control()
             if not self._io.setToolDigitalOut(n, bool(value)):
                 raise DeviceUnavailable(f"{self.name}: controller did not accept tool output {n}")
@@ -781,6 +881,9 @@ class URRobot:
         if self._link_ok:
             log.warning("%s: link to %s lost; reconnecting", self.name, self.cfg.host)
         self._link_ok = False
+        w = self._worker
+        if w is not None:
+            w.kill()        # its ur-rtde would reconnect on its own; a fresh worker is started instead
         self._reconnect()
 
     def _reconnect(self) -> None:
@@ -801,7 +904,7 @@ class URRobot:
                 if old is not None:
                     # disconnect() of a receive interface whose reader ended segfaults in ur-rtde 1.6.5,
                     # and blocks on a stalled one: keep it aside
-                    self._graveyard.append(old)
+                    _keep_forever(old)
                 self._last_ts = (self._rcv.getTimestamp(), time.monotonic())
                 self._link_ok = True
                 self._reconnects += 1

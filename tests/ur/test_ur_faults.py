@@ -132,12 +132,13 @@ SCENARIO = Path(__file__).with_name("ur_link_scenario.py")
 
 
 def _scenario(fake, mode):
-    # run in a child process: ur-rtde 1.6.5's control interface can abort or stall its process
-    # while it reconnects on its own, which must not take the test runner down with it
+    # the driver runs in a child process, so that its clean exit (no abort, no segfault after the
+    # lost link) is checked too
     out = subprocess.run([sys.executable, str(SCENARIO), fake.host, str(fake.control_port), mode],
                          capture_output=True, text=True, timeout=60)
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
     assert lines, out.stdout[-2000:] + out.stderr[-2000:]
+    assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(lines[-1])
 
 
@@ -150,10 +151,6 @@ def test_stalled_controller_is_detected_and_link_recovers(fake_factory):
     assert r["move_after_stall_err_mm"] < 1.0
 
 
-@pytest.mark.skip(reason="ur-rtde 1.6.5 RTDEControlInterface reconnects from inside its own reader thread and "
-                         "then runs two readers on one socket; after a dropped RTDE link it loops reconnecting "
-                         "and may abort the process. Needs the control interface in a worker process "
-                         "(see docs/ur.md, known limits).")
 def test_reconnect_after_dropped_connection(fake_factory):
     fake = fake_factory("127.0.0.16")
     r = _scenario(fake, "drop")

@@ -33,8 +33,9 @@ def main(host, control_port, mode):
         T[2, 3] -= 0.05
         robot.move_l(T, speed=0.25, accel=1.0)
         res["move_after_drop_err_mm"] = float(np.linalg.norm(robot.tcp_pose()[:3, 3] - T[:3, 3]) * 1000)
+        robot.shutdown()
         print(json.dumps(res), flush=True)
-        os._exit(0)
+        return
     inject(host, control_port, "hang", on=True)
     wait_for(lambda: not robot.status()["connected"], 5)
     res["during_stall"] = {"connected": robot.status()["connected"]}
@@ -49,8 +50,8 @@ def main(host, control_port, mode):
     T[2, 3] -= 0.05
     robot.move_l(T, speed=0.25, accel=1.0)
     res["move_after_stall_err_mm"] = float(np.linalg.norm(robot.tcp_pose()[:3, 3] - T[:3, 3]) * 1000)
+    robot.shutdown()
     print(json.dumps(res), flush=True)
-    os._exit(0)     # skip interface destructors (see ur_rtde.py: disconnect after a reconnect can abort)
 
 
 if __name__ == "__main__":
