@@ -50,7 +50,7 @@ def validate_recognition_params(params: dict, known: set[str]) -> dict:
         raise ValueError(f"method must be a comma-separated list of {', '.join(METHODS)}")
     return {"model": model, "units": units, "method": ",".join(methods),
             "max_instances": _num(params, "max_instances", 10, 1, 100, int),
-            "min_score": _num(params, "min_score", 0.35, 0.0, 1.0)}
+            "min_score": _num(params, "min_score", 0.4, 0.0, 1.0)}
 
 
 def load_model(path: str, units: str, params):

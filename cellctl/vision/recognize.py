@@ -36,12 +36,13 @@ class RecognitionParams:
     """Tuning of ``recognize``; lengths relative to the model diameter unless stated."""
 
     methods: tuple[str, ...] = ("ppf",)
-    sample_rel: float = 0.04          # sampling step / model diameter
+    sample_rel: float = 0.05          # sampling step / model diameter
     sample_step: float | None = None  # absolute sampling step (metres), overrides sample_rel
     max_refs: int = 700               # PPF scene reference points (at most)
-    max_hypotheses: int = 30          # hypotheses refined and verified
+    max_hypotheses: int = 20          # hypotheses refined and verified
     max_instances: int = 10
-    min_score: float = 0.35           # confidence needed to report an instance
+    rounds: int = 3                   # search again where the instances found leave the scene unexplained
+    min_score: float = 0.4            # confidence needed to report an instance
     remove_planes: int = 2            # support planes removed from the search set (not from verification)
     icp: bool = True
     viewpoint: tuple[float, float, float] | None = None
@@ -79,12 +80,15 @@ class PreparedModel:
     diameter: float
     step: float
     centre: np.ndarray
+    oriented: bool = False        # normals known to point outwards (mesh models)
+    view_fraction: float = 0.5    # fraction of the model surface a good view shows (80th percentile)
     _cache: dict = field(default_factory=dict)
 
-    def ppf_table(self) -> ppf.PPFModel:
-        if "ppf" not in self._cache:
-            self._cache["ppf"] = ppf.build_model(self.points, self.normals, dist_step=self.step)
-        return self._cache["ppf"]
+    def ppf_table(self, signed: bool = False) -> ppf.PPFModel:
+        key = ("ppf", bool(signed))
+        if key not in self._cache:
+            self._cache[key] = ppf.build_model(self.points, self.normals, dist_step=self.step, signed=signed)
+        return self._cache[key]
 
 
 def _o3d():
@@ -147,9 +151,14 @@ def prepare_model(points: np.ndarray | None = None, normals: np.ndarray | None =
         fine = estimate_normals(fine, radius=step, orient="outward")
     pts = np.asarray(coarse.points)
     nrm = _unit(np.asarray(coarse.normals))
-    return PreparedModel(points=pts, normals=nrm, dense=np.asarray(fine.points),
+    # how much of the model one view shows: ~1 for a scanned patch, ~0.3-0.5 for a whole part
+    k = np.arange(64) + 0.5
+    phi, th = np.arccos(1 - 2 * k / 64), np.pi * (1 + 5 ** 0.5) * k
+    dirs = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
+    view_fraction = float(np.percentile(((_unit(np.asarray(fine.normals)) @ dirs.T) > 0.05).mean(0), 80))
+    return PreparedModel(view_fraction=max(view_fraction, 0.05), points=pts, normals=nrm, dense=np.asarray(fine.points),
                          dense_normals=_unit(np.asarray(fine.normals)), diameter=diam, step=step,
-                         centre=pts.mean(0))
+                         centre=pts.mean(0), oriented=mesh is not None)
 
 
 def _unit(n: np.ndarray) -> np.ndarray:
@@ -291,12 +300,12 @@ def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recogniti
         try:
             zb = _ZBuffer(vp, axis, 0.6 * step / max(rng_med, 1e-6)).build(fine_pts)
             iu, iv, r = zb.coords(fine_pts)
-            behind = float(np.mean(r > zb.raw[iu - zb.u0, iv - zb.v0] + 3 * step))
-            if behind < 0.1:
+            hidden = float(np.mean(r > zb.raw[iu - zb.u0, iv - zb.v0] + 3 * step))
+            if hidden < 0.1:
                 zbuf = zb
             else:
                 log.warning("scene is not a single view from viewpoint %s (%.0f%% of points hidden); "
-                            "free-space test disabled", vp.round(3).tolist(), 100 * behind)
+                            "free-space test disabled", vp.round(3).tolist(), 100 * hidden)
         except ValueError as e:
             log.warning("visibility buffer not built: %s", e)
     A, AN = np.asarray(coarse.points), _unit(np.asarray(coarse.normals))
@@ -306,15 +315,31 @@ def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recogniti
 
 
 def _hypotheses_ppf(model: PreparedModel, scene: PreparedScene, params: RecognitionParams):
-    table = model.ppf_table()
+    # signed features when both sides orient their normals (mesh model, scene seen from a known camera)
+    table = model.ppf_table(signed=model.oriented and scene.viewpoint is not None)
     n = len(scene.points)
     step = max(1, int(np.ceil(n / params.max_refs)))
     refs = np.arange(np.random.default_rng(params.seed).integers(step), n, step)
     R, t, v = ppf.vote(table, scene.points, scene.normals, refs, tree=scene.tree, peaks_per_ref=1)
     keep = np.argsort(-v)[: 4000]
-    return [(Ri, ti, s, "ppf") for Ri, ti, s in
-            ppf.cluster_poses(R[keep], t[keep], v[keep], model.centre, dist_thresh=0.1 * model.diameter,
-                              angle_thresh=np.radians(25), max_clusters=params.max_hypotheses)]
+    cl = ppf.cluster_poses(R[keep], t[keep], v[keep], model.centre, dist_thresh=0.1 * model.diameter,
+                           angle_thresh=np.radians(25), max_clusters=4 * params.max_hypotheses)
+    return [(Ri, ti, s, "ppf") for Ri, ti, s in _diverse(cl, model, params.max_hypotheses)]
+
+
+def _diverse(hyps, model: PreparedModel, limit: int, per_place: int = 3):
+    """Strongest hypotheses first, at most ``per_place`` whose model centres lie close together,
+    so that one well-seen instance does not crowd the others out."""
+    out, centres = [], []
+    for h in hyps:
+        c = h[0] @ model.centre + h[1]
+        if sum(np.linalg.norm(c - c2) < 0.25 * model.diameter for c2 in centres) >= per_place:
+            continue
+        out.append(h)
+        centres.append(c)
+        if len(out) >= limit:
+            break
+    return out
 
 
 def _fpfh(pts, nrm, radius):
@@ -374,7 +399,7 @@ def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarra
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=model.step))
-    for dist, it in ((2.0 * model.step, 20), (0.8 * model.step, 20)):
+    for dist, it in ((2.0 * model.step, 15), (0.8 * model.step, 10)):
         res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(max_iteration=it))
         T = res.transformation
     return np.asarray(T)
@@ -384,8 +409,13 @@ def _clutter(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: flo
     """Scene surface that continues smoothly past the placed model without being explained by it
     (a model slid along a wall or a table), per explained scene point."""
     mt = cKDTree(P)
-    near = scene.all_tree.query_ball_point(P, r=2.0 * model.step, return_sorted=False)
-    cand = np.unique(np.concatenate([np.asarray(x, dtype=np.int64) for x in near])) if len(near) else np.zeros(0, np.int64)
+    c = P.mean(0)
+    r = float(np.sqrt(((P - c) ** 2).sum(1).max())) + 2.0 * model.step
+    cand = np.asarray(scene.all_tree.query_ball_point(c, r=r), dtype=np.int64)
+    if len(cand) == 0:
+        return 0.0
+    dm, _ = mt.query(scene.all_points[cand], k=1, distance_upper_bound=2.0 * model.step)
+    cand = cand[dm < np.inf]
     if len(cand) == 0:
         return 0.0
     dm, _ = mt.query(scene.all_points[cand], k=1)
@@ -402,6 +432,27 @@ def _clutter(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: flo
     return float((parallel & in_plane).sum()) / len(explained)
 
 
+def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
+    """Final point-to-plane ICP of the dense model against the fine scene around the instance."""
+    o3d = _o3d()
+    c = T[:3, :3] @ model.centre + T[:3, 3]
+    near = scene.fine_tree.query_ball_point(c, r=0.6 * model.diameter + 2 * model.step)
+    if len(near) < 20:
+        return T
+    tgt = estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.fine[near])),
+                           radius=1.5 * model.step, max_nn=30, orient="none")
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.dense))
+    reg = o3d.pipelines.registration
+    res = reg.registration_icp(src, tgt, 0.5 * model.step, T,
+                               reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.3 * model.step)),
+                               reg.ICPConvergenceCriteria(max_iteration=30))
+    Tn = np.asarray(res.transformation)
+    # keep the refinement only when it stays close (no jump to a neighbour)
+    if np.linalg.norm(Tn[:3, :3] @ model.centre + Tn[:3, 3] - c) > 0.1 * model.diameter:
+        return T
+    return Tn
+
+
 def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
     """Explained visible surface, free-space violations and supporting scene points of a pose."""
     P = model.dense @ T[:3, :3].T + T[:3, 3]
@@ -414,10 +465,11 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
         img = np.full((iu.max() + 2, iv.max() + 2), np.inf)
         np.minimum.at(img, (iu, iv), r)
         img = minimum_filter(img, size=3, mode="constant", cval=np.inf)
-        vis = r <= img[iu, iv] + thr
+        # tolerance covers the range change across the splat on faces tilted up to ~70 deg
+        vis = r <= img[iu, iv] + thr + 3.0 * model.step
         Nw = model.dense_normals @ T[:3, :3].T
         facing = np.einsum("ij,ij->i", Nw, zb.c - P) / np.maximum(r, 1e-9)
-        vis &= facing > -0.2
+        vis &= facing > 0.05
         zs, rr = zb.lookup(P)
     else:
         vis = np.ones(len(P), dtype=bool)
@@ -432,8 +484,10 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
     vfrac = float(viol.mean())
     clutter = _clutter(model, scene, P, thr)
     # a pose that shows only a sliver of the model is weak evidence however well it fits
-    evidence = min(1.0, nvis / (0.2 * len(P)))
-    score = max(0.0, fitness - 2.0 * vfrac - clutter) * evidence
+    evidence = min(1.0, nvis / (0.5 * model.view_fraction * len(P)))
+    score = max(0.0, fitness - 2.0 * vfrac - 1.5 * clutter) * evidence
+    log.debug("verify: fitness %.3f violations %.3f clutter %.3f evidence %.3f -> %.3f",
+              fitness, vfrac, clutter, evidence, score)
     rmse = float(np.sqrt(np.mean(d[sup] ** 2))) if sup.any() else 0.0
     return score, fitness, rmse, vfrac, np.unique(nn[sup])
 
@@ -454,42 +508,65 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         if m not in METHODS:
             raise ValueError(f"unknown recognition method {m!r}; known: {', '.join(METHODS)}")
     gen = {"ppf": _hypotheses_ppf, "fpfh": _hypotheses_fpfh, "shot": _hypotheses_shot}
-    hyps = []
-    for m in params.methods:
-        th = time.perf_counter()
-        h = gen[m](model, scene, params)
-        log.info("%s: %d hypotheses in %.0f ms", m, len(h), 1000 * (time.perf_counter() - th))
-        hyps.extend(h)
-    tv = time.perf_counter()
-    verified = []
-    for R, t, _, method in hyps:
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, t
-        if params.icp:
-            T = _icp(model, scene, T)
-        score, fit, rmse, vfrac, support = _verify(model, scene, T)
-        if score > 0:
-            verified.append(Instance(T, score, fit, rmse, method, len(support), vfrac))
-            verified[-1]._support = support  # type: ignore[attr-defined]
-    log.info("verified %d hypotheses in %.0f ms", len(hyps), 1000 * (time.perf_counter() - tv))
-    # greedy selection: best first, no two instances explaining the same scene points
-    verified.sort(key=lambda x: -x.score)
+    limit = max_instances if max_instances is not None else params.max_instances
     claimed = np.zeros(len(scene.fine), dtype=bool)
     centres: list[np.ndarray] = []
     out: list[Instance] = []
-    limit = max_instances if max_instances is not None else params.max_instances
-    for inst in verified:
-        if len(out) >= limit or inst.score < params.min_score:
+    search = scene
+    for rnd in range(max(1, params.rounds)):
+        hyps = []
+        for m in params.methods:
+            th = time.perf_counter()
+            h = gen[m](model, search, params)
+            log.info("round %d %s: %d hypotheses in %.0f ms", rnd, m, len(h), 1000 * (time.perf_counter() - th))
+            hyps.extend(h)
+        tv = time.perf_counter()
+        verified = []
+        for R, t, _, method in hyps:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, t
+            # cheap pre-check before ICP: some model points must land on the scene
+            d, _ = scene.all_tree.query(model.points @ R.T + t, k=1, distance_upper_bound=1.5 * model.step)
+            if np.mean(d < np.inf) < 0.08:
+                continue
+            if params.icp:
+                T = _icp(model, search if len(search.points) >= 10 else scene, T)
+            score, fit, rmse, vfrac, support = _verify(model, scene, T)
+            if score >= params.min_score:
+                verified.append((Instance(T, score, fit, rmse, method, len(support), vfrac), support))
+        log.info("round %d: verified %d hypotheses in %.0f ms", rnd, len(hyps), 1000 * (time.perf_counter() - tv))
+        # greedy selection: best first, no two instances explaining the same scene points
+        verified.sort(key=lambda x: -x[0].score)
+        new = 0
+        for inst, sup in verified:
+            if len(out) >= limit:
+                break
+            if len(sup) == 0 or claimed[sup].mean() > 0.3:
+                continue
+            c = inst.T_scene_model[:3, :3] @ model.centre + inst.T_scene_model[:3, 3]
+            if any(np.linalg.norm(c - c2) < 0.15 * model.diameter for c2 in centres):
+                continue
+            claimed[sup] = True
+            centres.append(c)
+            out.append(inst)
+            new += 1
+        if new == 0 or len(out) >= limit:
             break
-        sup = inst._support  # type: ignore[attr-defined]
-        if len(sup) == 0 or claimed[sup].mean() > 0.3:
-            continue
-        c = inst.T_scene_model[:3, :3] @ model.centre + inst.T_scene_model[:3, 3]
-        if any(np.linalg.norm(c - c2) < 0.15 * model.diameter for c2 in centres):
-            continue
-        claimed[sup] = True
-        centres.append(c)
-        del inst._support  # type: ignore[attr-defined]
-        out.append(inst)
+        # next round searches what the instances found so far leave unexplained
+        placed = np.concatenate([model.dense @ i.T_scene_model[:3, :3].T + i.T_scene_model[:3, 3] for i in out])
+        d, _ = cKDTree(placed).query(search.points, k=1)
+        rest = d > 1.5 * model.step
+        if rest.sum() < max(20, 0.1 * len(model.points)):
+            break
+        search = PreparedScene(points=search.points[rest], normals=search.normals[rest],
+                               tree=cKDTree(search.points[rest]), fine=scene.fine, fine_tree=scene.fine_tree,
+                               viewpoint=scene.viewpoint, zbuf=scene.zbuf, all_points=scene.all_points,
+                               all_normals=scene.all_normals, all_tree=scene.all_tree)
+    if params.icp:
+        for inst in out:
+            inst.T_scene_model = _refine_fine(model, scene, inst.T_scene_model)
+            inst.score, inst.fitness, inst.rmse, inst.violations, sup = _verify(model, scene, inst.T_scene_model)
+            inst.support = len(sup)
+    out = sorted((i for i in out if i.score >= params.min_score), key=lambda x: -x.score)
     log.info("recognize: %d instances in %.0f ms", len(out), 1000 * (time.perf_counter() - t0))
     return out

@@ -55,19 +55,25 @@ class PPFModel:
     keys: np.ndarray          # sorted pair keys
     ref: np.ndarray           # signed model reference index (2 * i + sign_bit) per entry
     alpha: np.ndarray         # alpha_m per entry (radians)
-    R_ref: np.ndarray         # 2M x 3 x 3 alignment rotations of the signed references
+    R_ref: np.ndarray         # alignment rotations of the (signed) references
+    signed: bool = False      # True: normals consistently oriented, features over [0, pi]
 
 
-def _keys(d: np.ndarray, n_r: np.ndarray, n_i: np.ndarray, dist_step: float, angle_bins: int):
+def _keys(d: np.ndarray, n_r: np.ndarray, n_i: np.ndarray, dist_step: float, angle_bins: int,
+          signed: bool = False):
     dist = np.linalg.norm(d, axis=1)
     du = d / np.maximum(dist, 1e-12)[:, None]
-    f2 = np.abs(np.einsum("ij,ij->i", n_r, du))
-    f3 = np.abs(np.einsum("ij,ij->i", n_i, du))
-    f4 = np.abs(np.einsum("ij,ij->i", n_r, n_i))
-    q = angle_bins / (np.pi / 2)
-    a2 = np.minimum((np.arccos(np.clip(f2, 0, 1)) * q).astype(np.int64), angle_bins - 1)
-    a3 = np.minimum((np.arccos(np.clip(f3, 0, 1)) * q).astype(np.int64), angle_bins - 1)
-    a4 = np.minimum((np.arccos(np.clip(f4, 0, 1)) * q).astype(np.int64), angle_bins - 1)
+    f2 = np.einsum("ij,ij->i", n_r, du)
+    f3 = np.einsum("ij,ij->i", n_i, du)
+    f4 = np.einsum("ij,ij->i", n_r, n_i)
+    if signed:
+        lo, q = -1.0, angle_bins / np.pi
+    else:
+        f2, f3, f4 = np.abs(f2), np.abs(f3), np.abs(f4)
+        lo, q = 0.0, angle_bins / (np.pi / 2)
+    a2 = np.minimum((np.arccos(np.clip(f2, lo, 1)) * q).astype(np.int64), angle_bins - 1)
+    a3 = np.minimum((np.arccos(np.clip(f3, lo, 1)) * q).astype(np.int64), angle_bins - 1)
+    a4 = np.minimum((np.arccos(np.clip(f4, lo, 1)) * q).astype(np.int64), angle_bins - 1)
     db = (dist / dist_step).astype(np.int64)
     return ((db * angle_bins + a2) * angle_bins + a3) * angle_bins + a4
 
@@ -79,28 +85,36 @@ def _alpha(R_ref: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 
 def build_model(points: np.ndarray, normals: np.ndarray, *, dist_step: float,
-                angle_bins: int = 15, alpha_bins: int = 30) -> PPFModel:
-    """PPF table of all ordered pairs of the sampled model (points/normals M x 3, metres)."""
+                angle_bins: int | None = None, alpha_bins: int = 30, signed: bool = False) -> PPFModel:
+    """PPF table of all ordered pairs of the sampled model (points/normals M x 3, metres).
+
+    ``signed``: the normals of model and scene are oriented consistently (outward / towards the
+    camera); angle features then span [0, pi] (default 30 bins). Otherwise the features use
+    |cos| over [0, pi/2] (15 bins) and every reference is stored with both normal signs."""
     P = np.asarray(points, dtype=np.float64)
     N = np.asarray(normals, dtype=np.float64)
     N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    angle_bins = angle_bins or (30 if signed else 15)
     M = len(P)
     i, j = np.nonzero(~np.eye(M, dtype=bool))
     d = P[j] - P[i]
-    key = _keys(d, N[i], N[j], dist_step, angle_bins)
+    key = _keys(d, N[i], N[j], dist_step, angle_bins, signed)
     R_pos = align_to_x(N)
-    R_neg = align_to_x(-N)
-    R_ref = np.empty((2 * M, 3, 3))
-    R_ref[0::2], R_ref[1::2] = R_pos, R_neg
     a_pos = _alpha(R_pos[i], d)
-    a_neg = _alpha(R_neg[i], d)
-    keys = np.concatenate([key, key])
-    ref = np.concatenate([2 * i, 2 * i + 1])
-    alpha = np.concatenate([a_pos, a_neg])
+    if signed:
+        R_ref, keys, ref, alpha = R_pos, key, i, a_pos
+    else:
+        R_neg = align_to_x(-N)
+        R_ref = np.empty((2 * M, 3, 3))
+        R_ref[0::2], R_ref[1::2] = R_pos, R_neg
+        a_neg = _alpha(R_neg[i], d)
+        keys = np.concatenate([key, key])
+        ref = np.concatenate([2 * i, 2 * i + 1])
+        alpha = np.concatenate([a_pos, a_neg])
     order = np.argsort(keys, kind="stable")
     diam = float(np.sqrt((d ** 2).sum(1).max())) if len(d) else 0.0
     return PPFModel(P, N, dist_step, angle_bins, alpha_bins, diam, keys[order], ref[order],
-                    alpha[order], R_ref)
+                    alpha[order], R_ref, signed)
 
 
 def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx: np.ndarray, *,
@@ -140,7 +154,7 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
         keep = nb != r_glob
         loc, nb, r_glob = loc[keep], nb[keep], r_glob[keep]
         d = S[nb] - S[r_glob]
-        key = _keys(d, Ns[r_glob], Ns[nb], model.dist_step, model.angle_bins)
+        key = _keys(d, Ns[r_glob], Ns[nb], model.dist_step, model.angle_bins, model.signed)
         a_s = _alpha(R_s_all[start:stop][loc], d)
         pos = np.searchsorted(ukeys, key)
         pos = np.minimum(pos, len(ukeys) - 1)
@@ -179,7 +193,7 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
             R_s = R_s_all[start:stop][rows]
             R_m = model.R_ref[m_ref]
             R = np.transpose(R_s, (0, 2, 1)) @ _rot_x(alpha) @ R_m
-            p_m = model.points[m_ref // 2]
+            p_m = model.points[m_ref if model.signed else m_ref // 2]
             p_s = S[ref_idx[start:stop][rows]]
             t = p_s - np.einsum("nij,nj->ni", R, p_m)
             out_R.append(R)
