@@ -155,7 +155,10 @@ class GenICam3DConfig(Strict):
     serial: str | None = None
     user_id: str | None = Field(None, description="DeviceUserID")
     address: str | None = Field(None, description="camera IP; found by discovery otherwise")
-    pixel_format: Literal[SL_PIXEL_FORMATS] = "Coord3D_ABC32f"
+    pixel_format: Literal[SL_PIXEL_FORMATS] = Field("Coord3D_ABC32f", description="PixelFormat of the range data")
+    components: list[Literal["intensity", "range", "confidence"]] | None = Field(
+        None, description="components to enable through ComponentSelector/ComponentEnable (multipart cameras)")
+    multipart: bool = Field(False, description="switch the camera to GigE Vision multipart transfer")
     features: dict[str, _FeatureValue] = Field(
         default_factory=dict, description="GenICam features written in order at configure, e.g. ExposureTime")
     packet_size: int | None = Field(None, ge=576, le=9000, description="GigE Vision packet size, bytes")
@@ -172,6 +175,8 @@ class GenICam3DConfig(Strict):
     def _identity(self):
         if not (self.serial or self.user_id or self.address):
             raise ValueError("give at least one of serial, user_id, address")
+        if self.components is not None and "range" not in self.components:
+            raise ValueError("components must include range")
         return self
 
 
@@ -350,6 +355,16 @@ class DepalletizeConfig(Strict):
     max_boxes: int = Field(200, ge=1, le=10000)
     size_tolerance: float = Field(0.03, gt=0, le=0.2, description="m tolerance on the visible face size")
     home_joints: Vec6 | None = None
+    pallet_roi_min: Vec3 | None = Field(None, description="m, base frame: boxes are looked for inside this box only")
+    pallet_roi_max: Vec3 | None = None
+
+    @model_validator(mode="after")
+    def _roi(self):
+        if (self.pallet_roi_min is None) != (self.pallet_roi_max is None):
+            raise ValueError("give both pallet_roi_min and pallet_roi_max, or neither")
+        if self.pallet_roi_min is not None and any(a >= b for a, b in zip(self.pallet_roi_min, self.pallet_roi_max)):
+            raise ValueError("pallet_roi_min must be below pallet_roi_max on every axis")
+        return self
 
 
 class TasksConfig(Strict):

@@ -346,8 +346,11 @@ class Daemon:
         except InvalidTransition as e:
             status, error = "failed", f"cell left the running state ({self.machine.state.value}): {self.machine.fault_reason or e}"
         except DeviceError as e:
-            status, error = "failed", f"device error: {e}"
-            self.machine.try_fire("fault", f"{type(e).__name__}: {e}")
+            if self._stop.is_set():
+                status, error = "failed", f"daemon stopped during the task (robot stopped): {e}"
+            else:
+                status, error = "failed", f"device error: {e}"
+                self.machine.try_fire("fault", f"{type(e).__name__}: {e}")
         except Exception as e:
             log.exception("task %s crashed", task_id)
             status, error = "failed", f"internal error: {type(e).__name__}: {e}"

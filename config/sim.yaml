@@ -31,7 +31,8 @@ robot:
 gripper:
   type: ur_tool_io
   output: 0
-  settle_time: 0.2
+  vacuum_sensor_input: 0     # vacuum-ok switch on tool input 0
+  settle_time: 0.3
 
 calibration:
   - camera: overhead
@@ -57,7 +58,9 @@ tasks:
     speed: 1.0
     accel: 2.0
     approach_speed: 0.25
-    home_joints: [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
+    pallet_roi_min: [0.25, -0.70, -0.40]   # the pallet's place: boxes elsewhere (placed ones) are ignored
+    pallet_roi_max: [1.25, 0.70, 1.20]
+    home_joints: [3.1416, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]   # tool down above the pallet
 
 sim:
   enabled: true

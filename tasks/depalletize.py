@@ -114,6 +114,9 @@ class DepalletizeTask:
             return Perception(False, reason="no camera-to-base transform")
         t0 = time.perf_counter()
         boxes = _detect(f, ctx.T_base_camera, ctx.params["box_size"], ctx.config)
+        if self.cfg.pallet_roi_min is not None:
+            lo, hi = np.asarray(self.cfg.pallet_roi_min), np.asarray(self.cfg.pallet_roi_max)
+            boxes = [b for b in boxes if np.all(b.T[:3, 3] >= lo) and np.all(b.T[:3, 3] <= hi)]
         ms = (time.perf_counter() - t0) * 1000
         log.info("detected %d boxes in %.0f ms", len(boxes), ms)
         return Perception(True, objects=boxes, info={"detect_ms": ms})
