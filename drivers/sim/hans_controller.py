@@ -57,22 +57,22 @@ def ik(T_goal: np.ndarray, q_seed_rad, fk_fn=None) -> np.ndarray | None:
     """Joints (radians) reaching T_goal, nearest the seed; None when out of reach. ``fk_fn``
     (joints -> 4x4) defaults to this arm's forward kinematics."""
     fk_fn = fk_fn or fk
-    rv_goal = Rotation.from_matrix(T_goal[:3, :3])
+    R_goal, p_goal = T_goal[:3, :3], T_goal[:3, 3]
 
     def resid(q):
         T = fk_fn(q)
-        dr = (rv_goal * Rotation.from_matrix(T[:3, :3]).inv()).as_rotvec()
-        return np.concatenate([T[:3, 3] - T_goal[:3, 3], 0.2 * dr])
+        E = R_goal @ T[:3, :3].T
+        dr = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+        return np.concatenate([T[:3, 3] - p_goal, 0.2 * dr])
 
-    seeds = [np.asarray(q_seed_rad, dtype=float)]
-    seeds += [seeds[0] + np.radians(d) for d in ([0, 10, -10, 0, 10, 0], [0, -15, 20, -10, 0, 0])]
-    for s in seeds:
-        r = least_squares(resid, s, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400)
-        if np.linalg.norm(r.fun[:3]) < 1e-5 and np.linalg.norm(r.fun[3:]) < 1e-5:
-            q = r.x
-            # keep each joint within one turn of the seed
-            q = s + (q - s + math.pi) % (2 * math.pi) - math.pi
-            return q
+    seed = np.asarray(q_seed_rad, dtype=float)
+    for s in (seed, seed + np.radians([0, -15, 20, -10, 10, 0])):
+        r = least_squares(resid, s, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=60)
+        T = fk_fn(r.x)
+        if (np.linalg.norm(T[:3, 3] - p_goal) < 1e-5
+                and np.linalg.norm(T[:3, :3] - R_goal) < 1e-5):
+            # keep each joint within half a turn of the seed
+            return s + (r.x - s + math.pi) % (2 * math.pi) - math.pi
     return None
 
 
@@ -130,6 +130,7 @@ class Arm:
     motion: Motion | None = None
     held: tuple | None = None      # (kind, target q deg, T1, vel, acc) of an interrupted motion
     commands: int = 0               # motion commands accepted
+    requested: list = field(default_factory=list)   # flange targets T_base (m) of every WayPoint received
     last_target: np.ndarray | None = None
 
 
@@ -429,11 +430,13 @@ class HansControllerSim:
         tcp, ucs = self.TCPS[tcp_name], self.UCSS[ucs_name]
         if move_type == 0 and use_joint == 1:
             q1 = np.asarray(qref)
+            arm.requested.append(fk(np.radians(q1)))
             if np.any(np.abs(q1) > JOINT_LIMIT_DEG):
                 raise _Fail(H.ERR_JOINT_LIMIT)
             self._start(arm, "joint", q1, fk(np.radians(q1)), vel, acc)
             return []
         T1 = ucs @ hans_pose_to_T(pose) @ inv_T(tcp)
+        arm.requested.append(T1.copy())
         q = ik(T1, np.radians(qref if move_type == 0 else arm.q))
         if q is None:
             raise _Fail(H.ERR_UNREACHABLE)

@@ -54,6 +54,7 @@ class ModbusRobotSim:
         self.hb_value: int | None = None
         self.hb_changed = 0.0
         self.starts = 0                           # motions started
+        self.requested: list[np.ndarray] = []     # target poses T_base_tool (m) of every start request
         # test knobs
         self.never_ack = False                    # accept start but never raise busy
         self.response_delay = 0.0                 # s before every reply (a slow / hung PLC)
@@ -133,8 +134,10 @@ class ModbusRobotSim:
                 math.degrees(self._value(m.move.accel_joint)) if m.move.accel_joint else 4 * math.degrees(
                     self._value(m.move.speed_joint)))
             kind, T1 = "joint", self.fk(q1)
+            self.requested.append(T1)
         elif mtype == m.move.linear:
             T1 = m.values_to_pose([self._value(n) for n in m.pose.target])
+            self.requested.append(T1)
             q = ik(T1, np.radians(q0), partial(dh_fk, *self._dh))
             if q is None:
                 self._fail(ERR_UNREACHABLE)

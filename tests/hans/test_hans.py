@@ -336,3 +336,36 @@ def test_cli_prints_port_and_serves():
     finally:
         p.terminate()
         assert p.wait(5) == 0
+
+
+def test_random_targets_never_command_outside_workspace(robot, server):
+    """Property: of 10,000 random targets (random position, orientation, some NaN), every one
+    the fake received lies in the workspace, and every refused one left the arm untouched."""
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.safety import check_target
+    ws = WorkspaceConfig(min=[-0.7, -0.5, 0.1], max=[-0.1, 0.4, 0.7], tool_cone_deg=45.0)   # the arm's dexterous zone
+    robot.workspace = ws
+    rng = np.random.default_rng(11)
+    n = 10_000
+    down = Rotation.from_rotvec([np.pi, 0, 0])
+    Rs = np.concatenate([Rotation.random(n // 2, random_state=rng).as_matrix(),
+                         (Rotation.from_rotvec(rng.normal(scale=0.6, size=(n - n // 2, 3))) * down).as_matrix()])
+    ps = rng.uniform([-1.5, -1.5, -0.6], [1.5, 1.5, 1.4], size=(n, 3))
+    sent = 0
+    for i in range(n):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Rs[i], ps[i]
+        if i % 97 == 0:
+            T[i % 3, 3] = np.nan
+        try:
+            robot.move_l(T, speed=0.5, accel=2.0, wait=False)
+        except MotionRefused as e:
+            sent += hasattr(e, "code")          # refused by the controller itself (IK, joint limits)
+            continue
+        sent += 1
+        robot.stop()
+    requested = server.sim.arms[0].requested
+    assert sent == len(requested) and sent >= 10, sent
+    for T in requested:
+        check_target(T, ws)                 # raises if anything outside was ever sent

@@ -343,3 +343,39 @@ def test_cli_serves_map_and_rejects_bad_map(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "cellctl", "sim", "modbus-robot", "--map",
                           str(write_map(tmp_path, data)), "--port", "0"], capture_output=True, text=True, timeout=30)
     assert bad.returncode == 2 and "unknown register 'missing'" in bad.stderr
+
+
+def test_random_targets_never_command_outside_workspace(cell):
+    """Property: of 10,000 random targets (random pose, some NaN), every motion the PLC started
+    lies in the workspace; the refused ones wrote nothing."""
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.safety import check_target
+    sim, _, robot = cell
+    ws = WorkspaceConfig(min=[-0.7, -0.5, 0.1], max=[-0.1, 0.4, 0.7], tool_cone_deg=45.0)
+    robot.workspace = ws
+    rng = np.random.default_rng(5)
+    n = 10_000
+    down = Rotation.from_rotvec([np.pi, 0, 0])
+    Rs = np.concatenate([Rotation.random(n // 2, random_state=rng).as_matrix(),
+                         (Rotation.from_rotvec(rng.normal(scale=0.6, size=(n - n // 2, 3))) * down).as_matrix()])
+    ps = rng.uniform([-1.5, -1.5, -0.6], [1.5, 1.5, 1.4], size=(n, 3))
+    sent = 0
+    for i in range(n):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Rs[i], ps[i]
+        if i % 89 == 0:
+            T[1, i % 3] = np.inf
+        try:
+            robot.move_l(T, speed=0.5, accel=2.0, wait=False)
+        except MotionRefused:
+            continue
+        except ModbusMotionFailed:            # sent, but the PLC found no IK solution
+            robot.reset()
+            sent += 1
+            continue
+        sent += 1
+        robot.stop()
+    assert sent == len(sim.requested) and sent >= 10, sent
+    for T in sim.requested:
+        check_target(T, ws)                 # raises if anything outside was ever sent
