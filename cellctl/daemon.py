@@ -315,8 +315,8 @@ class Daemon:
         status, error = "succeeded", None
         self.journal.set_status(task_id, "running")
         try:
-            task = task_class(rec.type)(ctx)
             self.machine.fire("start_task", task_id)
+            task = task_class(rec.type)(ctx)
             while True:
                 self._check_cancel(task_id)
                 if camera is not None:
@@ -346,7 +346,9 @@ class Daemon:
         except InvalidTransition as e:
             status, error = "failed", f"cell left the running state ({self.machine.state.value}): {self.machine.fault_reason or e}"
         except DeviceError as e:
-            if self._stop.is_set():
+            if task_id in self._cancel:
+                status, error = "cancelled", f"cancelled by request (robot stopped): {e}"
+            elif self._stop.is_set():
                 status, error = "failed", f"daemon stopped during the task (robot stopped): {e}"
             else:
                 status, error = "failed", f"device error: {e}"

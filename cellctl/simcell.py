@@ -22,6 +22,19 @@ class SimError(RuntimeError):
     pass
 
 
+def ensure_loopback_address(host: str) -> None:
+    """The fake GigE Vision camera binds an address of a local interface: add host/32 to lo when
+    it is a 127.x address that is missing (needs root). Raises SimError when it cannot."""
+    from cellctl.drivers.sim.tof_camera import interface_has_address
+    if interface_has_address(host):
+        return
+    if not host.startswith("127.") or os.geteuid() != 0:
+        raise SimError(f"{host} is not an address of a local interface (adding it to lo needs root)")
+    r = subprocess.run(["ip", "addr", "add", f"{host}/32", "dev", "lo"], capture_output=True, text=True)
+    if r.returncode != 0 and "File exists" not in r.stderr:
+        raise SimError(f"cannot add {host} to lo: {r.stderr.strip()}")
+
+
 class _Child:
     def __init__(self, name: str, argv: list[str]):
         self.name = name
@@ -87,6 +100,7 @@ class SimCell:
         py = sys.executable
         s = self.cfg.sim
         try:
+            ensure_loopback_address(s.camera.host)
             ur = _Child("fake UR controller", [py, "-m", "cellctl.drivers.sim.ur_controller", "--host", s.ur.host,
                                                "--model", s.ur.model, "--config", self._cfg_file,
                                                "--world-port", str(s.ur.world_port)])
