@@ -84,6 +84,46 @@ def discover() -> list[DeviceInfo]:
     return out
 
 
+GVCP_PORT = 3956
+
+
+def gvcp_discover(interface_address: str | None = None, timeout: float = 1.0) -> list[dict]:
+    """GigE Vision discovery without opening any device: broadcast DISCOVERY_CMD from
+    ``interface_address`` (all interfaces if None) and parse the acks' bootstrap registers.
+    Returns dicts with address, serial, user_id, vendor, model."""
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    found: dict[str, dict] = {}
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+        s.bind((interface_address or "0.0.0.0", 0))
+        s.settimeout(0.1)
+        # key 0x42, flags: ack required + broadcast ack allowed, DISCOVERY_CMD, length 0, req id 1
+        s.sendto(bytes([0x42, 0x11, 0x00, 0x02, 0x00, 0x00, 0x00, 0x01]), ("255.255.255.255", GVCP_PORT))
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            try:
+                data, _ = s.recvfrom(2048)
+            except socket.timeout:
+                continue
+            if len(data) < 8 + 0xF8 or data[2:4] != b"\x00\x03":
+                continue
+            p = data[8:]
+
+            def text(off, n):
+                return p[off:off + n].split(b"\0")[0].decode(errors="replace")
+
+            addr = socket.inet_ntoa(p[0x24:0x28])
+            found[addr] = {"address": addr, "serial": text(0xD8, 16), "user_id": text(0xE8, 16),
+                           "vendor": text(0x48, 32), "model": text(0x68, 32)}
+    except OSError:
+        pass
+    finally:
+        s.close()
+    return list(found.values())
+
+
 def _new_camera(ident: str):
     Aravis = aravis()
     from gi.repository import GLib
@@ -100,7 +140,7 @@ def describe(serial=None, user_id=None, address=None) -> str:
 
 
 def open_camera(*, serial: str | None = None, user_id: str | None = None, address: str | None = None,
-                timeout: float = 5.0):
+                timeout: float = 5.0, interface_address: str | None = None):
     """Open a camera and check its identity. ``address`` is tried directly (unicast GVCP, no
     broadcast); otherwise discovery finds the device whose serial or user id matches.
     Returns (Aravis.Camera, DeviceInfo-like dict). Raises DeviceUnavailable when no such device
@@ -122,25 +162,25 @@ def open_camera(*, serial: str | None = None, user_id: str | None = None, addres
         return cam, {"serial": got_serial, "user_id": got_user, "address": address,
                      "vendor": feats.get_or("DeviceVendorName", ""), "model": feats.get_or("DeviceModelName", "")}
     while True:
-        devices = discover()
-        cands = [d for d in devices if not serial or d.serial == serial]
-        for d in cands:
-            if time.monotonic() - t0 > timeout:
-                break
+        # GigE Vision devices by their discovery acks (nothing is opened), then Aravis' own
+        # discovery (also USB3 Vision) for a serial number
+        left = max(0.3, min(1.0, timeout - (time.monotonic() - t0)))
+        acks = gvcp_discover(interface_address, timeout=left)
+        hit = next((d for d in acks if (not serial or d["serial"] == serial)
+                    and (not user_id or d["user_id"] == user_id)), None)
+        if hit is not None:
+            return open_camera(serial=serial, user_id=user_id, address=hit["address"], timeout=timeout)
+        devices = [] if user_id else [d for d in discover() if d.serial == serial and d.protocol != "GigEVision"]
+        for d in devices:
             try:
-                cam = _new_camera(d.address or d.id)
+                cam = _new_camera(d.id)
             except DeviceUnavailable:
                 continue
-            feats = Features(cam.get_device())
-            got_user = feats.get_or("DeviceUserID", "")
-            if user_id and got_user != user_id:
-                del cam
-                continue
-            return cam, {"serial": d.serial, "user_id": got_user, "address": d.address, "vendor": d.vendor,
+            return cam, {"serial": d.serial, "user_id": "", "address": d.address, "vendor": d.vendor,
                          "model": d.model}
         if time.monotonic() - t0 + 1.0 > timeout:
-            seen = ", ".join(f"{d.serial}@{d.address}" for d in devices) or "none"
-            raise DeviceUnavailable(f"no camera with {who} found within {timeout:.1f} s (devices seen: {seen})")
+            seen = ", ".join(f"{d['serial']}@{d['address']}" for d in acks) or "none"
+            raise DeviceUnavailable(f"no camera with {who} found within {timeout:.1f} s (GigE Vision devices seen: {seen})")
 
 
 class FeatureMissing(DeviceFault):

@@ -127,7 +127,7 @@ class BlazeCamera:
     def _connect(self, timeout: float) -> None:
         A = ac.aravis()
         cam, info = ac.open_camera(serial=self.cfg.serial, user_id=self.cfg.user_id, address=self.cfg.address,
-                                   timeout=timeout)
+                                   timeout=timeout, interface_address=self.cfg.interface_address)
         self._cam, self._info = cam, info
         self._dev = cam.get_device()
         self._feats = ac.Features(self._dev)

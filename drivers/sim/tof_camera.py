@@ -309,9 +309,9 @@ class ToFCameraSim:
         return {0: c16.tobytes(), 1: img.intensity.astype("<u2").tobytes(), 2: img.confidence.astype("<u2").tobytes()}
 
     def _fill(self, buf, _data, _exposure, _gain, pixel_format) -> None:
+        size = self.intr.width * self.intr.height * ((pixel_format >> 16) & 0xFF) // 8
+        ptr = self._arv.lib.arv_buffer_get_data(buf, None)
         try:
-            size = self.intr.width * self.intr.height * ((pixel_format >> 16) & 0xFF) // 8
-            ptr = self._arv.lib.arv_buffer_get_data(buf, None)
             comp = COMPONENT_PF.index(pixel_format) if pixel_format in COMPONENT_PF else None
             enabled = self.enabled_components() or [0]
             with self._lock:
@@ -330,7 +330,8 @@ class ToFCameraSim:
                 # software trigger: the rest of the group follows the triggered first buffer
                 if pos + 1 < len(enabled) and self._r32(REG_TRIGGER_MODE) == 1:
                     self._w32(REG_TRIGGER_SOFTWARE, 1)
-        except Exception as e:  # never let an exception cross into the C thread
+        except Exception as e:  # never let an exception cross into the C thread; send "no data"
+            ctypes.memset(ptr, 0, size)
             _log(f"fill failed: {type(e).__name__}: {e}")
 
 
@@ -361,7 +362,8 @@ def _parse_world(args, cfg):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cellctl sim camera", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="cellctl sim camera",
+                                description=" ".join(__doc__.split("\n\n")[0].split()))
     p.add_argument("--host", help="address to serve GVCP on (default: config sim.camera.host)")
     p.add_argument("--serial", help="device serial number (default: config sim.camera.serial)")
     p.add_argument("--user-id", default="", help="DeviceUserID (user-defined name), up to 15 characters")

@@ -117,17 +117,17 @@ class ToFNoise:
         out += np.minimum(p.multipath_gain * concavity(depth, p.multipath_window), p.multipath_max)
         # flying pixels: mixed returns of foreground and background at depth steps
         edge, other = depth_edges(depth, p.edge_jump)
-        fly = edge & (rng.random((h, w)) < p.flying_prob)
-        wmix = rng.random((h, w)).astype(np.float32)
+        fly = edge & (rng.random((h, w), dtype=np.float32) < p.flying_prob)
+        wmix = rng.random((h, w), dtype=np.float32)
         out = np.where(fly, wmix * out + (1 - wmix) * other, out)
         amp_f = np.where(fly, amp * (0.3 + 0.7 * wmix), amp)
         # range noise growing with distance and with weak returns
         sigma = range_sigma(out, amp_f, p) * np.float32(1.5 if long_range else 1.0)
-        out = out + rng.standard_normal((h, w)).astype(np.float32) * sigma
+        out = out + rng.standard_normal((h, w), dtype=np.float32) * sigma
         # dropouts on grazing surfaces
         graze = np.clip((p.grazing_cos - cos_inc) / p.grazing_cos, 0, 1)
-        drop = hit & (rng.random((h, w)) < graze)
-        amp_n = amp_f * (1 + p.shot_noise * rng.standard_normal((h, w)).astype(np.float32))
+        drop = hit & (rng.random((h, w), dtype=np.float32) < graze)
+        amp_n = amp_f * (1 + p.shot_noise * rng.standard_normal((h, w), dtype=np.float32))
         amp_n = np.maximum(amp_n, 0)
         conf = np.clip(amp_n * p.confidence_gain, 0, 65535)
         conf[drop] = 0

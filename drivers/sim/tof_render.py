@@ -62,6 +62,9 @@ class ToFRenderer:
         self._scene = None
         self._albedo_by_geom = np.zeros(0, np.float32)
         self._board = None
+        self._pose_key = None
+        self._rays = None
+        self._dn = None
         self.scene_builds = 0
 
     def _build(self, world, T_base_tool):
@@ -93,17 +96,20 @@ class ToFRenderer:
             self._key = key
         T = np.asarray(T_base_camera, dtype=np.float64)
         h, w = self.intr.height, self.intr.width
-        d_base = self._d_cam @ T[:3, :3].astype(np.float32).T
-        o = np.broadcast_to(T[:3, 3].astype(np.float32), d_base.shape)
-        rays = o3d.core.Tensor(np.concatenate([o, d_base], axis=-1).reshape(-1, 6))
-        ans = self._scene.cast_rays(rays)
+        pose_key = T.tobytes()
+        if pose_key != self._pose_key:          # a fixed (eye-to-hand) camera builds its rays once
+            d_base = (self._d_cam.reshape(-1, 3) @ T[:3, :3].astype(np.float32).T).reshape(h, w, 3)
+            o = np.broadcast_to(T[:3, 3].astype(np.float32), d_base.shape)
+            self._rays = o3d.core.Tensor(np.ascontiguousarray(np.concatenate([o, d_base], axis=-1).reshape(-1, 6)))
+            self._dn = d_base / np.linalg.norm(d_base, axis=-1, keepdims=True)
+            self._pose_key = pose_key
+        ans = self._scene.cast_rays(self._rays)
         t = ans["t_hit"].numpy().reshape(h, w)
         n = ans["primitive_normals"].numpy().reshape(h, w, 3)
         gid = ans["geometry_ids"].numpy().reshape(h, w).astype(np.int64)
         hit = np.isfinite(t)
         depth = np.where(hit, t, 0.0).astype(np.float32)
-        dn = d_base / np.linalg.norm(d_base, axis=-1, keepdims=True)
-        cos_inc = np.abs(np.sum(n * dn, axis=-1)).astype(np.float32)
+        cos_inc = np.abs(np.einsum("ijk,ijk->ij", n, self._dn)).astype(np.float32)
         cos_inc[~hit] = 0
         gid = np.where(hit, np.clip(gid, 0, len(self._albedo_by_geom) - 2), len(self._albedo_by_geom) - 1)
         albedo = self._albedo_by_geom[gid]

@@ -129,9 +129,9 @@ def fake_blaze(world_config):
 
 @pytest.fixture(scope="module")
 def shared_fake(world_config):
-    """One noise-free fake on 127.0.0.31 (serial SIMT31) shared by a module's tests."""
+    """One noise-free fake on 127.0.0.31 (serial SIMT31, user id cellcam31) shared by a module's tests."""
     if not _aravis_ok():
         pytest.skip("Aravis 0.8 GI bindings not available")
-    f = FakeBlaze("127.0.0.31", "SIMT31", world_config, ["--no-noise"]).start()
+    f = FakeBlaze("127.0.0.31", "SIMT31", world_config, ["--no-noise", "--user-id", "cellcam31"]).start()
     yield f
     f.stop()

@@ -88,6 +88,16 @@ def test_discovery_by_serial_without_address(shared_fake):
         c.shutdown()
 
 
+def test_discovery_by_user_id(shared_fake):
+    c = BlazeCamera("u", _cfg(user_id="cellcam31", components=["range"]))
+    try:
+        c.configure()
+        s = c.status()
+        assert s["serial"] == "SIMT31" and s["address"] == "127.0.0.31"
+    finally:
+        c.shutdown()
+
+
 def test_unknown_serial_is_unavailable_quickly(shared_fake):
     c = BlazeCamera("x", _cfg(serial="NOSUCHCAM", timeout=2.0))
     t0 = time.monotonic()
