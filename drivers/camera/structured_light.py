@@ -194,7 +194,8 @@ class GenICam3DCamera:
     # ------------------------------------------------------------ helpers
     def _where(self) -> str:
         c = self.cfg
-        return c.address or (f"serial {c.serial}" if c.serial else f"user id {c.user_id}")
+        ids = [f"serial {c.serial}" if c.serial else "", f"user id {c.user_id}" if c.user_id else ""]
+        return c.address or ", ".join(i for i in ids if i)
 
     def _open(self):
         Aravis = _aravis()
@@ -203,17 +204,22 @@ class GenICam3DCamera:
             if c.address:
                 return Aravis.Camera.new(c.address)
             Aravis.update_device_list()
-            for i in range(Aravis.get_n_devices()):
-                if Aravis.get_device_protocol(i) != "GigEVision":
-                    continue
-                if c.serial and Aravis.get_device_serial_nbr(i) != c.serial:
-                    continue
-                cam = Aravis.Camera.new(Aravis.get_device_id(i))
+            ids = [Aravis.get_device_id(i) for i in range(Aravis.get_n_devices())
+                   if Aravis.get_device_protocol(i) == "GigEVision"
+                   and (not c.serial or Aravis.get_device_serial_nbr(i) == c.serial)]
+        except Exception as e:  # GLib.Error: not reachable / not found
+            raise DeviceUnavailable(f"{self.name}: cannot open camera at {self._where()}: {e}") from None
+        last = None
+        for dev_id in ids:
+            try:
+                cam = Aravis.Camera.new(dev_id)
                 if c.user_id and cam.get_device().get_string_feature_value("DeviceUserID") != c.user_id:
                     continue
                 return cam
-        except Exception as e:  # GLib.Error: not reachable / not found
-            raise DeviceUnavailable(f"{self.name}: cannot open camera at {self._where()}: {e}") from None
+            except Exception as e:   # busy with another client, or gone since discovery
+                last = e
+        if last is not None:
+            raise DeviceUnavailable(f"{self.name}: camera with {self._where()} found but not opened: {last}")
         raise DeviceUnavailable(f"{self.name}: no GigE Vision camera with {self._where()} found")
 
     def _feature(self, name: str):
@@ -298,6 +304,16 @@ class GenICam3DCamera:
             offered = list(self._dev.dup_available_enumeration_feature_values_as_strings("PixelFormat"))
         except Exception:
             pass
+        if c.multipart:
+            try:
+                supported = bool(self._cam.gv_is_multipart_supported())
+            except Exception:
+                supported = False
+            if not supported:
+                raise DeviceFault(f"{self.name}: the camera does not support GigE Vision multipart")
+            self._cam.gv_set_multipart(True)
+        if c.components is not None:
+            self._enable_components(c.components)
         if c.pixel_format not in offered:
             raise DeviceFault(f"{self.name}: the camera does not offer pixel format {c.pixel_format} "
                               f"(it offers: {', '.join(offered) or 'none'})")
@@ -327,6 +343,21 @@ class GenICam3DCamera:
                               f"the camera streams {w}x{h}")
         self._info.update(width=w, height=h)
         self._state = "configured"
+
+    def _enable_components(self, components: list[str]) -> None:
+        names = {"intensity": "Intensity", "range": "Range", "confidence": "Confidence"}
+        if not self._feature("ComponentSelector"):
+            raise DeviceFault(f"{self.name}: components given but the camera has no ComponentSelector")
+        offered = list(self._dev.dup_available_enumeration_feature_values_as_strings("ComponentSelector"))
+        missing = [k for k in components if names[k] not in offered]
+        if missing:
+            raise DeviceFault(f"{self.name}: the camera has no component {missing[0]} (offers {offered})")
+        for key, comp in names.items():
+            if comp in offered:
+                self._set("ComponentSelector", comp)
+                if self._get("boolean", "ComponentEnable") != (key in components):
+                    self._set("ComponentEnable", key in components)
+        self._set("ComponentSelector", "Range")   # PixelFormat and Scan3d features below are the range's
 
     def _on_control_lost(self, *_):
         self._lost = True

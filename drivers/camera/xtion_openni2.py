@@ -13,6 +13,7 @@ from cellctl.frame import Frame, Intrinsics, depth_to_points
 
 log = logging.getLogger(__name__)
 
+CLOSE_SETTLE_S = 0.1
 _init_lock = threading.Lock()
 _initialized_from: str | None = None
 
@@ -61,6 +62,7 @@ class XtionCamera:
         self._registration = "off"
         self._mirror = "unknown"
         self._depth_unit_m = 0.001
+        self._stopped_at = -1e9
         self._info: dict = {}
         self._frames = 0
         self._timeouts = 0
@@ -198,13 +200,14 @@ class XtionCamera:
 
     def deactivate(self) -> None:
         with self._lock:
-            for s in (self._depth, self._color):
-                if s is not None and self._state == "active":
-                    try:
-                        s.stop()
-                    except Exception as e:
-                        log.warning("%s: stop stream: %s", self.name, e)
             if self._state == "active":
+                for s in (self._depth, self._color):
+                    if s is not None:
+                        try:
+                            s.stop()
+                        except Exception as e:
+                            log.warning("%s: stop stream: %s", self.name, e)
+                self._stopped_at = time.monotonic()
                 self._state = "configured"
 
     def cleanup(self) -> None:
@@ -214,6 +217,11 @@ class XtionCamera:
             self._state = "unconfigured"
 
     def _close(self) -> None:
+        # OpenNI2 drivers keep producing frames for a moment after stop(); destroying a stream or the
+        # device in that window crashed the process (seen with the Dummy device), so let them settle
+        wait = CLOSE_SETTLE_S - (time.monotonic() - self._stopped_at)
+        if self._depth is not None and wait > 0:
+            time.sleep(wait)
         for s in (self._depth, self._color):
             if s is not None:
                 try:
@@ -221,6 +229,7 @@ class XtionCamera:
                 except Exception:
                     pass
         if self._dev is not None:
+            time.sleep(CLOSE_SETTLE_S)
             try:
                 self._dev.close()
             except Exception:

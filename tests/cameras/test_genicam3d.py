@@ -22,7 +22,8 @@ HOST_MAIN, HOST_VANISH, HOST_ABSENT = "127.0.0.50", "127.0.0.51", "127.0.0.69"
 def _fake_argv(host, serial, truth):
     return ["-m", "cellctl.drivers.sim.sl_camera", "--host", host, "--serial", serial, "--width", str(W),
             "--height", str(H), "--fx", str(FX), "--max-depth-m", "2.0", "--c16-scale-mm", str(C16_SCALE_MM),
-            "--c16-offset-mm", str(C16_OFFSET_MM), "--frame-rate", "20", "--truth-out", str(truth)]
+            "--c16-offset-mm", str(C16_OFFSET_MM), "--frame-rate", "20", "--truth-out", str(truth),
+            "--user-id", f"cell-{serial}"]
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +89,33 @@ def test_wrong_identity_and_bad_intrinsics_fail_at_configure(fake):
         _cam(address=HOST_MAIN, intrinsics={"width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 320, "cy": 240})
     with pytest.raises(DeviceFault, match="no feature"):
         _cam(address=HOST_MAIN, features={"NoSuchFeature": 3})
+    with pytest.raises(DeviceFault, match="multipart"):
+        _cam(address=HOST_MAIN, multipart=True)
+    with pytest.raises(DeviceFault, match="ComponentSelector"):
+        _cam(address=HOST_MAIN, components=["range", "intensity"])
+
+
+def test_found_by_serial_and_user_id(fake):
+    cam = _cam(serial="SL50", user_id="cell-SL50", pixel_format="Coord3D_C32f")
+    try:
+        assert len(cam.capture(timeout=3.0).points) == int((fake.truth > 0).sum())
+    finally:
+        cam.shutdown()
+    with pytest.raises(DeviceUnavailable, match="user id"):
+        _cam(serial="SL50", user_id="someone-else")
+
+
+def test_features_from_the_config_are_written(fake):
+    cam = _cam(address=HOST_MAIN, features={"AcquisitionFrameRate": 5.0, "ExposureTime": 3000})
+    try:
+        t0 = time.monotonic()
+        n = 0
+        while time.monotonic() - t0 < 1.2:
+            cam.capture(timeout=2.0)
+            n += 1
+        assert n <= 7                    # 5 frames/s now, the fake's 20 frames/s before
+    finally:
+        cam.shutdown()
 
 
 def test_absent_camera_is_unavailable_naming_the_address():
