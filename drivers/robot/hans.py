@@ -20,7 +20,7 @@ import numpy as np
 
 from cellctl.config import HansConfig, WorkspaceConfig
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused
-from cellctl.geometry import T_to_hans_pose, hans_pose_to_T
+from cellctl.geometry import T_from_json, T_to_hans_pose, hans_pose_to_T
 from cellctl.safety import check_target
 from cellctl.drivers.base import SafetyState
 
@@ -395,8 +395,15 @@ class HansRobot:
 
     def move_l(self, T_base_tool, *, speed: float = 0.25, accel: float = 1.2, wait: bool = True) -> None:
         """Linear tool move to T_base_tool (4x4, metres); speed m/s, accel m/s^2."""
-        T = np.asarray(T_base_tool, dtype=float) if not isinstance(T_base_tool, np.ndarray) else T_base_tool
+        try:
+            T = np.asarray(T_base_tool, dtype=float)
+        except (TypeError, ValueError):
+            raise MotionRefused(f"{self.name}: target is not a 4x4 transform") from None
         check_target(T, self.workspace)
+        try:
+            T_from_json(T)
+        except ValueError as e:
+            raise MotionRefused(f"{self.name}: {e}") from None
         lim = self.cfg.limits
         self._check_speed(speed, accel, lim.max_speed_l, lim.max_accel_l, "m/s")
         pose = T_to_hans_pose(T)

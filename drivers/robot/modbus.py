@@ -32,7 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from cellctl.config import ConfigError, ModbusRobotConfig, WorkspaceConfig, _fmt_loc, _lines_of
 from cellctl.drivers.base import SafetyState
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused
-from cellctl.geometry import make_T, rotvec_to_R, R_to_rotvec
+from cellctl.geometry import R_to_rotvec, T_from_json, make_T, rotvec_to_R
 from cellctl.safety import check_target
 
 log = logging.getLogger(__name__)
@@ -659,12 +659,22 @@ class ModbusRobot:
 
     def move_l(self, T_base_tool, *, speed: float = 0.25, accel: float = 1.2, wait: bool = True) -> None:
         """Linear move to T_base_tool (4x4, metres); speed m/s, accel m/s^2."""
+        try:
+            T_base_tool = np.asarray(T_base_tool, dtype=float)
+        except (TypeError, ValueError):
+            raise MotionRefused(f"{self.name}: target is not a 4x4 transform") from None
         check_target(T_base_tool, self.workspace)
+        try:
+            T_from_json(T_base_tool)
+        except ValueError as e:
+            raise MotionRefused(f"{self.name}: {e}") from None
+        if self.map is None:
+            raise DeviceUnavailable(f"{self.name}: not configured")
         lim = self.cfg.limits
         self._positive(self.name, "speed", speed, lim.max_speed_l, "m/s")
         self._positive(self.name, "accel", accel, lim.max_accel_l, "m/s^2")
         m = self.map
-        vals = m.pose_to_values(np.asarray(T_base_tool, dtype=float))
+        vals = m.pose_to_values(T_base_tool)
         items = self._encode_all(list(zip(m.pose.target, vals)) +
                                  [(m.move.speed_linear, speed), (m.move.accel_linear, accel)])
         items.append((m.move.type_register, m.encode_raw(m.move.type_register, m.move.linear)))

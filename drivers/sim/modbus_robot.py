@@ -1,7 +1,10 @@
 """Simulated PLC-fronted arm: a pymodbus TCP server that implements a register map's semantics
 (handshake, heartbeat, flags, error codes) over the fake Han's arm kinematics and motion timing.
 
-Follows the handshake described in cellctl.drivers.robot.modbus. Error codes it raises:
+Follows the handshake described in cellctl.drivers.robot.modbus. Fault injection from outside:
+``--control-port P`` opens a line-based TCP socket taking ``estop on|off``, ``safeguard on|off``,
+``error [CODE]``, ``ack on|off`` (off: accept starts but never raise busy), ``delay S`` (reply
+delay, a slow PLC); each line is answered ``OK`` or ``ERR <reason>``. Error codes it raises:
 heartbeat lost (the map's ``heartbeat.lost_error_code``), 902 start while not ready,
 903 target unreachable, 904 joint limit, 905 bad speed, 906 injected fault (default).
 """
@@ -353,6 +356,55 @@ class ModbusRobotServer:
         self._thread.join(5)
 
 
+class ControlServer:
+    """Line-based fault-injection socket for a ModbusRobotSim (sim only)."""
+
+    def __init__(self, sim: ModbusRobotSim, host: str = "127.0.0.1", port: int = 0):
+        import socketserver
+        outer = sim
+
+        class Handler(socketserver.StreamRequestHandler):
+            def handle(self):
+                for raw in self.rfile:
+                    try:
+                        reply = ControlServer.apply(outer, raw.decode("utf-8", "replace").split())
+                    except (ValueError, IndexError) as e:
+                        reply = f"ERR {e}"
+                    self.wfile.write((reply + "\n").encode())
+
+        class Server(socketserver.ThreadingTCPServer):
+            daemon_threads = True
+            allow_reuse_address = True
+
+        self.server = Server((host, port), Handler)
+        self.port = self.server.server_address[1]
+        threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
+
+    @staticmethod
+    def apply(sim: ModbusRobotSim, words: list[str]) -> str:
+        if not words:
+            return "ERR empty command"
+        cmd, args = words[0], words[1:]
+        onoff = {"on": True, "off": False}
+        if cmd == "estop":
+            sim.set_estop(onoff[args[0]])
+        elif cmd == "safeguard":
+            sim.set_safeguard(onoff[args[0]])
+        elif cmd == "error":
+            sim.inject_error(int(args[0]) if args else ERR_INJECTED)
+        elif cmd == "ack":
+            sim.never_ack = not onoff[args[0]]
+        elif cmd == "delay":
+            sim.response_delay = max(0.0, float(args[0]))
+        else:
+            return f"ERR unknown command {cmd!r}"
+        return "OK"
+
+    def close(self):
+        self.server.shutdown()
+        self.server.server_close()
+
+
 def main(argv: list[str] | None = None) -> int:
     """cellctl sim modbus-robot --map FILE [--host H] [--port P] [--device-id N]."""
     ap = argparse.ArgumentParser(prog="cellctl sim modbus-robot",
@@ -361,6 +413,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=502, help="TCP port; 0 picks a free one")
     ap.add_argument("--device-id", type=int, default=1)
+    ap.add_argument("--control-port", type=int, default=None, help="fault-injection socket (0 = free port)")
     args = ap.parse_args(argv)
     try:
         rmap = load_register_map(args.map)
@@ -374,7 +427,17 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:
         print(f"cannot start the Modbus server on {args.host}:{args.port}: {e}", file=sys.stderr)
         return 2
+    ctl = None
+    if args.control_port is not None:
+        try:
+            ctl = ControlServer(srv.sim, args.host, args.control_port)
+        except OSError as e:
+            print(f"cannot listen on {args.host}:{args.control_port}: {e.strerror}", file=sys.stderr)
+            srv.close()
+            return 2
     print(f"PORT {srv.port}", flush=True)
+    if ctl is not None:
+        print(f"CONTROL {ctl.port}", flush=True)
     print("READY", flush=True)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
@@ -382,6 +445,8 @@ def main(argv: list[str] | None = None) -> int:
         done.wait()
     except KeyboardInterrupt:
         pass
+    if ctl is not None:
+        ctl.close()
     srv.close()
     return 0
 

@@ -7,6 +7,9 @@ Registers (Robotiq 2F-85 manual): robot output (write FC16, read FC03) at 0x03E8
 [STATUS<<8, gFLT<<8 | gPR, gPO<<8 | gCU]. Finger model: position 0 (85 mm open) .. 230 (closed),
 speed 20..150 mm/s for rSP 0..255; with ``object_width_mm`` set, closing fingers stop on the
 object and report gOBJ = 2.
+
+Sim-only control registers (not on a real gripper), written with FC06/FC16 by a test or an
+operator tool: 0x0F00 fault code to raise (0 clears), 0x0F01 object width in 0.1 mm (0xFFFF: none).
 """
 from __future__ import annotations
 
@@ -23,6 +26,8 @@ import tty
 
 OUTPUT_ADDR = 0x03E8
 INPUT_ADDR = 0x07D0
+SIM_FAULT_ADDR = 0x0F00
+SIM_OBJECT_ADDR = 0x0F01
 STROKE_MM = 85.0
 CLOSED_POS = 230          # position count where the fingers touch
 MIN_SPEED_MM_S, MAX_SPEED_MM_S = 20.0, 150.0
@@ -196,6 +201,9 @@ class RobotiqSim:
             if fc == 16:
                 addr, count, nbytes = struct.unpack(">HHB", frame[2:7])
                 words = list(struct.unpack(f">{count}H", frame[7:7 + nbytes]))
+                if addr in (SIM_FAULT_ADDR, SIM_OBJECT_ADDR) and count == 1:
+                    self._sim_control(addr, words[0])
+                    return with_crc(bytes([unit, fc]) + struct.pack(">HH", addr, count))
                 if not (OUTPUT_ADDR <= addr and addr + count <= OUTPUT_ADDR + 3):
                     return with_crc(bytes([unit, fc | 0x80, 2]))
                 self._update()
@@ -205,6 +213,9 @@ class RobotiqSim:
                 return with_crc(bytes([unit, fc]) + struct.pack(">HH", addr, count))
             if fc == 6:
                 addr, value = struct.unpack(">HH", frame[2:6])
+                if addr in (SIM_FAULT_ADDR, SIM_OBJECT_ADDR):
+                    self._sim_control(addr, value)
+                    return with_crc(frame[:6])
                 if not OUTPUT_ADDR <= addr < OUTPUT_ADDR + 3:
                     return with_crc(bytes([unit, fc | 0x80, 2]))
                 self._update()
@@ -212,6 +223,12 @@ class RobotiqSim:
                 self._on_write()
                 return with_crc(frame[:6])
             return with_crc(bytes([unit, fc | 0x80, 1]))
+
+    def _sim_control(self, addr: int, value: int) -> None:
+        if addr == SIM_FAULT_ADDR:
+            self.inject_fault(value or None)
+        else:
+            self.object_width_mm = None if value == 0xFFFF else value / 10.0
 
     def _read(self, addr: int, count: int, fc: int) -> list[int] | None:
         if INPUT_ADDR <= addr and addr + count <= INPUT_ADDR + 3:

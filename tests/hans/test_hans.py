@@ -118,6 +118,8 @@ def test_linear_move_path_is_straight(robot):
     lambda T: offset(T, dx=1.5),                                    # outside in x
     lambda T: T @ np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1.0]]),   # tool sideways
     lambda T: np.full((4, 4), np.nan),
+    lambda T: np.diag([2.0, 2.0, 2.0, 1.0]) @ T,                   # not a rigid transform
+    lambda T: [[1, 2], [3]],                                        # malformed
 ])
 def test_workspace_refusal_is_never_sent(robot, server, make_target):
     q_before, pose_before, n_before = sim_state(server)
@@ -332,6 +334,10 @@ def test_cli_prints_port_and_serves():
         r.configure()
         r.activate()
         assert r.safety() is SafetyState.NORMAL
+        with socket.create_connection(("127.0.0.1", int(line[1])), timeout=2) as s:    # fault injection
+            s.sendall(b"SimFault,0,estop,;")
+            assert s.recv(100) == b"SimFault,OK,;"
+        assert r.safety() is SafetyState.ESTOP
         r.shutdown()
     finally:
         p.terminate()

@@ -176,6 +176,8 @@ def test_other_encodings_end_to_end(tmp_path, variant):
     lambda T: offset(T, dz=-0.6), lambda T: offset(T, dx=2.0),
     lambda T: T @ np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1.0]]),
     lambda T: np.full((4, 4), np.inf),
+    lambda T: T @ np.diag([1.0, 1.0, 3.0, 1.0]),                    # not a rigid transform
+    lambda T: "home",                                               # malformed
 ])
 def test_workspace_refusal_writes_nothing(cell, target):
     sim, _, robot = cell
@@ -323,17 +325,28 @@ def test_bad_map_refused_before_connecting(tmp_path):
 
 
 def test_cli_serves_map_and_rejects_bad_map(tmp_path):
-    p = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "modbus-robot", "--map", str(EXAMPLE), "--port", "0"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "modbus-robot", "--map", str(EXAMPLE), "--port", "0",
+                          "--control-port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         kind, port = p.stdout.readline().split()
-        assert kind == "PORT" and p.stdout.readline().strip() == "READY"
+        ckind, cport = p.stdout.readline().split()
+        assert kind == "PORT" and ckind == "CONTROL" and p.stdout.readline().strip() == "READY"
         r = ModbusRobot("cli", ModbusRobotConfig(type="modbus", port=int(port), register_map=str(EXAMPLE)), workspace=WS)
         r.configure()
         r.activate()
         T1 = offset(r.tcp_pose(), dz=-0.05)
         r.move_l(T1, speed=0.5, accel=2.0)
         assert np.linalg.norm(r.tcp_pose()[:3, 3] - T1[:3, 3]) < 1e-4
+        import socket
+        with socket.create_connection(("127.0.0.1", int(cport)), timeout=2) as c:
+            f = c.makefile("rw")
+            f.write("estop on\n")
+            f.flush()
+            assert f.readline().strip() == "OK"
+            assert r.safety() is SafetyState.ESTOP
+            f.write("teleport\n")
+            f.flush()
+            assert f.readline().startswith("ERR")
         r.shutdown()
     finally:
         p.terminate()

@@ -10,8 +10,8 @@ import pytest
 
 from cellctl.config import ConfigError, RobotiqConfig, parse_config
 from cellctl.drivers.gripper.robotiq_rtu import RobotiqFault, RobotiqGripper
-from cellctl.drivers.sim.robotiq import (FLT_NOT_ACTIVATED, FLT_OVERCURRENT, FLT_OVER_TEMPERATURE, PtyServer,
-                                         RobotiqSim, TcpServer)
+from cellctl.drivers.sim.robotiq import (FLT_NOT_ACTIVATED, FLT_OVER_TEMPERATURE, FLT_OVERCURRENT, SIM_FAULT_ADDR,
+                                         SIM_OBJECT_ADDR, PtyServer, RobotiqSim, TcpServer)
 from cellctl.errors import DeviceFault, DeviceUnavailable, MotionRefused
 
 ACT_TIME = 0.2
@@ -203,6 +203,14 @@ def test_cli_fake(mode):
         res = g.grip()
         assert res.holding
         assert abs(g.status()["width_m"] - 0.060) < 0.001
+        # the fake's sim-only control registers: raise an overcurrent fault from outside
+        g._client.write_register(SIM_FAULT_ADDR, FLT_OVERCURRENT, device_id=9)
+        with pytest.raises(RobotiqFault, match="0x0E"):
+            g.holding()
+        g._client.write_register(SIM_FAULT_ADDR, 0, device_id=9)
+        g._client.write_register(SIM_OBJECT_ADDR, 0xFFFF, device_id=9)     # take the object away
+        g.open()
+        assert not g.grip().holding
         g.shutdown()
     finally:
         p.terminate()
