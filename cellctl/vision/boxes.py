@@ -1,0 +1,1053 @@
+"""Box detection on pallets: every visible box of a known size in an organized depth image, as 6-DoF poses.
+
+Method (see docs/boxes.md):
+1. per-pixel normals from a smoothed depth image; pixels whose normal points "up" (top faces) or
+   horizontally towards the camera (front faces) and that are not on a depth step become seeds;
+2. seeds split at depth steps into connected planar regions; coplanar regions merge into one layer
+   plane (boxes touching without a gap form one region);
+3. each layer plane is rasterised in its own plane coordinates (aligned with the dominant edge
+   direction) by projecting every cell into the depth image: a cell is *on* the plane, *free*
+   (the ray sees something behind it: a gap, a drop, the floor), *occluded* (something in front)
+   or *unknown* (no depth, outside the image);
+4. rectangles of the known face size are placed greedily where they are covered by the plane,
+   contain no free cells and are bounded by free space, already placed boxes or seams; partial
+   boxes are accepted where the missing part is occluded or unknown; boxes next to unexplained
+   plane area (a bigger box) or whose measured edges disagree with the size are refused;
+5. each accepted box is refined on the raw points: plane refit (tilt), edge lines (yaw, centre).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from cellctl.frame import Intrinsics
+
+DEFAULTS = {
+    "max_tilt_deg": 25.0,      # face normal vs. expected direction (up / front), degrees
+    "min_visible": 0.6,        # fraction of a face that must be seen
+    "max_free": 0.05,          # fraction of a placed face that may see through (gaps, noise)
+    "min_support": 0.3,        # fraction of a face's free outline bounded by edges/neighbours/seams
+    "view": "auto",            # "auto" | "top" | "front"
+    "cell": None,              # raster cell (m); default from the pixel footprint
+    "plane_tol": 0.008,        # minimum on-plane tolerance (m); grows with the noise model
+    "size_tol": 0.02,          # measured edge length vs. requested size (m), plus 4 %
+    "max_range": 6.0,          # ignore depth beyond this (m)
+    "roi_base": None,          # optional [[xmin,ymin,zmin],[xmax,ymax,zmax]] crop in the base frame
+    "max_width": 800,          # images wider than this are processed at half resolution
+    "seams": True,             # use color / intensity edges as seams between touching boxes
+}
+
+
+@dataclass
+class BoxDetection:
+    """One detected box.
+
+    ``T``: 4x4 pose of the box frame (origin at the geometric centre, x along the length edge,
+    y along the width edge, z along the height edge pointing up) in the base frame when a
+    T_base_camera was given, else in the camera frame. ``size``: [l, w, h] metres. ``score`` in
+    [0, 1]. ``visible_fraction``: seen part of the detected face. ``face``: "top" or "front".
+    """
+
+    T: np.ndarray
+    size: np.ndarray
+    score: float
+    visible_fraction: float = 1.0
+    face: str = "top"
+    frame: str = "camera"
+    info: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"T": [[float(v) for v in row] for row in np.asarray(self.T)],
+                "size": [float(v) for v in self.size], "score": float(round(self.score, 4))}
+
+
+def _sigma(z):
+    """ToF-like depth noise model (m) at range z (m)."""
+    return 0.001 + 0.0015 * z
+
+
+def check_box_size(box_size) -> tuple[float, float, float]:
+    """Validate (L, W, H) in metres, L >= W > 0, H > 0; raise ValueError otherwise."""
+    try:
+        L, W, H = (float(v) for v in box_size)
+    except (TypeError, ValueError):
+        raise ValueError("box size must be three numbers L W H (metres)") from None
+    if not all(math.isfinite(v) and v > 0 for v in (L, W, H)):
+        raise ValueError(f"box size must be positive, got {L} {W} {H}")
+    if L < W:
+        raise ValueError(f"box size needs L >= W, got L={L} W={W}")
+    return L, W, H
+
+
+# ----------------------------------------------------------------------------- image geometry
+
+class _View:
+    """Depth image with rays, points, smoothed normals and edge maps (camera frame)."""
+
+    def __init__(self, depth, intr: Intrinsics, opts, gray=None):
+        z = np.asarray(depth, dtype=np.float32).copy()
+        z[~np.isfinite(z)] = 0
+        z[(z < 0) | (z > opts["max_range"])] = 0
+        self.intr = intr
+        self.h, self.w = z.shape
+        self.fx, self.fy, self.cx, self.cy = intr.fx, intr.fy, intr.cx, intr.cy
+        u = (np.arange(self.w, dtype=np.float32) - self.cx) / self.fx
+        v = (np.arange(self.h, dtype=np.float32) - self.cy) / self.fy
+        self.rx, self.ry = np.meshgrid(u, v)
+        self.z = z
+        self.valid = z > 0
+        # 3x3 median: removes most flying pixels and speckle, keeps steps
+        zm = cv2.medianBlur(z, 3)
+        zm[~self.valid] = 0
+        self.zm = zm
+        self.P = np.stack([self.rx * z, self.ry * z, z], axis=-1)
+        # smoothed depth by normalised box filter, then normals from central differences
+        k = 5 if self.w <= 800 else 7
+        wv = self.valid.astype(np.float32)
+        num = cv2.boxFilter(z, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(wv, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        zs = np.where(den > 0.7 * k * k, num / np.maximum(den, 1e-6), 0).astype(np.float32)
+        Ps = np.stack([self.rx * zs, self.ry * zs, zs], axis=-1)
+        s = 2
+        dx = np.zeros_like(Ps)
+        dy = np.zeros_like(Ps)
+        dx[:, s:-s] = Ps[:, 2 * s:] - Ps[:, :-2 * s]
+        dy[s:-s, :] = Ps[2 * s:, :] - Ps[:-2 * s, :]
+        n = np.cross(dy, dx)
+        nn = np.linalg.norm(n, axis=-1)
+        ok = (zs > 0) & (nn > 1e-12)
+        ok[:, :s] = ok[:, -s:] = False
+        ok[:s, :] = ok[-s:, :] = False
+        for sh in ((0, s), (0, -s), (s, 0), (-s, 0)):
+            ok &= np.roll(zs, sh, axis=(0, 1)) > 0
+        n = n / np.maximum(nn, 1e-12)[..., None]
+        self.n = n.astype(np.float32)
+        self.nvalid = ok
+        # depth steps: local 3x3 range of the median depth above a noise-dependent threshold
+        big = np.where(self.valid, zm, 1e3).astype(np.float32)
+        small = np.where(self.valid, zm, 0).astype(np.float32)
+        kern = np.ones((3, 3), np.uint8)
+        rng = cv2.dilate(small, kern) - cv2.erode(big, kern)
+        self.step = rng > np.maximum(0.012, 4 * _sigma(zm))
+        self.seam = None
+        if gray is not None and opts.get("seams", True):
+            g = np.asarray(gray)
+            if g.ndim == 3:
+                g = cv2.cvtColor(g.astype(np.uint8), cv2.COLOR_BGR2GRAY)
+            if g.dtype != np.uint8:
+                g = cv2.normalize(g.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+            g = cv2.GaussianBlur(g, (3, 3), 0)
+            med = float(np.median(g))
+            self.seam = cv2.Canny(g, max(10, 0.4 * med), max(30, 0.9 * med)) > 0
+
+    def project(self, X):
+        """N x 3 camera points -> integer pixel (u, v) and an in-image mask."""
+        Z = X[:, 2]
+        okz = Z > 1e-6
+        Zs = np.where(okz, Z, 1.0)
+        u = np.rint(self.fx * X[:, 0] / Zs + self.cx).astype(np.int64)
+        v = np.rint(self.fy * X[:, 1] / Zs + self.cy).astype(np.int64)
+        ok = okz & (u >= 0) & (u < self.w) & (v >= 0) & (v < self.h)
+        return np.where(ok, u, 0), np.where(ok, v, 0), ok
+
+
+def _fit_plane(P, iters=2):
+    """Least-squares plane through N x 3 points with residual trimming -> (n, c, rms, inlier mask)."""
+    keep = np.ones(len(P), bool)
+    for _ in range(iters + 1):
+        Q = P[keep]
+        m = Q.mean(axis=0)
+        _, _, vt = np.linalg.svd(Q - m, full_matrices=False)
+        n = vt[2]
+        r = (P - m) @ n
+        mad = np.median(np.abs(r[keep])) + 1e-6
+        new = np.abs(r) < max(3.0 * 1.4826 * mad, 0.002)
+        if new.sum() < 10 or np.array_equal(new, keep):
+            break
+        keep = new
+    r = (P[keep] - m) @ n
+    return n, float(n @ m), float(np.sqrt(np.mean(r ** 2))), keep
+
+
+def _dominant_dir(n, cand, init, thr_deg=20.0):
+    """Mean direction of the normals in ``cand`` near ``init`` (mode seeking)."""
+    d = np.asarray(init, float)
+    N = n[cand]
+    if len(N) > 40000:
+        N = N[:: len(N) // 40000 + 1]
+    for _ in range(6):
+        sel = N @ d > math.cos(math.radians(thr_deg))
+        if sel.sum() < 20:
+            break
+        m = N[sel].mean(axis=0)
+        d = m / np.linalg.norm(m)
+    return d
+
+
+# ----------------------------------------------------------------------------- layer planes
+
+@dataclass
+class _Layer:
+    n: np.ndarray          # outward normal (camera frame)
+    c: float               # n . p = c on the plane
+    pix: np.ndarray        # flat pixel indices of the seed regions
+    kind: str              # "top" | "front"
+
+
+def _layers(view: _View, d_face, kind, up, opts, face_min_area):
+    """Connected seed regions with normals near ``d_face`` -> merged coplanar layer planes."""
+    cos_t = math.cos(math.radians(opts["max_tilt_deg"]))
+    if kind == "top":
+        seed = view.nvalid & ((view.n @ d_face.astype(np.float32)) > cos_t)
+    else:
+        seed = view.nvalid & ((view.n @ d_face.astype(np.float32)) > cos_t)
+    seed &= ~view.step
+    if opts.get("_roi_mask") is not None:
+        seed &= opts["_roi_mask"]
+    ncomp, lab, stats, _ = cv2.connectedComponentsWithStats(seed.astype(np.uint8), connectivity=4)
+    zmed = view.zm
+    comps = []
+    flat_lab = lab.ravel()
+    order = np.argsort(flat_lab, kind="stable")
+    bounds = np.searchsorted(flat_lab[order], np.arange(ncomp + 1))
+    for i in range(1, ncomp):
+        area = stats[i, cv2.CC_STAT_AREA]
+        if area < 30:
+            continue
+        pix = order[bounds[i]:bounds[i + 1]]
+        zc = float(np.median(zmed.ravel()[pix[:: max(1, len(pix) // 200)]]))
+        fp = zc / view.fx
+        if area * fp * fp < 0.08 * face_min_area:
+            continue
+        sub = pix[:: max(1, len(pix) // 3000)]
+        P = view.P.reshape(-1, 3)[sub]
+        P = P[P[:, 2] > 0]
+        if len(P) < 20:
+            continue
+        nrm, c, rms, _ = _fit_plane(P)
+        if nrm @ d_face < 0:
+            nrm, c = -nrm, -c
+        if nrm @ d_face < cos_t:
+            continue
+        comps.append([nrm, c, pix, P.mean(axis=0), area])
+    comps.sort(key=lambda t: -t[4])
+    layers: list[list] = []
+    for nrm, c, pix, cen, area in comps:
+        tol = max(opts["plane_tol"], 3 * _sigma(cen[2]))
+        for L in layers:
+            if L[0] @ nrm > math.cos(math.radians(4.0)) and abs(L[0] @ cen - L[1]) < tol:
+                L[2].append(pix)
+                break
+        else:
+            layers.append([nrm, c, [pix]])
+    out = []
+    Pf = view.P.reshape(-1, 3)
+    for nrm, c, pixs in layers:
+        pix = np.concatenate(pixs)
+        if len(pixs) > 1:
+            sub = pix[:: max(1, len(pix) // 4000)]
+            nrm2, c2, _, _ = _fit_plane(Pf[sub][Pf[sub][:, 2] > 0])
+            if nrm2 @ nrm < 0:
+                nrm2, c2 = -nrm2, -c2
+            nrm, c = nrm2, c2
+        out.append(_Layer(nrm, c, pix, kind))
+    return out
+
+
+# ----------------------------------------------------------------------------- raster + tiling
+
+def _edge_angle(mask):
+    """Dominant edge direction (radians, modulo 90 deg) of a binary raster."""
+    f = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 2.5)
+    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.hypot(gx, gy)
+    sel = mag > 0.1 * mag.max() if mag.max() > 0 else mag > 0
+    ang = np.arctan2(gy[sel], gx[sel])
+    w = mag[sel]
+    nb = 180
+    a4 = np.mod(ang, np.pi / 2)
+    hist = np.bincount((a4 / (np.pi / 2) * nb).astype(int) % nb, weights=w, minlength=nb)
+    hist = np.convolve(np.r_[hist[-3:], hist, hist[:3]], np.ones(5) / 5, mode="same")[3:-3]
+    th0 = (int(np.argmax(hist)) + 0.5) / nb * (np.pi / 2)
+    # refine: circular mean of 4*angle over gradients near the peak
+    for win in (math.radians(8), math.radians(4)):
+        d = np.mod(ang - th0 + np.pi / 4, np.pi / 2) - np.pi / 4
+        near = np.abs(d) < win
+        if near.sum() < 10:
+            break
+        th0 = th0 + float(np.average(d[near], weights=w[near]))
+    return float(np.mod(th0, np.pi / 2))
+
+
+def _integral(a):
+    return cv2.integral(a.astype(np.uint8) if a.dtype == bool else a, sdepth=cv2.CV_32S)
+
+
+class _Raster:
+    """A layer plane rasterised in plane coordinates, each cell classified from the depth image."""
+
+    ON, FREE, OCC, UNK, OUT = 1, 2, 3, 0, 4
+
+    def __init__(self, view: _View, o, e1, e2, n, s_rng, t_rng, g, tol_fn):
+        self.o, self.e1, self.e2, self.n, self.g = o, e1, e2, n, g
+        self.s0, self.t0 = s_rng[0], t_rng[0]
+        nx = max(1, int(math.ceil((s_rng[1] - s_rng[0]) / g)))
+        ny = max(1, int(math.ceil((t_rng[1] - t_rng[0]) / g)))
+        self.nx, self.ny = nx, ny
+        s = self.s0 + (np.arange(nx) + 0.5) * g
+        t = self.t0 + (np.arange(ny) + 0.5) * g
+        S, Tt = np.meshgrid(s, t)
+        X = o + S.reshape(-1, 1) * e1 + Tt.reshape(-1, 1) * e2
+        u, v, ok = view.project(X)
+        zmeas = np.where(ok, view.zm[v, u], 0)
+        Z = X[:, 2]
+        tol = tol_fn(Z)
+        good = ok & (zmeas > 0)
+        dz = zmeas - Z
+        st = np.zeros(len(X), np.uint8)
+        st[good & (np.abs(dz) <= tol)] = self.ON
+        st[good & (dz > tol)] = self.FREE
+        st[good & (dz < -tol)] = self.OCC
+        st[~ok] = self.OUT
+        self.status = st.reshape(ny, nx)
+        self.seam = None
+        if view.seam is not None:
+            self.seam = (view.seam[v, u] & ok).reshape(ny, nx)
+        self.pix_u, self.pix_v = u.reshape(ny, nx), v.reshape(ny, nx)
+
+    def cell_to_plane(self, x, y):
+        return self.s0 + x * self.g, self.t0 + y * self.g
+
+
+def _rs(I, ya, yb, xa, xb, dy0, dx0, dy1, dx1):
+    """Sums over [Y+dy0:Y+dy1, X+dx0:X+dx1] for all Y in [ya, yb), X in [xa, xb) (integral image I)."""
+    return (I[ya + dy1:yb + dy1, xa + dx1:xb + dx1] - I[ya + dy0:yb + dy0, xa + dx1:xb + dx1]
+            - I[ya + dy1:yb + dy1, xa + dx0:xb + dx0] + I[ya + dy0:yb + dy0, xa + dx0:xb + dx0])
+
+
+def _tile(R: _Raster, options, opts, face_areas):
+    """Greedy placement of face rectangles (cells) on the raster -> list of placements."""
+    st = R.status
+    on = st == R.ON
+    # fill isolated single-cell holes (noise) of the on mask, but never over free cells
+    on = (cv2.morphologyEx(on.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0) & (st != R.FREE) | on
+    free = st == R.FREE
+    neutral = (st == R.OCC) | (st == R.UNK) | (st == R.OUT)
+    bw = 2
+    pad = max(max(o[0], o[1]) for o in options) + bw + 1
+    def P(a, val=0):
+        return np.pad(a.astype(np.uint8), pad, constant_values=val)
+    onP, freeP, neutP = P(on), P(free), P(neutral, 1)
+    occoutP = P((st == R.OCC) | (st == R.OUT), 1)
+    # free cells that are part of a line or an area (not isolated noise) block runs
+    nfree = cv2.boxFilter(freeP.astype(np.float32), -1, (3, 3), normalize=False)
+    hardfree = (freeP > 0) & (nfree >= 3)
+    seamP = P(R.seam & ~free) if R.seam is not None else None
+    taken = np.zeros_like(onP)
+    I_on, I_free, I_neut = _integral(onP), _integral(freeP), _integral(neutP)
+    I_seam = _integral(seamP) if seamP is not None else None
+    H, W = onP.shape
+    placements = []
+    min_vis, max_free, min_sup = opts["min_visible"], opts["max_free"], opts["min_support"]
+    # position ranges (top-left corners in padded coordinates) per option
+    ranges = []
+    for wx, wy, _ in options:
+        ranges.append((max(bw, pad - wy), min(H - wy - bw, H - pad) + 1, max(bw, pad - wx), min(W - wx - bw, W - pad) + 1))
+
+    m_min = min(min(o[0], o[1]) for o in options)
+    # lengths (cells) a row or column of boxes can take along x and along y
+    def combos(dims):
+        dims = sorted(set(dims))
+        out = {0.0}
+        lim = max(H, W)
+        frontier = [0.0]
+        while frontier:
+            nxt = []
+            for v in frontier:
+                for d in dims:
+                    u = v + d
+                    if u <= lim and u not in out:
+                        out.add(u)
+                        nxt.append(u)
+            frontier = nxt
+        return np.array(sorted(out))
+    comb_x = combos([o[0] for o in options])
+    comb_y = combos([o[1] for o in options])
+    slack = 0.005 / R.g
+
+    def run_maps(taken):
+        """Run lengths towards -y, +y, -x, +x of cells not blocked (by free space or boxes), and
+        of cells not blocked by anything (also occluded / unknown): a shorter second run means
+        the strip ends at an occluder or the image border (open-ended)."""
+        out = []
+        for blocked in (hardfree | (taken > 0), hardfree | (taken > 0) | (occoutP > 0)):
+            hh, ww = blocked.shape
+            yy = np.arange(hh)[:, None].repeat(ww, 1)
+            xx = np.arange(ww)[None, :].repeat(hh, 0)
+            last_up = np.maximum.accumulate(np.where(blocked, yy, -1), axis=0)
+            next_dn = np.minimum.accumulate(np.where(blocked, yy, hh)[::-1], axis=0)[::-1]
+            last_lf = np.maximum.accumulate(np.where(blocked, xx, -1), axis=1)
+            next_rt = np.minimum.accumulate(np.where(blocked, xx, ww)[:, ::-1], axis=1)[:, ::-1]
+            out.append((yy - last_up, next_dn - yy, xx - last_lf, next_rt - xx))
+        return out
+
+    def sliver(runs, oi, y, x):
+        """Number of sides beyond which the plane strip up to the next edge or box cannot be
+        filled by whole boxes (the placement would leave an unexplainable remainder)."""
+        wx, wy, _ = options[oi]
+        hard, anyb = runs
+        bad = 0
+        sides = ((0, (y - 1, slice(x, x + wx)), comb_y), (1, (y + wy, slice(x, x + wx)), comb_y),
+                 (2, (slice(y, y + wy), x - 1), comb_x), (3, (slice(y, y + wy), x + wx), comb_x))
+        for k, ix, comb in sides:
+            rh = float(np.median(hard[k][ix]))
+            ra = float(np.median(anyb[k][ix]))
+            if ra < rh - 2:
+                continue      # open-ended: the strip runs into an occluder / unknown area
+            if rh <= 3:
+                continue
+            tol = 2 + slack * (rh / max(1, m_min))
+            if np.min(np.abs(comb - rh)) > tol:
+                bad += 1
+            if opts.get("_debug") == 2:
+                print("  side", k, "rh", round(rh, 1), "ra", round(ra, 1), "tol", round(tol, 1), "near", comb[np.argmin(np.abs(comb - rh))])
+        return bad
+
+    runs = [run_maps(taken)]
+
+    def scores(oi, I_tk, ya, yb, xa, xb):
+        wx, wy, _ = options[oi]
+        A = wx * wy
+        vis = _rs(I_on, ya, yb, xa, xb, 0, 0, wy, wx) / A
+        tk = _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) / A
+        fr = _rs(I_free, ya, yb, xa, xb, 1, 1, wy - 1, wx - 1) / max(1, (wx - 2) * (wy - 2))
+        sup = np.zeros(vis.shape)
+        cnt = np.zeros(vis.shape)
+        for (dy0, dx0, dy1, dx1) in ((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0), (0, wx, wy, wx + bw)):
+            tot = (dy1 - dy0) * (dx1 - dx0)
+            ne = _rs(I_neut, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+            bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1) + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+            if I_seam is not None:
+                bd = bd + 0.5 * _rs(I_seam, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+            sup += np.minimum(bd, tot - ne)
+            cnt += tot - ne
+        support = np.where(cnt > 0, sup / np.maximum(cnt, 1), 0.0)
+        ok = (vis >= phase_vis[0]) & (tk <= 0.03) & (fr <= max_free) & (support >= min_sup)
+        ok &= ~crossed[oi][ya - ranges[oi][0]:yb - ranges[oi][0], xa - ranges[oi][2]:xb - ranges[oi][2]]
+        return np.where(ok, support + 0.5 * vis + 0.1 * (1 - fr) + 1.0, -1.0), vis, support
+
+    # rectangles crossed by a line of free cells (a visible seam between two boxes) are refused
+    from scipy.ndimage import maximum_filter1d
+    fr2 = np.maximum(freeP, np.maximum(np.roll(freeP, 1, 0), np.roll(freeP, 1, 1))).astype(np.int32)
+    Ivert = np.concatenate([np.zeros((1, W), np.int32), np.cumsum(fr2, 0)], 0)
+    Ihorz = np.concatenate([np.zeros((H, 1), np.int32), np.cumsum(fr2, 1)], 1)
+    crossed = []
+    for oi, (wx, wy, _) in enumerate(options):
+        ya, yb, xa, xb = ranges[oi]
+        if yb <= ya or xb <= xa:
+            crossed.append(None)
+            continue
+        colsum = (Ivert[wy:, :] - Ivert[:-wy, :])[ya:yb]          # rows Y..Y+wy, every column
+        m = 4
+        cm = maximum_filter1d(colsum, size=max(1, wx - 2 * m), axis=1, origin=-((max(1, wx - 2 * m)) // 2))
+        cross_c = cm[:, xa + m:xb + m] > 0.5 * wy
+        rowsum = (Ihorz[:, wx:] - Ihorz[:, :-wx])[:, xa:xb]
+        rm = maximum_filter1d(rowsum, size=max(1, wy - 2 * m), axis=0, origin=-((max(1, wy - 2 * m)) // 2))
+        cross_r = rm[ya + m:yb + m, :] > 0.5 * wx
+        crossed.append(cross_c | cross_r)
+
+    phase_vis = [max(min_vis, 0.95)]
+    I_tk = _integral(taken)
+    maps = []
+    for oi in range(len(options)):
+        ya, yb, xa, xb = ranges[oi]
+        if yb <= ya or xb <= xa:
+            maps.append(None)
+            continue
+        maps.append(list(scores(oi, I_tk, ya, yb, xa, xb)))
+    for _ in range(400):
+        # lazy greedy: the sliver penalty only lowers a score, so evaluate it on the best first
+        cands = []
+        for oi, m in enumerate(maps):
+            if m is None:
+                continue
+            flat = m[0].ravel()
+            k = min(3000, flat.size)
+            idx = np.argpartition(-flat, k - 1)[:k]
+            for j in idx:
+                if flat[j] > 0:
+                    cands.append((float(flat[j]), oi, int(j)))
+        cands.sort(key=lambda c: -c[0])
+        best = None
+        for sc0, oi, j in cands:
+            if best is not None and sc0 <= best[0]:
+                break
+            ya, yb, xa, xb = ranges[oi]
+            ky, kx = divmod(j, maps[oi][0].shape[1])
+            y, x = ky + ya, kx + xa
+            pen = 0.6 * sliver(runs[0], oi, y, x)
+            if best is None or sc0 - pen > best[0]:
+                best = (sc0 - pen, oi, y, x, float(maps[oi][1][ky, kx]), float(maps[oi][2][ky, kx]))
+        if best is None:
+            if phase_vis[0] > min_vis:
+                # second phase: partly visible boxes, once every fully visible one is placed
+                phase_vis[0] = min_vis
+                for oi in range(len(options)):
+                    ya, yb, xa, xb = ranges[oi]
+                    if maps[oi] is not None:
+                        maps[oi] = list(scores(oi, I_tk, ya, yb, xa, xb))
+                continue
+            break
+        if opts.get("_debug"):
+            print("pick", [(round(c[0], 3), c[1], divmod(c[2], maps[c[1]][0].shape[1])) for c in cands[:4]], "->", best[:4])
+        _, oi, y, x, vis, support = best
+        wx, wy, kind = options[oi]
+        taken[y:y + wy, x:x + wx] = 1
+        placements.append({"opt": oi, "x": x - pad, "y": y - pad, "wx": wx, "wy": wy, "kind": kind,
+                           "vis": vis, "support": support})
+        I_tk = _integral(taken)
+        runs[0] = run_maps(taken)
+        # only positions whose rectangle or band touches the new box change
+        for oj, m in enumerate(maps):
+            if m is None:
+                continue
+            wxj, wyj, _ = options[oj]
+            ya, yb, xa, xb = ranges[oj]
+            y0, y1 = max(ya, y - wyj - bw), min(yb, y + wy + bw + 1)
+            x0, x1 = max(xa, x - wxj - bw), min(xb, x + wx + bw + 1)
+            if y1 <= y0 or x1 <= x0:
+                continue
+            sc, vi, su = scores(oj, I_tk, y0, y1, x0, x1)
+            m[0][y0 - ya:y1 - ya, x0 - xa:x1 - xa] = sc
+            m[1][y0 - ya:y1 - ya, x0 - xa:x1 - xa] = vi
+            m[2][y0 - ya:y1 - ya, x0 - xa:x1 - xa] = su
+    # boxes next to unexplained plane area (part of a bigger box, or a wrong-size box) are refused
+    tk = taken[pad:-pad, pad:-pad].astype(bool)
+    left = on & ~tk
+    left = cv2.morphologyEx(left.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)) > 0
+    nl, lab, stats, _ = cv2.connectedComponentsWithStats(left.astype(np.uint8), connectivity=4)
+    bad = np.zeros_like(left)
+    amin = min(face_areas) / (R.g * R.g)
+    neutral_d = cv2.dilate(((st == R.OCC) | (st == R.OUT)).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    for i in range(1, nl):
+        if stats[i, cv2.CC_STAT_AREA] < 0.08 * amin:
+            continue
+        comp = lab == i
+        if (comp & neutral_d).sum() > 0.02 * comp.sum():
+            continue   # may be an occluded box: explained
+        bad |= comp
+    if bad.any():
+        badd = cv2.dilate(bad.astype(np.uint8), np.ones((2 * bw + 1, 2 * bw + 1), np.uint8)) > 0
+        keep = []
+        for p in placements:
+            x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
+            x0, y0 = max(0, x - bw), max(0, y - bw)
+            ring = badd[y0:y + wy + bw, x0:x + wx + bw].sum()
+            per = 2 * (wx + wy) * bw
+            if ring > 0.1 * per:
+                continue
+            keep.append(p)
+        if opts.get("_debug"):
+            print("tiling: refused", len(placements) - len(keep), "of", len(placements), "next to unexplained area")
+            R.debug_placements = placements
+            R.debug_bad = bad
+        placements = keep
+    return placements
+
+
+# ----------------------------------------------------------------------------- refinement
+
+def _edge_profile(s, t, side, fp):
+    """Per-bin extreme of s along t for one side: (t_bins, s_extreme)."""
+    if len(s) < 10:
+        return None
+    tb = np.floor(t / fp).astype(np.int64)
+    tb -= tb.min()
+    key = np.argsort(tb, kind="stable")
+    tb, ss, tt = tb[key], s[key], t[key]
+    uniq, start = np.unique(tb, return_index=True)
+    if len(uniq) < 5:
+        return None
+    ext = np.maximum.reduceat(ss, start) if side > 0 else np.minimum.reduceat(ss, start)
+    tm = np.add.reduceat(tt, start) / np.diff(np.r_[start, len(tt)])
+    return tm, ext
+
+
+def _robust_line(t, s):
+    """s = a + b t, robust to outliers -> (a, b, inlier count)."""
+    A = np.stack([np.ones_like(t), t], 1)
+    keep = np.ones(len(t), bool)
+    coef = np.zeros(2)
+    for _ in range(3):
+        if keep.sum() < 4:
+            break
+        coef, *_ = np.linalg.lstsq(A[keep], s[keep], rcond=None)
+        r = s - A @ coef
+        mad = np.median(np.abs(r[keep])) + 1e-5
+        keep = np.abs(r) < 3 * 1.4826 * mad + 1e-4
+    return float(coef[0]), float(coef[1]), int(keep.sum())
+
+
+def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_rects):
+    """Refine one placement on raw points; returns a dict with the face frame or None to refuse."""
+    g = R.g
+    a, b = dims                       # face extent along e1 (s) and e2 (t), metres
+    s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
+    s_c, t_c = s_lo + a / 2, t_lo + b / 2
+    e1, e2, n, o = R.e1, R.e2, layer_n, R.o
+    # raw on-plane pixels inside the rectangle's image footprint (plus a margin)
+    corners = np.array([o + (s_c + da * (a / 2 + 3 * g)) * e1 + (t_c + db * (b / 2 + 3 * g)) * e2
+                        for da in (-1, 1) for db in (-1, 1)])
+    Zc = corners[:, 2]
+    if np.any(Zc <= 0):
+        return None
+    uu = view.fx * corners[:, 0] / Zc + view.cx
+    vv = view.fy * corners[:, 1] / Zc + view.cy
+    u0, u1 = int(max(0, np.floor(uu.min()))), int(min(view.w, np.ceil(uu.max()) + 1))
+    v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
+    if u1 - u0 < 3 or v1 - v0 < 3:
+        return None
+    Pz = view.P[v0:v1, u0:u1].reshape(-1, 3)
+    zc = Pz[:, 2]
+    ok = zc > 0
+    Pz = Pz[ok]
+    dist = Pz @ n - (n @ o)
+    on = np.abs(dist) <= tol_fn(Pz[:, 2])
+    Pz = Pz[on]
+    if len(Pz) < 30:
+        return None
+    rel = Pz - o
+    s = rel @ e1
+    t = rel @ e2
+    inside = (np.abs(s - s_c) <= a / 2 + 1.5 * g) & (np.abs(t - t_c) <= b / 2 + 1.5 * g)
+    # other placed rectangles (touching neighbours) are not part of this box
+    for (os_c, ot_c, oa, ob) in taken_rects:
+        inside &= ~((np.abs(s - os_c) < oa / 2 - 0.5 * g) & (np.abs(t - ot_c) < ob / 2 - 0.5 * g))
+    s, t, Pin = s[inside], t[inside], Pz[inside]
+    if len(s) < 30:
+        return None
+    # plane refit on the inner part (tilt)
+    core = (np.abs(s - s_c) <= 0.4 * a) & (np.abs(t - t_c) <= 0.4 * b)
+    Pc = Pin[core] if core.sum() >= 30 else Pin
+    if len(Pc) > 4000:
+        Pc = Pc[:: len(Pc) // 4000 + 1]
+    nb, cb, rms, _ = _fit_plane(Pc)
+    if nb @ n < 0:
+        nb, cb = -nb, -cb
+    fp = float(np.median(Pin[:, 2])) / view.fx
+    # which sides are real edges (free band beyond them)?
+    st = R.status
+    x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
+    def band_free(y0, y1, x0, x1):
+        y0, y1, x0, x1 = max(0, y0), min(R.ny, y1), max(0, x0), min(R.nx, x1)
+        if y1 <= y0 or x1 <= x0:
+            return 0.0
+        blk = st[y0:y1, x0:x1]
+        return float((blk == R.FREE).mean())
+    sides = {"s-": band_free(y, y + wy, x - 3, x), "s+": band_free(y, y + wy, x + wx, x + wx + 3),
+             "t-": band_free(y - 3, y, x, x + wx), "t+": band_free(y + wy, y + wy + 3, x, x + wx)}
+    edges = {}
+    phis, wts = [], []
+    # sides: along s (edge lines parallel to e2) and along t (parallel to e1)
+    for key, side in (("s-", -1), ("s+", 1), ("t-", -1), ("t+", 1)):
+        if sides[key] < 0.5:
+            continue
+        if key[0] == "s":
+            sel = np.abs(t - t_c) <= 0.4 * b
+            near = (s - s_c) * side > 0
+            prof = _edge_profile(s[sel & near], t[sel & near], side, fp)
+        else:
+            sel = np.abs(s - s_c) <= 0.4 * a
+            near = (t - t_c) * side > 0
+            prof = _edge_profile(t[sel & near], s[sel & near], side, fp)
+        if prof is None:
+            continue
+        along, ext = prof
+        ia, ib, cnt = _robust_line(along - along.mean(), ext)
+        if cnt < 5:
+            continue
+        edges[key] = ia + side * 0.5 * fp
+        if opts.get("_debug"):
+            print("side", key, sides[key], "edge", round(edges[key], 4), "raster", round((s_lo if key == "s-" else s_lo + a if key == "s+" else t_lo if key == "t-" else t_lo + b), 4))
+        phis.append(-math.atan(ib) if key[0] == "s" else math.atan(ib))
+        wts.append(cnt)
+    phi = float(np.average(phis, weights=wts)) if phis else 0.0
+    tol = tol_fn(np.array([float(np.median(Pin[:, 2]))]))[0]
+    fit = max(0.0, 1.0 - rms / tol)
+    return {"edges": edges, "phi": phi, "n": nb, "c": cb, "rms": rms, "fit": fit}
+
+
+def _solve_centres(placements, meas, faces, R):
+    """Least-squares face centres (s, t) of the boxes of one layer from measured edges, touching
+    neighbours (shared seams) and the raster positions."""
+    n = len(placements)
+    out = np.zeros((n, 2))
+    tol_c = max(3, int(round(0.03 / R.g)))
+    for axis, (lo_key, hi_key) in enumerate((("s-", "s+"), ("t-", "t+"))):
+        rows, rhs, wts = [], [], []
+        for i, p in enumerate(placements):
+            a = faces[p["opt"]][axis]
+            c0 = R.cell_to_plane(p["x"], p["y"])[axis] + a / 2
+            e = meas[i]["edges"]
+            row = np.zeros(n)
+            row[i] = 1
+            rows.append(row); rhs.append(c0); wts.append(0.05)
+            if lo_key in e:
+                rows.append(row); rhs.append(e[lo_key] + a / 2); wts.append(1.0)
+            if hi_key in e:
+                rows.append(row); rhs.append(e[hi_key] - a / 2); wts.append(1.0)
+        # touching neighbours along this axis: centre distance = half sizes sum
+        for i, p in enumerate(placements):
+            for j, q in enumerate(placements):
+                if i == j:
+                    continue
+                if axis == 0:
+                    touch = abs(p["x"] + p["wx"] - q["x"]) <= tol_c
+                    ov = min(p["y"] + p["wy"], q["y"] + q["wy"]) - max(p["y"], q["y"])
+                    span = min(p["wy"], q["wy"])
+                else:
+                    touch = abs(p["y"] + p["wy"] - q["y"]) <= tol_c
+                    ov = min(p["x"] + p["wx"], q["x"] + q["wx"]) - max(p["x"], q["x"])
+                    span = min(p["wx"], q["wx"])
+                if not touch or ov < 0.3 * span:
+                    continue
+                if (axis == 0 and "s+" in meas[i]["edges"] and "s-" in meas[j]["edges"]) or \
+                   (axis == 1 and "t+" in meas[i]["edges"] and "t-" in meas[j]["edges"]):
+                    continue      # a visible gap: both edges measured, no seam constraint
+                ai, aj = faces[p["opt"]][axis], faces[q["opt"]][axis]
+                row = np.zeros(n)
+                row[j], row[i] = 1, -1
+                rows.append(row); rhs.append((ai + aj) / 2); wts.append(0.5)
+        A = np.array(rows) * np.array(wts)[:, None]
+        bvec = np.array(rhs) * np.array(wts)
+        sol, *_ = np.linalg.lstsq(A, bvec, rcond=None)
+        out[:, axis] = sol
+    return out
+
+
+# ----------------------------------------------------------------------------- main entry
+
+def _up_in_camera(T_base_camera):
+    return np.asarray(T_base_camera, float)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+
+
+def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, color=None,
+                 intensity=None, **opts) -> list[BoxDetection]:
+    """Detect every visible box of size ``box_size`` = (L, W, H) metres (L >= W) in a depth image.
+
+    ``depth_m``: organized H x W depth in metres along z (0 or NaN invalid); ``intr``: its pinhole
+    intrinsics (must match the image size); ``T_base_camera``: optional 4x4 camera pose in the
+    robot base frame (z up) -> poses in the base frame, "up" = base +z; without it poses are in
+    the camera frame and "up" is the normal of the seen top faces (towards the camera).
+    ``color`` (H x W x 3 BGR) or ``intensity`` (H x W): optional, their edges help split touching
+    boxes. ``opts``: see DEFAULTS. Returns detections sorted by descending height, then score.
+    """
+    o = dict(DEFAULTS)
+    unknown = {k for k in opts if k not in DEFAULTS and not k.startswith("_")}
+    if unknown:
+        raise ValueError(f"unknown detect_boxes options: {', '.join(sorted(unknown))}")
+    o.update(opts)
+    L, W, H = check_box_size(box_size)
+    depth = np.asarray(depth_m)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a 2-D image, got shape {depth.shape}")
+    if depth.shape != (intr.height, intr.width):
+        raise ValueError(f"depth image is {depth.shape[1]}x{depth.shape[0]} but intrinsics say "
+                         f"{intr.width}x{intr.height}")
+    gray = color if color is not None else intensity
+    if gray is not None and np.asarray(gray).shape[:2] != depth.shape:
+        raise ValueError("color/intensity image size does not match the depth image")
+    T_bc = None
+    if T_base_camera is not None:
+        T_bc = np.asarray(T_base_camera, float)
+        if T_bc.shape != (4, 4):
+            raise ValueError("T_base_camera must be 4x4")
+    t0 = time.perf_counter()
+    # large images: every second pixel (exact intrinsics for the subsampled grid)
+    if depth.shape[1] > o["max_width"]:
+        depth = depth[::2, ::2]
+        intr = Intrinsics(depth.shape[1], depth.shape[0], intr.fx / 2, intr.fy / 2, intr.cx / 2, intr.cy / 2)
+        if gray is not None:
+            gray = np.asarray(gray)[::2, ::2]
+    view = _View(depth, intr, o, gray)
+    if o["roi_base"] is not None and T_bc is not None:
+        lo, hi = (np.asarray(v, float) for v in o["roi_base"])
+        Pb = view.P.reshape(-1, 3) @ T_bc[:3, :3].T + T_bc[:3, 3]
+        o["_roi_mask"] = np.all((Pb >= lo) & (Pb <= hi), axis=1).reshape(view.h, view.w)
+    tol_fn = lambda Z: np.maximum(o["plane_tol"], 3.0 * _sigma(np.asarray(Z)))  # noqa: E731
+
+    # which faces to look for
+    jobs = []
+    if T_bc is not None:
+        up = _up_in_camera(T_bc)
+        axis_angle = math.degrees(math.acos(np.clip(-up[2], -1, 1)))   # optical axis vs. straight down
+        view_mode = o["view"]
+        if view_mode == "auto":
+            view_mode = "top" if axis_angle < 50 else "both"
+        if view_mode in ("top", "both"):
+            jobs.append(("top", up))
+        if view_mode in ("front", "both"):
+            horiz = view.nvalid & (np.abs(view.n @ up.astype(np.float32)) < math.sin(math.radians(o["max_tilt_deg"])))
+            f0 = np.array([0.0, 0.0, -1.0])
+            f0 = f0 - (f0 @ up) * up
+            if np.linalg.norm(f0) > 1e-6 and horiz.sum() > 100:
+                f = _dominant_dir(view.n, horiz, f0 / np.linalg.norm(f0), 30.0)
+                f = f - (f @ up) * up
+                jobs.append(("front", f / np.linalg.norm(f)))
+    else:
+        up = None
+        cand = view.nvalid & (view.n[..., 2] < -0.3)
+        if cand.sum() < 100:
+            return []
+        d = _dominant_dir(view.n, cand, np.array([0.0, 0.0, -1.0]), 25.0)
+        d = _dominant_dir(view.n, cand, d, 12.0)
+        jobs.append(("top", d))
+
+    dets: list[BoxDetection] = []
+    for kind, d_face in jobs:
+        if kind == "top":
+            faces = [(L, W, "L")] if L == W else [(L, W, "L"), (W, L, "W")]
+            depth_off = {"L": H, "W": H}
+            face_areas = [L * W]
+        else:
+            faces = [(L, H, "L"), (W, H, "W")] if L != W else [(L, H, "L")]
+            depth_off = {"L": W, "W": L}
+            face_areas = [L * H, W * H]
+        layers = _layers(view, d_face, kind, up, o, min(face_areas))
+        # floor: the lowest large plane along up, far below everything else
+        if kind == "top" and len(layers) > 1 and up is not None:
+            hts = np.array([ly.n @ up * 0 + ly.c * (ly.n @ d_face) for ly in layers])
+            hts = np.array([np.median(view.P.reshape(-1, 3)[ly.pix[:: max(1, len(ly.pix) // 500)]] @ up)
+                            for ly in layers])
+            k = int(np.argmin(hts))
+            sizes = np.array([len(ly.pix) for ly in layers])
+            if sizes[k] > 0.2 * sizes.sum() and hts[k] < np.sort(hts)[1] - 0.05:
+                layers.pop(k)
+        for ly in layers:
+            dets.extend(_detect_on_layer(view, ly, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas))
+    # one box seen through two faces (front + top): keep the better one
+    dets.sort(key=lambda d: -d.score)
+    kept: list[BoxDetection] = []
+    for dd in dets:
+        if all(np.linalg.norm(dd.T[:3, 3] - k.T[:3, 3]) > 0.5 * min(W, H) for k in kept):
+            kept.append(dd)
+    for dd in kept:
+        dd.size = np.array([L, W, H])
+        if T_bc is not None:
+            dd.T = T_bc @ dd.T
+            dd.frame = "base"
+        dd.info["time_ms"] = (time.perf_counter() - t0) * 1e3
+    ref_up = np.array([0.0, 0.0, 1.0]) if T_bc is not None else None
+    kept.sort(key=lambda d: (-(d.T[:3, 3] @ ref_up) if ref_up is not None else d.T[2, 3], -d.score))
+    return kept
+
+
+def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas):
+    n = ly.n
+    Pf = view.P.reshape(-1, 3)
+    pts = Pf[ly.pix[:: max(1, len(ly.pix) // 20000)]]
+    pts = pts[pts[:, 2] > 0]
+    if len(pts) < 20:
+        return []
+    o_pt = pts.mean(axis=0)
+    o_pt = o_pt - (n @ o_pt - ly.c) * n
+    zc = float(np.median(pts[:, 2]))
+    fp = zc / view.fx
+    g = o["cell"] or float(np.clip(1.3 * fp, 0.003, 0.012))
+    # in-plane basis
+    if kind == "front":
+        e2 = up - (up @ n) * n
+        e2 /= np.linalg.norm(e2)
+        e1 = np.cross(e2, n)
+    else:
+        ref = np.array([1.0, 0.0, 0.0])
+        e1 = ref - (ref @ n) * n
+        if np.linalg.norm(e1) < 1e-3:
+            ref = np.array([0.0, 1.0, 0.0])
+            e1 = ref - (ref @ n) * n
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+    rel = pts - o_pt
+    s, t = rel @ e1, rel @ e2
+    if kind == "top":
+        # dominant edge direction from a coarse raster of the seed points
+        gc = max(g, 0.005)
+        ix = ((s - s.min()) / gc).astype(int)
+        iy = ((t - t.min()) / gc).astype(int)
+        if ix.max() * iy.max() > 4e6:
+            return []
+        M = np.zeros((iy.max() + 1, ix.max() + 1), np.uint8)
+        M[iy, ix] = 1
+        M = cv2.morphologyEx(M, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        th = _edge_angle(M)
+        e1, e2 = math.cos(th) * e1 + math.sin(th) * e2, -math.sin(th) * e1 + math.cos(th) * e2
+        s, t = rel @ e1, rel @ e2
+    dmax = max(max(f[0], f[1]) for f in faces)
+    s_rng = (float(s.min()) - 0.5 * dmax, float(s.max()) + 0.5 * dmax)
+    t_rng = (float(t.min()) - 0.5 * dmax, float(t.max()) + 0.5 * dmax)
+    ncell = (s_rng[1] - s_rng[0]) * (t_rng[1] - t_rng[0]) / (g * g)
+    if ncell > 300000:
+        g = g * math.sqrt(ncell / 300000)
+    R = _Raster(view, o_pt, e1, e2, n, s_rng, t_rng, g, tol_fn)
+    options = []
+    for a, b, tag in faces:
+        options.append((max(3, int(round(a / g))), max(3, int(round(b / g))), tag))
+    placements = _tile(R, options, o, face_areas)
+    out = []
+    rects = []
+    for p in placements:
+        a, b, tag = faces[p["opt"]]
+        s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
+        rects.append((s_lo + a / 2, t_lo + b / 2, a, b))
+    meas, kept = [], []
+    for i, p in enumerate(placements):
+        a, b, tag = faces[p["opt"]]
+        others = rects[:i] + rects[i + 1:]
+        r = _refine_box(view, R, p, (a, b), n, tol_fn, o, others)
+        if r is not None:
+            meas.append(r)
+            kept.append(p)
+    if not kept:
+        return []
+    centres = _solve_centres(kept, meas, faces, R)
+    size_tol = o["size_tol"]
+    for p, r, (s_c, t_c) in zip(kept, meas, centres):
+        a, b, tag = faces[p["opt"]]
+        e = r["edges"]
+        # measured edge lengths must agree with the requested size
+        if "s-" in e and "s+" in e and abs(e["s+"] - e["s-"] - a) > size_tol + 0.04 * a:
+            continue
+        if "t-" in e and "t+" in e and abs(e["t+"] - e["t-"] - b) > size_tol + 0.04 * b:
+            continue
+        nb, cb, phi = r["n"], r["c"], r["phi"]
+        c1 = R.o + s_c * R.e1 + t_c * R.e2
+        c1 = c1 - (nb @ c1 - cb) * nb
+        f1 = math.cos(phi) * R.e1 + math.sin(phi) * R.e2
+        f1 = f1 - (f1 @ nb) * nb
+        f1 /= np.linalg.norm(f1)
+        f2 = np.cross(nb, f1)
+        r = dict(r, center=c1, f1=f1, f2=f2, n_edges=len(e))
+        zb = r["n"]
+        if kind == "top":
+            x_ax = r["f1"] if tag == "L" else r["f2"]
+            # deterministic sign: x towards the camera's reference direction
+            ref = np.array([1.0, 0.0, 0.0])
+            if abs(a - b) < 1e-9:
+                # square footprint: the in-plane axis closest to the reference
+                x_ax = max([r["f1"], r["f2"], -r["f1"], -r["f2"]], key=lambda v: v @ ref)
+            elif x_ax @ ref < 0:
+                x_ax = -x_ax
+            z_ax = zb
+            y_ax = np.cross(z_ax, x_ax)
+            center = r["center"] - z_ax * depth_off[tag] / 2
+        else:
+            z_ax = r["f2"] / np.linalg.norm(r["f2"])
+            if tag == "L":
+                x_ax = r["f1"]
+                y_ax = np.cross(z_ax, x_ax)
+            else:
+                y_ax = r["f1"]
+                x_ax = np.cross(y_ax, z_ax)
+            center = r["center"] - zb * depth_off[tag] / 2
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 2] = x_ax, y_ax, z_ax
+        T[:3, 3] = center
+        score = float(np.clip(0.45 * p["vis"] + 0.35 * min(1.0, p["support"]) + 0.2 * r["fit"], 0, 1))
+        out.append(BoxDetection(T=T, size=np.zeros(3), score=score, visible_fraction=float(min(1.0, p["vis"])),
+                                face=kind, info={"edges": r["n_edges"], "support": p["support"]}))
+    return out
+
+
+def _fit_pinhole(uv, P):
+    """Pinhole intrinsics (fx, fy, cx, cy) from grid positions and camera-frame points."""
+    ok = P[:, 2] > 1e-6
+    ax, ay = P[ok, 0] / P[ok, 2], P[ok, 1] / P[ok, 2]
+    A = np.stack([ax, np.ones_like(ax)], 1)
+    (fx, cx), *_ = np.linalg.lstsq(A, uv[ok, 0], rcond=None)
+    A = np.stack([ay, np.ones_like(ay)], 1)
+    (fy, cy), *_ = np.linalg.lstsq(A, uv[ok, 1], rcond=None)
+    return float(fx), float(fy), float(cx), float(cy)
+
+
+def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None, resolution=None,
+                          **opts) -> list[BoxDetection]:
+    """Detect boxes of ``box_size`` (L, W, H metres) in a point cloud (N x 3, metres).
+
+    ``organized``: optional (height, width, grid_index) of an organized camera-frame cloud (e.g. an
+    organized PCD): the depth image and the pinhole intrinsics are then recovered exactly.
+    Otherwise the cloud is rendered into a virtual depth camera: at the origin looking along +z
+    when the points look like a camera frame (nearly all z > 0) and no ``T_base_cloud`` is given,
+    else straight down from above the cloud along the base's -z. ``T_base_cloud`` (4x4) maps the
+    cloud's frame to the robot base (z up); poses are then in the base frame, else in the cloud's
+    frame. ``resolution``: virtual pixel pitch (m) at the median range, default the point spacing.
+    """
+    L, W, H = check_box_size(box_size)
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    fin = np.all(np.isfinite(P), axis=1)
+    if organized is not None:
+        h, w, idx = organized
+        idx = np.asarray(idx)[fin]
+        P = P[fin]
+        if len(P) < 100:
+            return []
+        uv = np.stack([idx % w, idx // w], 1).astype(np.float64)
+        fx, fy, cx, cy = _fit_pinhole(uv, P)
+        if fx > 0 and fy > 0:
+            depth = np.zeros((h, w), np.float32)
+            depth.reshape(-1)[idx] = np.where(P[:, 2] > 0, P[:, 2], 0)
+            intr = Intrinsics(int(w), int(h), fx, fy, cx, cy)
+            return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_base_cloud, **opts)
+    P = P[fin]
+    if len(P) < 100:
+        return []
+    camera_like = T_base_cloud is None and np.mean(P[:, 2] > 0.05) > 0.95
+    if camera_like:
+        T_cloud_virt = np.eye(4)
+    else:
+        T_bc = np.eye(4) if T_base_cloud is None else np.asarray(T_base_cloud, float)
+        Pb = P @ T_bc[:3, :3].T + T_bc[:3, 3]
+        lo, hi = Pb.min(axis=0), Pb.max(axis=0)
+        ctr = 0.5 * (lo + hi)
+        height = max(1.0, 1.2 * float(np.max(hi[:2] - lo[:2])))
+        # virtual camera looking straight down: x along base x, y along base -y, z along -z
+        T_base_virt = np.eye(4)
+        T_base_virt[:3, :3] = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])
+        T_base_virt[:3, 3] = [ctr[0], ctr[1], hi[2] + height]
+        T_cloud_virt = np.linalg.inv(T_bc) @ T_base_virt
+    Tv = np.linalg.inv(T_cloud_virt)
+    Q = P @ Tv[:3, :3].T + Tv[:3, 3]
+    Q = Q[Q[:, 2] > 0.05]
+    if len(Q) < 100:
+        return []
+    zmed = float(np.median(Q[:, 2]))
+    if resolution is None:
+        from scipy.spatial import cKDTree
+        sub = Q[:: max(1, len(Q) // 20000)]
+        dd, _ = cKDTree(sub).query(sub, k=2)
+        # spacing of the full cloud on a surface scales with 1/sqrt(density)
+        resolution = float(np.median(dd[:, 1])) * math.sqrt(len(sub) / len(Q))
+    f = zmed / max(resolution, 1e-4)
+    ax, ay = Q[:, 0] / Q[:, 2], Q[:, 1] / Q[:, 2]
+    x0, x1 = float(ax.min()), float(ax.max())
+    y0, y1 = float(ay.min()), float(ay.max())
+    scale = min(1.0, math.sqrt(1280 * 1024 / max(1.0, (x1 - x0) * (y1 - y0) * f * f)))
+    f *= scale
+    w = int(math.ceil((x1 - x0) * f)) + 3
+    h = int(math.ceil((y1 - y0) * f)) + 3
+    intr = Intrinsics(w, h, f, f, -x0 * f + 1, -y0 * f + 1)
+    u = np.rint(ax * f + intr.cx).astype(np.int64)
+    v = np.rint(ay * f + intr.cy).astype(np.int64)
+    depth = np.full((h, w), np.inf, np.float32)
+    np.minimum.at(depth, (v, u), Q[:, 2].astype(np.float32))
+    depth[~np.isfinite(depth)] = 0
+    opts = dict(opts)
+    opts.setdefault("max_width", 100000)
+    if camera_like:
+        return detect_boxes(depth, intr, (L, W, H), **opts)
+    T_out = T_cloud_virt if T_base_cloud is None else np.asarray(T_base_cloud, float) @ T_cloud_virt
+    return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_out, **opts)
