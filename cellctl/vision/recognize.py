@@ -43,7 +43,7 @@ class RecognitionParams:
     max_instances: int = 10
     rounds: int = 3                   # search again where the instances found leave the scene unexplained
     min_score: float = 0.4            # confidence needed to report an instance
-    remove_planes: int = 2            # support planes removed from the search set (not from verification)
+    remove_planes: int = 6            # support planes removed from the search set (not from verification)
     icp: bool = True
     viewpoint: tuple[float, float, float] | None = None
     seed: int = 0
@@ -272,22 +272,29 @@ def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recogniti
     coarse = estimate_normals(voxel_down(pcd, step), radius=2 * step, max_nn=40, orient="viewpoint",
                               viewpoint=vp)
     fine_pts = np.asarray(fine.points)
-    # remove large support planes from the search set
+    # remove support planes (floor, table, bin walls) from the search set: connected planar
+    # patches wider than the model cannot be one of its faces
+    from cellctl.vision.segment import euclidean_clusters
+
     keep = np.ones(len(coarse.points), dtype=bool)
-    work = coarse
-    idx = np.arange(len(coarse.points))
     o3d.utility.random.seed(params.seed)
     for _ in range(max(0, params.remove_planes)):
-        if len(work.points) < 100:
+        idx = np.flatnonzero(keep)
+        if len(idx) < 100:
             break
+        work = coarse.select_by_index(idx)
         _, inl = work.segment_plane(distance_threshold=0.6 * step, ransac_n=3, num_iterations=300)
         inl = np.asarray(inl)
-        if len(inl) < max(0.15 * len(coarse.points), 1.5 * len(model.points)):
+        if len(inl) < max(0.03 * len(coarse.points), 0.5 * len(model.points)):
             break
-        keep[idx[inl]] = False
-        rest = np.setdiff1d(np.arange(len(work.points)), inl)
-        work = work.select_by_index(rest)
-        idx = idx[rest]
+        removed = 0
+        q = np.asarray(coarse.points)[idx[inl]]
+        for comp in euclidean_clusters(q, 2.0 * step, min_points=10):
+            if np.linalg.norm(q[comp].max(0) - q[comp].min(0)) > 1.5 * model.diameter:
+                keep[idx[inl[comp]]] = False
+                removed += len(comp)
+        if removed == 0:
+            break
     S = np.asarray(coarse.points)[keep]
     N = _unit(np.asarray(coarse.normals)[keep])
     if len(S) < 10:
@@ -429,7 +436,8 @@ def _clutter(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: flo
     n_e = scene.all_normals[e]
     parallel = np.abs(np.einsum("ij,ij->i", n_e, scene.all_normals[loose])) > 0.9
     in_plane = np.abs(np.einsum("ij,ij->i", n_e, scene.all_points[loose] - scene.all_points[e])) < thr
-    return float((parallel & in_plane).sum()) / len(explained)
+    # share of the surrounding ring that is a smooth continuation of the explained surface
+    return float((parallel & in_plane).sum()) / max(len(loose), 0.25 * len(explained))
 
 
 def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:

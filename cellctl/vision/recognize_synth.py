@@ -59,10 +59,11 @@ def render(meshes_world: list, floor_size: float, *, K: np.ndarray, shape=(480, 
     floor.translate([-floor_size / 2, -floor_size / 2, -0.01])
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(floor))
     if walls > 0:
-        for sx, sy, tx, ty in ((floor_size, 0.01, -floor_size / 2, -floor_size / 2),
-                               (floor_size, 0.01, -floor_size / 2, floor_size / 2),
-                               (0.01, floor_size, -floor_size / 2, -floor_size / 2),
-                               (0.01, floor_size, floor_size / 2, -floor_size / 2)):
+        t = 0.03   # wall thickness, metres
+        for sx, sy, tx, ty in ((floor_size, t, -floor_size / 2, -floor_size / 2 - t),
+                               (floor_size, t, -floor_size / 2, floor_size / 2),
+                               (t, floor_size, -floor_size / 2 - t, -floor_size / 2),
+                               (t, floor_size, floor_size / 2, -floor_size / 2)):
             w = o3d.geometry.TriangleMesh.create_box(sx, sy, walls)
             w.translate([tx, ty, 0.0])
             scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(w))

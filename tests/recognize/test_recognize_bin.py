@@ -1,0 +1,41 @@
+"""Multi-instance recognition in synthetic bins (ray-cast piles of a CAD-like part with occlusion
+and depth noise): every well-visible instance found, no false instance, poses accurate."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import pose_error
+
+from cellctl.vision import recognize as rec
+from cellctl.vision.recognize_synth import cad_part, random_bin
+
+
+@pytest.fixture(scope="module")
+def part():
+    mesh = cad_part()
+    return mesh, rec.prepare_model(mesh=mesh)
+
+
+@pytest.mark.parametrize("seed,n", [(4, 5)])
+def test_bin_instances(part, seed, n):
+    mesh, model = part
+    sc = random_bin(mesh, n, seed=seed, spread=0.7, shape=(240, 320), fx=286.0, noise=0.0005)
+    vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
+    found = rec.recognize(model, sc.points, viewpoint=vp)
+    matched = set()
+    for inst in found:
+        errs = [pose_error(inst.T_scene_model, T, model.centre) for T in sc.poses]
+        k = int(np.argmin([e[1] for e in errs]))
+        rot, dist = errs[k]
+        assert rot < 3.0 and dist < 0.02 * model.diameter, f"false or inaccurate instance: {rot:.2f} deg {dist * 1000:.1f} mm"
+        assert k not in matched, "one instance reported twice"
+        matched.add(k)
+    want = {k for k, v in enumerate(sc.visible) if v >= 0.5}
+    assert want <= matched, f"missed instances {sorted(want - matched)} (visible {sc.visible.round(2)})"
+
+
+def test_model_validation():
+    with pytest.raises(ValueError):
+        rec.prepare_model(np.zeros((5, 3)))
+    with pytest.raises(ValueError):
+        rec.recognize(rec.prepare_model(np.random.default_rng(0).random((200, 3))), np.zeros((3, 3)))
