@@ -108,14 +108,11 @@ def test_found_by_serial_and_user_id(fake):
 def test_features_from_the_config_are_written(fake):
     cam = _cam(address=HOST_MAIN, features={"AcquisitionFrameRate": 5.0, "ExposureTime": 3000})
     try:
-        t0 = time.monotonic()
-        n = 0
-        while time.monotonic() - t0 < 1.2:
-            cam.capture(timeout=2.0)
-            n += 1
-        assert n <= 7                    # 5 frames/s now, the fake's 20 frames/s before
+        stamps = [cam.capture(timeout=2.0).stamp for _ in range(5)]
     finally:
         cam.shutdown()
+    # 5 frames/s now (0.2 s apart), the fake's 20 frames/s (0.05 s) before
+    assert np.median(np.diff(stamps)) > 0.15
 
 
 def test_absent_camera_is_unavailable_naming_the_address():
