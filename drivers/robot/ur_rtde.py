@@ -1,15 +1,19 @@
 """Universal Robots driver through the ur-rtde package (RTDE receive / control / IO interfaces).
 
-Threads: one control thread owns RTDEControlInterface and RTDEIOInterface (neither is thread-safe) and
-runs every command from a queue; moves are sent asynchronously and watched on the receive interface
-at the RTDE period, so a protective stop, e-stop or lost link fails the move within one period and
-``stop()`` from any thread takes effect at once. A monitor thread watches the link (stale data ->
-reconnect with backoff) and, only if configured, unlocks protective stops (never before 5 s, a
-limited number of times, script re-uploaded afterwards). E-stops are never cleared remotely.
+Processes and threads: the RTDEControlInterface and RTDEIOInterface (not thread-safe) live in a
+control worker, a child process driven by one control thread of this driver through a JSON-lines
+pipe. ur-rtde 1.6.5's constructors hold the GIL and block forever on a silent peer, and its control
+interface reconnects by itself from its reader thread after a dropped link (two readers on one socket,
+sometimes std::terminate); in a child process all of that ends with a kill, never taking the cell
+controller down. The RTDEReceiveInterface stays in this process, so state and safety are read without
+any round trip: moves are sent asynchronously and watched at the RTDE period, so a protective stop,
+e-stop or lost link fails the move within one period and ``stop()`` from any thread takes effect at
+once. A monitor thread watches the link (stale data -> worker killed, receive interface rebuilt with
+backoff) and, only if configured, unlocks protective stops (never before 5 s, a limited number of
+times, script re-uploaded afterwards). E-stops are never cleared remotely.
 
-The ur-rtde constructors hold the GIL and block forever on a silent peer, so each connection is
-preceded by a probe of the dashboard and RTDE ports with plain sockets and a timeout
-(DeviceUnavailable when the controller does not answer).
+Each connection is preceded by a probe of the dashboard, RTDE and script ports with plain sockets and
+a timeout (DeviceUnavailable when the controller does not answer).
 
 Units: metres, radians, seconds; poses cross this boundary as 4x4 T_base_tool.
 """
@@ -725,14 +729,16 @@ class URRobot:
                 self._ensure_program()
             t0 = time.monotonic()
             deadline = t0 + 3.0 * est + 5.0
+            every = max(1, round(0.008 / self._period))     # ask the worker for progress at most every 8 ms
+            n = 0
             while True:
                 if self._stop_evt.is_set() or gen != self._stop_gen:
                     self._send_stop(kind)
                     self._wait_still(2.0)
                     raise MotionStopped(f"{self.name}: move stopped by stop()")
-                self._fail_if_blocked()
-                prog = self._ctrl.getAsyncOperationProgress()
-                if prog < 0:
+                self._fail_if_blocked()     # safety and link on the receive interface, every RTDE period
+                n += 1
+                if n % every == 0 and self._ctrl.getAsyncOperationProgress() < 0:
                     break
                 if time.monotonic() > deadline:
                     self._send_stop(kind)

@@ -250,7 +250,7 @@ class URSim:
     # ------------------------------------------------------------ RTDE values
     def value(self, name: str, now: float):
         if name == "timestamp":
-            return now - self.t0
+            return self.tick_count / self.freq      # controller time advances one period per cycle
         if name in ("actual_q", "target_q"):
             return list(self.q)
         if name in ("actual_qd", "target_qd"):

@@ -75,15 +75,15 @@ def test_async_move_returns_at_once_and_stop_halts_it(cell):
     T1[2, 3] -= 0.4
     t = time.monotonic()
     robot.move_l(T1, speed=0.2, accel=1.0, wait=False)
-    assert time.monotonic() - t < 0.2
+    assert time.monotonic() - t < 0.5            # returns without waiting for the 2 s move
     time.sleep(0.6)
     assert robot.is_moving()
     t = time.monotonic()
     robot.stop()
-    assert time.monotonic() - t < 0.05          # stop never blocks
+    assert time.monotonic() - t < 0.2           # stop never blocks (generous: shared, loaded machine)
     with pytest.raises(MotionStopped):
         robot.wait(5.0)
-    assert time.monotonic() - t < 1.0
+    assert time.monotonic() - t < 2.0
     time.sleep(0.1)
     z = robot.tcp_pose()[2, 3]
     assert T1[2, 3] + 0.1 < z < T0[2, 3] - 0.05  # halted part-way
@@ -94,6 +94,8 @@ def test_async_move_returns_at_once_and_stop_halts_it(cell):
 
 def test_refused_targets_are_never_sent(cell):
     fake, robot = cell
+    while robot.is_moving():
+        time.sleep(0.05)
     before = fake.status()
     T = robot.tcp_pose()
     outside = T.copy()

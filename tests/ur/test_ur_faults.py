@@ -12,7 +12,7 @@ import pytest
 
 from cellctl.drivers.base import SafetyState
 from cellctl.drivers.robot.ur_rtde import URRobot
-from cellctl.errors import DeviceFault, DeviceUnavailable
+from cellctl.errors import DeviceFault, DeviceUnavailable, MotionRefused
 from conftest import WORKSPACE, ur_config
 
 
@@ -156,3 +156,65 @@ def test_reconnect_after_dropped_connection(fake_factory):
     r = _scenario(fake, "drop")
     assert r["after_drop"]["connected"] and r["after_drop"]["reconnects"] >= 1
     assert r["move_after_drop_err_mm"] < 1.0
+
+
+def test_safeguard_stop_fails_the_move_and_clears_with_the_guard(fake_factory):
+    fake = fake_factory("127.0.0.17")
+    robot = URRobot("arm", ur_config(fake.host), WORKSPACE)
+    robot.configure()
+    robot.activate()
+    try:
+        T = robot.tcp_pose()
+        T[2, 3] -= 0.3
+        robot.move_l(T, speed=0.1, accel=1.0, wait=False)
+        time.sleep(0.4)
+        fake.inject("safeguard_stop")
+        with pytest.raises(DeviceFault, match="safeguard"):
+            robot.wait(3.0)
+        assert robot.safety() == SafetyState.SAFEGUARD_STOP
+        z_held = robot.tcp_pose()[2, 3]
+        time.sleep(0.3)
+        assert abs(robot.tcp_pose()[2, 3] - z_held) < 2e-3          # held, not moving
+        with pytest.raises(MotionRefused, match="safeguard"):
+            robot.move_l(T)                                         # a new command is refused, not sent
+        fake.inject("safeguard_release")
+        time.sleep(0.1)
+        robot.stop()                                                # the held move is not resumed
+        time.sleep(0.3)
+        robot.move_l(T, speed=0.25, accel=1.0)
+        assert np.linalg.norm(robot.tcp_pose()[:3, 3] - T[:3, 3]) < 1e-3
+    finally:
+        robot.shutdown()
+
+
+def test_ur10e_streams_at_500_hz_and_model_mismatch_is_refused(fake_factory):
+    fake = fake_factory("127.0.0.18", model="ur10e")
+    wrong = URRobot("arm", ur_config(fake.host, model="ur10"), WORKSPACE)
+    with pytest.raises(DeviceFault, match="does not match"):
+        wrong.configure()
+    wrong.shutdown()
+    robot = URRobot("arm", ur_config(fake.host, model="ur10e"), WORKSPACE)
+    robot.configure()
+    try:
+        r = robot._receive()
+        seen, t_end = set(), time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            seen.add(round(r.getTimestamp(), 6))
+            time.sleep(0.0005)
+        steps = np.diff(sorted(seen))
+        assert steps.min() == pytest.approx(0.002, abs=1e-6)       # one 500 Hz period (CB3: 8 ms)
+        robot.activate()
+        q = robot.joints()
+        q[5] += 0.5
+        robot.move_j(q, speed=1.0, accel=2.0)
+        np.testing.assert_allclose(robot.joints(), q, atol=1e-6)
+    finally:
+        robot.shutdown()
+
+
+def test_cli_inject_reaches_the_fake(fake_factory, capsys):
+    from cellctl.drivers.sim.ur_controller import main
+    fake = fake_factory("127.0.0.19")
+    assert main(["--host", fake.host, "--control-port", str(fake.control_port), "--inject", "protective_stop"]) == 0
+    assert json.loads(capsys.readouterr().out)["status"]["safety_mode"] == 3
+    assert main(["--host", fake.host, "--inject", "status"]) == 2          # no control port given
