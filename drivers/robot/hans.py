@@ -383,6 +383,9 @@ class HansRobot:
             raise DeviceFault(f"{self.name}: emergency stop active, motion refused")
         if fsm == FSM_SAFETY_GUARD or st["safety_guard"]:
             raise DeviceFault(f"{self.name}: safety guard active, motion refused")
+        if fsm == FSM_COLLISION_STOP:
+            raise HansMotionFailed(f"{self.name}: arm in CollisionStop, motion refused; reset() after checking the cell",
+                                   fsm, st["error_code"])
         if fsm == FSM_ERROR or st["error"]:
             raise HansMotionFailed(f"{self.name}: arm in error {st['error_code']} "
                                    f"({describe_error(st['error_code'])}), motion refused", fsm, st["error_code"])

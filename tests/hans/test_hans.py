@@ -208,6 +208,13 @@ def test_safety_guard_and_error_codes(robot, server):
     assert robot.safety() is SafetyState.NORMAL
     robot.move_l(offset(robot.tcp_pose(), dz=-0.05), speed=0.3)
 
+    server.sim.handle("SimFault,0,collision,")
+    assert robot.safety() is SafetyState.PROTECTIVE_STOP
+    with pytest.raises(H.HansMotionFailed, match="CollisionStop"):
+        robot.move_l(offset(robot.tcp_pose(), dz=-0.05))
+    robot.reset()
+    assert robot.safety() is SafetyState.NORMAL
+
 
 def test_error_during_move_reports_code(robot, server):
     threading.Timer(0.2, lambda: server.sim.handle("SimFault,0,error,20211,2,")).start()
