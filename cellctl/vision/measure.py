@@ -47,7 +47,9 @@ class OrientedBox:
 
 
 def _box_from_frame(P: np.ndarray, R: np.ndarray, method: str) -> OrientedBox:
-    """Tightest box of P with edges along the columns of R."""
+    """Tightest box of P with edges along the columns of R (re-orthonormalised)."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
+    R = U @ Vt
     q = P @ R
     lo, hi = q.min(0), q.max(0)
     dims = hi - lo
