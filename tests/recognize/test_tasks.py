@@ -1,0 +1,111 @@
+"""The recognize and pick tasks on frames served by the replay camera driver (a synthetic bin
+recorded as a PCD), with a known T_base_camera."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cellctl.config import Config, ReplayConfig
+from cellctl.drivers.camera.replay import ReplayCamera
+from cellctl.tasks.base import TaskContext, task_class
+from cellctl.tasks.pick import approach_blocked
+from cellctl.vision.recognize_synth import cad_part, random_bin
+
+T_BASE_CAMERA = np.array([[1.0, 0, 0, 0.4], [0, -1.0, 0, 0.0], [0, 0, -1.0, 0.9], [0, 0, 0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    import open3d as o3d
+
+    from cellctl.vision.io import write_cloud
+
+    d = tmp_path_factory.mktemp("bin")
+    mesh = cad_part()
+    model = d / "part.ply"
+    o3d.io.write_triangle_mesh(str(model), mesh)
+    sc = random_bin(mesh, 5, seed=4, spread=0.7, shape=(240, 320), fx=286.0)
+    frames = d / "frames"
+    frames.mkdir()
+    write_cloud(frames / "000.pcd", sc.points)
+    cam = ReplayCamera("cam", ReplayConfig(type="replay", path=str(frames)))
+    cam.configure()
+    cam.activate()
+    yield cam, str(model), sc
+    cam.shutdown()
+
+
+def _ctx(cam, params, reports):
+    return TaskContext(task_id="t1", params=params, config=Config(), camera=cam, camera_name="cam",
+                       T_base_camera=T_BASE_CAMERA, report=reports.append)
+
+
+def test_recognize_task_reports_instances(cell):
+    cam, model, sc = cell
+    Task = task_class("recognize")
+    params = Task.validate_params({"model": model, "max_instances": 8}, Config())
+    reports: list = []
+    ctx = _ctx(cam, params, reports)
+    task = Task(ctx)
+    per = task.perceive(ctx)
+    assert per.ok
+    res = task.execute(ctx, per)
+    assert res.ok and task.done(ctx)
+    assert len(reports) == len(res.items) >= int((sc.visible >= 0.5).sum())
+    truth_base = [T_BASE_CAMERA @ T for T in sc.poses]
+    for it in res.items:
+        T = np.asarray(it["T_base_model"])
+        assert min(np.linalg.norm(T[:3, 3] - G[:3, 3]) for G in truth_base) < 0.003
+
+
+@pytest.mark.parametrize("bad", [{}, {"model": "/no/such/file.ply"}, {"model": __file__, "method": "sift"},
+                                 {"model": __file__, "max_instances": 0}, {"model": __file__, "colour": 1}])
+def test_recognize_params_refused(bad):
+    with pytest.raises(ValueError):
+        task_class("recognize").validate_params(bad, Config())
+
+
+def test_pick_chooses_a_free_top_instance(cell):
+    cam, model, sc = cell
+    Task = task_class("pick")
+    params = Task.validate_params({"model": model, "approach": 0.08}, Config())
+    ctx = _ctx(cam, params, [])
+    per = Task(ctx).perceive(ctx)
+    assert per.ok, per.reason
+    best = per.objects[0]
+    T_tool = best["T_base_tool"]
+    assert np.allclose(T_tool[:3, 2], [0, 0, -1], atol=1e-9)       # top-down grasp
+    assert best["blocked"] <= 5 and not best["refused"]
+    # the grasp is on the top of a real instance
+    truth_base = [T_BASE_CAMERA @ T for T in sc.poses]
+    k = int(np.argmin([np.linalg.norm(best["T_base_model"][:3, 3] - G[:3, 3]) for G in truth_base]))
+    assert np.linalg.norm(best["T_base_model"][:3, 3] - truth_base[k][:3, 3]) < 0.003
+    assert np.linalg.norm(T_tool[:2, 3] - truth_base[k][:2, 3]) < 0.06
+    # ranks are sorted: the chosen one is the best ranked of the pickable candidates
+    assert all(best["rank"] >= o["rank"] for o in per.objects)
+
+
+def test_pick_refuses_without_calibration_or_robot(cell):
+    cam, model, _ = cell
+    Task = task_class("pick")
+    params = Task.validate_params({"model": model}, Config())
+    ctx = TaskContext(task_id="t2", params=params, config=Config(), camera=cam)
+    per = Task(ctx).perceive(ctx)
+    assert not per.ok and "calibration" in per.reason
+    with pytest.raises(ValueError):
+        Task.validate_params({"model": model, "T_base_place": [[1, 0, 0, 9.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
+                             Config())
+    with pytest.raises(ValueError):
+        Task.validate_params({"model": model, "T_model_grasp": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
+                             Config())
+
+
+def test_approach_blocked_counts_points_in_the_gripper_path():
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])      # tool z down
+    T[:3, 3] = [0, 0, 0.1]
+    above = np.array([[0.0, 0.0, 0.15], [0.01, 0.0, 0.13], [0.2, 0.0, 0.15]])
+    own = np.zeros(3, dtype=bool)
+    assert approach_blocked(above, own, T, 0.1, 0.03, 0.005) == 2
+    own[0] = True
+    assert approach_blocked(above, own, T, 0.1, 0.03, 0.005) == 1
