@@ -87,40 +87,73 @@ def discover() -> list[DeviceInfo]:
 GVCP_PORT = 3956
 
 
-def gvcp_discover(interface_address: str | None = None, timeout: float = 1.0) -> list[dict]:
-    """GigE Vision discovery without opening any device: broadcast DISCOVERY_CMD from
-    ``interface_address`` (all interfaces if None) and parse the acks' bootstrap registers.
-    Returns dicts with address, serial, user_id, vendor, model."""
+def _discovery_sockets(interface_address: str | None) -> list:
     import socket
 
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    socks = []
+
+    def make(bind_addr: str, device: str | None = None):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            if device is not None:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_BINDTODEVICE, device.encode())
+            s.bind((bind_addr, 0))
+            s.setblocking(False)
+            socks.append(s)
+        except OSError:
+            s.close()
+
+    if interface_address:
+        make(interface_address)
+        return socks
+    make("0.0.0.0")
+    # one socket per interface as well (needs CAP_NET_RAW): reaches cameras on NICs without a route
+    for _, name in socket.if_nameindex():
+        make("0.0.0.0", name)
+    return socks
+
+
+def gvcp_discover(interface_address: str | None = None, timeout: float = 1.0) -> list[dict]:
+    """GigE Vision discovery without opening any device: broadcast DISCOVERY_CMD (from
+    ``interface_address``, else on every interface) and parse the acks' bootstrap registers.
+    Returns dicts with address, serial, user_id, vendor, model."""
+    import select
+    import socket
+
+    socks = _discovery_sockets(interface_address)
     found: dict[str, dict] = {}
+    # key 0x42, flags: ack required + broadcast ack allowed, DISCOVERY_CMD, length 0, req id 1
+    cmd = bytes([0x42, 0x11, 0x00, 0x02, 0x00, 0x00, 0x00, 0x01])
     try:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-        s.bind((interface_address or "0.0.0.0", 0))
-        s.settimeout(0.1)
-        # key 0x42, flags: ack required + broadcast ack allowed, DISCOVERY_CMD, length 0, req id 1
-        s.sendto(bytes([0x42, 0x11, 0x00, 0x02, 0x00, 0x00, 0x00, 0x01]), ("255.255.255.255", GVCP_PORT))
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
+        live = []
+        for s in socks:
             try:
-                data, _ = s.recvfrom(2048)
-            except socket.timeout:
-                continue
-            if len(data) < 8 + 0xF8 or data[2:4] != b"\x00\x03":
-                continue
-            p = data[8:]
+                s.sendto(cmd, ("255.255.255.255", GVCP_PORT))
+                live.append(s)
+            except OSError:
+                pass
+        t0 = time.monotonic()
+        while live and time.monotonic() - t0 < timeout:
+            ready, _, _ = select.select(live, [], [], 0.05)
+            for s in ready:
+                try:
+                    data, _ = s.recvfrom(2048)
+                except OSError:
+                    continue
+                if len(data) < 8 + 0xF8 or data[2:4] != b"\x00\x03":
+                    continue
+                p = data[8:]
 
-            def text(off, n):
-                return p[off:off + n].split(b"\0")[0].decode(errors="replace")
+                def text(off, n):
+                    return p[off:off + n].split(b"\0")[0].decode(errors="replace")
 
-            addr = socket.inet_ntoa(p[0x24:0x28])
-            found[addr] = {"address": addr, "serial": text(0xD8, 16), "user_id": text(0xE8, 16),
-                           "vendor": text(0x48, 32), "model": text(0x68, 32)}
-    except OSError:
-        pass
+                addr = socket.inet_ntoa(p[0x24:0x28])
+                found[addr] = {"address": addr, "serial": text(0xD8, 16), "user_id": text(0xE8, 16),
+                               "vendor": text(0x48, 32), "model": text(0x68, 32)}
     finally:
-        s.close()
+        for s in socks:
+            s.close()
     return list(found.values())
 
 

@@ -194,6 +194,36 @@ def test_camera_killed_and_restarted_reconnects(fake_blaze):
         c.shutdown()
 
 
+def test_lost_packets_show_in_statistics(fake_blaze):
+    fake_blaze("127.0.0.35", "SIMT35", "--no-noise", "--lost-packet-ratio", "0.01")
+    c = BlazeCamera("l", _cfg(address="127.0.0.35", components=["range"], timeout=15.0))
+    try:
+        c.configure()
+        for _ in range(10):
+            f = c.capture(timeout=15.0)
+            assert np.count_nonzero(f.depth) > 0.9 * f.depth.size     # only complete frames come out
+            s = c.status()
+            if s["frames"] >= 2 and s["incomplete_frames"] > 0:
+                break
+    finally:
+        c.shutdown()
+    # ~1 % of ~110 packets per frame are dropped by the fake: some frames were incomplete
+    assert s["missing_packets"] > 0 and s["incomplete_frames"] > 0
+
+
+def test_too_many_invalid_pixels_are_flagged(shared_fake):
+    c = BlazeCamera("f", _cfg(address="127.0.0.31", confidence_threshold=300, depth_max_mm=1000,
+                              max_invalid_fraction=0.5))
+    try:
+        c.configure()
+        f = c.capture(timeout=5)
+        s = c.status()
+    finally:
+        c.shutdown()
+    assert np.count_nonzero(f.depth) == 0 and f.points.shape == (0, 3)
+    assert f.meta["too_many_invalid"] and s["too_many_invalid"] and s["invalid_fraction"] == 1.0
+
+
 STOCK_FAKE = """
 import sys, time, gi
 gi.require_version("Aravis", "0.8")
@@ -251,3 +281,33 @@ def test_renders_the_live_world_from_the_world_server(fake_blaze, world_config):
     u, v = int(round(intr.fx * p[0] / p[2] + intr.cx)), int(round(intr.fy * p[1] / p[2] + intr.cy))
     assert abs(before[v, u] - p[2]) < 0.001
     assert abs(after[v, u] - before[v, u] - top.size[2]) < 0.002   # now sees the box below
+
+
+def test_eye_in_hand_camera_follows_the_tool(fake_blaze, world_config, tmp_path):
+    from cellctl.drivers.sim.world import WorldServer
+    from cellctl.geometry import make_T
+
+    T_tool_camera = [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.05], [0.0, 0.0, 1.0, 0.02], [0.0, 0.0, 0.0, 1.0]]
+    text = world_config.read_text() + f"    T_tool_camera: {T_tool_camera}\n"
+    cfg_file = tmp_path / "eye_in_hand.yaml"
+    cfg_file.write_text(text)
+    world, _, intr, _ = _truth(world_config)
+    down = np.diag([1.0, -1.0, -1.0])                         # tool z pointing down
+    srv = WorldServer(world).start()
+    try:
+        fake_blaze("127.0.0.39", "SIMT39", "--no-noise", "--world", f"127.0.0.1:{srv.address[1]}", config=cfg_file)
+        c = BlazeCamera("hand", _cfg(address="127.0.0.39", components=["range"]))
+        c.configure()
+        try:
+            for xyz in ([0.75, 0.0, 0.9], [0.55, 0.2, 1.1]):
+                T_base_tool = make_T(down, xyz)
+                world.update_tool(T_base_tool, False)
+                f = c.capture(timeout=5)
+                truth, _ = world.render_depth(T_base_tool @ np.asarray(T_tool_camera), intr)
+                both = (f.depth > 0) & (truth > 0)
+                assert both.mean() > 0.99
+                assert np.abs(f.depth[both] - truth[both]).max() < 0.001
+        finally:
+            c.shutdown()
+    finally:
+        srv.close()
