@@ -1047,6 +1047,11 @@ class FakeURController:
             sim.estop(req.get("kind", "robot"))
         elif op == "estop_release":
             sim.estop_release()
+        elif op == "clear_protective_stop":
+            with sim.lock:      # test shortcut: as an operator's unlock, without the 5 s wait
+                if sim.safety_mode == SAFETY_PROTECTIVE:
+                    sim.safety_mode = SAFETY_NORMAL
+                    sim.protective_since = None
         elif op == "drop_connections":
             return {"ok": True, "dropped": self.drop_connections()}
         elif op == "hang":
@@ -1091,14 +1096,15 @@ class FakeURController:
 
 
 # ---------------------------------------------------------------- client helper
-FAULTS = ("protective_stop", "safeguard_stop", "safeguard_release", "estop", "estop_release",
-          "drop_connections", "hang", "unhang", "status", "ping")
+FAULTS = ("protective_stop", "clear_protective_stop", "safeguard_stop", "safeguard_release", "estop",
+          "estop_release", "drop_connections", "hang", "unhang", "status", "ping")
 
 
 def inject(host: str, port: int, op: str, timeout: float = 5.0, **kw) -> dict:
     """Send one control request to a running fake controller; returns its JSON reply.
 
-    ops: protective_stop, safeguard_stop, safeguard_release, estop (kind=robot|system), estop_release,
+    ops: protective_stop, clear_protective_stop (test shortcut: unlock without the 5 s wait),
+    safeguard_stop, safeguard_release, estop (kind=robot|system), estop_release,
     drop_connections, hang (on=True|False), status, ping, set_tool_input (n, value), set_joints (q)."""
     if op == "unhang":
         op, kw = "hang", {**kw, "on": False}
