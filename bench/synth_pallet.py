@@ -127,21 +127,24 @@ def look_at(eye, target, up=(0, 0, 1)):
     return T
 
 
-def render(meshes, T_base_camera, intr: Intrinsics):
-    """Exact ray casting -> depth (m along z), geometry id and triangle id per pixel."""
+def render(meshes, T_base_camera, intr: Intrinsics, window=None):
+    """Exact ray casting -> depth (m along z), geometry id, triangle id and normal per pixel.
+    ``window`` = (u0, v0, u1, v1) renders only that pixel rectangle."""
     scene = o3d.t.geometry.RaycastingScene()
     for m in meshes:
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
-    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    u0, v0, u1, v1 = window or (0, 0, intr.width, intr.height)
+    u, v = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
+    hh, ww = u.shape
     dirs_c = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
     R, t = T_base_camera[:3, :3], T_base_camera[:3, 3]
     dirs = dirs_c.reshape(-1, 3) @ R.T
     rays = np.concatenate([np.broadcast_to(t, dirs.shape), dirs], 1).astype(np.float32)
     ans = scene.cast_rays(o3d.core.Tensor(rays))
-    th = ans["t_hit"].numpy().reshape(intr.height, intr.width)
-    gid = ans["geometry_ids"].numpy().reshape(intr.height, intr.width).astype(np.int64)
-    pid = ans["primitive_ids"].numpy().reshape(intr.height, intr.width).astype(np.int64)
-    normals = ans["primitive_normals"].numpy().reshape(intr.height, intr.width, 3)
+    th = ans["t_hit"].numpy().reshape(hh, ww)
+    gid = ans["geometry_ids"].numpy().reshape(hh, ww).astype(np.int64)
+    pid = ans["primitive_ids"].numpy().reshape(hh, ww).astype(np.int64)
+    normals = ans["primitive_normals"].numpy().reshape(hh, ww, 3)
     depth = np.where(np.isfinite(th), th, 0).astype(np.float32)
     miss = ~np.isfinite(th)
     gid[miss] = -1
@@ -220,9 +223,6 @@ def make_scene(rng, *, kind="stack", view="top", camera="vga", size=None, noise=
         T_bc = look_at(eye, target)
     depth, gid, pid, nrm = render(meshes, T_bc, intr)
     # visibility of each box's looked-at face: pixels on that face vs. the same face unoccluded
-    R_cb = T_bc[:3, :3].T
-    n_cam = nrm.reshape(-1, 3) @ R_cb.T
-    face_dir = np.array([0, 0, 1.0]) if view == "top" else None
     for i, b in enumerate(boxes):
         gi = n_static + i
         if view == "top":
@@ -234,10 +234,21 @@ def make_scene(rng, *, kind="stack", view="top", camera="vga", size=None, noise=
             want = max(cands, key=lambda v: v @ to_cam)
         on_face = (gid.ravel() == gi) & (nrm.reshape(-1, 3) @ want > 0.99)
         seen = on_face.sum()
-        solo, sgid, _, snrm = render([_box_mesh(b.size, b.T)], T_bc, intr)
+        corners = np.array([[sx, sy, sz] for sx in (-.5, .5) for sy in (-.5, .5) for sz in (-.5, .5)]) * b.size
+        Pc = (corners @ b.T[:3, :3].T + b.T[:3, 3] - T_bc[:3, 3]) @ T_bc[:3, :3]
+        if np.any(Pc[:, 2] <= 0.01):
+            b.visible = 0.0
+            continue
+        uu = intr.fx * Pc[:, 0] / Pc[:, 2] + intr.cx
+        vv = intr.fy * Pc[:, 1] / Pc[:, 2] + intr.cy
+        win = (int(np.clip(np.floor(uu.min()), 0, intr.width)), int(np.clip(np.floor(vv.min()), 0, intr.height)),
+               int(np.clip(np.ceil(uu.max()) + 1, 0, intr.width)), int(np.clip(np.ceil(vv.max()) + 1, 0, intr.height)))
+        if win[2] <= win[0] or win[3] <= win[1]:
+            b.visible = 0.0
+            continue
+        _, sgid, _, snrm = render([_box_mesh(b.size, b.T)], T_bc, intr, window=win)
         full = ((sgid.ravel() == 0) & (snrm.reshape(-1, 3) @ want > 0.99)).sum()
         b.visible = float(seen / full) if full > 0 else 0.0
-    del face_dir, n_cam
     if noise:
         depth = tof_noise(depth, rng)
     return Scene(depth, intr, T_bc, size, boxes, view, kind)

@@ -221,7 +221,7 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
         pix = order[bounds[i]:bounds[i + 1]]
         zc = float(np.median(zmed.ravel()[pix[:: max(1, len(pix) // 200)]]))
         fp = zc / view.fx
-        if area * fp * fp < 0.08 * face_min_area:
+        if area * fp * fp < 0.2 * face_min_area:
             continue
         sub = pix[:: max(1, len(pix) // 3000)]
         P = view.P.reshape(-1, 3)[sub]
@@ -339,7 +339,7 @@ def _tile(R: _Raster, options, opts, face_areas):
     free = st == R.FREE
     neutral = (st == R.OCC) | (st == R.UNK) | (st == R.OUT)
     bw = 2
-    pad = max(max(o[0], o[1]) for o in options) + bw + 1
+    pad = bw + 1          # the raster already has a margin of half a face around the plane region
     def P(a, val=0):
         return np.pad(a.astype(np.uint8), pad, constant_values=val)
     onP, freeP, neutP = P(on), P(free), P(neutral, 1)
@@ -380,15 +380,16 @@ def _tile(R: _Raster, options, opts, face_areas):
     comb_y = combos([o[1] for o in options])
     slack = 0.005 / R.g
 
+    hh, ww = H, W
+    yy = np.arange(hh, dtype=np.int32)[:, None].repeat(ww, 1)
+    xx = np.arange(ww, dtype=np.int32)[None, :].repeat(hh, 0)
+
     def run_maps(taken):
         """Run lengths towards -y, +y, -x, +x of cells not blocked (by free space or boxes), and
         of cells not blocked by anything (also occluded / unknown): a shorter second run means
         the strip ends at an occluder or the image border (open-ended)."""
         out = []
         for blocked in (hardfree | (taken > 0), hardfree | (taken > 0) | (occoutP > 0)):
-            hh, ww = blocked.shape
-            yy = np.arange(hh)[:, None].repeat(ww, 1)
-            xx = np.arange(ww)[None, :].repeat(hh, 0)
             last_up = np.maximum.accumulate(np.where(blocked, yy, -1), axis=0)
             next_dn = np.minimum.accumulate(np.where(blocked, yy, hh)[::-1], axis=0)[::-1]
             last_lf = np.maximum.accumulate(np.where(blocked, xx, -1), axis=1)
@@ -779,7 +780,9 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
         lo, hi = (np.asarray(v, float) for v in o["roi_base"])
         Pb = view.P.reshape(-1, 3) @ T_bc[:3, :3].T + T_bc[:3, 3]
         o["_roi_mask"] = np.all((Pb >= lo) & (Pb <= hi), axis=1).reshape(view.h, view.w)
-    tol_fn = lambda Z: np.maximum(o["plane_tol"], 3.0 * _sigma(np.asarray(Z)))  # noqa: E731
+    # on-plane tolerance: the noise model, and a fifth of the box height for real cartons (bulging, tilted lids)
+    tol_h = float(np.clip(0.2 * H, o["plane_tol"], 0.025))
+    tol_fn = lambda Z: np.maximum(tol_h, 3.0 * _sigma(np.asarray(Z)))  # noqa: E731
 
     # which faces to look for
     jobs = []
