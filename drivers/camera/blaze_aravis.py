@@ -10,7 +10,7 @@ import numpy as np
 from cellctl.config import BlazeAravisConfig
 from cellctl.drivers.camera import aravis_common as ac
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable
-from cellctl.frame import Frame, Intrinsics, depth_to_points
+from cellctl.frame import Frame, Intrinsics
 
 COMPONENT_NAMES = {"range": "Range", "intensity": "Intensity", "confidence": "Confidence"}
 ORDER = ("range", "intensity", "confidence")
@@ -54,6 +54,7 @@ class BlazeCamera:
         self._lost = False
         self._configured = False
         self._intr: Intrinsics | None = None
+        self._grid = None
         self._scale_mm = 1.0
         self._offset_mm = 0.0
         self._invalid_value: float | None = 0.0
@@ -428,17 +429,39 @@ class BlazeCamera:
         self.last_error = f"{self._who()}: no complete frame within the timeout"
         raise DeviceUnavailable(self.last_error)
 
+    def _points(self, depth: np.ndarray) -> np.ndarray:
+        """Valid points N x 3 float32 (same as cellctl.frame.depth_to_points, with the per-pixel
+        ray slopes cached for the camera's intrinsics)."""
+        intr = self._intr
+        if self._grid is None or self._grid[0] != intr:
+            gx = np.tile((np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx),
+                         intr.height)
+            gy = np.repeat((np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy),
+                           intr.width)
+            self._grid = (intr, gx, gy)
+        _, gx, gy = self._grid
+        z = depth.ravel()
+        idx = np.flatnonzero(z)
+        zz = z[idx]
+        out = np.empty((len(idx), 3), np.float32)
+        np.multiply(gx[idx], zz, out=out[:, 0])
+        np.multiply(gy[idx], zz, out=out[:, 1])
+        out[:, 2] = zz
+        return out
+
     def _to_frame(self, parts: dict) -> Frame:
         intr = self._intr
         raw, pf, stamp_ns, fid = parts["range"] if "range" in parts else (None, None, None, None)
         depth = None
         if raw is not None:
             name = ac.pixel_format_name(pf)
-            mm = raw.astype(np.float32) * np.float32(self._scale_mm) + np.float32(self._offset_mm)
-            invalid = ~np.isfinite(mm) | (mm <= 0)
+            depth = raw * np.float32(self._scale_mm / 1000.0)
+            if self._offset_mm:
+                depth += np.float32(self._offset_mm / 1000.0)
+            invalid = ~(depth > 0)                       # also NaN
             if self._invalid_value is not None:
                 invalid |= raw == (np.float32(self._invalid_value) if name.endswith("32f") else int(self._invalid_value))
-            depth = np.where(invalid, 0.0, mm / 1000.0).astype(np.float32)
+            depth[invalid] = 0
         intensity = parts.get("intensity", (None,))[0]
         confidence = parts.get("confidence", (None,))[0]
         if depth is not None and confidence is not None and self.cfg.min_confidence is not None:
@@ -453,7 +476,7 @@ class BlazeCamera:
             meta["invalid_fraction"] = frac
             meta["too_many_invalid"] = frac > self.cfg.max_invalid_fraction
             self.last_invalid_fraction, self.last_too_many_invalid = frac, meta["too_many_invalid"]
-            points = depth_to_points(depth, intr)
+            points = self._points(depth)
         else:
             points = np.zeros((0, 3), np.float32)
         self.frames += 1

@@ -82,3 +82,4 @@ def test_intensity_follows_albedo_and_distance():
     i = img.intensity.astype(float)
     assert i[0, 0] > 5 * i[0, 100]                           # bright vs dark at 2 m
     assert abs(i[100, 0] / i[0, 0] - 4.0) < 0.05             # 1/z^2
+
