@@ -575,9 +575,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cannot listen on {args.host}:{args.port}: {e.strerror}", file=sys.stderr)
         return 2
     print(f"PORT {srv.port}", flush=True)
-    print("READY", flush=True)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
+    print("READY", flush=True)
     try:
         done.wait()
     except KeyboardInterrupt:

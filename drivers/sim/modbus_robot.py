@@ -438,9 +438,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"PORT {srv.port}", flush=True)
     if ctl is not None:
         print(f"CONTROL {ctl.port}", flush=True)
-    print("READY", flush=True)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
+    print("READY", flush=True)
     try:
         done.wait()
     except KeyboardInterrupt:

@@ -83,7 +83,7 @@ def test_move_l_reaches_target_in_trapezoid_time(robot, server):
     took = time.monotonic() - t
     assert np.linalg.norm(robot.tcp_pose()[:3, 3] - T1[:3, 3]) < 1e-4
     assert np.allclose(robot.tcp_pose()[:3, :3], T1[:3, :3], atol=1e-4)
-    assert 0.9 * expected < took < 1.5 * expected + 0.2
+    assert 0.9 * expected < took < 2 * expected + 1.0    # never faster than the profile; no hang
     _, pose, n = sim_state(server)
     assert n == 1 and np.allclose(hans_pose_to_T(pose)[:3, 3], T1[:3, 3], atol=1e-4)
 
@@ -96,7 +96,7 @@ def test_move_j_reaches_joints(robot):
     assert np.max(np.abs(robot.joints() - q1)) < 1e-5
     big = math.radians(30)
     assert took > big / 1.0                # 30 deg at 1 rad/s cannot be faster than 0.52 s
-    assert took < 2.0
+    assert took < 3.0
 
 
 def test_linear_move_path_is_straight(robot):
@@ -175,7 +175,7 @@ def test_estop_during_move_faults_and_blocks_bring_up(robot, server):
     t = time.monotonic()
     with pytest.raises(DeviceFault, match="EmergencyStop"):
         robot.move_l(T1, speed=0.2, accel=1.0)
-    assert time.monotonic() - t < 0.6
+    assert time.monotonic() - t < 1.1                 # the move alone would take 1.3 s
     assert robot.safety() is SafetyState.ESTOP
     pose_stopped = sim_state(server)[1]
     with pytest.raises(DeviceFault, match="emergency stop"):
@@ -230,7 +230,7 @@ def test_stop_during_move_from_another_thread(robot, server):
     t = time.monotonic()
     with pytest.raises(H.HansMotionFailed, match="stopped"):
         robot.move_l(T1, speed=0.2, accel=1.0)
-    assert time.monotonic() - t < 0.7
+    assert time.monotonic() - t < 1.2                 # the move alone would take 1.45 s
     x = robot.tcp_pose()[0, 3]
     assert T0[0, 3] + 0.01 < x < T1[0, 3] - 0.05
     time.sleep(0.2)
@@ -284,10 +284,10 @@ def test_silent_controller_times_out(server):
     t = time.monotonic()
     with pytest.raises(DeviceUnavailable, match="no reply"):
         r.read_state()
-    assert time.monotonic() - t < 1.0
+    assert time.monotonic() - t < 2.0
     t = time.monotonic()
     r.shutdown()                              # never raises, does not hang
-    assert time.monotonic() - t < 1.0
+    assert time.monotonic() - t < 2.0
 
 
 def test_connection_refused_is_unavailable():

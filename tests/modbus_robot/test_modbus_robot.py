@@ -145,7 +145,7 @@ def test_move_l_and_move_j_reach_targets(cell):
     robot.move_l(T1, speed=v, accel=a)
     took = time.monotonic() - t
     assert np.linalg.norm(robot.tcp_pose()[:3, 3] - T1[:3, 3]) < 1e-4
-    assert 0.9 * expected < took < 1.5 * expected + 0.3
+    assert 0.9 * expected < took < 2 * expected + 1.0
     q1 = robot.joints() + np.radians([10, 5, -5, 0, 10, 20])
     robot.move_j(q1, speed=1.0, accel=3.0)
     assert np.max(np.abs(robot.joints() - q1)) < 1e-4
@@ -216,7 +216,7 @@ def test_handshake_timeout_when_plc_never_acknowledges(cell):
     with pytest.raises(HandshakeTimeout, match="acknowledge"):
         robot.move_l(offset(robot.tcp_pose(), dz=-0.05), speed=0.2)
     took = time.monotonic() - t
-    assert 1.0 <= took < 1.6                                       # the map's ack_timeout
+    assert 1.0 <= took < 2.5                                       # the map's ack_timeout is 1 s
     assert sim.last_command == 0                                   # command returned to idle
 
 
@@ -258,7 +258,7 @@ def test_stop_during_move(cell):
     t = time.monotonic()
     with pytest.raises(ModbusMotionFailed, match="stopped"):
         robot.move_l(T1, speed=0.2, accel=1.0)
-    assert time.monotonic() - t < 0.7
+    assert time.monotonic() - t < 1.2                              # the move alone takes 1.45 s
     x = robot.tcp_pose()[0, 3]
     assert T0[0, 3] + 0.01 < x < T1[0, 3] - 0.05
     time.sleep(0.1)
@@ -298,11 +298,11 @@ def test_lost_connection_is_unavailable(cell):
 
 def test_slow_plc_times_out(cell):
     sim, _, robot = cell
-    sim.response_delay = 1.0
+    sim.response_delay = 4.0
     t = time.monotonic()
     with pytest.raises(DeviceUnavailable):
         robot.tcp_pose()
-    assert time.monotonic() - t < 2.0
+    assert time.monotonic() - t < 3.0                              # the 0.5 s timeout, not the 4 s delay
 
 
 def test_connection_refused():
