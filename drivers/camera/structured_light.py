@@ -9,6 +9,7 @@ Scan3dDistanceUnit -> metres. A pixel is invalid when its C (z) value equals Sca
 """
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cellctl.errors import DeviceFault, DeviceUnavailable
-from cellctl.frame import Frame, Intrinsics, depth_to_points
+from cellctl.frame import Frame, Intrinsics
 from cellctl.frameio import fit_pinhole
 
 log = logging.getLogger(__name__)
@@ -84,6 +85,23 @@ def decode_part(data, fmt: str, width: int, height: int) -> np.ndarray:
     return a.reshape(height, width, ch)
 
 
+@functools.lru_cache(maxsize=8)
+def _rays(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel (u - cx) / fx and (v - cy) / fy grids (float32), cached per intrinsics."""
+    v, u = np.indices((intr.height, intr.width), dtype=np.float32)
+    return (u - np.float32(intr.cx)) / np.float32(intr.fx), (v - np.float32(intr.cy)) / np.float32(intr.fy)
+
+
+def _scaled(raw: np.ndarray, scale: float, offset: float, unit_m: float) -> np.ndarray:
+    """Raw coordinate values -> float32 metres (q * scale + offset) * unit."""
+    if scale == 1.0 and offset == 0.0:
+        return np.multiply(raw, np.float32(unit_m), dtype=np.float32)
+    out = np.multiply(raw, np.float32(scale * unit_m), dtype=np.float32)
+    if offset:
+        out += np.float32(offset * unit_m)
+    return out
+
+
 def assemble_frame(parts: list[tuple[str, np.ndarray]], scan3d: Scan3d, *, camera_id: str, stamp: float,
                    intrinsics: Intrinsics | None, max_invalid_fraction: float, mono_as: str = "intensity",
                    depth_scale_m: float = 0.001) -> Frame:
@@ -94,10 +112,12 @@ def assemble_frame(parts: list[tuple[str, np.ndarray]], scan3d: Scan3d, *, camer
     ``mono_as == "depth"`` and no Coord3D part is present. When ``intrinsics`` is None and the
     frame is an organized point grid, a pinhole fit of the grid gives them (meta["intrinsics_source"])."""
     coords: dict[str, np.ndarray] = {}
+    abc = None
     intensity = color = confidence = None
     for fmt, a in parts:
         kind = PIXEL_FORMATS[fmt][3]
         if kind == "ABC":
+            abc = a
             for i, k in enumerate("ABC"):
                 coords[k] = a[..., i]
         elif kind in ("A", "B", "C"):
@@ -111,44 +131,63 @@ def assemble_frame(parts: list[tuple[str, np.ndarray]], scan3d: Scan3d, *, camer
             confidence = a
     meta: dict = {}
     if not coords and intensity is not None and mono_as == "depth":
-        z = intensity.astype(np.float32) * np.float32(depth_scale_m)
-        coords_m = {"C": z}
+        z = np.multiply(intensity, np.float32(depth_scale_m), dtype=np.float32)
         meta["depth_from"] = "mono"
         intensity = None
         valid = z > 0
+        xy = False
     elif "C" in coords:
         raw_c = coords["C"]
-        valid = np.isfinite(raw_c)
+        valid = np.isfinite(raw_c) if raw_c.dtype.kind == "f" else np.ones(raw_c.shape, bool)
         if scan3d.invalid_value is not None:
             valid &= raw_c != np.asarray(scan3d.invalid_value, dtype=raw_c.dtype)
-        coords_m = {}
-        for i, k in enumerate("ABC"):
-            if k in coords:
-                coords_m[k] = ((coords[k].astype(np.float64) * scan3d.scale[i] + scan3d.offset[i])
-                               * scan3d.unit_m).astype(np.float32)
-        valid &= coords_m["C"] > 0
+        z = _scaled(raw_c, scan3d.scale[2], scan3d.offset[2], scan3d.unit_m)
+        valid &= z > 0
+        xy = "A" in coords and "B" in coords
     else:
         raise DeviceFault(f"{camera_id}: buffer has no range data (parts: {', '.join(f for f, _ in parts) or 'none'})")
-    z = np.where(valid, coords_m["C"], 0).astype(np.float32)
+    z[~valid] = 0
     h, w = z.shape
-    if "A" in coords_m and "B" in coords_m:
-        xyz = np.stack([coords_m["A"], coords_m["B"], z], axis=-1)
-        xyz[~valid] = np.nan
-        points = xyz[valid]
+    idx = np.flatnonzero(valid)
+    zv = np.take(z.reshape(-1), idx)      # np.take: much faster than boolean or fancy indexing
+    unscaled = scan3d.scale == [1.0, 1.0, 1.0] and scan3d.offset == [0.0, 0.0, 0.0]
+    if xy and abc is not None and unscaled:
+        # the common float cloud: gather the valid rows once and convert them in place
+        points = np.take(abc.reshape(-1, 3), idx, axis=0).astype(np.float32, copy=True)
+        points *= np.float32(scan3d.unit_m)
+    else:
+        points = np.empty((idx.size, 3), np.float32)
+        points[:, 2] = zv
+    if xy and not (abc is not None and unscaled):
+        # gather the valid pixels first, then scale only those
+        if abc is not None:
+            raw_ab = np.take(abc.reshape(-1, 3), idx, axis=0)
+            cols = (raw_ab[:, 0], raw_ab[:, 1])
+        else:
+            cols = (np.take(coords["A"].reshape(-1), idx), np.take(coords["B"].reshape(-1), idx))
+        for i in range(2):
+            points[:, i] = _scaled(cols[i], scan3d.scale[i], scan3d.offset[i], scan3d.unit_m)
+    if xy:
         if intrinsics is None:
-            intrinsics = fit_pinhole(xyz)
+            xyz = np.full((h * w, 3), np.nan, np.float32)
+            xyz[idx] = points
+            intrinsics = fit_pinhole(xyz.reshape(h, w, 3))
             meta["intrinsics_source"] = "pinhole fit" if intrinsics is not None else "none"
     else:
         if intrinsics is None:
             raise DeviceFault(f"{camera_id}: a depth map needs intrinsics (none from the device or config)")
-        points = depth_to_points(z, intrinsics)
+        if (intrinsics.width, intrinsics.height) != (w, h):
+            raise DeviceFault(f"{camera_id}: intrinsics are {intrinsics.width}x{intrinsics.height}, frames {w}x{h}")
+        rx, ry = _rays(intrinsics)
+        points[:, 0] = np.take(rx.reshape(-1), idx) * zv
+        points[:, 1] = np.take(ry.reshape(-1), idx) * zv
     if intrinsics is not None and (intrinsics.width, intrinsics.height) != (w, h):
         raise DeviceFault(f"{camera_id}: intrinsics are {intrinsics.width}x{intrinsics.height}, frames {w}x{h}")
     invalid = 1.0 - float(np.count_nonzero(valid)) / valid.size
     meta.update(invalid_fraction=invalid, too_many_invalid=invalid > max_invalid_fraction,
                 pixel_formats=[f for f, _ in parts])
-    return Frame(points=np.ascontiguousarray(points, dtype=np.float32), stamp=stamp, camera_id=camera_id,
-                 intrinsics=intrinsics, depth=z, intensity=intensity, color=color, confidence=confidence, meta=meta)
+    return Frame(points=points, stamp=stamp, camera_id=camera_id, intrinsics=intrinsics, depth=z,
+                 intensity=intensity, color=color, confidence=confidence, meta=meta)
 
 
 # ====================================================================== Aravis (GigE Vision)
