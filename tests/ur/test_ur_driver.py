@@ -13,7 +13,7 @@ from cellctl.drivers.sim.world import WorldClient
 from cellctl.errors import MotionRefused
 from cellctl.geometry import make_T, ur_pose_to_T
 from cellctl.safety import check_target
-from conftest import WORKSPACE, start_fake, stop_fake, ur_config
+from ur_fake import WORKSPACE, start_fake, stop_fake, ur_config
 
 HOST = "127.0.0.10"
 DOWN = np.diag([1.0, -1.0, -1.0])     # tool z pointing down

@@ -13,7 +13,7 @@ import pytest
 from cellctl.drivers.base import SafetyState
 from cellctl.drivers.robot.ur_rtde import URRobot
 from cellctl.errors import DeviceFault, DeviceUnavailable, MotionRefused
-from conftest import WORKSPACE, ur_config
+from ur_fake import WORKSPACE, fake_factory, ur_config  # noqa: F401 (fixture)
 
 
 def _long_move(robot):

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from conftest import WORKSPACE, start_fake, stop_fake, ur_config  # noqa: E402
+from ur_fake import WORKSPACE, start_fake, stop_fake, ur_config  # noqa: E402
 
 from cellctl.drivers.robot.ur_rtde import URRobot  # noqa: E402
 

@@ -10,7 +10,7 @@ from cellctl.drivers.robot.ur_rtde import URRobot
 from cellctl.drivers.sim.ur_controller import inject
 
 sys.path.insert(0, os.path.dirname(__file__))
-from conftest import WORKSPACE, ur_config  # noqa: E402
+from ur_fake import WORKSPACE, ur_config  # noqa: E402
 
 
 def wait_for(pred, timeout):

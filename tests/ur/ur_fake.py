@@ -1,4 +1,6 @@
-"""Fixtures: a fake UR controller in its own process on a loopback address of this area (127.0.0.10-29)."""
+"""Helpers for the UR tests: a fake UR controller in its own process on this area's loopback addresses (127.0.0.10-29).
+
+A plain module (not conftest.py) so that its names never shadow another area's conftest imports."""
 from __future__ import annotations
 
 import subprocess
