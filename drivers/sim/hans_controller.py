@@ -558,11 +558,22 @@ class HansServer:
         self.server.server_close()
 
 
+def _port(text: str) -> int:
+    """argparse type: a TCP port 0..65535 (0 = pick a free one)."""
+    try:
+        p = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {p}")
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     """cellctl sim hans [--host H] [--port P] [--arms 1|2]: run the fake controller in the foreground."""
     ap = argparse.ArgumentParser(prog="cellctl sim hans", description="fake Han's controller (TCP 10003 protocol)")
     ap.add_argument("--host", default="127.0.0.1")
-    ap.add_argument("--port", type=int, default=10003, help="TCP port; 0 picks a free one")
+    ap.add_argument("--port", type=_port, default=10003, help="TCP port; 0 picks a free one")
     ap.add_argument("--arms", type=int, choices=(1, 2), default=1, help="2 for a dual-arm S30 box")
     ap.add_argument("--speed-scale", type=float, default=1.0, help="simulated time runs this much faster")
     args = ap.parse_args(argv)

@@ -405,15 +405,26 @@ class ControlServer:
         self.server.server_close()
 
 
+def _port(text: str) -> int:
+    """argparse type: a TCP port 0..65535 (0 = pick a free one)."""
+    try:
+        p = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {p}")
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     """cellctl sim modbus-robot --map FILE [--host H] [--port P] [--device-id N]."""
     ap = argparse.ArgumentParser(prog="cellctl sim modbus-robot",
                                  description="simulated PLC-fronted arm serving a register map over Modbus TCP")
     ap.add_argument("--map", required=True, help="register map YAML")
     ap.add_argument("--host", default="127.0.0.1")
-    ap.add_argument("--port", type=int, default=502, help="TCP port; 0 picks a free one")
+    ap.add_argument("--port", type=_port, default=502, help="TCP port; 0 picks a free one")
     ap.add_argument("--device-id", type=int, default=1)
-    ap.add_argument("--control-port", type=int, default=None, help="fault-injection socket (0 = free port)")
+    ap.add_argument("--control-port", type=_port, default=None, help="fault-injection socket (0 = free port)")
     args = ap.parse_args(argv)
     try:
         rmap = load_register_map(args.map)

@@ -378,13 +378,24 @@ class TcpServer:
         self._thread.join(1.0)
 
 
+def _port(text: str) -> int:
+    """argparse type: a TCP port 0..65535 (0 = pick a free one)."""
+    try:
+        p = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {p}")
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     """cellctl sim robotiq (--pty | --listen HOST:PORT | --tcp PORT) [--object-width MM]."""
     ap = argparse.ArgumentParser(prog="cellctl sim robotiq", description="fake Robotiq 2F-85 (Modbus RTU)")
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--pty", action="store_true", help="make a pseudo-terminal and print its path")
     g.add_argument("--listen", metavar="HOST:PORT", help="serve the RTU stream on TCP (port 0 = free)")
-    g.add_argument("--tcp", type=int, metavar="PORT", help="same as --listen 127.0.0.1:PORT")
+    g.add_argument("--tcp", type=_port, metavar="PORT", help="same as --listen 127.0.0.1:PORT")
     ap.add_argument("--device-id", type=int, default=9)
     ap.add_argument("--object-width", type=float, default=None, metavar="MM",
                     help="an object of this width between the fingers (none: fingers close fully)")
@@ -402,9 +413,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.listen:
             host, _, p = args.listen.rpartition(":")
             try:
-                port = int(p)
-            except ValueError:
-                print(f"--listen wants HOST:PORT, got {args.listen!r}", file=sys.stderr)
+                port = _port(p)
+            except argparse.ArgumentTypeError:
+                print(f"--listen wants HOST:PORT with a port 0..65535, got {args.listen!r}", file=sys.stderr)
                 return 2
         try:
             srv = TcpServer(sim, host or "127.0.0.1", port).start()
