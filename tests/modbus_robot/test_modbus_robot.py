@@ -392,3 +392,20 @@ def test_random_targets_never_command_outside_workspace(cell):
     assert sent == len(sim.requested) and sent >= 10, sent
     for T in sim.requested:
         check_target(T, ws)                 # raises if anything outside was ever sent
+
+
+def test_example_cell_configs_build_through_the_registry():
+    from cellctl import drivers
+    from cellctl.config import load_config
+    from cellctl.drivers.gripper.robotiq_rtu import RobotiqGripper
+    from cellctl.drivers.robot.hans import HansRobot
+    for name, robot_cls in (("hans_cell.yaml", HansRobot), ("modbus_cell.yaml", ModbusRobot)):
+        cfg = load_config(REPO / "config" / "examples" / name)
+        kw = {"base_dir": cfg._base_dir} if cfg.robot.type == "modbus" else {}
+        robot = drivers.make_robot("robot", cfg.robot, workspace=cfg.workspace, **kw)
+        gripper = drivers.make_gripper("gripper", cfg.gripper)
+        assert isinstance(robot, robot_cls) and isinstance(gripper, RobotiqGripper)
+        assert isinstance(robot, drivers.base.Robot) and isinstance(gripper, drivers.base.Gripper)
+        if name == "modbus_cell.yaml":
+            assert robot.map_path.resolve() == EXAMPLE.resolve()
+            assert load_register_map(robot.map_path).commands.start == 1
