@@ -8,7 +8,7 @@ demo: bootstrap
 	.venv/bin/python -m cellctl.demo
 
 test: bootstrap
-	.venv/bin/python -m pytest -q
+	./scripts/test.sh
 
 bench: bootstrap
 	.venv/bin/python bench/boxes.py

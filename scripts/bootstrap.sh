@@ -29,10 +29,10 @@ fi
 stamp=.venv/.cellctl-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "bootstrap: pip install -e .[test,aravis,gentl,openni]" >&2
-  .venv/bin/pip install -q -e ".[test]" >&2
+  .venv/bin/pip install -qq -e ".[test]" >&2
   # Optional device stacks: the project works without them (their tests skip with a reason).
-  .venv/bin/pip install -q -e ".[aravis]" >&2 || echo "bootstrap: PyGObject (Aravis) unavailable" >&2
-  .venv/bin/pip install -q -e ".[gentl]" >&2 || echo "bootstrap: harvesters/genicam unavailable" >&2
-  .venv/bin/pip install -q -e ".[openni]" >&2 || echo "bootstrap: openni unavailable" >&2
+  .venv/bin/pip install -qq -e ".[aravis]" >&2 || echo "bootstrap: PyGObject (Aravis) unavailable" >&2
+  .venv/bin/pip install -qq -e ".[gentl]" >&2 || echo "bootstrap: harvesters/genicam unavailable" >&2
+  .venv/bin/pip install -qq -e ".[openni]" >&2 || echo "bootstrap: openni unavailable" >&2
   touch "$stamp"
 fi
