@@ -546,18 +546,37 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         # greedy selection: best first, no two instances explaining the same scene points
         verified.sort(key=lambda x: -x[0].score)
         new = 0
+        rivals: dict[int, list] = {}
+        start = len(out)
         for inst, sup in verified:
             if len(out) >= limit:
                 break
-            if len(sup) == 0 or claimed[sup].mean() > 0.3:
+            if len(sup) == 0:
                 continue
             c = inst.T_scene_model[:3, :3] @ model.centre + inst.T_scene_model[:3, 3]
-            if any(np.linalg.norm(c - c2) < 0.15 * model.diameter for c2 in centres):
+            if claimed[sup].mean() > 0.3 or any(np.linalg.norm(c - c2) < 0.15 * model.diameter for c2 in centres):
+                # a near-equal alternative of an instance accepted in this round (e.g. a flip of an
+                # almost symmetric part): decided after the fine refinement below
+                for j in range(start, len(out)):
+                    if (np.linalg.norm(c - centres[j]) < 0.5 * model.diameter
+                            and inst.score > out[j].score - 0.1):
+                        rivals.setdefault(j, []).append(inst)
+                        break
                 continue
             claimed[sup] = True
             centres.append(c)
             out.append(inst)
             new += 1
+        if params.icp:
+            for j, alts in rivals.items():
+                best = out[j]
+                for alt in [best] + alts[:3]:
+                    T = _refine_fine(model, scene, alt.T_scene_model)
+                    sc, fit, rmse, vf, sup = _verify(model, scene, T)
+                    if alt is best or sc > best.score:
+                        best = Instance(T, sc, fit, rmse, alt.method, len(sup), vf)
+                        best._refined = True  # type: ignore[attr-defined]
+                out[j] = best
         if new == 0 or len(out) >= limit:
             break
         # next round searches what the instances found so far leave unexplained
@@ -572,6 +591,8 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
                                all_normals=scene.all_normals, all_tree=scene.all_tree)
     if params.icp:
         for inst in out:
+            if getattr(inst, "_refined", False):
+                continue
             inst.T_scene_model = _refine_fine(model, scene, inst.T_scene_model)
             inst.score, inst.fitness, inst.rmse, inst.violations, sup = _verify(model, scene, inst.T_scene_model)
             inst.support = len(sup)

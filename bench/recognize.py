@@ -1,0 +1,252 @@
+"""Benchmark of multi-instance recognition: recall / precision / pose error / time.
+
+Scenes: the real PCL tabletop scene (milk carton, ground truth identity) under random rigid
+transforms, and synthetic bins (3-12 ray-cast instances with occlusion and depth noise) of a
+CAD-like part, LM-O models and the Stanford bunny. Methods, run in the same process:
+  ours       cellctl.vision.recognize (PPF voting + verification + ICP)
+  ours+fpfh  the same with FPFH/geometric-consistency hypotheses added
+  ransac     Open3D FPFH + RANSAC + ICP, repeated with removal of the found instance's points
+  cv-ppf     OpenCV ppf_match_3d detector + its ICP, top-K poses with K = true instance count (an oracle)
+An instance is correct when its pose is within the strict (2 deg, 1% of diameter) or loose
+(5 deg, 5% of diameter) tolerance of an unmatched ground-truth instance; recall counts instances
+at least 50% visible. Run: .venv/bin/python bench/recognize.py [--quick] [--out docs/recognition_bench.md]
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+
+
+def _o3d():
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    return o3d
+
+
+def rot_err(Ra, Rb):
+    c = (np.trace(Ra.T @ Rb) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
+
+
+def match(found, truth, centre, diam, visible):
+    """Greedy matching of found poses to truth. Returns dict of counts and errors."""
+    used = set()
+    res = {"tp_strict": 0, "tp_loose": 0, "fp": 0, "rot": [], "dist": []}
+    hits_strict, hits_loose = set(), set()
+    for T in found:
+        c = T[:3, :3] @ centre + T[:3, 3]
+        best, bk = None, -1
+        for k, G in enumerate(truth):
+            if k in used:
+                continue
+            d = np.linalg.norm(c - (G[:3, :3] @ centre + G[:3, 3]))
+            r = rot_err(T[:3, :3], G[:3, :3])
+            if d < 0.05 * diam and r < 5.0 and (best is None or d < best[0]):
+                best, bk = (d, r), k
+        if bk < 0:
+            res["fp"] += 1
+            continue
+        used.add(bk)
+        hits_loose.add(bk)
+        if best[0] < 0.01 * diam and best[1] < 2.0:
+            hits_strict.add(bk)
+        res["rot"].append(best[1])
+        res["dist"].append(best[0] / diam)
+    want = {k for k, v in enumerate(visible) if v >= 0.5}
+    res["n_want"] = len(want)
+    res["tp_strict"] = len(hits_strict & want)
+    res["tp_loose"] = len(hits_loose & want)
+    res["n_found"] = len(found)
+    res["correct_found"] = len(hits_loose)
+    return res
+
+
+# ---------------------------------------------------------------- methods
+def run_ours(model, pts, vp, methods=("ppf",), max_instances=15):
+    from cellctl.vision import recognize as rec
+
+    params = rec.RecognitionParams(methods=methods, max_instances=max_instances)
+    t = time.perf_counter()
+    found = rec.recognize(model, pts, params=params, viewpoint=vp)
+    return [i.T_scene_model for i in found], time.perf_counter() - t
+
+
+def run_ransac(model, pts, vp, max_instances=15, min_fitness=0.3):
+    """Open3D FPFH + RANSAC + ICP, repeated; the found instance's scene points are removed."""
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    t = time.perf_counter()
+    step = model.step
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
+    src.normals = o3d.utility.Vector3dVector(model.normals)
+    f_src = reg.compute_fpfh_feature(src, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * step, max_nn=100))
+    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(step)
+    scene.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * step, max_nn=40))
+    scene.orient_normals_towards_camera_location(np.asarray(vp if vp is not None else np.zeros(3)))
+    _, inl = scene.segment_plane(0.6 * step, 3, 300)
+    scene = scene.select_by_index(inl, invert=True)
+    found = []
+    o3d.utility.random.seed(0)
+    for _ in range(max_instances):
+        if len(scene.points) < 0.3 * len(model.points):
+            break
+        f_tgt = reg.compute_fpfh_feature(scene, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * step, max_nn=100))
+        r = reg.registration_ransac_based_on_feature_matching(
+            src, scene, f_src, f_tgt, True, 1.5 * step, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * step)],
+            reg.RANSACConvergenceCriteria(20000, 0.999))
+        icp = reg.registration_icp(src, scene, step, r.transformation, reg.TransformationEstimationPointToPlane())
+        if icp.fitness < min_fitness:
+            break
+        T = np.asarray(icp.transformation)
+        found.append(T)
+        from scipy.spatial import cKDTree
+
+        placed = model.dense @ T[:3, :3].T + T[:3, 3]
+        d, _ = cKDTree(placed).query(np.asarray(scene.points), k=1)
+        scene = scene.select_by_index(np.flatnonzero(d > 1.5 * step))
+    return found, time.perf_counter() - t
+
+
+def run_cv_ppf(model, pts, vp, k):
+    """OpenCV's PPF3DDetector with its ICP; the k best poses (k = true count)."""
+    import cv2
+
+    t = time.perf_counter()
+    m = np.c_[model.points, model.normals].astype(np.float32)
+    det = cv2.ppf_match_3d_PPF3DDetector(0.05, 0.05)
+    det.trainModel(m)
+    o3d = _o3d()
+    sc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(model.step)
+    sc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * model.step, max_nn=40))
+    sc.orient_normals_towards_camera_location(np.asarray(vp if vp is not None else np.zeros(3)))
+    s = np.c_[np.asarray(sc.points), np.asarray(sc.normals)].astype(np.float32)
+    poses = det.match(s, 1.0 / 5.0, 0.05)
+    icp = cv2.ppf_match_3d_ICP(50, 0.005, 2.5, 8)
+    poses = list(poses)[: max(3 * k, k)]
+    if poses:
+        _, poses = icp.registerModelToScene(m, s, poses)
+    out = [np.asarray(p.pose) for p in list(poses)[:k]]
+    return out, time.perf_counter() - t
+
+
+# ---------------------------------------------------------------- scenes
+def milk_cases(n, rng):
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.vision import recognize as rec
+    from cellctl.vision.io import read_cloud
+
+    m = read_cloud(SHARED / "pcl/milk.pcd")
+    s = read_cloud(SHARED / "pcl/milk_cartoon_all_small_clorox.pcd")
+    model = rec.prepare_model(m.points)
+    for i in range(n):
+        T = np.eye(4)
+        if i:
+            T[:3, :3] = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+            T[:3, 3] = rng.uniform(-1, 1, 3)
+        pts = s.points @ T[:3, :3].T + T[:3, 3]
+        vp = rec.estimate_viewpoint(pts, s.grid_index, s.organized_shape)
+        yield "milk (real)", model, pts, vp, [T], np.ones(1)
+
+
+def bin_cases(name, mesh, counts, seeds, shape=(480, 640), fx=572.4):
+    from cellctl.vision import recognize as rec
+    from cellctl.vision.recognize_synth import random_bin
+
+    model = rec.prepare_model(mesh=mesh)
+    for n, seed in zip(counts, seeds):
+        sc = random_bin(mesh, n, seed=seed, spread=0.65, noise=0.0008, shape=shape, fx=fx)
+        vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
+        yield f"{name} bin", model, sc.points, vp, sc.poses, sc.visible
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer scenes")
+    ap.add_argument("--methods", default="ours,ransac,cv-ppf", help="comma list: ours, ours+fpfh, ransac, cv-ppf")
+    ap.add_argument("--out", default=None, help="write the markdown table here too")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    o3d = _o3d()
+    o3d.utility.set_max_threads(2)
+    from cellctl.vision.io import read_mesh
+    from cellctl.vision.recognize_synth import cad_part
+
+    rng = np.random.default_rng(0)
+    methods = args.methods.split(",")
+    nmilk = 3 if args.quick else 6
+    nb = 2 if args.quick else 4
+    counts = [3, 6, 9, 12][:nb]
+    sets = [("milk (real)", lambda: milk_cases(nmilk, rng)),
+            ("cad part", lambda: bin_cases("cad part", cad_part(), counts, range(100, 100 + nb)))]
+    lmo = SHARED / "bop-lmo-sample/models_eval"
+    for oid, nm in ((9, "lmo duck"), (8, "lmo driller")):
+        if (lmo / f"obj_{oid:06d}.ply").exists():
+            sets.append((nm, lambda oid=oid, nm=nm: bin_cases(nm, read_mesh(lmo / f"obj_{oid:06d}.ply", "mm"),
+                                                             counts, range(200 + oid, 200 + oid + nb))))
+    bunny = SHARED / "stanford-bunny/bun_zipper_res2.ply"
+    if bunny.exists():
+        sets.append(("bunny", lambda: bin_cases("bunny", read_mesh(bunny, "m"), counts, range(300, 300 + nb))))
+    rows = []
+    for set_name, gen in sets:
+        agg = {m: {"tp_s": 0, "tp_l": 0, "want": 0, "found": 0, "correct": 0, "t": [], "rot": [], "dist": []}
+               for m in methods}
+        for case_name, model, pts, vp, truth, vis in gen():
+            for m in methods:
+                if m == "ours":
+                    found, dt = run_ours(model, pts, vp)
+                elif m == "ours+fpfh":
+                    found, dt = run_ours(model, pts, vp, methods=("ppf", "fpfh"))
+                elif m == "ransac":
+                    found, dt = run_ransac(model, pts, vp)
+                elif m == "cv-ppf":
+                    found, dt = run_cv_ppf(model, pts, vp, len(truth))
+                else:
+                    raise SystemExit(f"unknown method {m}")
+                r = match(found, truth, model.centre, model.diameter, vis)
+                a = agg[m]
+                a["tp_s"] += r["tp_strict"]
+                a["tp_l"] += r["tp_loose"]
+                a["want"] += r["n_want"]
+                a["found"] += r["n_found"]
+                a["correct"] += r["correct_found"]
+                a["t"].append(dt)
+                a["rot"] += r["rot"]
+                a["dist"] += r["dist"]
+                print(f"{case_name:14s} {m:9s} n={len(truth):2d} found={r['n_found']:2d} "
+                      f"strict={r['tp_strict']}/{r['n_want']} loose={r['tp_loose']}/{r['n_want']} fp={r['fp']} "
+                      f"{dt * 1000:.0f} ms", file=sys.stderr, flush=True)
+        for m in methods:
+            a = agg[m]
+            rows.append((set_name, m, len(a["t"]), a["want"],
+                         a["tp_s"] / max(a["want"], 1), a["tp_l"] / max(a["want"], 1),
+                         a["correct"] / max(a["found"], 1) if a["found"] else float("nan"),
+                         float(np.median(a["rot"])) if a["rot"] else float("nan"),
+                         float(np.median(a["dist"])) * 100 if a["dist"] else float("nan"),
+                         float(np.median(a["t"])) * 1000))
+    hdr = ("| scenes | method | n scenes | instances >=50% visible | recall strict (2 deg, 1% d) | recall loose "
+           "(5 deg, 5% d) | precision (loose) | median rot err (deg) | median pos err (% d) | median time (ms) |")
+    lines = [hdr, "|" + "---|" * 10]
+    for r in rows:
+        lines.append(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.1%} | {r[5]:.1%} | {r[6]:.1%} | {r[7]:.2f} | "
+                     f"{r[8]:.2f} | {r[9]:.0f} |")
+    # ratio of our time to the baseline on the same scenes
+    table = "\n".join(lines)
+    print(table)
+    if args.out:
+        Path(args.out).write_text(table + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
