@@ -48,14 +48,18 @@ def uniform_keypoints(pcd, radius: float) -> np.ndarray:
     if len(p) == 0:
         return np.zeros(0, dtype=np.int64)
     keys = np.floor((p - p.min(0)) / float(radius)).astype(np.int64)
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    span = keys.max(0) + 1
+    lin = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inv = np.unique(lin, return_inverse=True)
     inv = inv.reshape(-1)
-    m = inv.max() + 1
+    m = int(inv.max()) + 1
     cnt = np.bincount(inv, minlength=m).astype(float)
     cen = np.stack([np.bincount(inv, weights=p[:, k], minlength=m) for k in range(3)], axis=1) / cnt[:, None]
     d = np.linalg.norm(p - cen[inv], axis=1)
-    order = np.lexsort((d, inv))
-    first = order[np.r_[True, inv[order][1:] != inv[order][:-1]]]
+    # one sort: group index plus the in-group distance scaled into [0, 1)
+    order = np.argsort(inv + d / (d.max() * 1.000001 + 1e-300), kind="stable")
+    g = inv[order]
+    first = order[np.r_[True, g[1:] != g[:-1]]]
     return np.sort(first)
 
 

@@ -153,7 +153,7 @@ def resolution(pcd, sample: int = 2000, seed: int = 0) -> float:
     p = points_of(pcd)
     if len(p) < 2:
         return 0.0
-    tree = cKDTree(p)
+    tree = cKDTree(p, balanced_tree=False, compact_nodes=False)
     q = p if len(p) <= sample else p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
     d, _ = tree.query(q, k=2)
     return float(np.median(d[:, 1]))

@@ -419,15 +419,16 @@ def _pose_close(Ta, Tb, ang_deg, dist):
 def prepare_fine_model(model, fine_voxel: float, *, has_normals: bool):
     """The dense model used by the final ICP: thinned to ``fine_voxel`` (metres) with normals
     (the model's own when ``has_normals``, else estimated, unoriented)."""
-    M = as_pcd(model)
+    from cellctl.vision.features import uniform_keypoints
     from cellctl.vision.preprocess import resolution
 
-    if not has_normals:
-        M = estimate_normals(M, max(2 * fine_voxel, 2.5 * resolution(M)), orient="none")
-    if resolution(M) < 0.7 * fine_voxel:
-        from cellctl.vision.features import uniform_keypoints
-
+    M = as_pcd(model)
+    res = resolution(M)
+    if res < 0.7 * fine_voxel:
         M = M.select_by_index(uniform_keypoints(M, fine_voxel).tolist())
+        res = fine_voxel
+    if not has_normals:
+        M = estimate_normals(M, max(2 * fine_voxel, 2.5 * res), orient="none")
     return M
 
 
@@ -579,10 +580,15 @@ def locate(model, scene, *, model_has_normals: bool | None = None, model_feature
         fine_model = prepare_fine_model(M, vf, has_normals=keep_normals)
     Mf = fine_model
     mf_pts, mf_nrm = points_of(Mf), np.asarray(Mf.normals)
-    crop_f = voxel_down(crop, vf) if len(near) else crop
+    from cellctl.vision.features import uniform_keypoints
+
+    # thinning keeps real scan points (no voxel centroids, so no smoothing bias); the first two
+    # ICP levels use a sparser subset
+    crop_f = crop.select_by_index(uniform_keypoints(crop, vf).tolist()) if len(near) else crop
+    crop_c = crop_f.select_by_index(uniform_keypoints(crop_f, 2.5 * vf).tolist()) if len(near) else crop
     T_ms = np.linalg.inv(best.T)
-    for dist, its in ((1.5 * v, 30), (0.5 * v, 30), (max(2.0 * vf, 3 * d_in / 2), 40)):
-        if len(crop_f.points) < 3:
+    for src, dist, its in ((crop_c, 1.5 * v, 20), (crop_c, 0.5 * v, 20), (crop_f, max(2.0 * vf, 3 * d_in / 2), 30)):
+        if len(src.points) < 3:
             break
         T_sm = np.linalg.inv(T_ms)
         q = mf_pts @ T_sm[:3, :3].T + T_sm[:3, 3]
@@ -590,8 +596,8 @@ def locate(model, scene, *, model_has_normals: bool | None = None, model_feature
         jj = np.minimum(j, len(s_pts) - 1)
         facing = np.isfinite(d) & (np.sum((mf_nrm @ T_sm[:3, :3].T) * s_nrm[jj], axis=1) > 0.0)
         target = Mf.select_by_index(np.flatnonzero(facing).tolist()) if facing.sum() >= 10 else Mf
-        r = refine_icp(crop_f, target, T_ms, dist, method=opt.icp_method, kernel=opt.kernel,
-                       max_iterations=its)
+        r = refine_icp(src, target, T_ms, dist, method=opt.icp_method, kernel=opt.kernel,
+                       max_iterations=its, relative_rmse=1e-6)
         T_ms = r.T
     T = np.linalg.inv(T_ms)
     tm["fine"] = time.perf_counter() - t3

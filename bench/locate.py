@@ -1,0 +1,204 @@
+"""Benchmark: cellctl's locate pipeline vs Open3D's global-registration tutorial pipeline, same inputs.
+
+Baseline (the pipeline a user would otherwise take): voxel = model diameter / 30, normals radius
+2 voxels, FPFH radius 5 voxels, RANSAC 100000 iterations / 0.999 with mutual filter and the
+tutorial's edge-length (0.9) and distance (1.5 voxels) checkers, then point-to-plane ICP at 0.4
+voxel on the full clouds.
+
+Cases: (a) real scans with ground truth — Stanford bun045/bun090/bun315 -> bun000, PCL bun4 -> bun0,
+PCL milk.pcd in its cluttered scene after random rigid transforms of the scene; (b) synthetic CAD
+to scan — meshes (Stanford bunny, L-bracket, flange with holes, pin shaft with head, BOP LM-O
+models) ray-cast as single-view scans with 30-70 % of the surface visible, clutter, a table,
+noise sigma 0.5 / 1 / 2 mm and 1 % outliers. Success: rotation < 2 deg and translation < 1 % of
+the model diameter (the pin shaft, a body of revolution, is scored on its axis and top-face
+centre). Prints per-case rows, a summary with p50/p95 errors, success rates and the time ratio.
+
+Run: .venv/bin/python bench/locate.py [--trials N] [--parts a,b] [--sigmas 0.5,1,2] [--no-real]
+Data from ../shared/data (skipped with a message when absent).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+sys.path.insert(0, str(REPO))
+
+BUN_GT = {
+    "bun045": [[0.826350588, -0.010600376, 0.563056248, -0.052021100], [0.004136681, 0.999910111, 0.012753743, -0.000383981],
+               [-0.563140830, -0.008209879, 0.826320158, -0.010922300], [0, 0, 0, 1]],
+    "bun090": [[-0.003101617, 0.000374929, 0.999995120, 0.000022076], [-0.001326438, 0.999999048, -0.000379044, -0.000033461],
+               [-0.999994310, -0.001327608, -0.003101117, -0.000072088], [0, 0, 0, 1]],
+    "bun315": [[0.704559271, -0.014578006, -0.709495395, -0.006460170], [0.021481809, 0.999768927, 0.000790097, -0.000013612],
+               [0.709319931, -0.015797915, 0.704709629, -0.012906400], [0, 0, 0, 1]],
+}
+
+
+def tutorial_pipeline(model_pts, scene_pts, seed=0):
+    """Open3D global registration tutorial, default parameters (see module docstring)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    from cellctl.vision.preprocess import diameter
+
+    def prep(p, v):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(p, dtype=np.float64)))
+        down = pcd.voxel_down_sample(v)
+        down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
+        f = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100))
+        return pcd, down, f
+
+    v = diameter(model_pts) / 30.0
+    src, src_d, src_f = prep(model_pts, v)
+    dst, dst_d, dst_f = prep(scene_pts, v)
+    o3d.utility.random.seed(seed)
+    r = reg.registration_ransac_based_on_feature_matching(
+        src_d, dst_d, src_f, dst_f, True, 1.5 * v, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
+        reg.RANSACConvergenceCriteria(100000, 0.999))
+    for c in (src, dst):
+        c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
+    icp = reg.registration_icp(src, dst, 0.4 * v, r.transformation, reg.TransformationEstimationPointToPlane())
+    return np.asarray(icp.transformation)
+
+
+def ours(model_path_or_tpl, scene_pts, lib, seed=0):
+    """cellctl's locate as the CLI and the task run it (template + features from the model library)."""
+    from cellctl.tasks.locate import locate_in_points
+    from cellctl.vision.register import LocateOptions, locate
+
+    if isinstance(model_path_or_tpl, (str, Path)):
+        res, _ = locate_in_points(scene_pts, str(model_path_or_tpl), seed=seed, cache_dir=lib.cache_dir)
+        return res
+    return locate(model_path_or_tpl, scene_pts, options=LocateOptions(seed=seed))
+
+
+def scores(T, G, D, sym_axis=None):
+    from cellctl.vision.metrics import pose_error, symmetric_pose_error
+
+    ang, dist = symmetric_pose_error(T, G, continuous_axis=sym_axis) if sym_axis is not None else pose_error(T, G)
+    return ang, dist, bool(ang < 2.0 and dist < 0.01 * D)
+
+
+def pct(a, q):
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+def main(argv=None) -> int:
+    import open3d as o3d
+
+    from cellctl.vision import io
+    from cellctl.vision import models as Mo
+    from cellctl.vision.preprocess import diameter
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=3, help="synthetic trials per part and noise level")
+    ap.add_argument("--parts", default="bunny,bracket,flange,pin,lmo_ape,lmo_driller")
+    ap.add_argument("--sigmas", default="0.5,1,2", help="noise sigma list, mm")
+    ap.add_argument("--milk", type=int, default=3, help="random transforms of the milk scene")
+    ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args(argv)
+    o3d.utility.set_max_threads(a.threads)
+    tmp = Path(tempfile.mkdtemp(prefix="cellctl-bench-"))
+    lib = Mo.ModelLibrary(tmp / "cache")
+    rows = []
+
+    def run_case(group, name, model, scene_pts, G, D, sym_axis=None, model_path=None, sigma=None):
+        t0 = time.perf_counter()
+        try:
+            r = ours(model_path if model_path is not None else model, scene_pts, lib)
+            T1 = r.T_scene_model
+        except ValueError:
+            T1 = np.eye(4)
+        t1 = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        T2 = tutorial_pipeline(model if not hasattr(model, "points") else np.asarray(model.points), scene_pts)
+        t2 = time.perf_counter() - t0
+        a1, d1, ok1 = scores(T1, G, D, sym_axis)
+        a2, d2, ok2 = scores(T2, G, D, sym_axis)
+        rows.append(dict(group=group, name=name, sigma=sigma, ours=(a1, d1, ok1, t1), base=(a2, d2, ok2, t2)))
+        print(f"{group:5s} {name:28s} ours {'OK ' if ok1 else 'BAD'} {a1:7.3f} deg {d1 * 1000:8.3f} mm {t1:6.2f} s"
+              f" | tutorial {'OK ' if ok2 else 'BAD'} {a2:7.3f} deg {d2 * 1000:8.3f} mm {t2:6.2f} s", flush=True)
+
+    if not a.no_real:
+        sb, sp = SHARED / "stanford-bunny", SHARED / "pcl"
+        if (sb / "bun000.ply").exists():
+            b0 = io.read_cloud(sb / "bun000.ply").points
+            for k, G in BUN_GT.items():
+                m = io.read_cloud(sb / f"{k}.ply").points
+                run_case("real", f"{k}->bun000", m, b0, np.array(G), diameter(m))
+        else:
+            print(f"skip: {sb} absent")
+        if (sp / "bun0.pcd").exists():
+            m = io.read_cloud(sp / "bun4.pcd").points
+            run_case("real", "pcl bun4->bun0", m, io.read_cloud(sp / "bun0.pcd").points, np.array(BUN_GT["bun045"]),
+                     diameter(m))
+            milk = io.read_cloud(sp / "milk.pcd").points
+            scene = io.read_cloud(sp / "milk_cartoon_all_small_clorox.pcd").points
+            from scipy.spatial.transform import Rotation
+
+            for s in range(a.milk):
+                T = np.eye(4)
+                T[:3, :3] = Rotation.random(random_state=100 + s).as_matrix()
+                T[:3, 3] = np.random.default_rng(100 + s).uniform(-0.5, 0.5, 3)
+                run_case("real", f"milk in clutter #{s}", milk, scene @ T[:3, :3].T + T[:3, 3], T, diameter(milk))
+        else:
+            print(f"skip: {sp} absent")
+
+    if not a.no_synthetic:
+        meshes = {"bracket": Mo.l_bracket(), "flange": Mo.flange(), "pin": Mo.pin_shaft()}
+        bunny = SHARED / "stanford-bunny" / "bun_zipper_res2.ply"
+        if bunny.exists():
+            meshes["bunny"] = io.read_mesh(bunny)
+        lmo = SHARED / "bop-lmo-sample" / "models_eval"
+        for nm, f in (("lmo_ape", "obj_000001.ply"), ("lmo_driller", "obj_000008.ply"), ("lmo_can", "obj_000005.ply")):
+            if (lmo / f).exists():
+                meshes[nm] = io.read_mesh(lmo / f)
+        for part in a.parts.split(","):
+            if part not in meshes:
+                print(f"skip: part {part} not available")
+                continue
+            mesh = meshes[part]
+            path = tmp / f"{part}.ply"
+            mesh.compute_vertex_normals()
+            o3d.io.write_triangle_mesh(str(path), mesh)
+            tpl = lib.template(path, units="m")
+            sym = ((0, 0, 1), (0, 0, 0)) if part == "pin" else None
+            for sg in (float(x) for x in a.sigmas.split(",")):
+                for t in range(a.trials):
+                    seed = 1000 * int(sg * 10) + t
+                    sc = Mo.synthetic_scene(mesh, seed=seed, template=tpl, noise_sigma=sg / 1000.0,
+                                            outlier_fraction=0.01)
+                    run_case("synth", f"{part} s={sg:g}mm #{t} vis {sc.visible_fraction:.2f}", tpl.points, sc.points,
+                             sc.T_camera_model, tpl.diameter, sym_axis=sym, model_path=path, sigma=sg)
+
+    # summary
+    print("\n| set | cases | ours success | tutorial success | ours rot p50/p95 deg | ours trans p50/p95 mm |"
+          " tutorial rot p50/p95 | tutorial trans p50/p95 | ours time p50 s | tutorial time p50 s | time ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    groups = [("real", lambda r: r["group"] == "real"), ("synthetic", lambda r: r["group"] == "synth")]
+    for sg in sorted({r["sigma"] for r in rows if r["sigma"] is not None}):
+        groups.append((f"synthetic sigma {sg:g} mm", lambda r, sg=sg: r["sigma"] == sg))
+    for label, f in groups:
+        sel = [r for r in rows if f(r)]
+        if not sel:
+            continue
+        o = np.array([r["ours"] for r in sel], dtype=float)
+        b = np.array([r["base"] for r in sel], dtype=float)
+        print(f"| {label} | {len(sel)} | {o[:, 2].mean() * 100:.0f}% | {b[:, 2].mean() * 100:.0f}% |"
+              f" {pct(o[:, 0], 50):.3f} / {pct(o[:, 0], 95):.3f} | {pct(o[:, 1], 50) * 1000:.3f} / {pct(o[:, 1], 95) * 1000:.3f} |"
+              f" {pct(b[:, 0], 50):.3f} / {pct(b[:, 0], 95):.3f} | {pct(b[:, 1], 50) * 1000:.3f} / {pct(b[:, 1], 95) * 1000:.3f} |"
+              f" {pct(o[:, 3], 50):.2f} | {pct(b[:, 3], 50):.2f} | {pct(o[:, 3], 50) / pct(b[:, 3], 50):.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
