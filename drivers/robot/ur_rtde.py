@@ -621,7 +621,10 @@ class URRobot:
 
     def plan_j(self, q) -> np.ndarray:
         """Check a joint move (finite values, joint limits, workspace at the target and along the way)."""
-        q = np.asarray(q, dtype=float).reshape(-1)
+        try:
+            q = np.asarray(q, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise MotionRefused(f"{self.name}: joint target must be 6 numbers (rad)") from None
         if q.shape != (6,) or not np.all(np.isfinite(q)):
             raise MotionRefused(f"{self.name}: joint target must be 6 finite values (rad)")
         if not K.within_limits(self.model, q):
@@ -640,7 +643,10 @@ class URRobot:
         nothing sent) outside the workspace/cone, out of reach, or over the configured caps."""
         lim = self.cfg.limits
         self._check_speed(speed, accel, lim.max_speed_l, lim.max_accel_l, "m/s")
-        T = np.asarray(T_base_tool, dtype=float)
+        try:
+            T = np.asarray(T_base_tool, dtype=float)
+        except (TypeError, ValueError):
+            raise MotionRefused(f"{self.name}: target is not a 4x4 numeric transform") from None
         q_goal = self.plan_l(T)
         pose = T_to_ur_pose(T)
         self._move(lambda c: c.moveL(pose, speed, accel, True), "l", T, q_goal, wait,

@@ -388,6 +388,10 @@ class URSim:
         self.q_target = q
         return True
 
+    def _q_on_line(self, f: float):
+        T = self._interp(self._motion_T0, self._motion_T1, f)
+        return K.ik_near(self.m, T @ inv_T(self.T_flange_tcp), self.q)
+
     @staticmethod
     def _interp(T0, T1, f):
         from scipy.spatial.transform import Rotation, Slerp
@@ -539,12 +543,20 @@ class URSim:
             m = self.motion
             if m is not None:
                 m.hold = self.runtime_state == RT_PAUSED or self.safety_mode == SAFETY_SAFEGUARD
+                s_prev = m.s
                 m.step(dt)
                 if m.kind == "j":
                     self.q = self._motion_q0 + m.frac * (self._motion_q1 - self._motion_q0)
                 else:
-                    T = self._interp(self._motion_T0, self._motion_T1, m.frac)
-                    qn = K.ik_near(self.m, T @ inv_T(self.T_flange_tcp), self.q)
+                    qn = self._q_on_line(m.frac)
+                    if qn is not None and m.s > s_prev:
+                        # near a singularity a straight line needs fast joints: slow down to the limits
+                        ratio = float(np.max(np.abs(qn - self.q) / dt / np.asarray(self.m.max_joint_speed)))
+                        if ratio > 1.0:
+                            m.s = s_prev + (m.s - s_prev) / ratio
+                            m.sd /= ratio
+                            m.done = m.s >= m.L - 1e-12
+                            qn = self._q_on_line(m.frac)
                     if qn is None:
                         self.protective_stop("inverse kinematics failed along the path")
                     else:

@@ -114,6 +114,12 @@ def test_refused_targets_are_never_sent(cell):
         robot.move_l(T, speed=5.0)
     with pytest.raises(MotionRefused, match="joint limits"):
         robot.move_j([0, 0, 0, 0, 0, 7.0])
+    with pytest.raises(MotionRefused, match="6 finite"):
+        robot.move_j([0, 0, float("inf"), 0, 0, 0])
+    with pytest.raises(MotionRefused, match="4x4"):
+        robot.move_l("home")
+    with pytest.raises(MotionRefused, match="finite 4x4"):
+        robot.move_l(np.eye(3))
     after = fake.status()
     assert after["motion_commands"] == before["motion_commands"]
     np.testing.assert_allclose(after["tcp_pose"], before["tcp_pose"], atol=1e-9)
