@@ -119,6 +119,7 @@ class _Channel:
     def __init__(self, host: str, port: int, connect_timeout: float, reply_timeout: float):
         self.lock = threading.Lock()
         self._buf = b""
+        self.broken = False
         try:
             self.sock = socket.create_connection((host, port), timeout=connect_timeout)
         except OSError as e:
@@ -127,20 +128,26 @@ class _Channel:
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
     def call(self, line: str) -> list[str]:
-        """Send one request; return the reply split on commas (trailing empty field dropped)."""
+        """Send one request; return the reply split on commas (trailing empty field dropped).
+        After a timeout or error the channel is closed for good (a late reply must never be
+        taken for the answer to a later request)."""
         with self.lock:
+            if self.broken:
+                raise HansUnavailable("connection to Han's controller already closed")
             try:
                 self.sock.sendall(line.encode("ascii"))
                 while b";" not in self._buf:
                     chunk = self.sock.recv(4096)
                     if not chunk:
+                        self.close()
                         raise HansUnavailable("Han's controller closed the connection")
                     self._buf += chunk
             except socket.timeout:
-                self._buf = b""
+                self.close()
                 raise HansUnavailable(f"no reply from Han's controller to {line.split(',')[0]} "
                                       f"within {self.sock.gettimeout():.1f} s") from None
             except OSError as e:
+                self.close()
                 raise HansUnavailable(f"connection to Han's controller lost: {e}") from None
             reply, _, self._buf = self._buf.partition(b";")
         text = reply.decode("ascii", "replace").strip()
@@ -150,6 +157,7 @@ class _Channel:
         return parts
 
     def close(self):
+        self.broken = True
         try:
             self.sock.close()
         except OSError:
@@ -486,7 +494,7 @@ class HansRobot:
         """GrpStop on the separate stop connection; safe from any thread, returns within the
         reply timeout even while another thread waits on a move."""
         self._stop_event.set()
-        ch = self._stop_ch
+        ch = self._side_channel() or self._cmd
         if ch is None:
             return
         try:
@@ -494,13 +502,16 @@ class HansRobot:
         except DeviceError as e:
             log.warning("%s: GrpStop failed: %s", self.name, e)
 
+    def _side_channel(self) -> _Channel | None:
+        return self._stop_ch if self._stop_ch is not None and not self._stop_ch.broken else None
+
     def pause(self) -> None:
         """GrpInterrupt: hold the current motion (resume with resume())."""
-        self._request("GrpInterrupt", ch=self._stop_ch)
+        self._request("GrpInterrupt", ch=self._side_channel())
 
     def resume(self) -> None:
         """GrpContinue: resume a held motion."""
-        self._request("GrpContinue", ch=self._stop_ch)
+        self._request("GrpContinue", ch=self._side_channel())
 
     def reset(self) -> None:
         """GrpReset then GrpPowerOn after an error (not an e-stop, which is cleared at the cell)."""

@@ -394,7 +394,7 @@ class ModbusRobot:
         self.map: RegisterMap | None = None
         self._client = None
         self._stop_client = None
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._stop_lock = threading.Lock()
         self._hb_thread: threading.Thread | None = None
         self._hb_stop = threading.Event()
@@ -415,11 +415,11 @@ class ModbusRobot:
 
     def _io(self, what: str, fn, *args, client=None, **kw):
         from pymodbus.exceptions import ModbusException
-        c = client or self._client
-        if c is None:
-            raise DeviceUnavailable(f"{self.name}: not connected (configure() first)")
         lock = self._lock if client is None else self._stop_lock
         with lock:
+            c = client or self._client
+            if c is None:
+                raise DeviceUnavailable(f"{self.name}: not connected (configure() first)")
             try:
                 rr = fn(c, *args, device_id=self.cfg.device_id, **kw)
             except ModbusException as e:
@@ -462,14 +462,23 @@ class ModbusRobot:
                            client=client)
 
     def _drop(self):
-        for c in (self._client, self._stop_client):
-            if c is not None:
-                try:
-                    c.close()
-                except Exception:  # noqa: BLE001 - closing a broken connection
-                    pass
-        self._client = self._stop_client = None
         self._hb_stop.set()
+        # wait for a request in flight (the heartbeat's, say) before closing under it
+        got = self._lock.acquire(timeout=self.cfg.timeout + 0.5)
+        try:
+            for c in (self._client, self._stop_client):
+                if c is not None:
+                    try:
+                        c.close()
+                    except Exception:  # noqa: BLE001 - closing a broken connection
+                        pass
+            self._client = self._stop_client = None
+        finally:
+            if got:
+                self._lock.release()
+        t = self._hb_thread
+        if t is not None and t is not threading.current_thread():
+            t.join(self.cfg.timeout + 0.5)
 
     # ------------------------------------------------------------ status
     def read_status(self) -> dict:
@@ -543,7 +552,8 @@ class ModbusRobot:
                     self._write_values([(hb.reg, self.map.encode_raw(hb.reg, self._hb_value))])
                     self._hb_sent_at = time.monotonic()
                 except DeviceError as e:
-                    log.warning("%s: heartbeat write failed: %s", self.name, e)
+                    if not stop_evt.is_set():
+                        log.warning("%s: heartbeat write failed: %s", self.name, e)
                     return
                 stop_evt.wait(hb.period)
 
