@@ -311,6 +311,14 @@ def test_two_arms_move_independently(server):
     assert np.linalg.norm(a1.tcp_pose()[:3, 3] - T1[:3, 3]) < 1e-4
     assert np.allclose(sim_state(server, 0)[1], p0)
     assert sim_state(server, 0)[2] == 0 and sim_state(server, 1)[2] == 1
+    # both arms at once, each from its own thread
+    T0b, T1b = offset(a0.tcp_pose(), 0.05, 0, -0.05), offset(a1.tcp_pose(), -0.05, 0, 0)
+    th = threading.Thread(target=a1.move_l, args=(T1b,), kwargs={"speed": 0.2})
+    th.start()
+    a0.move_l(T0b, speed=0.2)
+    th.join(5)
+    assert np.linalg.norm(a0.tcp_pose()[:3, 3] - T0b[:3, 3]) < 1e-4
+    assert np.linalg.norm(a1.tcp_pose()[:3, 3] - T1b[:3, 3]) < 1e-4
     server.sim.handle("SimFault,1,error,30001,")
     assert a1.safety() is SafetyState.FAULT and a0.safety() is SafetyState.NORMAL
     server.sim.handle("SimFault,0,estop,")                 # an e-stop stops the whole box
