@@ -2,7 +2,8 @@
 <!-- GenICam description of the simulated blaze-like ToF camera (cellctl drivers/sim/tof_camera.py).
      Served by Aravis.GvFakeCamera. Registers 0x100-0x13c and 0x300-0x30c are the ones the fake
      camera core itself reads (size, acquisition, frame period, trigger); 0x4000-0x40ff is the
-     simulator's own block, kept up to date by tof_camera.py. One component per GVSP buffer:
+     simulator's own block, kept up to date by tof_camera.py, which renders outside the
+     fake camera's GVCP thread. One component per GVSP buffer:
      the enabled components of one rendered frame go out as consecutive buffers, in the order
      Range, Intensity, Confidence, each with its own pixel format in the leader. -->
 <RegisterDescription
@@ -363,8 +364,9 @@
 		<CommandValue>1</CommandValue>
 	</Command>
 
+	<!-- the simulator renders the frame, then releases it through the core's trigger register 0x30c -->
 	<IntReg Name="TriggerSoftwareCommandRegister" NameSpace="Custom">
-		<Address>0x30c</Address>
+		<Address>0x4090</Address>
 		<Length>4</Length>
 		<AccessMode>WO</AccessMode>
 		<pPort>Device</pPort>

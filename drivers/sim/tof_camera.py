@@ -7,8 +7,8 @@ Run: ``cellctl sim camera --host 127.0.0.1 --serial SIMBLAZE01 [--world HOST:POR
 Streaming scheme (GvFakeCamera sends one image per GVSP block): the enabled components of one
 rendered frame (ComponentSelector/ComponentEnable: Range, Intensity, Confidence) are sent as
 consecutive buffers in that order, each with its own pixel format in the leader (Coord3D_C16,
-Mono16, Confidence16). With TriggerMode=On / TriggerSource=Software one TriggerSoftware sends one
-such group. Range raw values r give millimetres as r * Scan3dCoordinateScale + Scan3dCoordinateOffset;
+Mono16, Confidence16). With TriggerMode=On / TriggerSource=Software one TriggerSoftware renders and
+sends one such group. Range raw values r give millimetres as r * Scan3dCoordinateScale + Scan3dCoordinateOffset;
 r == Scan3dInvalidDataValue (0) means no measurement.
 """
 from __future__ import annotations
@@ -61,6 +61,7 @@ REG_C16_OFFSET = 0x4058            # double, mm
 REG_INVALID_VALUE = 0x4060         # double
 REG_FOCAL_LENGTH, REG_PP_U, REG_PP_V = 0x4068, 0x4070, 0x4078
 REG_INVALID_FLAG = 0x4080
+REG_TRIGGER_REQUEST = 0x4090       # TriggerSoftware as written by clients
 
 # mm per C16 unit for OperatingMode ShortRange (0) / LongRange (1); the XML's
 # Scan3dCoordinateScale formula gives the same numbers
@@ -194,6 +195,14 @@ class ToFCameraSim:
         self._ptr = None
         self._group: dict[int, bytes] | None = None
         self._lock = threading.Lock()
+        self._frames = threading.Condition()
+        self._render_lock = threading.Lock()
+        self._latest: tuple[int, dict[int, bytes]] | None = None    # (sequence, group) from the poll loop
+        self._pending: dict[int, bytes] | None = None                # rendered for a software trigger
+        self._seq = 0
+        self._used_seq = -1
+        self._last_render = 0.0
+        self._last_sync = 0.0
         self.frames_rendered = 0
         self.buffers_sent = 0
         self.render_seconds = 0.0
@@ -253,7 +262,7 @@ class ToFCameraSim:
                      (REG_LEADER_PIXEL_FORMAT, PF_COORD3D_C16), (REG_OPERATING_MODE, 0),
                      (REG_CONFIDENCE_THRESHOLD, self.confidence_threshold), (REG_DEPTH_MIN, 0),
                      (REG_DEPTH_MAX, 10000), (REG_INVALID_FLAG, 1), (REG_TRIGGER_MODE, 0),
-                     (REG_TRIGGER_SOURCE, 1), (REG_EXPOSURE_US, 1000)):
+                     (REG_TRIGGER_SOURCE, 1), (REG_EXPOSURE_US, 1000), (REG_TRIGGER_REQUEST, 0)):
             self._w32(a, v)
         for i, pf in enumerate(COMPONENT_PF):
             self._w32(REG_COMPONENT_ENABLE + 4 * i, 1 if i == 0 else 0)
@@ -289,6 +298,10 @@ class ToFCameraSim:
 
     def render_group(self) -> dict[int, bytes]:
         """Render one frame with the current device settings -> raw bytes per component."""
+        with self._render_lock:
+            return self._render_group()
+
+    def _render_group(self) -> dict[int, bytes]:
         t0 = time.perf_counter()
         world, T_base_tool = self.world.get()
         r = self.renderer.render(world, self.camera_pose(T_base_tool), T_base_tool)
@@ -308,28 +321,78 @@ class ToFCameraSim:
         self.render_seconds += time.perf_counter() - t0
         return {0: c16.tobytes(), 1: img.intensity.astype("<u2").tobytes(), 2: img.confidence.astype("<u2").tobytes()}
 
+    def poll(self) -> None:
+        """One step of the main loop (call every ~10 ms): serve software-trigger requests and keep a
+        fresh frame while free-running. Rendering happens here, not in the GVCP thread, so the
+        camera keeps answering control requests while it renders."""
+        now = time.monotonic()
+        if now - self._last_sync > 0.1:
+            self.sync_registers()
+            self._last_sync = now
+        triggered_mode = self._r32(REG_TRIGGER_MODE) == 1
+        if self._r32(REG_TRIGGER_REQUEST):
+            self._w32(REG_TRIGGER_REQUEST, 0)
+            if triggered_mode and self._r32(REG_ACQUISITION):
+                group = self._render_or_none()
+                if group is not None:
+                    with self._lock:
+                        self._pending = group
+                    self._w32(REG_TRIGGER_SOFTWARE, 1)
+            return
+        if not triggered_mode and self._r32(REG_ACQUISITION):
+            rate = self._rdouble(REG_FRAME_RATE)
+            period = 1.0 / rate if np.isfinite(rate) and rate > 0 else 0.1
+            if now - self._last_render >= period:
+                self._last_render = now
+                group = self._render_or_none()
+                if group is not None:
+                    with self._frames:
+                        self._seq += 1
+                        self._latest = (self._seq, group)
+                        self._frames.notify_all()
+
+    def _render_or_none(self):
+        try:
+            return self.render_group()
+        except Exception as e:
+            _log(f"render failed: {type(e).__name__}: {e}")
+            return None
+
+    def _next_group(self) -> dict[int, bytes]:
+        """The group for the buffers about to be sent (called in the GVCP thread)."""
+        with self._lock:
+            if self._pending is not None:
+                g, self._pending = self._pending, None
+                return g
+        with self._frames:
+            # free run: wait briefly for a frame newer than the last one sent
+            self._frames.wait_for(lambda: self._latest is not None and self._latest[0] != self._used_seq, 0.5)
+            if self._latest is not None:
+                self._used_seq = self._latest[0]
+                return self._latest[1]
+        return self.render_group()
+
     def _fill(self, buf, _data, _exposure, _gain, pixel_format) -> None:
         size = self.intr.width * self.intr.height * ((pixel_format >> 16) & 0xFF) // 8
         ptr = self._arv.lib.arv_buffer_get_data(buf, None)
         try:
             comp = COMPONENT_PF.index(pixel_format) if pixel_format in COMPONENT_PF else None
             enabled = self.enabled_components() or [0]
-            with self._lock:
-                if comp is None:
-                    ctypes.memset(ptr, 0, size)
-                    comp = enabled[0]
-                else:
-                    if self._group is None or comp == enabled[0] or comp not in enabled:
-                        self._group = self.render_group()
-                    data = self._group[comp]
-                    ctypes.memmove(ptr, data, min(size, len(data)))
-                self.buffers_sent += 1
-                pos = enabled.index(comp) if comp in enabled else len(enabled) - 1
-                nxt = enabled[(pos + 1) % len(enabled)]
-                self._w32(REG_LEADER_PIXEL_FORMAT, COMPONENT_PF[nxt])
-                # software trigger: the rest of the group follows the triggered first buffer
-                if pos + 1 < len(enabled) and self._r32(REG_TRIGGER_MODE) == 1:
-                    self._w32(REG_TRIGGER_SOFTWARE, 1)
+            if comp is None:
+                ctypes.memset(ptr, 0, size)
+                comp = enabled[0]
+            else:
+                if self._group is None or comp == enabled[0] or comp not in enabled:
+                    self._group = self._next_group()
+                data = self._group[comp]
+                ctypes.memmove(ptr, data, min(size, len(data)))
+            self.buffers_sent += 1
+            pos = enabled.index(comp) if comp in enabled else len(enabled) - 1
+            nxt = enabled[(pos + 1) % len(enabled)]
+            self._w32(REG_LEADER_PIXEL_FORMAT, COMPONENT_PF[nxt])
+            # software trigger: the rest of the group follows the triggered first buffer
+            if pos + 1 < len(enabled) and self._r32(REG_TRIGGER_MODE) == 1:
+                self._w32(REG_TRIGGER_SOFTWARE, 1)
         except Exception as e:  # never let an exception cross into the C thread; send "no data"
             ctypes.memset(ptr, 0, size)
             _log(f"fill failed: {type(e).__name__}: {e}")
@@ -436,8 +499,8 @@ def main(argv=None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     _log(f"serving {serial} on {host}:{GVCP_PORT} ({intr.width}x{intr.height}, noise {'on' if noise_on else 'off'})")
     print("READY", flush=True)
-    while not stop.wait(0.1):
-        sim.sync_registers()
+    while not stop.wait(0.01):
+        sim.poll()
     sim.stop()
     _log(f"stopped after {sim.frames_rendered} frames"
          + (f", {1000 * sim.render_seconds / sim.frames_rendered:.0f} ms/frame" if sim.frames_rendered else ""))
