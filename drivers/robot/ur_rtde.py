@@ -758,6 +758,7 @@ class URRobot:
     def _check_arrival(self, kind, T_goal, q_goal) -> None:
         t_end = time.monotonic() + 0.5
         while True:
+            self._fail_if_blocked()     # the receive stream may show a stop a period after the control one
             T = self.tcp_pose()
             err_p = float(np.linalg.norm(T[:3, 3] - T_goal[:3, 3]))
             err_r = rotation_angle(T[:3, :3], T_goal[:3, :3])
