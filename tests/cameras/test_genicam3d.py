@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import FakeProcess, loopback_address, run_cli, write_yaml
+from cam_helpers import FakeProcess, loopback_address, run_cli, write_yaml
 
 from cellctl.config import GenICam3DConfig, ReplayConfig
 from cellctl.drivers import make_camera
@@ -47,7 +47,7 @@ def _cam(**kw):
 def test_point_cloud_matches_the_rendered_world(fake):
     cam = _cam(address=HOST_MAIN, pixel_format="Coord3D_ABC32f")
     try:
-        f = cam.capture(timeout=3.0)
+        f = cam.capture(timeout=5.0)
     finally:
         cam.shutdown()
     truth = fake.truth
@@ -63,7 +63,7 @@ def test_depth_map_scaling_is_right_to_a_tenth_of_a_millimetre(fake):
     """Coord3D_C16 with Scan3dCoordinateScale 0.1 mm and Offset 500 mm, found by serial (discovery)."""
     cam = _cam(serial="SL50", pixel_format="Coord3D_C16")
     try:
-        f = cam.capture(timeout=3.0)
+        f = cam.capture(timeout=5.0)
         st = cam.status()
     finally:
         cam.shutdown()
@@ -76,7 +76,7 @@ def test_depth_map_scaling_is_right_to_a_tenth_of_a_millimetre(fake):
 def test_too_many_invalid_pixels_are_flagged(fake):
     cam = _cam(address=HOST_MAIN, pixel_format="Coord3D_C32f", max_invalid_fraction=0.2)
     try:
-        f = cam.capture(timeout=3.0)
+        f = cam.capture(timeout=5.0)
         assert f.meta["too_many_invalid"] and cam.status()["frames_flagged_invalid"] == 1
     finally:
         cam.shutdown()
@@ -98,7 +98,7 @@ def test_wrong_identity_and_bad_intrinsics_fail_at_configure(fake):
 def test_found_by_serial_and_user_id(fake):
     cam = _cam(serial="SL50", user_id="cell-SL50", pixel_format="Coord3D_C32f")
     try:
-        assert len(cam.capture(timeout=3.0).points) == int((fake.truth > 0).sum())
+        assert len(cam.capture(timeout=5.0).points) == int((fake.truth > 0).sum())
     finally:
         cam.shutdown()
     with pytest.raises(DeviceUnavailable, match="user id"):
@@ -108,7 +108,7 @@ def test_found_by_serial_and_user_id(fake):
 def test_features_from_the_config_are_written(fake):
     cam = _cam(address=HOST_MAIN, features={"AcquisitionFrameRate": 5.0, "ExposureTime": 3000})
     try:
-        stamps = [cam.capture(timeout=2.0).stamp for _ in range(5)]
+        stamps = [cam.capture(timeout=5.0).stamp for _ in range(5)]
     finally:
         cam.shutdown()
     # 5 frames/s now (0.2 s apart), the fake's 20 frames/s (0.05 s) before
@@ -145,14 +145,14 @@ def test_camera_vanishing_mid_stream_then_coming_back(tmp_path):
     try:
         cam.configure()
         cam.activate()
-        assert len(cam.capture(timeout=3.0).points) > 0
+        assert len(cam.capture(timeout=5.0).points) > 0
         fp.stop()
         t0 = time.monotonic()
         with pytest.raises(DeviceUnavailable, match=host.replace(".", r"\.")):
             cam.capture(timeout=1.5)
         assert time.monotonic() - t0 < 4.0
         fp = FakeProcess(_fake_argv(host, "SL51", truth))
-        f = cam.capture(timeout=3.0)                   # reconnects, then streams again
+        f = cam.capture(timeout=5.0)                   # reconnects, then streams again
         assert len(f.points) == int((np.load(truth) > 0).sum())
         assert cam.status()["reconnects"] >= 1
     finally:

@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_cli, shared, synthetic_depth, write_yaml
+from cam_helpers import run_cli, shared, synthetic_depth, write_yaml
 
 from cellctl.config import ReplayConfig
 from cellctl.drivers import make_camera
