@@ -6,7 +6,7 @@ CAD-like part, LM-O models and the Stanford bunny. Methods, run in the same proc
   ours       cellctl.vision.recognize (PPF voting + verification + ICP)
   ours+fpfh  the same with FPFH/geometric-consistency hypotheses added
   ransac     Open3D FPFH + RANSAC + ICP, repeated with removal of the found instance's points
-  cv-ppf     OpenCV ppf_match_3d detector + its ICP, top-K poses with K = true instance count (an oracle)
+  cv-ppf     OpenCV ppf_match_3d detector, its top-K poses with K = true instance count (an oracle)
 An instance is correct when its pose is within the strict (2 deg, 1% of diameter) or loose
 (5 deg, 5% of diameter) tolerance of an unmatched ground-truth instance; recall counts instances
 at least 50% visible. Run: .venv/bin/python bench/recognize.py [--quick] [--out docs/recognition_bench.md]
@@ -118,7 +118,7 @@ def run_ransac(model, pts, vp, max_instances=15, min_fitness=0.3):
 
 
 def run_cv_ppf(model, pts, vp, k):
-    """OpenCV's PPF3DDetector with its ICP; the k best poses (k = true count)."""
+    """OpenCV's PPF3DDetector on the plane-free scene; the k best-voted poses (k = true count)."""
     import cv2
 
     t = time.perf_counter()
@@ -129,13 +129,11 @@ def run_cv_ppf(model, pts, vp, k):
     sc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(model.step)
     sc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * model.step, max_nn=40))
     sc.orient_normals_towards_camera_location(np.asarray(vp if vp is not None else np.zeros(3)))
+    _, inl = sc.segment_plane(0.6 * model.step, 3, 300)       # the support plane, as for the others
+    sc = sc.select_by_index(inl, invert=True)
     s = np.c_[np.asarray(sc.points), np.asarray(sc.normals)].astype(np.float32)
-    poses = det.match(s, 1.0 / 5.0, 0.05)
-    icp = cv2.ppf_match_3d_ICP(50, 0.005, 2.5, 8)
-    poses = list(poses)[: max(3 * k, k)]
-    if poses:
-        _, poses = icp.registerModelToScene(m, s, poses)
-    out = [np.asarray(p.pose) for p in list(poses)[:k]]
+    poses = sorted(det.match(s, 1.0 / 5.0, 0.05), key=lambda p: -p.numVotes)
+    out = [np.asarray(p.pose) for p in poses[:k]]
     return out, time.perf_counter() - t
 
 

@@ -2,12 +2,10 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from conftest import REPO, shared_file
+from conftest import shared_file
 from scipy.spatial.transform import Rotation
 
 from cellctl.vision.measure import minimal_box, pca_box
@@ -45,22 +43,20 @@ def test_measure_rejects_degenerate():
         pca_box(np.zeros((3, 3))) and minimal_box(np.c_[np.random.default_rng(0).random((50, 2)), np.zeros(50)])
 
 
-def test_measure_cli(tmp_path):
+def test_measure_cli(tmp_path, capsys):
+    from cellctl.cli import main
+
     from cellctl.vision.io import write_cloud
 
     rng = np.random.default_rng(2)
     P = _box_surface(np.array([0.40, 0.30, 0.25]), 5000, rng) @ Rotation.from_euler("z", 30, degrees=True).as_matrix().T
     f = tmp_path / "box.ply"
     write_cloud(f, P * 1000.0)        # a file in millimetres: --units auto must see it
-    r = subprocess.run([sys.executable, "-m", "cellctl", "measure", str(f), "--json"], capture_output=True,
-                       text=True, cwd=REPO, timeout=120)
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
+    assert main(["measure", str(f), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
     assert np.allclose(out["dimensions"], [0.40, 0.30, 0.25], atol=0.003)
     assert out["volume"] <= out["pca"]["volume"] + 1e-9
-    r = subprocess.run([sys.executable, "-m", "cellctl", "measure", str(tmp_path / "missing.ply"), "--json"],
-                       capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert r.returncode == 2
+    assert main(["measure", str(tmp_path / "missing.ply"), "--json"]) == 2
 
 
 def _sphere(n=4000, r=0.05, seed=0):
@@ -94,14 +90,12 @@ def test_ball_pivoting_fills_small_holes(tmp_path):
         assert (tmp_path / f"m{ext}").stat().st_size > 1000
 
 
-def test_mesh_cli_real_bunny(tmp_path):
+def test_mesh_cli_real_bunny(tmp_path, capsys):
+    from cellctl.cli import main
+
     src = shared_file("pcl/bun0.pcd")
     out = tmp_path / "bunny.stl"
-    r = subprocess.run([sys.executable, "-m", "cellctl", "mesh", str(src), "--out", str(out), "--json"],
-                       capture_output=True, text=True, cwd=REPO, timeout=300)
-    assert r.returncode == 0, r.stderr
-    res = json.loads(r.stdout)
+    assert main(["mesh", str(src), "--out", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
     assert res["triangles"] > 500 and out.stat().st_size > 10000
-    r = subprocess.run([sys.executable, "-m", "cellctl", "mesh", str(src), "--out", str(tmp_path / "x.step")],
-                       capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert r.returncode == 2
+    assert main(["mesh", str(src), "--out", str(tmp_path / "x.step")]) == 2

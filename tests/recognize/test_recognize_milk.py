@@ -65,13 +65,12 @@ def test_cli_contract_on_transformed_model(tmp_path, milk):
     assert rot < 1.0 and dist < 0.005, (rot, dist)
 
 
-def test_cli_bad_input_exit_2(tmp_path):
+def test_cli_bad_input_exit_2(tmp_path, capsys):
+    from cellctl.cli import main
+
     bad = tmp_path / "empty.pcd"
     bad.write_text("")
-    r = subprocess.run([sys.executable, "-m", "cellctl", "recognize", "--model", str(bad), "--scene", str(bad),
-                        "--json"], capture_output=True, text=True, cwd=REPO, timeout=60)
-    assert r.returncode == 2
-    assert "error" in json.loads(r.stdout)
-    r = subprocess.run([sys.executable, "-m", "cellctl", "recognize", "--model", str(bad), "--scene", str(bad),
-                        "--json", "--max-instances", "0"], capture_output=True, text=True, cwd=REPO, timeout=60)
-    assert r.returncode == 2
+    assert main(["recognize", "--model", str(bad), "--scene", str(bad), "--json"]) == 2
+    assert "error" in json.loads(capsys.readouterr().out)
+    assert main(["recognize", "--model", str(bad), "--scene", str(bad), "--json", "--max-instances", "0"]) == 2
+    assert main(["recognize", "--model", str(bad), "--scene", str(bad), "--method", "sift"]) == 2

@@ -3,12 +3,10 @@ Euclidean clusters, and the split of touching (stacked) boxes that Euclidean clu
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from conftest import REPO, shared_file
+from conftest import shared_file
 
 from cellctl.vision.regions import SegmentationParams, segment_scene, segment_scores, split_touching
 
@@ -67,19 +65,17 @@ def test_split_two_touching_cubes():
         assert cnt.max() / (truth == t).sum() > 0.95
 
 
-def test_segment_cli_writes_clusters(tmp_path):
+def test_segment_cli_writes_clusters(tmp_path, capsys):
+    from cellctl.cli import main
+
     scene = shared_file("pcl-data/mOSD/test16.pcd")
     out = tmp_path / "seg"
-    r = subprocess.run([sys.executable, "-m", "cellctl", "segment", str(scene), "--out", str(out), "--json"],
-                       capture_output=True, text=True, cwd=REPO, timeout=300)
-    assert r.returncode == 0, r.stderr
-    summary = json.loads(r.stdout)
+    assert main(["segment", str(scene), "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
     assert len(summary["clusters"]) == 3
     assert json.loads((out / "summary.json").read_text())["clusters"] == summary["clusters"]
     from cellctl.vision.io import read_cloud
 
     sizes = sorted(len(read_cloud(c["file"])) for c in summary["clusters"])
     assert sizes == sorted(c["points"] for c in summary["clusters"])
-    r = subprocess.run([sys.executable, "-m", "cellctl", "segment", str(scene), "--out", str(out), "--voxel", "0"],
-                       capture_output=True, text=True, cwd=REPO, timeout=60)
-    assert r.returncode == 2
+    assert main(["segment", str(scene), "--out", str(out), "--voxel", "0"]) == 2
