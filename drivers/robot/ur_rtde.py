@@ -332,6 +332,8 @@ class URRobot:
 
     def configure(self) -> None:
         """Connect the dashboard and the receive interface; check the arm's identity."""
+        if self._rcv is not None:
+            self.cleanup()
         self._version = probe_controller(self.cfg.host, self.cfg.connect_timeout)
         e_series = self._version[0] >= 5
         if e_series != self.cfg.model.endswith("e"):
@@ -709,9 +711,6 @@ class URRobot:
             raise DeviceUnavailable(f"{self.name}: connection to {self.cfg.host} lost during the move")
         blocker = self.motion_blocker()
         if blocker is not None:
-            st = self.safety()
-            if st == SafetyState.SAFEGUARD_STOP:
-                raise DeviceFault(f"{self.name}: move aborted: {blocker}")
             raise DeviceFault(f"{self.name}: move aborted: {blocker}")
         if int(self._rcv.getRuntimeState()) != RUNTIME_PLAYING:
             raise DeviceFault(f"{self.name}: move aborted: control program stopped")

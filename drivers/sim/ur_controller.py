@@ -18,12 +18,10 @@ import argparse
 import json
 import math
 import socket
-import socketserver
 import struct
 import sys
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -154,12 +152,6 @@ class Motion:
     @property
     def frac(self) -> float:
         return 1.0 if self.L <= 1e-12 else min(1.0, self.s / self.L)
-
-
-@dataclass
-class Reply:
-    ok: bool = True
-    text: str = ""
 
 
 # ---------------------------------------------------------------- the simulated controller
@@ -863,7 +855,6 @@ class RTDEConnection:
 
     def _stream(self) -> None:
         sim = self.sim
-        period = 1.0 / self.out_freq
         decim = max(1, int(round(sim.freq / self.out_freq)))
         last_tick = -1
         try:
@@ -886,7 +877,6 @@ class RTDEConnection:
         except (OSError, struct.error) as e:
             if not self.closed:
                 _log(f"rtde stream ended: {e}")
-        del period
 
     def close(self) -> None:
         if self.closed:

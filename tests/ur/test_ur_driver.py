@@ -12,7 +12,6 @@ from cellctl.drivers.sim import ur_kinematics as K
 from cellctl.drivers.sim.world import WorldClient
 from cellctl.errors import MotionRefused
 from cellctl.geometry import make_T, ur_pose_to_T
-from cellctl.safety import check_target
 from ur_fake import WORKSPACE, start_fake, stop_fake, ur_config
 
 HOST = "127.0.0.10"
