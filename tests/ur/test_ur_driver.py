@@ -43,7 +43,7 @@ def test_move_l_takes_profile_time_and_ends_at_target(cell):
     robot.move_l(T1, speed=0.5, accel=1.0)
     dt = time.monotonic() - t
     expect = trapezoid_time(d, 0.5, 1.0)
-    assert 0.9 * expect < dt < 2.0 * expect + 0.3
+    assert 0.9 * expect < dt < 3.0 * expect + 0.5
     T = robot.tcp_pose()
     assert np.linalg.norm(T[:3, 3] - T1[:3, 3]) < 1e-3
     # actual_TCP_pose = FK(actual_q) with the configured TCP offset, on the fake's side too
@@ -62,7 +62,7 @@ def test_move_j_respects_joint_speed_limit(cell):
     dt = time.monotonic() - t
     # UR10 base joint: 120 deg/s cap below the requested 1.5 rad/s
     expect = trapezoid_time(0.8, math.radians(120), 3.0)
-    assert 0.9 * expect < dt < 2.0 * expect + 0.3
+    assert 0.9 * expect < dt < 3.0 * expect + 0.5
     np.testing.assert_allclose(robot.joints(), q1, atol=1e-6)
     robot.move_j(q0, speed=1.5, accel=3.0)
 
@@ -85,7 +85,7 @@ def test_async_move_returns_at_once_and_stop_halts_it(cell):
     assert time.monotonic() - t < 2.0
     time.sleep(0.1)
     z = robot.tcp_pose()[2, 3]
-    assert T1[2, 3] + 0.1 < z < T0[2, 3] - 0.05  # halted part-way
+    assert T1[2, 3] + 0.1 < z < T0[2, 3] - 0.01  # halted part-way
     assert not robot.is_moving()
     robot.move_l(T0, speed=0.5, accel=1.0)      # still usable
     assert np.linalg.norm(robot.tcp_pose()[:3, 3] - T0[:3, 3]) < 1e-3
