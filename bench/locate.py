@@ -11,7 +11,8 @@ to scan — meshes (Stanford bunny, L-bracket, flange with holes, pin shaft with
 models) ray-cast as single-view scans with 30-70 % of the surface visible, clutter, a table,
 noise sigma 0.5 / 1 / 2 mm and 1 % outliers. Success: rotation < 2 deg and translation < 1 % of
 the model diameter (the pin shaft, a body of revolution, is scored on its axis and top-face
-centre). Prints per-case rows, a summary with p50/p95 errors, success rates and the time ratio.
+centre; the 4-hole flange up to 90 deg about its axis; strict rates are printed too).
+Prints per-case rows, a summary with p50/p95 errors, success rates and the time ratio.
 
 Run: .venv/bin/python bench/locate.py [--trials N] [--parts a,b] [--sigmas 0.5,1,2] [--no-real]
 Data from ../shared/data (skipped with a message when absent).
@@ -79,11 +80,21 @@ def ours(model_path_or_tpl, scene_pts, lib, seed=0):
     return locate(model_path_or_tpl, scene_pts, options=LocateOptions(seed=seed))
 
 
-def scores(T, G, D, sym_axis=None):
+def scores(T, G, D, sym=None):
+    """(rotation deg, translation m, success, strict success). ``sym``: None, ("axis", (axis, point))
+    for a body of revolution, or ("discrete", [S, ...]) model-frame symmetry transforms; the errors
+    are then taken up to the symmetry, strict success ignores it."""
     from cellctl.vision.metrics import pose_error, symmetric_pose_error
 
-    ang, dist = symmetric_pose_error(T, G, continuous_axis=sym_axis) if sym_axis is not None else pose_error(T, G)
-    return ang, dist, bool(ang < 2.0 and dist < 0.01 * D)
+    a0, d0 = pose_error(T, G)
+    strict = bool(a0 < 2.0 and d0 < 0.01 * D)
+    if sym is None:
+        return a0, d0, strict, strict
+    if sym[0] == "axis":
+        ang, dist = symmetric_pose_error(T, G, continuous_axis=sym[1])
+    else:
+        ang, dist = symmetric_pose_error(T, G, symmetries=sym[1])
+    return ang, dist, bool(ang < 2.0 and dist < 0.01 * D), strict
 
 
 def pct(a, q):
@@ -111,7 +122,7 @@ def main(argv=None) -> int:
     lib = Mo.ModelLibrary(tmp / "cache")
     rows = []
 
-    def run_case(group, name, model, scene_pts, G, D, sym_axis=None, model_path=None, sigma=None):
+    def run_case(group, name, model, scene_pts, G, D, sym=None, model_path=None, sigma=None):
         t0 = time.perf_counter()
         try:
             r = ours(model_path if model_path is not None else model, scene_pts, lib)
@@ -122,9 +133,9 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         T2 = tutorial_pipeline(model if not hasattr(model, "points") else np.asarray(model.points), scene_pts)
         t2 = time.perf_counter() - t0
-        a1, d1, ok1 = scores(T1, G, D, sym_axis)
-        a2, d2, ok2 = scores(T2, G, D, sym_axis)
-        rows.append(dict(group=group, name=name, sigma=sigma, ours=(a1, d1, ok1, t1), base=(a2, d2, ok2, t2)))
+        a1, d1, ok1, st1 = scores(T1, G, D, sym)
+        a2, d2, ok2, st2 = scores(T2, G, D, sym)
+        rows.append(dict(group=group, name=name, sigma=sigma, ours=(a1, d1, ok1, t1, st1), base=(a2, d2, ok2, t2, st2)))
         print(f"{group:5s} {name:28s} ours {'OK ' if ok1 else 'BAD'} {a1:7.3f} deg {d1 * 1000:8.3f} mm {t1:6.2f} s"
               f" | tutorial {'OK ' if ok2 else 'BAD'} {a2:7.3f} deg {d2 * 1000:8.3f} mm {t2:6.2f} s", flush=True)
 
@@ -171,17 +182,26 @@ def main(argv=None) -> int:
             mesh.compute_vertex_normals()
             o3d.io.write_triangle_mesh(str(path), mesh)
             tpl = lib.template(path, units="m")
-            sym = ((0, 0, 1), (0, 0, 0)) if part == "pin" else None
+            sym = None
+            if part == "pin":                     # body of revolution about z (the lug is small)
+                sym = ("axis", ((0, 0, 1), (0, 0, 0)))
+            elif part == "flange":                # 4 bolt holes: 90 deg about z (the notch is small)
+                from scipy.spatial.transform import Rotation
+
+                sym = ("discrete", [np.r_[np.c_[Rotation.from_euler("z", k * 90, degrees=True).as_matrix(),
+                                                np.zeros(3)], [[0, 0, 0, 1]]] for k in (1, 2, 3)])
             for sg in (float(x) for x in a.sigmas.split(",")):
                 for t in range(a.trials):
                     seed = 1000 * int(sg * 10) + t
                     sc = Mo.synthetic_scene(mesh, seed=seed, template=tpl, noise_sigma=sg / 1000.0,
                                             outlier_fraction=0.01)
                     run_case("synth", f"{part} s={sg:g}mm #{t} vis {sc.visible_fraction:.2f}", tpl.points, sc.points,
-                             sc.T_camera_model, tpl.diameter, sym_axis=sym, model_path=path, sigma=sg)
+                             sc.T_camera_model, tpl.diameter, sym=sym, model_path=path, sigma=sg)
 
     # summary
-    print("\n| set | cases | ours success | tutorial success | ours rot p50/p95 deg | ours trans p50/p95 mm |"
+    print("\nsuccess: rotation < 2 deg and translation < 1% of the diameter, up to the part's symmetry "
+          "(pin: axis; flange: 90 deg); 'strict' ignores the symmetry")
+    print("\n| set | cases | ours success (strict) | tutorial success (strict) | ours rot p50/p95 deg | ours trans p50/p95 mm |"
           " tutorial rot p50/p95 | tutorial trans p50/p95 | ours time p50 s | tutorial time p50 s | time ratio |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     groups = [("real", lambda r: r["group"] == "real"), ("synthetic", lambda r: r["group"] == "synth")]
@@ -193,7 +213,8 @@ def main(argv=None) -> int:
             continue
         o = np.array([r["ours"] for r in sel], dtype=float)
         b = np.array([r["base"] for r in sel], dtype=float)
-        print(f"| {label} | {len(sel)} | {o[:, 2].mean() * 100:.0f}% | {b[:, 2].mean() * 100:.0f}% |"
+        print(f"| {label} | {len(sel)} | {o[:, 2].mean() * 100:.0f}% ({o[:, 4].mean() * 100:.0f}%) |"
+              f" {b[:, 2].mean() * 100:.0f}% ({b[:, 4].mean() * 100:.0f}%) |"
               f" {pct(o[:, 0], 50):.3f} / {pct(o[:, 0], 95):.3f} | {pct(o[:, 1], 50) * 1000:.3f} / {pct(o[:, 1], 95) * 1000:.3f} |"
               f" {pct(b[:, 0], 50):.3f} / {pct(b[:, 0], 95):.3f} | {pct(b[:, 1], 50) * 1000:.3f} / {pct(b[:, 1], 95) * 1000:.3f} |"
               f" {pct(o[:, 3], 50):.2f} | {pct(b[:, 3], 50):.2f} | {pct(o[:, 3], 50) / pct(b[:, 3], 50):.2f} |")

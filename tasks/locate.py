@@ -1,7 +1,7 @@
 """`locate` task: pose of a workpiece in the robot base frame from its CAD model (or a model scan).
 
 Request params: {"model": path (.ply/.stl/.obj mesh or .pcd/.ply cloud), "units": "auto"|"m"|"mm",
-"min_confidence": 0..1 (default 0.3), "seed": int}. Result item:
+"min_confidence": 0..1 (default 0.35), "seed": int}. Result item:
 {"T_base_model": 4x4, "T_camera_model": 4x4, "fitness", "rmse" (m), "confidence", "overlap",
 "ambiguous", "time_ms"}. Settings under ``tasks.extra.locate`` in the config: "cache_dir"
 (model/feature cache, default ~/.cache/cellctl/models), "min_confidence".
@@ -51,7 +51,7 @@ def validate_model_params(params: dict, config, allowed: set, task: str) -> dict
     if units not in ("auto", "m", "mm"):
         raise ValueError("params.units must be auto, m or mm")
     extra = _extra(config, task)
-    mc = params.get("min_confidence", extra.get("min_confidence", 0.3))
+    mc = params.get("min_confidence", extra.get("min_confidence", 0.35))
     if isinstance(mc, bool) or not isinstance(mc, (int, float)) or not 0.0 <= mc <= 1.0:
         raise ValueError("params.min_confidence must be a number in [0, 1]")
     seed = params.get("seed", 0)
@@ -102,9 +102,9 @@ def perceive_model(ctx: TaskContext, task: str) -> Perception:
     q = res.quality
     log.info("%s: fitness %.3f rmse %.4f m confidence %.3f in %.0f ms", task, q["fitness"], res.rmse,
              q["confidence"], ms)
-    if q["confidence"] < prm.get("min_confidence", 0.3):
+    if q["confidence"] < prm.get("min_confidence", 0.35):
         return Perception(False, reason=f"no credible pose of {Path(prm['model']).name}: confidence "
-                                        f"{q['confidence']:.2f} < {prm.get('min_confidence', 0.3):.2f} "
+                                        f"{q['confidence']:.2f} < {prm.get('min_confidence', 0.35):.2f} "
                                         f"(fitness {q['fitness']:.2f}, overlap {q['overlap']:.2f})", frame=frame)
     T_base_model = np.asarray(ctx.T_base_camera) @ res.T_scene_model
     obj = {"T_base_model": T_base_model, "T_camera_model": res.T_scene_model, "fitness": q["fitness"],

@@ -9,7 +9,7 @@ import time
 log = logging.getLogger("cellctl.locate")
 
 # a pose is credible when this much of the evidence agrees (see vision.quality.confidence)
-MIN_CONFIDENCE = 0.3
+MIN_CONFIDENCE = 0.35
 MIN_FITNESS = 0.1
 
 

@@ -4,7 +4,7 @@ Public API (stable):
 
 - ``fitness_rmse(model, scene, T_scene_model, distance) -> (fitness, rmse)``
 - ``overlap(model, scene, T_scene_model, distance) -> float``
-- ``confidence(fitness, overlap, *, model_is_complete) -> float`` in [0, 1]
+- ``confidence(fitness, overlap, *, model_is_complete, rmse=0, distance=0) -> float`` in [0, 1]
 - ``ambiguous(best, alternatives, *, ratio=0.97, min_angle_deg=5, min_distance=...) -> (bool, n)``
 - ``assess(model, scene, T_scene_model, distance, *, candidates=(), model_is_complete=True) -> dict``
 
@@ -56,12 +56,21 @@ def overlap(model, scene, T_scene_model, distance: float) -> float:
     return float(np.isfinite(d).mean())
 
 
-def confidence(fitness: float, overlap_: float, *, model_is_complete: bool) -> float:
-    """Score in [0, 1]: fitness normalised by what one view can show (a complete model shows at
-    most about half its surface to one camera, so 0.45 counts as full; a scan used as model 0.8),
-    times the overlap."""
+def confidence(fitness: float, overlap_: float, *, model_is_complete: bool, rmse: float = 0.0,
+               distance: float = 0.0) -> float:
+    """Score in [0, 1]: the geometric mean of the fitness normalised by what one view can show
+    (a complete model shows at most about half its surface to one camera, so 0.45 counts as full;
+    a scan used as model 0.8) and the overlap, times 1 - (rmse / distance)^2 when ``distance`` > 0
+    (inliers spread evenly up to the threshold — a chance alignment — score low)."""
     full = 0.45 if model_is_complete else 0.8
-    return float(max(0.0, min(1.0, fitness / full)) * max(0.0, min(1.0, overlap_)))
+    f = max(0.0, min(1.0, fitness / full))
+    o = max(0.0, min(1.0, overlap_))
+    tight = 1.0
+    if distance > 0 and np.isfinite(rmse):
+        tight = max(0.0, 1.0 - (rmse / distance) ** 2)
+    elif distance > 0:
+        tight = 0.0
+    return float(np.sqrt(f * o) * tight)
 
 
 def ambiguous(best, alternatives, *, ratio: float = 0.97, min_angle_deg: float = 5.0,
@@ -94,7 +103,7 @@ def assess(model, scene, T_scene_model, distance: float, *, candidates=(),
     the same way; the ambiguity test runs on them (see ``ambiguous``)."""
     fit, rmse = fitness_rmse(model, scene, T_scene_model, distance)
     ov = overlap(model, scene, T_scene_model, distance)
-    conf = confidence(fit, ov, model_is_complete=model_is_complete)
+    conf = confidence(fit, ov, model_is_complete=model_is_complete, rmse=rmse, distance=distance)
     md = min_distance if min_distance is not None else 10 * distance
     amb, n = False, 0
     cands = [(np.asarray(T), float(f)) for T, f in candidates]

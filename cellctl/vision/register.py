@@ -371,7 +371,8 @@ class LocateOptions:
     D / 120, never below the scene spacing); inlier_distance: distance for the reported fitness and
     RMSE (default 1.5 fine voxels); hypotheses: RANSAC runs with seeds seed..seed+n-1, each refined
     and scored, the best kept; clusters: up to that many object-sized scene clusters matched on
-    their own as extra hypotheses; coarse: "ransac", "fgr", "ransac+fgr" or "constellation"."""
+    their own as extra hypotheses; retry_below / retry_divisor: a second search at voxel
+    D / retry_divisor when the confidence is below retry_below; coarse: "ransac", "fgr", "ransac+fgr" or "constellation"."""
 
     voxel: float | None = None
     voxel_divisor: float = 25.0
@@ -386,6 +387,8 @@ class LocateOptions:
     ransac_confidence: float = 0.999
     hypotheses: int = 3
     clusters: int = 8
+    retry_below: float = 0.35
+    retry_divisor: float | None = 40.0
     icp_method: str = "point_to_plane"
     kernel: str | None = "tukey"
     seed: int = 0
@@ -434,6 +437,33 @@ def prepare_fine_model(model, fine_voxel: float, *, has_normals: bool):
 
 def locate(model, scene, *, model_has_normals: bool | None = None, model_features: Features | None = None,
            fine_model=None, options: LocateOptions | None = None) -> LocateResult:
+    """Find the rigid pose of ``model`` (PointCloud / N x 3, metres; a template from
+    vision.models or a scan) in ``scene`` (PointCloud / N x 3, metres); see ``locate_once``.
+    When the confidence stays below ``options.retry_below``, the search is repeated once with the
+    finer coarse voxel D / ``options.retry_divisor`` (small overlaps need more detail) and the
+    more confident result is kept (``info["retried"]``)."""
+    from dataclasses import replace
+
+    opt = options or LocateOptions()
+    first = locate_once(model, scene, model_has_normals=model_has_normals, model_features=model_features,
+                        fine_model=fine_model, options=opt)
+    first.info["retried"] = False
+    if (opt.retry_divisor and opt.voxel is None and first.quality["confidence"] < opt.retry_below
+            and opt.retry_divisor != opt.voxel_divisor):
+        second = locate_once(model, scene, model_has_normals=model_has_normals, fine_model=fine_model,
+                             options=replace(opt, voxel_divisor=opt.retry_divisor))
+        second.info["retried"] = True
+        second.timings["first_attempt"] = first.timings["total"]
+        second.timings["total"] += first.timings["total"]
+        if second.quality["confidence"] > first.quality["confidence"]:
+            return second
+        first.info["retried"] = True
+        first.timings["total"] = second.timings["total"]
+    return first
+
+
+def locate_once(model, scene, *, model_has_normals: bool | None = None, model_features: Features | None = None,
+                fine_model=None, options: LocateOptions | None = None) -> LocateResult:
     """Find the rigid pose of ``model`` (PointCloud / N x 3, metres; a template from
     vision.models or a scan) in ``scene`` (PointCloud / N x 3, metres). The model may be a small
     part of a cluttered scene, in any pose.

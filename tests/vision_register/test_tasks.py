@@ -59,7 +59,7 @@ def test_params_are_checked(pin_case, tmp_path):
     cfg = _config(tmp_path)
     model = str(pin_case[0])
     assert LocateTask.validate_params({"model": model}, cfg) == {"model": model, "units": "auto",
-                                                                  "min_confidence": 0.3, "seed": 0}
+                                                                  "min_confidence": 0.35, "seed": 0}
     for bad in ({}, {"model": str(tmp_path / "none.stl")}, {"model": model, "units": "inch"},
                 {"model": model, "colour": 1}, {"model": str(REPO / "README.md")},
                 {"model": model, "min_confidence": 2}):
