@@ -88,6 +88,8 @@ class BlazeAravisConfig(Strict):
     max_invalid_fraction: float = Field(0.95, gt=0, le=1.0,
                                         description="frames with more invalid pixels are flagged")
     buffers: int = Field(8, ge=2, le=64, description="stream buffers")
+    multipart: bool | None = Field(None, description="GevSCCFGMultiPartEnable: all components in one "
+                                                     "multipart block (device default if unset)")
 
     @model_validator(mode="after")
     def _identity(self):

@@ -29,6 +29,7 @@ FEATURES = {
     "depth_max_mm": ("DepthMax",),
     "frame_rate": ("AcquisitionFrameRate", "AcquisitionFrameRateAbs"),
     "packet_size": ("GevSCPSPacketSize",),
+    "multipart": ("GevSCCFGMultiPartEnable",),
 }
 
 
@@ -255,7 +256,7 @@ class BlazeCamera:
         A = ac.aravis()
         from gi.repository import GLib
         w, h = self._intr.width, self._intr.height
-        size = max(w * h * ac.bits_per_pixel(pf) // 8 for pf in self._formats.values())
+        size = sum(w * h * ac.bits_per_pixel(pf) // 8 for pf in self._formats.values())   # multipart: all parts
         try:
             size = max(size, int(self._cam.get_payload()))
             stream = self._cam.create_stream(None, None)

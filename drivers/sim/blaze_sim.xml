@@ -248,8 +248,9 @@
 		<CommandValue>0</CommandValue>
 	</Command>
 
+	<!-- the simulator starts the fake camera core's stream (register 0x124) or its own multipart stream -->
 	<IntReg Name="AcquisitionCommandRegister" NameSpace="Custom">
-		<Address>0x124</Address>
+		<Address>0x4094</Address>
 		<Length>4</Length>
 		<AccessMode>WO</AccessMode>
 		<pPort>Device</pPort>
@@ -553,6 +554,7 @@
 		<pFeature>PayloadSize</pFeature>
 		<pFeature>GevSCPSPacketSize</pFeature>
 		<pFeature>GevTimestampTickFrequency</pFeature>
+		<pFeature>GevSCCFGMultiPartEnable</pFeature>
 	</Category>
 
 	<IntSwissKnife Name="PayloadSize" NameSpace="Standard">
@@ -584,6 +586,23 @@
 		<Address>0x940</Address>
 		<Length>4</Length>
 		<AccessMode>RO</AccessMode>
+		<pPort>Device</pPort>
+		<Sign>Unsigned</Sign>
+		<Endianess>BigEndian</Endianess>
+	</IntReg>
+
+	<!-- on: the enabled components of a frame travel as the parts of one multipart block (GVSP 2.x,
+	     extended ids); off: one component per block -->
+	<Boolean Name="GevSCCFGMultiPartEnable" NameSpace="Standard">
+		<pValue>MultiPartEnableRegister</pValue>
+		<OnValue>1</OnValue>
+		<OffValue>0</OffValue>
+	</Boolean>
+
+	<IntReg Name="MultiPartEnableRegister" NameSpace="Custom">
+		<Address>0x4098</Address>
+		<Length>4</Length>
+		<AccessMode>RW</AccessMode>
 		<pPort>Device</pPort>
 		<Sign>Unsigned</Sign>
 		<Endianess>BigEndian</Endianess>

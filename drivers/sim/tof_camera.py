@@ -7,8 +7,9 @@ Run: ``cellctl sim camera --host 127.0.0.1 --serial SIMBLAZE01 [--world HOST:POR
 Streaming scheme (GvFakeCamera sends one image per GVSP block): the enabled components of one
 rendered frame (ComponentSelector/ComponentEnable: Range, Intensity, Confidence) are sent as
 consecutive buffers in that order, each with its own pixel format in the leader (Coord3D_C16,
-Mono16, Confidence16). With TriggerMode=On / TriggerSource=Software one TriggerSoftware renders and
-sends one such group. Range raw values r give millimetres as r * Scan3dCoordinateScale + Scan3dCoordinateOffset;
+Mono16, Confidence16). With GevSCCFGMultiPartEnable on, they travel instead as the parts of one
+multipart block (GVSP 2.x with extended ids, sent by this module itself). With TriggerMode=On /
+TriggerSource=Software one TriggerSoftware renders and sends one frame. Range raw values r give millimetres as r * Scan3dCoordinateScale + Scan3dCoordinateOffset;
 r == Scan3dInvalidDataValue (0) means no measurement.
 """
 from __future__ import annotations
@@ -62,6 +63,13 @@ REG_INVALID_VALUE = 0x4060         # double
 REG_FOCAL_LENGTH, REG_PP_U, REG_PP_V = 0x4068, 0x4070, 0x4078
 REG_INVALID_FLAG = 0x4080
 REG_TRIGGER_REQUEST = 0x4090       # TriggerSoftware as written by clients
+REG_ACQUISITION_COMMAND = 0x4094   # AcquisitionStart/Stop as written by clients
+REG_MULTIPART = 0x4098             # GevSCCFGMultiPartEnable
+# GVBS
+REG_CCP = 0x0A00
+REG_SCP_PORT, REG_SCPS_PACKET_SIZE, REG_SCDA = 0x0D00, 0x0D04, 0x0D18
+# GVSP multipart data types per component: 3D image, 2D image, confidence map
+MULTIPART_DATA_TYPE = (0x0005, 0x0001, 0x0009)
 
 # mm per C16 unit for OperatingMode ShortRange (0) / LongRange (1); the XML's
 # Scan3dCoordinateScale formula gives the same numbers
@@ -203,6 +211,9 @@ class ToFCameraSim:
         self._used_seq = -1
         self._last_render = 0.0
         self._last_sync = 0.0
+        self._mp_socket = None
+        self._mp_frame_id = 0
+        self._rng = np.random.default_rng()
         self.frames_rendered = 0
         self.buffers_sent = 0
         self.render_seconds = 0.0
@@ -251,6 +262,8 @@ class ToFCameraSim:
         self._cb = _Aravis.FILL(self._fill)          # keep a reference: C holds the pointer
         self._arv.lib.arv_fake_camera_set_fill_pattern(self._ptr, ctypes.cast(self._cb, ctypes.c_void_p), None)
         self._fake.set_trigger_frequency(100.0)       # software-trigger polling rate
+        self._mp_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._mp_socket.bind((self.host, 0))
 
     def _init_registers(self) -> None:
         w, h = self.intr.width, self.intr.height
@@ -262,7 +275,8 @@ class ToFCameraSim:
                      (REG_LEADER_PIXEL_FORMAT, PF_COORD3D_C16), (REG_OPERATING_MODE, 0),
                      (REG_CONFIDENCE_THRESHOLD, self.confidence_threshold), (REG_DEPTH_MIN, 0),
                      (REG_DEPTH_MAX, 10000), (REG_INVALID_FLAG, 1), (REG_TRIGGER_MODE, 0),
-                     (REG_TRIGGER_SOURCE, 1), (REG_EXPOSURE_US, 1000), (REG_TRIGGER_REQUEST, 0)):
+                     (REG_TRIGGER_SOURCE, 1), (REG_EXPOSURE_US, 1000), (REG_TRIGGER_REQUEST, 0),
+                     (REG_ACQUISITION_COMMAND, 0), (REG_MULTIPART, 0), (REG_ACQUISITION, 0)):
             self._w32(a, v)
         for i, pf in enumerate(COMPONENT_PF):
             self._w32(REG_COMPONENT_ENABLE + 4 * i, 1 if i == 0 else 0)
@@ -322,34 +336,88 @@ class ToFCameraSim:
         return {0: c16.tobytes(), 1: img.intensity.astype("<u2").tobytes(), 2: img.confidence.astype("<u2").tobytes()}
 
     def poll(self) -> None:
-        """One step of the main loop (call every ~10 ms): serve software-trigger requests and keep a
-        fresh frame while free-running. Rendering happens here, not in the GVCP thread, so the
-        camera keeps answering control requests while it renders."""
+        """One step of the main loop (call every ~10 ms): start/stop streaming, serve software-trigger
+        requests and keep a fresh frame while free-running. Rendering happens here, not in the
+        GVCP thread, so the camera keeps answering control requests while it renders."""
         now = time.monotonic()
         if now - self._last_sync > 0.1:
             self.sync_registers()
             self._last_sync = now
+        controlled = self._r32(REG_CCP) != 0
+        if not controlled and self._r32(REG_ACQUISITION_COMMAND):
+            self._w32(REG_ACQUISITION_COMMAND, 0)            # the controller left: acquisition stops
+        streaming = controlled and self._r32(REG_ACQUISITION_COMMAND) == 1
+        multipart = self._r32(REG_MULTIPART) == 1
+        core = 1 if streaming and not multipart else 0
+        if self._r32(REG_ACQUISITION) != core:
+            self._w32(REG_ACQUISITION, core)
         triggered_mode = self._r32(REG_TRIGGER_MODE) == 1
         if self._r32(REG_TRIGGER_REQUEST):
             self._w32(REG_TRIGGER_REQUEST, 0)
-            if triggered_mode and self._r32(REG_ACQUISITION):
+            if triggered_mode and streaming:
                 group = self._render_or_none()
-                if group is not None:
+                if group is not None and multipart:
+                    self.send_multipart(group)
+                elif group is not None:
                     with self._lock:
                         self._pending = group
                     self._w32(REG_TRIGGER_SOFTWARE, 1)
             return
-        if not triggered_mode and self._r32(REG_ACQUISITION):
+        if not triggered_mode and streaming:
             rate = self._rdouble(REG_FRAME_RATE)
             period = 1.0 / rate if np.isfinite(rate) and rate > 0 else 0.1
             if now - self._last_render >= period:
                 self._last_render = now
                 group = self._render_or_none()
-                if group is not None:
+                if group is not None and multipart:
+                    self.send_multipart(group)
+                elif group is not None:
                     with self._frames:
                         self._seq += 1
                         self._latest = (self._seq, group)
                         self._frames.notify_all()
+
+    def send_multipart(self, group: dict[int, bytes]) -> None:
+        """Send the enabled components as one GVSP multipart block (extended ids) to the stream
+        channel's destination."""
+        dest = (socket.inet_ntoa(struct.pack(">I", self._r32(REG_SCDA))), self._r32(REG_SCP_PORT) & 0xFFFF)
+        if dest[1] == 0:
+            return
+        packet_size = (self._r32(REG_SCPS_PACKET_SIZE) & 0xFFFF) or 1400
+        chunk = max(64, packet_size - 20 - 8 - 20 - 8)    # IP, UDP, extended GVSP header, part header
+        comps = self.enabled_components() or [0]
+        w, h = self.intr.width, self.intr.height
+        self._mp_frame_id += 1
+        fid = self._mp_frame_id
+
+        def header(content_type: int, packet_id: int, low: int = 0) -> bytes:
+            return struct.pack(">HHIQI", 0, 0, 0x80000000 | (content_type << 24) | low, fid, packet_id)
+
+        ts = time.time_ns()
+        leader = struct.pack(">HHII", 0, 0x000A, ts >> 32, ts & 0xFFFFFFFF)
+        for c in comps:
+            n = len(group[c])
+            leader += struct.pack(">HHIIHBBIHHIIIIHHI", MULTIPART_DATA_TYPE[c], n >> 32, n & 0xFFFFFFFF,
+                                  self._r32(REG_PIXEL_FORMAT + 4 * c), 0, 0, 0, 0, 0, 0, w, h, 0, 0, 0, 0, 0)
+        packets = [header(1, 0, len(comps)) + leader]
+        pid, base = 1, 0
+        for k, c in enumerate(comps):
+            data = group[c]
+            for off in range(0, len(data), chunk):
+                packets.append(header(7, pid) + struct.pack(">BBHI", k, 0, (base + off) >> 32, (base + off) & 0xFFFFFFFF)
+                               + data[off:off + chunk])
+                pid += 1
+            base += len(data)
+        packets.append(header(2, pid) + struct.pack(">II", 0x000A, 0))
+        for pkt in packets:
+            if self.lost_packet_ratio > 0 and self._rng.random() < self.lost_packet_ratio:
+                continue
+            try:
+                self._mp_socket.sendto(pkt, dest)
+            except OSError as e:
+                _log(f"multipart send to {dest[0]}:{dest[1]} failed: {e}")
+                return
+        self.buffers_sent += 1
 
     def _render_or_none(self):
         try:

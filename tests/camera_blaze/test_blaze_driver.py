@@ -311,3 +311,23 @@ def test_eye_in_hand_camera_follows_the_tool(fake_blaze, world_config, tmp_path)
             c.shutdown()
     finally:
         srv.close()
+
+
+@pytest.mark.parametrize("trigger", ["software", "free_run"])
+def test_multipart_frames(fake_blaze, world_config, trigger):
+    fake_blaze("127.0.0.33", "SIMT33", "--no-noise")
+    _, _, _, truth = _truth(world_config)
+    c = BlazeCamera("m", _cfg(address="127.0.0.33", multipart=True, trigger=trigger, packet_size=8000,
+                              confidence_threshold=300, frame_rate=10))
+    try:
+        c.configure()
+        assert c.status()["features"]["GevSCCFGMultiPartEnable"] is True
+        f = c.capture(timeout=5)
+        f2 = c.capture(timeout=5)
+    finally:
+        c.shutdown()
+    assert f.meta["pixel_formats"] == {"range": "Coord3D_C16", "intensity": "Mono16", "confidence": "Confidence16"}
+    both = (f.depth > 0) & (truth > 0)
+    assert both.mean() > 0.99 and np.abs(f.depth[both] - truth[both]).max() < 0.001
+    assert np.all(f.confidence[f.depth > 0] >= 300) and f.intensity.max() > 0
+    assert f2.meta["frame_id"] > f.meta["frame_id"]
