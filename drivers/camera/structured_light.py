@@ -746,8 +746,18 @@ class GenTLCamera:
             if self._state != "active":
                 raise DeviceFault(f"{self.name}: capture while not active")
             parts = []
+            frame_id = None
             try:
+                for _ in range(self._ia.num_buffers + 1):   # drop frames queued before this call
+                    old = self._ia.try_fetch(timeout=0.002)
+                    if old is None:
+                        break
+                    old.queue()
                 with self._ia.fetch(timeout=timeout) as buf:
+                    try:
+                        frame_id = int(buf.frame_id)
+                    except Exception:
+                        frame_id = None
                     # the buffer goes back to the producer when the block ends: copy inside it
                     for comp in buf.payload.components:
                         fmt = comp.data_format
@@ -766,6 +776,7 @@ class GenTLCamera:
             frame = assemble_frame(parts, self._scan3d, camera_id=self.name, stamp=time.time(),
                                    intrinsics=self._intr, max_invalid_fraction=self.cfg.max_invalid_fraction,
                                    mono_as=self.cfg.mono_as, depth_scale_m=self.cfg.depth_scale_m)
+            frame.meta["frame_id"] = frame_id
             self._frames += 1
             self._last_invalid = frame.meta["invalid_fraction"]
             self._flagged += int(frame.meta["too_many_invalid"])

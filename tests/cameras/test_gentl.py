@@ -79,3 +79,27 @@ def test_a_plain_intensity_image_is_no_3d_frame():
             cam.capture(timeout=5.0)
     finally:
         cam.shutdown()
+
+
+def test_capture_returns_a_fresh_frame_not_a_queued_one():
+    import time
+
+    cam = _cam(index=0, pixel_format="Mono8", intrinsics=INTR, features={"AcquisitionFrameRate": 2.0})
+    try:
+        a = cam.capture(timeout=5.0).meta["frame_id"]
+        time.sleep(2.6)                       # about 5 frames are produced meanwhile
+        b = cam.capture(timeout=5.0).meta["frame_id"]
+    finally:
+        cam.shutdown()
+    assert b - a >= 4                         # not the next queued frame (a + 1)
+
+
+def test_no_frame_in_time_is_unavailable():
+    cam = _cam(index=0, pixel_format="Mono8", intrinsics=INTR, features={"AcquisitionFrameRate": 1.0})
+    try:
+        cam.capture(timeout=5.0)
+        with pytest.raises(DeviceUnavailable, match="no frame within"):
+            cam.capture(timeout=0.2)          # the next frame is about 1 s away
+        assert cam.status()["timeouts"] == 1
+    finally:
+        cam.shutdown()
