@@ -66,8 +66,9 @@ def _pallet_meshes(T_floor_pallet):
 def _layer_grid(a, b, gap, rng, n_max=None):
     """Centres (x, y) of an a x b grid filling the pallet top; list of (x, y)."""
     L, W = PALLET[0], PALLET[1]
-    nx = max(1, int((L + gap) // (a + gap)))
-    ny = max(1, int((W + gap) // (b + gap)))
+    # up to 1 cm overhang on each side of the pallet
+    nx = max(1, int((L + 0.02 + gap) // (a + gap)))
+    ny = max(1, int((W + 0.02 + gap) // (b + gap)))
     xs = (np.arange(nx) - (nx - 1) / 2) * (a + gap)
     ys = (np.arange(ny) - (ny - 1) / 2) * (b + gap)
     return [(x, y) for x in xs for y in ys]

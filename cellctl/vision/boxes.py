@@ -39,6 +39,7 @@ DEFAULTS = {
     "roi_base": None,          # optional [[xmin,ymin,zmin],[xmax,ymax,zmax]] crop in the base frame
     "max_width": 800,          # images wider than this are processed at half resolution
     "seams": True,             # use color / intensity edges as seams between touching boxes
+    "shrink": 0.01,            # also try faces up to 2 x this (or 8 %) smaller than nominal (m); 0 = off
 }
 
 
@@ -293,7 +294,7 @@ class _Raster:
 
     ON, FREE, OCC, UNK, OUT = 1, 2, 3, 0, 4
 
-    def __init__(self, view: _View, o, e1, e2, n, s_rng, t_rng, g, tol_fn):
+    def __init__(self, view: _View, o, e1, e2, n, s_rng, t_rng, g, tol_fn, unknown_free=False):
         self.o, self.e1, self.e2, self.n, self.g = o, e1, e2, n, g
         self.s0, self.t0 = s_rng[0], t_rng[0]
         nx = max(1, int(math.ceil((s_rng[1] - s_rng[0]) / g)))
@@ -313,6 +314,8 @@ class _Raster:
         st[good & (np.abs(dz) <= tol)] = self.ON
         st[good & (dz > tol)] = self.FREE
         st[good & (dz < -tol)] = self.OCC
+        if unknown_free:
+            st[ok & (zmeas <= 0)] = self.FREE
         st[~ok] = self.OUT
         self.status = st.reshape(ny, nx)
         self.seam = None
@@ -356,10 +359,10 @@ def _tile(R: _Raster, options, opts, face_areas):
     min_vis, max_free, min_sup = opts["min_visible"], opts["max_free"], opts["min_support"]
     # position ranges (top-left corners in padded coordinates) per option
     ranges = []
-    for wx, wy, _ in options:
+    for wx, wy, *_ in options:
         ranges.append((max(bw, pad - wy), min(H - wy - bw, H - pad) + 1, max(bw, pad - wx), min(W - wx - bw, W - pad) + 1))
 
-    m_min = min(min(o[0], o[1]) for o in options)
+    m_min = min(min(o[0], o[1]) for o in options if not o[4])
     # lengths (cells) a row or column of boxes can take along x and along y
     def combos(dims):
         dims = sorted(set(dims))
@@ -376,8 +379,8 @@ def _tile(R: _Raster, options, opts, face_areas):
                         nxt.append(u)
             frontier = nxt
         return np.array(sorted(out))
-    comb_x = combos([o[0] for o in options])
-    comb_y = combos([o[1] for o in options])
+    comb_x = combos([o[0] for o in options if not o[4]])
+    comb_y = combos([o[1] for o in options if not o[4]])
     slack = 0.005 / R.g
 
     hh, ww = H, W
@@ -400,7 +403,7 @@ def _tile(R: _Raster, options, opts, face_areas):
     def sliver(runs, oi, y, x):
         """Number of sides beyond which the plane strip up to the next edge or box cannot be
         filled by whole boxes (the placement would leave an unexplainable remainder)."""
-        wx, wy, _ = options[oi]
+        wx, wy, *_ = options[oi]
         hard, anyb = runs
         bad = 0
         sides = ((0, (y - 1, slice(x, x + wx)), comb_y), (1, (y + wy, slice(x, x + wx)), comb_y),
@@ -422,25 +425,31 @@ def _tile(R: _Raster, options, opts, face_areas):
     runs = [run_maps(taken)]
 
     def scores(oi, I_tk, ya, yb, xa, xb):
-        wx, wy, _ = options[oi]
+        wx, wy, *_ = options[oi]
         A = wx * wy
         vis = _rs(I_on, ya, yb, xa, xb, 0, 0, wy, wx) / A
         tk = _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) / A
         fr = _rs(I_free, ya, yb, xa, xb, 1, 1, wy - 1, wx - 1) / max(1, (wx - 2) * (wy - 2))
         sup = np.zeros(vis.shape)
         cnt = np.zeros(vis.shape)
+        side = []
         for (dy0, dx0, dy1, dx1) in ((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0), (0, wx, wy, wx + bw)):
             tot = (dy1 - dy0) * (dx1 - dx0)
             ne = _rs(I_neut, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
             bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1) + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
             if I_seam is not None:
                 bd = bd + 0.5 * _rs(I_seam, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
-            sup += np.minimum(bd, tot - ne)
+            bd = np.minimum(bd, tot - ne)
+            sup += bd
             cnt += tot - ne
+            side.append(bd / tot)
         support = np.where(cnt > 0, sup / np.maximum(cnt, 1), 0.0)
-        ok = (vis >= phase_vis[0]) & (tk <= 0.03) & (fr <= max_free) & (support >= min_sup)
+        # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
+        anchored = (np.maximum(side[0], side[1]) >= 0.5) & (np.maximum(side[2], side[3]) >= 0.5)
+        ok = (vis >= phase_vis[0]) & (tk <= 0.03) & (fr <= max_free) & (support >= min_sup) & anchored
         ok &= ~crossed[oi][ya - ranges[oi][0]:yb - ranges[oi][0], xa - ranges[oi][2]:xb - ranges[oi][2]]
-        return np.where(ok, support + 0.5 * vis + 0.1 * (1 - fr) + 1.0, -1.0), vis, support
+        bonus = 0.02 if options[oi][3] == 0 else 0.0
+        return np.where(ok, support + 0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus, -1.0), vis, support
 
     # rectangles crossed by a line of free cells (a visible seam between two boxes) are refused
     from scipy.ndimage import maximum_filter1d
@@ -448,7 +457,7 @@ def _tile(R: _Raster, options, opts, face_areas):
     Ivert = np.concatenate([np.zeros((1, W), np.int32), np.cumsum(fr2, 0)], 0)
     Ihorz = np.concatenate([np.zeros((H, 1), np.int32), np.cumsum(fr2, 1)], 1)
     crossed = []
-    for oi, (wx, wy, _) in enumerate(options):
+    for oi, (wx, wy, *_) in enumerate(options):
         ya, yb, xa, xb = ranges[oi]
         if yb <= ya or xb <= xa:
             crossed.append(None)
@@ -507,9 +516,9 @@ def _tile(R: _Raster, options, opts, face_areas):
         if opts.get("_debug"):
             print("pick", [(round(c[0], 3), c[1], divmod(c[2], maps[c[1]][0].shape[1])) for c in cands[:4]], "->", best[:4])
         _, oi, y, x, vis, support = best
-        wx, wy, kind = options[oi]
+        wx, wy, kind, fi, _shr = options[oi]
         taken[y:y + wy, x:x + wx] = 1
-        placements.append({"opt": oi, "x": x - pad, "y": y - pad, "wx": wx, "wy": wy, "kind": kind,
+        placements.append({"opt": fi, "x": x - pad, "y": y - pad, "wx": wx, "wy": wy, "kind": kind,
                            "vis": vis, "support": support})
         I_tk = _integral(taken)
         runs[0] = run_maps(taken)
@@ -517,7 +526,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         for oj, m in enumerate(maps):
             if m is None:
                 continue
-            wxj, wyj, _ = options[oj]
+            wxj, wyj, *_ = options[oj]
             ya, yb, xa, xb = ranges[oj]
             y0, y1 = max(ya, y - wyj - bw), min(yb, y + wy + bw + 1)
             x0, x1 = max(xa, x - wxj - bw), min(xb, x + wx + bw + 1)
@@ -543,14 +552,17 @@ def _tile(R: _Raster, options, opts, face_areas):
             continue   # may be an occluded box: explained
         bad |= comp
     if bad.any():
-        badd = cv2.dilate(bad.astype(np.uint8), np.ones((2 * bw + 1, 2 * bw + 1), np.uint8)) > 0
+        # the whole seamless plane region holding unexplained area is refused: its tiling by the
+        # requested size is not the true one (boxes of another size, or merged boxes)
+        solid = (on & ~hardfree[pad:-pad, pad:-pad]).astype(np.uint8)
+        ncs, clab = cv2.connectedComponents(solid, connectivity=4)
+        bad_labels = set(np.unique(clab[bad & (clab > 0)]).tolist())
         keep = []
         for p in placements:
             x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
-            x0, y0 = max(0, x - bw), max(0, y - bw)
-            ring = badd[y0:y + wy + bw, x0:x + wx + bw].sum()
-            per = 2 * (wx + wy) * bw
-            if ring > 0.1 * per:
+            blk = clab[max(0, y):y + wy, max(0, x):x + wx]
+            labs, cnts = np.unique(blk[blk > 0], return_counts=True)
+            if len(labs) and int(labs[np.argmax(cnts)]) in bad_labels:
                 continue
             keep.append(p)
         if opts.get("_debug"):
@@ -599,7 +611,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     g = R.g
     a, b = dims                       # face extent along e1 (s) and e2 (t), metres
     s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
-    s_c, t_c = s_lo + a / 2, t_lo + b / 2
+    s_c, t_c = s_lo + p["wx"] * g / 2, t_lo + p["wy"] * g / 2
     e1, e2, n, o = R.e1, R.e2, layer_n, R.o
     # raw on-plane pixels inside the rectangle's image footprint (plus a margin)
     corners = np.array([o + (s_c + da * (a / 2 + 3 * g)) * e1 + (t_c + db * (b / 2 + 3 * g)) * e2
@@ -693,7 +705,7 @@ def _solve_centres(placements, meas, faces, R):
         rows, rhs, wts = [], [], []
         for i, p in enumerate(placements):
             a = faces[p["opt"]][axis]
-            c0 = R.cell_to_plane(p["x"], p["y"])[axis] + a / 2
+            c0 = R.cell_to_plane(p["x"], p["y"])[axis] + (p["wx"] if axis == 0 else p["wy"]) * R.g / 2
             e = meas[i]["edges"]
             row = np.zeros(n)
             row[i] = 1
@@ -702,7 +714,9 @@ def _solve_centres(placements, meas, faces, R):
                 rows.append(row); rhs.append(e[lo_key] + a / 2); wts.append(1.0)
             if hi_key in e:
                 rows.append(row); rhs.append(e[hi_key] - a / 2); wts.append(1.0)
-        # touching neighbours along this axis: centre distance = half sizes sum
+        # touching neighbours along this axis: centre distance = half sizes sum + the layer's gap
+        # (the median of the gaps measured where both edges of a seam are seen, else 0)
+        adj, gaps = [], []
         for i, p in enumerate(placements):
             for j, q in enumerate(placements):
                 if i == j:
@@ -717,16 +731,34 @@ def _solve_centres(placements, meas, faces, R):
                     span = min(p["wx"], q["wx"])
                 if not touch or ov < 0.3 * span:
                     continue
-                if (axis == 0 and "s+" in meas[i]["edges"] and "s-" in meas[j]["edges"]) or \
-                   (axis == 1 and "t+" in meas[i]["edges"] and "t-" in meas[j]["edges"]):
+                ei, ej = meas[i]["edges"], meas[j]["edges"]
+                if hi_key in ei and lo_key in ej:
+                    gaps.append(ej[lo_key] - ei[hi_key])
                     continue      # a visible gap: both edges measured, no seam constraint
-                ai, aj = faces[p["opt"]][axis], faces[q["opt"]][axis]
-                row = np.zeros(n)
-                row[j], row[i] = 1, -1
-                rows.append(row); rhs.append((ai + aj) / 2); wts.append(0.5)
+                adj.append((i, j))
+        # the layer's seam gap is one more unknown (seen gaps measure it, chains anchored at both
+        # ends constrain it); a weak prior keeps it at the seen median (or 0)
+        gap0 = float(np.clip(np.median(gaps), 0.0, 0.01)) if gaps else 0.0
+        rows = [np.r_[r, 0.0] for r in rows]
+        for i, j in adj:
+            ai, aj = faces[placements[i]["opt"]][axis], faces[placements[j]["opt"]][axis]
+            row = np.zeros(n + 1)
+            row[j], row[i], row[n] = 1, -1, -1
+            rows.append(row); rhs.append((ai + aj) / 2); wts.append(0.5)
+        row = np.zeros(n + 1)
+        row[n] = 1
+        rows.append(row); rhs.append(gap0); wts.append(0.2 if gaps else 0.05)
         A = np.array(rows) * np.array(wts)[:, None]
         bvec = np.array(rhs) * np.array(wts)
         sol, *_ = np.linalg.lstsq(A, bvec, rcond=None)
+        if not (0.0 <= sol[n] <= 0.012):
+            # gap out of range: fix it at the nearest bound and solve again
+            row = np.zeros(n + 1)
+            row[n] = 1
+            A = np.vstack([A, row * 100.0])
+            bvec = np.r_[bvec, 100.0 * float(np.clip(sol[n], 0.0, 0.012))]
+            sol, *_ = np.linalg.lstsq(A, bvec, rcond=None)
+        sol = sol[:n]
         out[:, axis] = sol
     return out
 
@@ -822,14 +854,20 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
             depth_off = {"L": W, "W": L}
             face_areas = [L * H, W * H]
         layers = _layers(view, d_face, kind, up, o, min(face_areas))
-        # floor: the lowest large plane along up, far below everything else
-        if kind == "top" and len(layers) > 1 and up is not None:
-            hts = np.array([ly.n @ up * 0 + ly.c * (ly.n @ d_face) for ly in layers])
-            hts = np.array([np.median(view.P.reshape(-1, 3)[ly.pix[:: max(1, len(ly.pix) // 500)]] @ up)
-                            for ly in layers])
+        # floor: the lowest plane, when it is large (metric area) and below all the others
+        if kind == "top" and len(layers) > 1:
+            ref_up = up if up is not None else d_face
+            Pf = view.P.reshape(-1, 3)
+            hts, areas = [], []
+            for ly in layers:
+                sub = Pf[ly.pix[:: max(1, len(ly.pix) // 500)]]
+                hts.append(float(np.median(sub @ ref_up)))
+                fpx = float(np.median(sub[:, 2])) / view.fx
+                areas.append(len(ly.pix) * fpx * fpx)
+            hts, areas = np.array(hts), np.array(areas)
             k = int(np.argmin(hts))
-            sizes = np.array([len(ly.pix) for ly in layers])
-            if sizes[k] > 0.2 * sizes.sum() and hts[k] < np.sort(hts)[1] - 0.05:
+            lower = hts[k] < np.sort(hts)[1] - 0.05
+            if lower and (areas[k] > 1.2 or areas[k] > 0.3 * areas.sum()):
                 layers.pop(k)
         for ly in layers:
             dets.extend(_detect_on_layer(view, ly, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas))
@@ -896,17 +934,23 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     ncell = (s_rng[1] - s_rng[0]) * (t_rng[1] - t_rng[0]) / (g * g)
     if ncell > 300000:
         g = g * math.sqrt(ncell / 300000)
-    R = _Raster(view, o_pt, e1, e2, n, s_rng, t_rng, g, tol_fn)
+    R = _Raster(view, o_pt, e1, e2, n, s_rng, t_rng, g, tol_fn, o.get("_unknown_free", False))
+    # nominal faces, and faces a little smaller (real cartons: rounded edges, blurred depth edges)
     options = []
-    for a, b, tag in faces:
-        options.append((max(3, int(round(a / g))), max(3, int(round(b / g))), tag))
+    for fi, (a, b, tag) in enumerate(faces):
+        options.append((max(3, int(round(a / g))), max(3, int(round(b / g))), tag, fi, False))
+    shrink = o["shrink"]
+    if shrink > 0:
+        for fi, (a, b, tag) in enumerate(faces):
+            da, db = max(2 * shrink, 0.08 * a), max(2 * shrink, 0.08 * b)
+            options.append((max(3, int(round((a - da) / g))), max(3, int(round((b - db) / g))), tag, fi, True))
     placements = _tile(R, options, o, face_areas)
     out = []
     rects = []
     for p in placements:
         a, b, tag = faces[p["opt"]]
         s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
-        rects.append((s_lo + a / 2, t_lo + b / 2, a, b))
+        rects.append((s_lo + p["wx"] * g / 2, t_lo + p["wy"] * g / 2, a, b))
     meas, kept = [], []
     for i, p in enumerate(placements):
         a, b, tag = faces[p["opt"]]
@@ -1033,7 +1077,7 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
         sub = Q[:: max(1, len(Q) // 20000)]
         dd, _ = cKDTree(sub).query(sub, k=2)
         # spacing of the full cloud on a surface scales with 1/sqrt(density)
-        resolution = float(np.median(dd[:, 1])) * math.sqrt(len(sub) / len(Q))
+        resolution = 2.0 * float(np.median(dd[:, 1])) * math.sqrt(len(sub) / len(Q))
     f = zmed / max(resolution, 1e-4)
     ax, ay = Q[:, 0] / Q[:, 2], Q[:, 1] / Q[:, 2]
     x0, x1 = float(ax.min()), float(ax.max())
@@ -1048,8 +1092,15 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     depth = np.full((h, w), np.inf, np.float32)
     np.minimum.at(depth, (v, u), Q[:, 2].astype(np.float32))
     depth[~np.isfinite(depth)] = 0
+    # fill pixels no point fell into from their valid neighbours (at least 5 of 8)
+    ok = (depth > 0).astype(np.float32)
+    num = cv2.boxFilter(depth, -1, (3, 3), normalize=False)
+    den = cv2.boxFilter(ok, -1, (3, 3), normalize=False)
+    hole = (ok == 0) & (den >= 5)
+    depth[hole] = num[hole] / den[hole]
     opts = dict(opts)
     opts.setdefault("max_width", 100000)
+    opts.setdefault("_unknown_free", True)     # a rendered cloud has holes where nothing was seen
     if camera_like:
         return detect_boxes(depth, intr, (L, W, H), **opts)
     T_out = T_cloud_virt if T_base_cloud is None else np.asarray(T_base_cloud, float) @ T_cloud_virt
