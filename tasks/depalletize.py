@@ -35,12 +35,15 @@ def _plan(boxes, dcfg, tool_T):
     except ImportError:
         plan_picks = None
     if plan_picks is not None:
-        plans = plan_picks(boxes, approach_height=dcfg.approach_height)
         out = []
-        for p in plans:
-            if getattr(p, "refused", False):
+        for p in plan_picks(boxes, approach_height=dcfg.approach_height):
+            if not p.ok:
+                log.info("box at %s refused: %s", np.round(p.box.T[:3, 3], 3).tolist(), p.reason)
                 continue
-            out.append((p.box, np.asarray(p.T_base_tool), np.asarray(p.approach)))
+            grasp = _nearest_yaw(np.asarray(p.T_base_tool), tool_T)
+            app = grasp.copy()
+            app[:3, 3] = np.asarray(p.T_approach)[:3, 3]
+            out.append((p.box, grasp, app))
         return out
     out = []
     for b in sorted(boxes, key=lambda b: (-round(b.T[2, 3], 2), float(np.linalg.norm(b.T[:2, 3])))):
@@ -49,6 +52,15 @@ def _plan(boxes, dcfg, tool_T):
         app[2, 3] += dcfg.approach_height
         out.append((b, grasp, app))
     return out
+
+
+def _nearest_yaw(T: np.ndarray, tool_T: np.ndarray | None) -> np.ndarray:
+    """Of a suction grasp and its 180-deg twin about the tool z axis, the one nearer the current yaw."""
+    twin = T.copy()
+    twin[:3, 0], twin[:3, 1] = -T[:3, 0], -T[:3, 1]
+    if tool_T is None:
+        return T
+    return max((T, twin), key=lambda G: float(G[:3, 0] @ tool_T[:3, 0]))
 
 
 def grasp_pose(T_base_box: np.ndarray, height: float, tool_T: np.ndarray | None = None) -> np.ndarray:
