@@ -313,9 +313,19 @@ def test_eye_in_hand_camera_follows_the_tool(fake_blaze, world_config, tmp_path)
         srv.close()
 
 
+@pytest.fixture(scope="module")
+def multipart_fake(world_config):
+    from conftest import FakeBlaze, _aravis_ok
+
+    if not _aravis_ok():
+        pytest.skip("Aravis 0.8 GI bindings not available")
+    f = FakeBlaze("127.0.0.33", "SIMT33", world_config, ["--no-noise"]).start()
+    yield f
+    f.stop()
+
+
 @pytest.mark.parametrize("trigger", ["software", "free_run"])
-def test_multipart_frames(fake_blaze, world_config, trigger):
-    fake_blaze("127.0.0.33", "SIMT33", "--no-noise")
+def test_multipart_frames(multipart_fake, world_config, trigger):
     _, _, _, truth = _truth(world_config)
     c = BlazeCamera("m", _cfg(address="127.0.0.33", multipart=True, trigger=trigger, packet_size=8000,
                               confidence_threshold=300, frame_rate=10))
