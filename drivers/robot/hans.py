@@ -259,8 +259,14 @@ class HansRobot:
         if st["fsm"] == FSM_STANDBY:
             return
         self._request("ConnectToBox", rbt=False)
-        self._request("Electrify", rbt=False, allow=ALREADY)
-        self._request("StartMaster", rbt=False, allow=ALREADY)
+        for cmd in ("Electrify", "StartMaster"):
+            try:
+                self._request(cmd, rbt=False, allow=ALREADY)
+            except (HansCommandFailed, HansUnavailable) as e:
+                # firmware differ in their "already done" codes: go on when the box is powered
+                if getattr(e, "code", None) is None or not self.read_state()["powered"]:
+                    raise
+                log.info("%s: %s answered code %s with the box powered; continuing", self.name, cmd, e.code)
         self._request("GrpReset")
         self._request("GrpPowerOn")
         deadline = time.monotonic() + self.cfg.enable_timeout

@@ -416,6 +416,7 @@ class ModbusRobot:
     def _io(self, what: str, fn, *args, client=None, **kw):
         from pymodbus.exceptions import ModbusException
         lock = self._lock if client is None else self._stop_lock
+        failure = None
         with lock:
             c = client or self._client
             if c is None:
@@ -423,13 +424,13 @@ class ModbusRobot:
             try:
                 rr = fn(c, *args, device_id=self.cfg.device_id, **kw)
             except ModbusException as e:
-                if client is None:
-                    self._drop()
-                raise DeviceUnavailable(f"{self.name}: {what}: {e}") from None
+                failure = f"{what}: {e}"
             except OSError as e:
-                if client is None:
-                    self._drop()
-                raise DeviceUnavailable(f"{self.name}: {what}: connection error: {e}") from None
+                failure = f"{what}: connection error: {e}"
+        if failure is not None:
+            if client is None:
+                self._drop()          # outside the lock: it waits for the heartbeat thread
+            raise DeviceUnavailable(f"{self.name}: {failure}")
         if rr.isError():
             raise DeviceFault(f"{self.name}: {what}: Modbus exception code {getattr(rr, 'exception_code', '?')}")
         return rr

@@ -53,11 +53,20 @@ def fk(q_rad) -> np.ndarray:
     return T
 
 
-def ik(T_goal: np.ndarray, q_seed_rad, fk_fn=None) -> np.ndarray | None:
+def reach_bound(a, d) -> tuple[np.ndarray, float]:
+    """(shoulder point, upper bound of the flange's distance from it) for a standard-DH 6R arm."""
+    a, d = np.abs(np.asarray(a, float)), np.abs(np.asarray(d, float))
+    return np.array([0.0, 0.0, float(d[0])]), float(a[1:].sum() + d[1:].sum())
+
+
+def ik(T_goal: np.ndarray, q_seed_rad, fk_fn=None, reach=None) -> np.ndarray | None:
     """Joints (radians) reaching T_goal, nearest the seed; None when out of reach. ``fk_fn``
-    (joints -> 4x4) defaults to this arm's forward kinematics."""
+    (joints -> 4x4) and ``reach`` (reach_bound) default to this arm's."""
     fk_fn = fk_fn or fk
     R_goal, p_goal = T_goal[:3, :3], T_goal[:3, 3]
+    shoulder, bound = reach or reach_bound(DH_A, DH_D)
+    if np.linalg.norm(p_goal - shoulder) > bound:
+        return None
 
     def resid(q):
         T = fk_fn(q)

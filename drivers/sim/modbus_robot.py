@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from cellctl.config import ConfigError
 from cellctl.drivers.robot.modbus import Flags, RegisterMap, dh_fk, load_register_map
 from cellctl.drivers.sim.hans_controller import (DH_A, DH_ALPHA, DH_D, HOME_DEG, ROT_ACCEL_DEG, ROT_SPEED_DEG, ik,
-                                                 trapezoid_fraction, trapezoid_time)
+                                                 reach_bound, trapezoid_fraction, trapezoid_time)
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +46,7 @@ class ModbusRobotSim:
         k = rmap.kinematics
         self._dh = ((np.asarray(k.dh_a), np.radians(k.dh_alpha_deg), np.asarray(k.dh_d)) if k is not None
                     else (DH_A, DH_ALPHA, DH_D))
+        self._reach = reach_bound(self._dh[0], self._dh[2])
         self.lock = threading.RLock()
         self.holding: dict[int, int] = {}          # words written by the client
         self.q = HOME_DEG.copy()                  # deg
@@ -98,7 +99,7 @@ class ModbusRobotSim:
             if m["kind"] == "linear":
                 T = self.pose()
                 self._advance(time.monotonic())
-                q = ik(T, np.radians(self.q), partial(dh_fk, *self._dh))
+                q = ik(T, np.radians(self.q), partial(dh_fk, *self._dh), self._reach)
                 if q is not None:
                     self.q = np.degrees(q)
             else:
@@ -141,7 +142,7 @@ class ModbusRobotSim:
         elif mtype == m.move.linear:
             T1 = m.values_to_pose([self._value(n) for n in m.pose.target])
             self.requested.append(T1)
-            q = ik(T1, np.radians(q0), partial(dh_fk, *self._dh))
+            q = ik(T1, np.radians(q0), partial(dh_fk, *self._dh), self._reach)
             if q is None:
                 self._fail(ERR_UNREACHABLE)
                 return

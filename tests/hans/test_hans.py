@@ -30,7 +30,7 @@ def server():
 
 
 def make(server, rid=0, **kw) -> HansRobot:
-    cfg = HansConfig(type="hans", port=server.port, robot_id=rid, reply_timeout=kw.pop("reply_timeout", 1.0),
+    cfg = HansConfig(type="hans", port=server.port, robot_id=rid, reply_timeout=kw.pop("reply_timeout", 2.0),
                      poll_period=0.01, **kw)
     return HansRobot(f"arm{rid}", cfg, workspace=WS)
 

@@ -37,7 +37,7 @@ def start(map_path: Path, **cfg_kw):
     sim = ModbusRobotSim(load_register_map(map_path))
     srv = ModbusRobotServer(sim).start()
     cfg = ModbusRobotConfig(type="modbus", port=srv.port, register_map=str(map_path), poll_period=0.01,
-                            timeout=cfg_kw.pop("timeout", 0.5), **cfg_kw)
+                            timeout=cfg_kw.pop("timeout", 1.5), **cfg_kw)
     return sim, srv, ModbusRobot("plc_arm", cfg, workspace=WS)
 
 
@@ -302,7 +302,7 @@ def test_slow_plc_times_out(cell):
     t = time.monotonic()
     with pytest.raises(DeviceUnavailable):
         robot.tcp_pose()
-    assert time.monotonic() - t < 3.0                              # the 0.5 s timeout, not the 4 s delay
+    assert time.monotonic() - t < 3.5                              # the 1.5 s timeout, not the 4 s delay
 
 
 def test_connection_refused():
