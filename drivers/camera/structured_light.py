@@ -348,9 +348,12 @@ class GenICam3DCamera:
                 supported = bool(self._cam.gv_is_multipart_supported())
             except Exception:
                 supported = False
-            if not supported:
+            if supported:
+                self._cam.gv_set_multipart(True)
+            elif self._feature("GevSCCFGMultiPartEnable"):
+                self._set("GevSCCFGMultiPartEnable", True)    # the capability bit is not always set
+            else:
                 raise DeviceFault(f"{self.name}: the camera does not support GigE Vision multipart")
-            self._cam.gv_set_multipart(True)
         if c.components is not None:
             self._enable_components(c.components)
         if c.pixel_format not in offered:

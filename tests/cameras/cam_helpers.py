@@ -63,9 +63,9 @@ def loopback_address(host: str) -> str:
 
 
 class FakeProcess:
-    """A simulated device in its own process; ready when it prints a JSON line with "ready"."""
+    """A simulated device in its own process; ready when it prints a line with ``ready_marker``."""
 
-    def __init__(self, argv: list[str], ready_timeout: float = 60.0):
+    def __init__(self, argv: list[str], ready_timeout: float = 60.0, ready_marker: str = '"ready"'):
         import select
         import subprocess
         import sys
@@ -81,8 +81,8 @@ class FakeProcess:
                 line = self.proc.stdout.readline()
                 if not line:
                     break
-                if '"ready"' in line:
-                    self.info = json.loads(line)
+                if ready_marker in line:
+                    self.info = json.loads(line) if line.lstrip().startswith("{") else {}
                     return
             elif self.proc.poll() is not None:
                 break

@@ -16,7 +16,7 @@ pytest.importorskip("gi")
 
 W, H, FX = 160, 120, 140.0
 C16_SCALE_MM, C16_OFFSET_MM = 0.1, 500.0
-HOST_MAIN, HOST_VANISH, HOST_ABSENT = "127.0.0.50", "127.0.0.51", "127.0.0.69"
+HOST_MAIN, HOST_VANISH, HOST_TOF, HOST_ABSENT = "127.0.0.50", "127.0.0.51", "127.0.0.53", "127.0.0.69"
 
 
 def _fake_argv(host, serial, truth):
@@ -158,3 +158,34 @@ def test_camera_vanishing_mid_stream_then_coming_back(tmp_path):
     finally:
         cam.shutdown()
         fp.stop()
+
+
+def test_multipart_range_intensity_confidence_from_the_blaze_simulator():
+    """The project's simulated blaze sends GigE Vision multipart (Coord3D_C16 + Mono16 + Confidence16):
+    the generic driver selects the components, switches multipart on and gets the world's depth."""
+    pytest.importorskip("cellctl.drivers.sim.tof_camera")
+    from cellctl.config import load_config
+    from cellctl.drivers.sim.world import World
+
+    host = loopback_address(HOST_TOF)
+    fp = FakeProcess(["-m", "cellctl.drivers.sim.tof_camera", "--host", host, "--serial", "SLTOF53", "--no-noise"],
+                     ready_marker="READY")
+    cam = make_camera("tof", GenICam3DConfig(type="genicam3d_aravis", address=host, pixel_format="Coord3D_C16",
+                                             multipart=True, components=["range", "intensity", "confidence"],
+                                             features={"TriggerMode": "Off"}))
+    try:
+        cam.configure()
+        cam.activate()
+        f = cam.capture(timeout=5.0)
+    finally:
+        cam.shutdown()
+        fp.stop()
+    assert f.meta["pixel_formats"] == ["Coord3D_C16", "Mono16", "Confidence16"]
+    assert f.intensity.shape == f.confidence.shape == f.depth.shape
+    sc = load_config().sim.camera
+    intr = Intrinsics(sc.width, sc.height, sc.fx, sc.fy, sc.cx, sc.cy)
+    assert f.intrinsics == intr
+    truth, _ = World.from_config(load_config().sim.world).render_depth(np.array(sc.T_base_camera), intr)
+    ok = truth > 0
+    np.testing.assert_array_equal(f.depth > 0, ok)
+    assert np.abs(f.depth[ok] - truth[ok]).max() < 0.0001        # Coord3D_C16 scaled to within 0.1 mm
