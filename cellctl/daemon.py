@@ -66,9 +66,12 @@ class Daemon:
 
     def _build_devices(self) -> None:
         for name, cam_cfg in self.cfg.cameras.items():
+            if cam_cfg.type == "replay":   # relative paths are relative to the config file
+                cam_cfg = cam_cfg.model_copy(update={"path": str(self.cfg.resolve(cam_cfg.path))})
             self.cameras[name] = drivers.make_camera(name, cam_cfg)
         if self.cfg.robot is not None:
-            self.robot = drivers.make_robot("robot", self.cfg.robot, workspace=self.cfg.workspace)
+            kw = {"base_dir": self.cfg._base_dir} if self.cfg.robot.type == "modbus" else {}
+            self.robot = drivers.make_robot("robot", self.cfg.robot, workspace=self.cfg.workspace, **kw)
         if self.cfg.gripper is not None:
             kw = {"robot": self.robot} if self.cfg.gripper.type == "ur_tool_io" else {}
             self.gripper = drivers.make_gripper("gripper", self.cfg.gripper, **kw)

@@ -10,7 +10,9 @@ def add_arguments(p):
 
 def run(args) -> int:
     try:
-        load_config(args.file)
+        cfg = load_config(args.file)
+        from cellctl.preflight import preflight
+        preflight(cfg, args.file)
     except ConfigError as e:
         for m in e.messages:
             print(m, file=sys.stderr)

@@ -19,6 +19,8 @@ def add_arguments(p):
 def run(args) -> int:
     try:
         cfg = load_config(args.config, args.overrides)
+        from cellctl.preflight import preflight
+        preflight(cfg, args.config or "config/sim.yaml (embedded)")
     except ConfigError as e:
         for m in e.messages:
             print(m, file=sys.stderr)

@@ -11,6 +11,7 @@ DEVICES = {
     "hans": "cellctl.drivers.sim.hans_controller",
     "modbus-robot": "cellctl.drivers.sim.modbus_robot",
     "robotiq": "cellctl.drivers.sim.robotiq",
+    "sl-camera": "cellctl.drivers.sim.sl_camera",
 }
 
 
