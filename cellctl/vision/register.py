@@ -629,6 +629,15 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         r = refine_icp(src, target, T_ms, dist, method=opt.icp_method, kernel=opt.kernel,
                        max_iterations=its, relative_rmse=1e-6)
         T_ms = r.T
+    if not keep_normals and len(crop.points) >= 10:
+        # a scan used as model: one last point-to-plane pass at full resolution on both sides
+        # (a model cut out of the scene then lands on the very same points)
+        res_m = resolution(M)
+        Mfull = estimate_normals(M, max(3.0 * res_m, 1e-6), max_nn=20, orient="none")
+        r = refine_icp(crop, Mfull, T_ms, max(2.0 * max(res_s, res_m), 0.5 * d_in), method="point_to_plane",
+                       kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6)
+        if r.fitness > 0:
+            T_ms = r.T
     T = np.linalg.inv(T_ms)
     tm["fine"] = time.perf_counter() - t3
     # quality
