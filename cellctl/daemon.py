@@ -86,8 +86,11 @@ class Daemon:
                 elif c.file:
                     from cellctl.calibration.store import load_calibration
                     res = load_calibration(self.cfg.resolve(c.file))
-                    mode = getattr(res, "mode", c.mode)
-                    (self.T_base_camera if mode == "eye-to-hand" else self.T_tool_camera)[c.camera] = np.asarray(res.T)
+                    serial = getattr(self.cfg.cameras[c.camera], "serial", None)
+                    problems = res.problems(serial, mode=c.mode)
+                    if problems:
+                        raise ValueError("; ".join(problems))
+                    (self.T_base_camera if res.mode == "eye-to-hand" else self.T_tool_camera)[c.camera] = np.asarray(res.T)
             except Exception as e:
                 self.calibration_errors[c.camera] = f"calibration {c.file or ''} unusable: {e}"
                 log.error("camera %s: %s", c.camera, self.calibration_errors[c.camera])
