@@ -98,8 +98,16 @@ class Daemon:
     def devices(self) -> list:
         return [*self.cameras.values(), *(d for d in (self.robot, self.gripper) if d is not None)]
 
-    def _connect(self) -> None:
-        """CONNECTING: configure and activate every device, then IDLE (or FAULT)."""
+    def _connect(self, again: bool = False) -> None:
+        """CONNECTING: configure and activate every device, then IDLE (or FAULT). After a reset
+        (``again``) each device is first deactivated and cleaned up, so it connects afresh."""
+        if again:
+            for dev in reversed(self.devices()):
+                for step in (dev.deactivate, dev.cleanup):
+                    try:
+                        step()
+                    except Exception as e:
+                        log.info("%s: %s during reset: %s", dev.name, step.__name__, e)
         try:
             for dev in self.devices():
                 if self._stop.is_set():
@@ -197,7 +205,7 @@ class Daemon:
         try:
             if cmd == "reset":
                 self.machine.fire("reset", "operator reset")
-                threading.Thread(target=self._connect, name="connect", daemon=True).start()
+                threading.Thread(target=self._connect, args=(True,), name="connect", daemon=True).start()
             elif cmd == "pause":
                 self.machine.fire("pause", "operator pause")
                 if self.robot is not None:
@@ -219,8 +227,10 @@ class Daemon:
             except Exception as e:
                 devs[d.name] = {"error": str(e)}
         if self.sim_cell is not None:
-            devs["sim"] = {"world": "%s:%d" % self.sim_cell.world_address if self.sim_cell.world_address else None,
-                           "alive": self.sim_cell.alive()}
+            sc = self.sim_cell
+            devs["sim"] = {"world": "%s:%d" % sc.world_address if sc.world_address else None,
+                           "ur_control": "%s:%d" % sc.ur_control_address if sc.ur_control_address else None,
+                           "alive": sc.alive()}
         cur = self._current
         return {"cell_id": self.cell_id, "state": self.machine.state.value,
                 "state_age": round(time.monotonic() - self.machine.since, 3),

@@ -91,6 +91,7 @@ class SimCell:
         self.cfg = cfg
         self.children: list[_Child] = []
         self.world_address: tuple[str, int] | None = None
+        self.ur_control_address: tuple[str, int] | None = None   # fault injection (drivers/sim/ur_controller.inject)
         self._cfg_file: str | None = None
 
     def start(self, timeout: float = 60.0) -> "SimCell":
@@ -108,6 +109,8 @@ class SimCell:
             info = ur.wait_ready(timeout)
             port = int(info["WORLD_PORT"])
             self.world_address = (s.ur.host, port)
+            if "CONTROL_PORT" in info:
+                self.ur_control_address = (s.ur.host, int(info["CONTROL_PORT"]))
             cam = _Child("fake ToF camera", [py, "-m", "cellctl.drivers.sim.tof_camera", "--host", s.camera.host,
                                              "--serial", s.camera.serial, "--config", self._cfg_file,
                                              "--world", f"{s.ur.host}:{port}"])
