@@ -446,6 +446,9 @@ def _tile(R: _Raster, options, opts, face_areas):
         support = np.where(cnt > 0, sup / np.maximum(cnt, 1), 0.0)
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
         anchored = (np.maximum(side[0], side[1]) >= 0.5) & (np.maximum(side[2], side[3]) >= 0.5)
+        # a partly seen face needs bounds on three sides (else it may be a strip of pallet deck)
+        n_bound = sum((sd >= 0.5).astype(np.int32) for sd in side)
+        anchored &= (vis >= 0.85) | (n_bound >= 3)
         ok = (vis >= phase_vis[0]) & (tk <= 0.03) & (fr <= max_free) & (support >= min_sup) & anchored
         ok &= ~crossed[oi][ya - ranges[oi][0]:yb - ranges[oi][0], xa - ranges[oi][2]:xb - ranges[oi][2]]
         bonus = 0.02 if options[oi][3] == 0 else 0.0
@@ -539,7 +542,9 @@ def _tile(R: _Raster, options, opts, face_areas):
     # boxes next to unexplained plane area (part of a bigger box, or a wrong-size box) are refused
     tk = taken[pad:-pad, pad:-pad].astype(bool)
     left = on & ~tk
-    left = cv2.morphologyEx(left.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)) > 0
+    # strips narrower than a quarter of the smallest face side are edge effects, not boxes
+    kk = max(5, int(round(min(0.25 * m_min, 0.04 / R.g))) | 1)
+    left = cv2.morphologyEx(left.astype(np.uint8), cv2.MORPH_OPEN, np.ones((kk, kk), np.uint8)) > 0
     nl, lab, stats, _ = cv2.connectedComponentsWithStats(left.astype(np.uint8), connectivity=4)
     bad = np.zeros_like(left)
     amin = min(face_areas) / (R.g * R.g)
