@@ -129,13 +129,13 @@ def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarra
     sig = pixel_sigma or 0.3
     for _pass in range(1 if pixel_sigma else 2):
         res = least_squares(residuals, p, args=(sig,), method="trf", loss="huber", f_scale=huber,
-                            jac_sparsity=S, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200)
+                            jac_sparsity=S, x_scale="jac", xtol=1e-8, ftol=1e-8, gtol=1e-8, max_nfev=40)
         p = res.x
         if pixel_sigma is None:
             e = np.abs(reproj(p))
             sig = max(1.4826 * float(np.median(e)), 0.02)
     res = least_squares(residuals, p, args=(sig,), method="trf", loss="huber", f_scale=huber,
-                        jac_sparsity=S, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+                        jac_sparsity=S, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=60)
     X, Y, k, _d = unpack(res.x)
     p_nominal = res.x.copy()
     p_nominal[o_rob:] = 0.0                       # residuals at the reported robot poses

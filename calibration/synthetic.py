@@ -85,7 +85,7 @@ def make_synthetic_dataset(root: str | Path, mode: str, *, n: int = 15, seed: in
             img = add_photographic_effects(img, rng, blur_sigma_px=rng.uniform(0.5, 1.2), noise_sigma=rng.uniform(1, 3),
                                            lighting=rng.uniform(0.1, 0.5), contrast=rng.uniform(0.6, 1.0))
         if bad.get(k) == "blur":
-            img = add_photographic_effects(img, rng, motion_blur_px=12, motion_angle_rad=0.4)
+            img = add_photographic_effects(img, rng, motion_blur_px=7, motion_angle_rad=0.4)
         reported = _noisy(T_base_tool, rng, robot_noise_mm / 1000, np.radians(robot_noise_deg))
         name = f"s{k:02d}"
         write_sample(root, name, img, reported)

@@ -192,19 +192,9 @@ class Detector:
             return None
         ids = ci.reshape(-1).astype(int)
         c = cc.reshape(-1, 2).astype(np.float64)
-        # sub-pixel refinement on the grey image (window scaled to the local square size)
-        win = max(2, min(11, int(_square_px(c, ids, self.spec) * 0.25)))
-        c = cv2.cornerSubPix(gray, c.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1),
-                             (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)).reshape(-1, 2).astype(np.float64)
+        # CharucoDetector already refines the corners to sub-pixel accuracy; a second
+        # cornerSubPix with a wider window picks up marker edges and biases them
         return Detection(ids, c, pts3[ids], 0 if mi is None else len(mi))
-
-
-def _square_px(c: np.ndarray, ids: np.ndarray, spec: BoardSpec) -> float:
-    """Approximate square size in pixels from neighbouring detected corners."""
-    nx = spec.squares_x - 1
-    pos = {int(i): p for i, p in zip(ids, c)}
-    d = [np.linalg.norm(pos[i] - pos[i + 1]) for i in pos if (i + 1) in pos and (i + 1) % nx != 0]
-    return float(np.median(d)) if d else 20.0
 
 
 def resolve_dictionary(spec: BoardSpec, images, max_images: int = 3) -> BoardSpec:
