@@ -172,6 +172,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer scenes")
     ap.add_argument("--methods", default="ours,ransac,cv-ppf", help="comma list: ours, ours+fpfh, ransac, cv-ppf")
+    ap.add_argument("--sets", default="milk,cad,duck,driller,bunny", help="comma list of scene sets")
     ap.add_argument("--out", default=None, help="write the markdown table here too")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
@@ -195,6 +196,8 @@ def main(argv=None) -> int:
     bunny = SHARED / "stanford-bunny/bun_zipper_res2.ply"
     if bunny.exists():
         sets.append(("bunny", lambda: bin_cases("bunny", read_mesh(bunny, "m"), counts, range(300, 300 + nb))))
+    wanted = args.sets.split(",")
+    sets = [(n, g) for n, g in sets if any(w in n for w in wanted)]
     rows = []
     for set_name, gen in sets:
         agg = {m: {"tp_s": 0, "tp_l": 0, "want": 0, "found": 0, "correct": 0, "t": [], "rot": [], "dist": []}

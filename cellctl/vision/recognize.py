@@ -252,6 +252,7 @@ class PreparedScene:
     all_points: np.ndarray = None     # whole scene at the model step (planes kept), for the clutter test
     all_normals: np.ndarray = None
     all_tree: cKDTree = None
+    claimed: np.ndarray | None = None  # all_points already explained by accepted instances
 
 
 def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: RecognitionParams | None = None,
@@ -428,6 +429,9 @@ def _clutter(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: flo
     dm, _ = mt.query(scene.all_points[cand], k=1)
     explained = cand[dm < thr]
     loose = cand[dm >= 1.5 * thr]
+    if scene.claimed is not None:
+        # surface explained by another instance (parts side by side) is not clutter
+        loose = loose[~scene.claimed[loose]]
     if len(explained) < 5 or len(loose) == 0:
         return 0.0
     et = cKDTree(scene.all_points[explained])
@@ -516,6 +520,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         if m not in METHODS:
             raise ValueError(f"unknown recognition method {m!r}; known: {', '.join(METHODS)}")
     gen = {"ppf": _hypotheses_ppf, "fpfh": _hypotheses_fpfh, "shot": _hypotheses_shot}
+    scene.claimed = None
     limit = max_instances if max_instances is not None else params.max_instances
     claimed = np.zeros(len(scene.fine), dtype=bool)
     centres: list[np.ndarray] = []
@@ -581,6 +586,8 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
             break
         # next round searches what the instances found so far leave unexplained
         placed = np.concatenate([model.dense @ i.T_scene_model[:3, :3].T + i.T_scene_model[:3, 3] for i in out])
+        dc, _ = cKDTree(placed).query(scene.all_points, k=1, distance_upper_bound=0.75 * model.step)
+        scene.claimed = dc < np.inf
         d, _ = cKDTree(placed).query(search.points, k=1)
         rest = d > 1.5 * model.step
         if rest.sum() < max(20, 0.1 * len(model.points)):
@@ -588,7 +595,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         search = PreparedScene(points=search.points[rest], normals=search.normals[rest],
                                tree=cKDTree(search.points[rest]), fine=scene.fine, fine_tree=scene.fine_tree,
                                viewpoint=scene.viewpoint, zbuf=scene.zbuf, all_points=scene.all_points,
-                               all_normals=scene.all_normals, all_tree=scene.all_tree)
+                               all_normals=scene.all_normals, all_tree=scene.all_tree, claimed=scene.claimed)
     if params.icp:
         for inst in out:
             if getattr(inst, "_refined", False):
