@@ -451,7 +451,8 @@ def _tile(R: _Raster, options, opts, face_areas):
         anchored &= (vis >= 0.85) | (n_bound >= 3)
         ok = (vis >= phase_vis[0]) & (tk <= 0.03) & (fr <= max_free) & (support >= min_sup) & anchored
         ok &= ~crossed[oi][ya - ranges[oi][0]:yb - ranges[oi][0], xa - ranges[oi][2]:xb - ranges[oi][2]]
-        bonus = 0.02 if options[oi][3] == 0 else 0.0
+        # prefer length faces (front views) and nominal sizes over the shrunk ones
+        bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
         return np.where(ok, support + 0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus, -1.0), vis, support
 
     # rectangles crossed by a line of free cells (a visible seam between two boxes) are refused
