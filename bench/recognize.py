@@ -6,7 +6,7 @@ CAD-like part, LM-O models and the Stanford bunny. Methods, run in the same proc
   ours       cellctl.vision.recognize (PPF voting + verification + ICP)
   ours+fpfh  the same with FPFH/geometric-consistency hypotheses added
   ransac     Open3D FPFH + RANSAC + ICP, repeated with removal of the found instance's points
-  cv-ppf     OpenCV ppf_match_3d detector, its top-K poses with K = true instance count (an oracle)
+  cv-ppf     OpenCV ppf_match_3d detector + ICP, its top-K poses with K = true instance count (an oracle)
 An instance is correct when its pose is within the strict (2 deg, 1% of diameter) or loose
 (5 deg, 5% of diameter) tolerance of an unmatched ground-truth instance; recall counts instances
 at least 50% visible. Run: .venv/bin/python bench/recognize.py [--quick] [--out docs/recognition_bench.md]
@@ -133,7 +133,14 @@ def run_cv_ppf(model, pts, vp, k):
     sc = sc.select_by_index(inl, invert=True)
     s = np.c_[np.asarray(sc.points), np.asarray(sc.normals)].astype(np.float32)
     poses = sorted(det.match(s, 1.0 / 5.0, 0.05), key=lambda p: -p.numVotes)
-    out = [np.asarray(p.pose) for p in poses[:k]]
+    # refined with the same Open3D point-to-plane ICP as the other methods
+    reg = o3d.pipelines.registration
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
+    out = []
+    for p in poses[:k]:
+        r = reg.registration_icp(src, sc, 1.5 * model.step, np.asarray(p.pose, dtype=np.float64),
+                                 reg.TransformationEstimationPointToPlane())
+        out.append(np.asarray(r.transformation))
     return out, time.perf_counter() - t
 
 

@@ -10,7 +10,7 @@ Metres inside; normals oriented towards the viewpoint (the camera).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -52,7 +52,6 @@ class SegmentationParams:
     normal_radius: float | None = None
     viewpoint: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 def split_touching(points: np.ndarray, normals: np.ndarray, *, k: int = 10, smooth_deg: float = 15.0,
