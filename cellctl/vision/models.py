@@ -233,8 +233,7 @@ def _box(sx, sy, sz, at):
     return m
 
 
-def l_bracket(length: float = 0.12, width: float = 0.06, height: float = 0.08, thickness: float = 0.008,
-              hole_radius: float = 0.0):
+def l_bracket(length: float = 0.12, width: float = 0.06, height: float = 0.08, thickness: float = 0.008):
     """An L-shaped bracket: a base plate (length x width) and an upright flange (height), both of
     ``thickness``; an extra gusset makes it chiral so a pose is unique. Origin at a base corner."""
     t = thickness
@@ -303,10 +302,11 @@ def flange(outer_radius: float = 0.06, inner_radius: float = 0.02, thickness: fl
 
 
 def pin_shaft(shaft_radius: float = 0.02, shaft_length: float = 0.16, head_radius: float = 0.032,
-              head_height: float = 0.02, cross_hole_radius: float = 0.0, flat_depth: float = 0.006):
+              head_height: float = 0.02, flat_depth: float = 0.006):
     """A derrick pin shaft: a cylinder with a larger head. Model frame (the pin seed's convention):
     origin at the centre of the head's top face, z along the axis pointing out of the top face,
-    the shaft below (z < 0). A flat milled on one side of the head fixes the rotation about z."""
+    the shaft below (z < 0). A small lug on one side of the head (``flat_depth`` deep) marks the
+    rotation about z; at coarse resolution the part is a body of revolution."""
     o3d = _o3d()
     head = o3d.geometry.TriangleMesh.create_cylinder(head_radius, head_height, resolution=64, split=1)
     head.translate((0, 0, -head_height / 2))
@@ -314,7 +314,6 @@ def pin_shaft(shaft_radius: float = 0.02, shaft_length: float = 0.16, head_radiu
     shaft.translate((0, 0, -head_height - shaft_length / 2))
     parts = [head, shaft]
     if flat_depth > 0:
-        # a lug on the head's side (stands in for the flat: keeps the mesh closed and simple)
         parts.append(_box(flat_depth * 2, head_radius * 0.8, head_height * 0.8,
                           (head_radius - flat_depth * 0.5, -head_radius * 0.4, -head_height * 0.9)))
     return _merge(parts)

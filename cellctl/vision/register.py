@@ -629,6 +629,41 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         r = refine_icp(src, target, T_ms, dist, method=opt.icp_method, kernel=opt.kernel,
                        max_iterations=its, relative_rmse=1e-6)
         T_ms = r.T
+    # near-revolution parts (two equal principal extents: flanges, pins, wheels): the coarse
+    # voxel cannot see holes or notches, so the rotation about that axis is searched again at
+    # the fine scale in 15 deg steps, scored by the fraction of scene points the model explains
+    ev, evec = np.linalg.eigh(np.cov((mf_pts - mf_pts.mean(0)).T))
+    ratios = [(ev[1] / ev[0], 0), (ev[2] / ev[1], 2)]
+    sym_axes = [evec[:, 2 if k == 0 else 0] for q, k in ratios if q < 1.15]
+    fine_sym = None
+    if sym_axes and len(crop_f.points) >= 10:
+        ax = sym_axes[0]
+        c_m = mf_pts.mean(0)
+        T_sm = np.linalg.inv(T_ms)
+        q = mf_pts @ T_sm[:3, :3].T + T_sm[:3, 3]
+        d, j = s_tree.query(q, distance_upper_bound=2.0 * v)
+        jj = np.minimum(j, len(s_pts) - 1)
+        facing = np.isfinite(d) & (np.sum((mf_nrm @ T_sm[:3, :3].T) * s_nrm[jj], axis=1) > 0.0)
+        target = Mf.select_by_index(np.flatnonzero(facing).tolist()) if facing.sum() >= 10 else Mf
+        dist = max(2.0 * vf, 1.5 * d_in)
+        tries = []
+        for k in range(24):
+            Rp = Rotation.from_rotvec(ax * math.radians(15.0 * k)).as_matrix()
+            P = np.eye(4)
+            P[:3, :3] = Rp
+            P[:3, 3] = c_m - Rp @ c_m
+            r = refine_icp(crop_c, target, np.linalg.inv(P) @ T_ms, dist, method=opt.icp_method,
+                           kernel=opt.kernel, max_iterations=10, relative_rmse=1e-6)
+            f_in, _ = evaluate(crop_c, target, r.T, d_in)
+            tries.append((round(f_in, 4), -r.rmse, k, r.T))
+        tries.sort(key=lambda t: (-t[0], -t[1], t[2]))
+        T_ms = refine_icp(crop_f, target, tries[0][3], dist, method=opt.icp_method, kernel=opt.kernel,
+                          max_iterations=20, relative_rmse=1e-6).T
+        fine_sym = {"axis": ax.tolist(), "best_step_deg": 15 * tries[0][2],
+                    "equal_steps": sum(1 for t in tries if t[0] >= 0.99 * tries[0][0])}
+        if fine_sym["equal_steps"] > 1:
+            candidates = candidates + [(np.linalg.inv(t[3]), distinct[0][0]) for t in tries[1:]
+                                       if t[0] >= 0.99 * tries[0][0]]
     if not keep_normals and len(crop.points) >= 10:
         # a scan used as model: one last point-to-plane pass at full resolution on both sides
         # (a model cut out of the scene then lands on the very same points)
@@ -649,6 +684,6 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     tm["total"] = time.perf_counter() - t0
     info = {"voxel": v, "fine_voxel": vf, "diameter": D, "planes_removed": planes_removed,
             "scene_coarse_points": len(sf.pcd.points), "model_coarse_points": len(mf.pcd.points),
-            "hypotheses": len(hyps), "coarse_method": distinct[0][3]}
+            "hypotheses": len(hyps), "coarse_method": distinct[0][3], "revolution_search": fine_sym}
     return LocateResult(T_scene_model=T, fitness=qual["fitness"], rmse=rmse, inlier_distance=d_in, quality=qual,
                         alternatives=alts, timings=tm, info=info)
