@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from cellctl.config import Config, ReplayConfig
 from cellctl.drivers.camera.replay import ReplayCamera
@@ -53,9 +54,13 @@ def test_recognize_task_reports_instances(cell):
     assert res.ok and task.done(ctx)
     assert len(reports) == len(res.items) >= int((sc.visible >= 0.5).sum())
     truth_base = [T_BASE_CAMERA @ T for T in sc.poses]
+    P = np.asarray(cad_part().sample_points_uniformly(3000).points)
     for it in res.items:
         T = np.asarray(it["T_base_model"])
-        assert min(np.linalg.norm(T[:3, 3] - G[:3, 3]) for G in truth_base) < 0.003
+        est = P @ T[:3, :3].T + T[:3, 3]
+        # ADD-S against the nearest true instance (a part seen from its plain side may be flipped)
+        add_s = min(cKDTree(P @ G[:3, :3].T + G[:3, 3]).query(est)[0].mean() for G in truth_base)
+        assert add_s < 0.004
 
 
 @pytest.mark.parametrize("bad", [{}, {"model": "/no/such/file.ply"}, {"model": __file__, "method": "sift"},
@@ -78,8 +83,11 @@ def test_pick_chooses_a_free_top_instance(cell):
     assert best["blocked"] <= 5 and not best["refused"]
     # the grasp is on the top of a real instance
     truth_base = [T_BASE_CAMERA @ T for T in sc.poses]
-    k = int(np.argmin([np.linalg.norm(best["T_base_model"][:3, 3] - G[:3, 3]) for G in truth_base]))
-    assert np.linalg.norm(best["T_base_model"][:3, 3] - truth_base[k][:3, 3]) < 0.003
+    P = np.asarray(cad_part().sample_points_uniformly(3000).points)
+    T = best["T_base_model"]
+    dists = [cKDTree(P @ G[:3, :3].T + G[:3, 3]).query(P @ T[:3, :3].T + T[:3, 3])[0].mean() for G in truth_base]
+    k = int(np.argmin(dists))
+    assert dists[k] < 0.004
     assert np.linalg.norm(T_tool[:2, 3] - truth_base[k][:2, 3]) < 0.06
     # ranks are sorted: the chosen one is the best ranked of the pickable candidates
     assert all(best["rank"] >= o["rank"] for o in per.objects)
