@@ -559,17 +559,25 @@ def _tile(R: _Raster, options, opts, face_areas):
         bad |= comp
     if bad.any():
         # the whole seamless plane region holding unexplained area is refused: its tiling by the
-        # requested size is not the true one (boxes of another size, or merged boxes)
+        # requested size is not the true one (boxes of another size, or merged boxes). In front
+        # views (stacked layers form one wall) only the boxes touching that area are refused.
         solid = (on & ~hardfree[pad:-pad, pad:-pad]).astype(np.uint8)
         ncs, clab = cv2.connectedComponents(solid, connectivity=4)
         bad_labels = set(np.unique(clab[bad & (clab > 0)]).tolist())
+        region_wide = not opts.get("_front", False)
+        badd = cv2.dilate(bad.astype(np.uint8), np.ones((2 * bw + 1, 2 * bw + 1), np.uint8)) > 0
         keep = []
         for p in placements:
             x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
-            blk = clab[max(0, y):y + wy, max(0, x):x + wx]
-            labs, cnts = np.unique(blk[blk > 0], return_counts=True)
-            if len(labs) and int(labs[np.argmax(cnts)]) in bad_labels:
-                continue
+            if region_wide:
+                blk = clab[max(0, y):y + wy, max(0, x):x + wx]
+                labs, cnts = np.unique(blk[blk > 0], return_counts=True)
+                if len(labs) and int(labs[np.argmax(cnts)]) in bad_labels:
+                    continue
+            else:
+                ring = badd[max(0, y - bw):y + wy + bw, max(0, x - bw):x + wx + bw].sum()
+                if ring > 0.1 * 2 * (wx + wy) * bw:
+                    continue
             keep.append(p)
         if opts.get("_debug"):
             print("tiling: refused", len(placements) - len(keep), "of", len(placements), "next to unexplained area")
@@ -950,7 +958,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         for fi, (a, b, tag) in enumerate(faces):
             da, db = max(2 * shrink, 0.08 * a), max(2 * shrink, 0.08 * b)
             options.append((max(3, int(round((a - da) / g))), max(3, int(round((b - db) / g))), tag, fi, True))
-    placements = _tile(R, options, o, face_areas)
+    placements = _tile(R, options, dict(o, _front=(kind == "front")), face_areas)
     out = []
     rects = []
     for p in placements:
