@@ -104,12 +104,14 @@ def voxel_down(pcd, voxel: float):
 
 
 def estimate_normals(pcd, radius: float, max_nn: int = 30, orient: str = "viewpoint",
-                     viewpoint=(0.0, 0.0, 0.0), k_consistent: int = 15):
+                     viewpoint=(0.0, 0.0, 0.0), k_consistent: int = 15, cluster_tolerance: float | None = None):
     """Estimate normals from neighbours within ``radius`` (metres, at most ``max_nn``), oriented.
 
     ``orient``: "viewpoint" — towards ``viewpoint`` (the camera origin for a scan in the camera
     frame); "consistent" — propagated over a k-NN graph (closed models; flipped so that most
-    point outwards from the centroid); "outward" — away from the centroid; "none".
+    point outwards from the centroid); "outward" — away from the centroid; "cluster-outward" —
+    away from the centroid of each Euclidean cluster (``cluster_tolerance``, default 2 x radius;
+    for scenes sampled from all sides); "none".
     Returns a new cloud with normals."""
     o3d = _o3d()
     src = as_pcd(pcd)
@@ -132,6 +134,15 @@ def estimate_normals(pcd, radius: float, max_nn: int = 30, orient: str = "viewpo
             n[flip] *= -1
         elif np.sum(np.sum((p - p.mean(0)) * n, axis=1) < 0) > len(p) / 2:
             n *= -1
+        out.normals = o3d.utility.Vector3dVector(n)
+    elif orient == "cluster-outward":
+        from cellctl.vision.segment import euclidean_clusters
+
+        p = points_of(out)
+        n = np.asarray(out.normals)
+        for c in euclidean_clusters(p, cluster_tolerance or 2.0 * radius, min_points=1):
+            flip = c[np.sum((p[c] - p[c].mean(0)) * n[c], axis=1) < 0]
+            n[flip] *= -1
         out.normals = o3d.utility.Vector3dVector(n)
     elif orient != "none":
         raise ValueError(f"estimate_normals: unknown orient {orient!r}")

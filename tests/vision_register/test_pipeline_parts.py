@@ -50,6 +50,13 @@ def test_voxel_grid_and_viewpoint_normals():
     assert 1500 < len(down.points) < 3500
     n = np.asarray(pp.estimate_normals(down, 0.05, orient="viewpoint").normals)
     assert np.mean(n[:, 2] < -0.9) > 0.95                # facing the camera (towards -z)
+    # two separate spheres sampled all round: outward per cluster
+    s = o3d.geometry.TriangleMesh.create_sphere(0.05).sample_points_uniformly(3000)
+    two = np.vstack([np.asarray(s.points), np.asarray(s.points) + [0.3, 0, 0]])
+    out = pp.estimate_normals(two, 0.02, orient="cluster-outward", cluster_tolerance=0.03)
+    p, n = pp.points_of(out), np.asarray(out.normals)
+    c = np.where(p[:, :1] > 0.15, [[0.3, 0, 0]], [[0, 0, 0]])
+    assert np.mean(np.sum((p - c) * n, axis=1) > 0) > 0.99
 
 
 def test_planes_with_orientation_constraint_and_clusters():
