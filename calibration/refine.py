@@ -1,4 +1,4 @@
-"""Joint nonlinear hand-eye refinement over all corner reprojections (scipy least_squares).
+"""Joint nonlinear hand-eye refinement over all corner reprojections (Levenberg-Marquardt, Huber loss).
 
 Model, for sample i with robot motion M_i and corner P_j (board frame):
     T_cam_target_i = X^-1 @ M_i @ Y,   pixel_ij = project(K, dist, T_cam_target_i @ P_j)
@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from cellctl.frame import Intrinsics
@@ -116,28 +115,36 @@ def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarra
     def residuals(p, sig):
         return np.concatenate([reproj(p) / sig, p[o_rob:]])
 
-    # sparsity: robot corrections of sample i touch only its corners and its own prior rows
-    m_r = 2 * len(P)
-    S = np.zeros((m_r + 6 * n, o_rob + 6 * n), dtype=np.int8)
-    S[:m_r, :o_rob] = 1
+    # Jacobian by central differences, grouped: the robot corrections of different samples touch
+    # disjoint corners, so column j of every sample is perturbed at once; prior rows are the identity
     rows = np.repeat(idx, 2)
-    for i in range(n):
-        S[np.nonzero(rows == i)[0], o_rob + 6 * i: o_rob + 6 * i + 6] = 1
-    S[m_r:, o_rob:] = np.eye(6 * n, dtype=np.int8)
+    m_r = 2 * len(P)
+    h = 1e-6
+
+    def jac(p, sig):
+        J = np.zeros((m_r + 6 * n, len(p)))
+        for j in range(o_rob):
+            dp = np.zeros_like(p)
+            dp[j] = h
+            J[:m_r, j] = (reproj(p + dp) - reproj(p - dp)) / (2 * h * sig)
+        for j in range(6):
+            dp = np.zeros_like(p)
+            dp[o_rob + j::6] = h
+            diff = (reproj(p + dp) - reproj(p - dp)) / (2 * h * sig)
+            J[np.arange(m_r), o_rob + 6 * rows + j] = diff
+        J[m_r:, o_rob:] = np.eye(6 * n)
+        return J
 
     p = np.zeros(o_rob + 6 * n)
     sig = pixel_sigma or 0.3
     for _pass in range(1 if pixel_sigma else 2):
-        res = least_squares(residuals, p, args=(sig,), method="trf", loss="huber", f_scale=huber,
-                            jac_sparsity=S, x_scale="jac", xtol=1e-8, ftol=1e-8, gtol=1e-8, max_nfev=40)
-        p = res.x
+        p, _it = _lm_huber(lambda q: residuals(q, sig), lambda q: jac(q, sig), p, huber, iters=30)
         if pixel_sigma is None:
             e = np.abs(reproj(p))
             sig = max(1.4826 * float(np.median(e)), 0.02)
-    res = least_squares(residuals, p, args=(sig,), method="trf", loss="huber", f_scale=huber,
-                        jac_sparsity=S, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=60)
-    X, Y, k, _d = unpack(res.x)
-    p_nominal = res.x.copy()
+    p, iters = _lm_huber(lambda q: residuals(q, sig), lambda q: jac(q, sig), p, huber, iters=50)
+    X, Y, k, _d = unpack(p)
+    p_nominal = p.copy()
     p_nominal[o_rob:] = 0.0                       # residuals at the reported robot poses
     r_px = reproj(p_nominal)
     e2 = (r_px.reshape(-1, 2) ** 2).sum(1)
@@ -145,16 +152,15 @@ def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarra
 
     # covariance: Huber-weighted Gauss-Newton; the larger of the classic and the sample-clustered
     # (sandwich) variance on the diagonal
-    f = lambda q: residuals(q, sig)
-    r = f(res.x)
-    J = _jacobian(f, res.x)
+    r = residuals(p, sig)
+    J = jac(p, sig)
     a = np.abs(r)
     w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))
     Jw = J * np.sqrt(w)[:, None]
     rw = r * np.sqrt(w)
     H = Jw.T @ Jw
     Hinv = np.linalg.pinv(H)
-    npar = len(res.x)
+    npar = len(p)
     s2 = max(float(rw @ rw) / max(len(r) - npar, 1), 1.0)
     cov_classic = s2 * Hinv
     rows_all = np.r_[rows, np.repeat(np.arange(n), 6)]
@@ -168,14 +174,45 @@ def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarra
     np.fill_diagonal(cov, np.maximum(np.diag(cov_classic)[:q], np.diag(cov_cluster)[:q]))
     kk = [float(v) for v in k]
     intr_out = Intrinsics(intr.width, intr.height, kk[0], kk[1], kk[2], kk[3], tuple(kk[4:9]))
-    return RefineResult(X, Y, intr_out, per, float(np.sqrt(e2.mean())), cov, int(res.nfev))
+    return RefineResult(X, Y, intr_out, per, float(np.sqrt(e2.mean())), cov, iters)
 
 
-def _jacobian(f, x: np.ndarray, h: float = 1e-7) -> np.ndarray:
-    f0 = f(x)
-    J = np.empty((len(f0), len(x)))
-    for j in range(len(x)):
-        dx = np.zeros_like(x)
-        dx[j] = h
-        J[:, j] = (f(x + dx) - f(x - dx)) / (2 * h)
-    return J
+def _huber_cost(r: np.ndarray, h: float) -> float:
+    a = np.abs(r)
+    return float(np.sum(np.where(a <= h, 0.5 * a * a, h * a - 0.5 * h * h)))
+
+
+def _lm_huber(fun, jac, p: np.ndarray, h: float, *, iters: int = 50, tol: float = 1e-12) -> tuple[np.ndarray, int]:
+    """Levenberg-Marquardt with iteratively reweighted Huber weights (small dense problems:
+    the normal equations are solved directly). Returns (parameters, iterations)."""
+    r = fun(p)
+    c = _huber_cost(r, h)
+    lam = 1e-3
+    it = 0
+    for it in range(1, iters + 1):
+        J = jac(p)
+        a = np.abs(r)
+        w = np.where(a <= h, 1.0, h / np.maximum(a, 1e-12))
+        A = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        d = np.diag(A).copy() + 1e-12
+        improved = False
+        while lam < 1e10:
+            try:
+                dx = np.linalg.solve(A + lam * np.diag(d), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            r_new = fun(p + dx)
+            c_new = _huber_cost(r_new, h)
+            if c_new < c:
+                improved = True
+                p, r = p + dx, r_new
+                done = (c - c_new) <= tol * max(c, 1e-300) or np.linalg.norm(dx) <= 1e-12 * (1 + np.linalg.norm(p))
+                c = c_new
+                lam = max(lam / 3, 1e-9)
+                break
+            lam *= 4
+        if not improved or done:
+            break
+    return p, it
