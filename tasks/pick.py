@@ -36,9 +36,12 @@ def _matrix(params: dict, key: str):
     return T
 
 
-def top_down_grasp(T_base_model: np.ndarray, model_points: np.ndarray, radius: float) -> np.ndarray:
+def top_down_grasp(T_base_model: np.ndarray, model_points: np.ndarray, radius: float,
+                   prefer_x: np.ndarray | None = None) -> np.ndarray:
     """Default grasp: tool z pointing down (base -z) on the highest model point within ``radius``
-    metres (horizontally) of the part's centre; tool x along the part's x projected on the floor."""
+    metres (horizontally) of the part's centre; tool x along the part's x projected on the floor,
+    turned by 180 deg (a two-finger grasp is the same) to stay within 90 deg of ``prefer_x``
+    (the tool's current x: the wrist turns least)."""
     P = model_points @ T_base_model[:3, :3].T + T_base_model[:3, 3]
     c = P.mean(0)
     near = np.hypot(P[:, 0] - c[0], P[:, 1] - c[1]) <= radius
@@ -48,6 +51,8 @@ def top_down_grasp(T_base_model: np.ndarray, model_points: np.ndarray, radius: f
     if np.linalg.norm(x) < 1e-6:
         x = np.array([1.0, 0.0, 0.0])
     x /= np.linalg.norm(x)
+    if prefer_x is not None and float(np.dot(x, prefer_x)) < 0:
+        x = -x
     z = np.array([0.0, 0.0, -1.0])
     y = np.cross(z, x)
     T = np.eye(4)
@@ -119,13 +124,19 @@ class PickTask:
 
         tree = cKDTree(scene)
         ws = ctx.config.workspace if ctx.config is not None else None
+        prefer_x = None
+        if ctx.robot is not None:
+            try:
+                prefer_x = np.asarray(ctx.robot.tcp_pose())[:3, 0]
+            except Exception as e:  # the choice still works without it
+                log.info("tool pose not available: %s", e)
         heights = np.array([o["T_base_model"][:3, :3] @ model.centre + o["T_base_model"][:3, 3] for o in found])[:, 2]
         hspan = max(float(np.ptp(heights)), 1e-6)
         cands = []
         for o, h in zip(found, heights):
             T_bm = o["T_base_model"]
             T_bt = T_bm @ p["T_model_grasp"] if p["T_model_grasp"] is not None else \
-                top_down_grasp(T_bm, model.dense, p["gripper_radius"])
+                top_down_grasp(T_bm, model.dense, p["gripper_radius"], prefer_x)
             T_app = T_bt.copy()
             T_app[:3, 3] -= p["approach"] * T_bt[:3, 2]
             why = ""

@@ -117,3 +117,70 @@ def test_approach_blocked_counts_points_in_the_gripper_path():
     assert approach_blocked(above, own, T, 0.1, 0.03, 0.005) == 2
     own[0] = True
     assert approach_blocked(above, own, T, 0.1, 0.03, 0.005) == 1
+
+
+@pytest.fixture
+def arm_and_gripper():
+    """The simulated PLC-fronted arm (pymodbus server) and the fake Robotiq gripper (Modbus RTU over
+    socket://), both on dynamic loopback ports, through their real drivers."""
+    from pathlib import Path
+
+    from cellctl.config import ModbusRobotConfig, RobotiqConfig, WorkspaceConfig
+    from cellctl.drivers.gripper.robotiq_rtu import RobotiqGripper
+    from cellctl.drivers.robot.modbus import ModbusRobot, load_register_map
+    from cellctl.drivers.sim.modbus_robot import ModbusRobotServer, ModbusRobotSim
+    from cellctl.drivers.sim.robotiq import RobotiqSim, TcpServer
+
+    rmap = Path(__file__).resolve().parents[2] / "config" / "examples" / "hans_plc_map.yaml"
+    sim = ModbusRobotSim(load_register_map(rmap))
+    srv = ModbusRobotServer(sim).start()
+    ws = WorkspaceConfig(min=[-1.0, -1.0, 0.05], max=[1.0, 1.0, 1.0], tool_cone_deg=45.0)
+    robot = ModbusRobot("arm", ModbusRobotConfig(type="modbus", port=srv.port, register_map=str(rmap),
+                                                 poll_period=0.01, timeout=1.5), workspace=ws)
+    gsim = RobotiqSim(activation_time=0.05, object_width_mm=30.0)
+    gsrv = TcpServer(gsim).start()
+    grip = RobotiqGripper("gripper", RobotiqConfig(type="robotiq_rtu", port=f"socket://127.0.0.1:{gsrv.port}",
+                                                   poll_period=0.01))
+    robot.configure()
+    robot.activate()
+    grip.configure()
+    grip.activate()
+    yield robot, grip, gsim
+    robot.shutdown()
+    grip.shutdown()
+    srv.close()
+    gsrv.close()
+
+
+def test_pick_executes_and_journals_each_motion(cell, arm_and_gripper):
+    cam, model, _ = cell
+    robot, grip, gsim = arm_and_gripper
+    Task = task_class("pick")
+    params = Task.validate_params({"model": model, "approach": 0.08, "lift": 0.1, "speed": 0.5}, Config())
+    journal: list = []
+
+    def step(name, detail, fn):
+        journal.append((name, "start", detail))
+        out = fn()
+        journal.append((name, "done", detail))
+        return out
+
+    reports: list = []
+    ctx = TaskContext(task_id="p1", params=params, config=Config(), camera=cam, robot=robot, gripper=grip,
+                      T_base_camera=T_BASE_CAMERA, step=step, report=reports.append)
+    task = Task(ctx)
+    per = task.perceive(ctx)
+    res = task.execute(ctx, per)
+    assert res.ok, res.reason
+    assert [n for n, s, _ in journal if s == "done"] == ["open", "approach", "descend", "grip", "lift"]
+    assert grip.holding() and task.done(ctx) and len(reports) == 1
+    T_grasp = np.asarray(res.items[0]["T_base_tool"])
+    lifted = robot.tcp_pose()
+    assert np.allclose(lifted[:3, 3], T_grasp[:3, 3] + [0, 0, 0.1], atol=0.002)
+    # nothing between the fingers: the task fails and says so, after lifting clear
+    gsim.object_width_mm = None
+    grip.open()
+    task2 = Task(ctx)
+    res2 = task2.execute(ctx, task2.perceive(ctx))
+    assert not res2.ok and "no part" in res2.reason
+    assert robot.tcp_pose()[2, 3] > T_grasp[2, 3] + 0.05
