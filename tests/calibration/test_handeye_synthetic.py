@@ -73,9 +73,9 @@ def test_refinement_beats_best_opencv_method(mode):
     mean = _projected_trials(mode, trials=3, pixel_noise=0.3, robot_mm=0.1)
     cv_best_t = min(v[1] for m, v in mean.items() if m != "refined")
     cv_best_r = min(v[0] for m, v in mean.items() if m != "refined")
-    # mean translation error below the best OpenCV method's mean (chosen with the truth); rotation within 2x (see docs)
-    assert mean["refined"][1] < cv_best_t, mean
-    assert mean["refined"][0] < 2.0 * cv_best_r, mean
+    # mean translation error at most 0.8x the best OpenCV method's (chosen with the truth), rotation no worse
+    assert mean["refined"][1] <= 0.8 * cv_best_t, mean
+    assert mean["refined"][0] <= cv_best_r, mean
 
 
 def test_bad_samples_rejected_with_reasons(tmp_path):
