@@ -182,6 +182,22 @@ def main(argv=None):
         a, b = s["project"][key], s["baseline"][key]
         ratio = (a / b) if isinstance(a, float) and b not in (0, 0.0) and not math.isnan(b) else float("nan")
         print(f"| {label} | {fmt.format(a)} | {fmt.format(b)} | {ratio:.2f} |")
+    # the project by view
+    print()
+    print("| project, by view | scenes | required | precision | recall | centre p95 (mm) | yaw p95 (deg) | tilt p95 (deg) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for view in ("top", "front"):
+        rs = [r for r, (k, v, c) in zip(res["project"], plan) if v == view]
+        if not rs:
+            continue
+        tp, fp = sum(r["tp"] for r in rs), sum(r["fp"] for r in rs)
+        req, found = sum(r["req"] for r in rs), sum(r["found"] for r in rs)
+        ce = np.array([e for r in rs for e in r["centre"]]) * 1e3
+        yw = np.array([e for r in rs for e in r["yaw"]])
+        tl = np.array([e for r in rs for e in r["tilt"]])
+        q = (lambda a: float(np.percentile(a, 95)) if len(a) else float("nan"))
+        print(f"| {view} | {len(rs)} | {req} | {tp / max(1, tp + fp):.1%} | {found / max(1, req):.1%} | "
+              f"{q(ce):.1f} | {q(yw):.2f} | {q(tl):.2f} |")
     return 0
 
 
