@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import socket
 import socketserver
 import sys
@@ -28,6 +27,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation, Slerp
 
+from cellctl.drivers.sim.simcli import port_arg, serve_until_signalled
 from cellctl.drivers.robot import hans as H
 from cellctl.geometry import T_to_hans_pose, hans_pose_to_T, inv_T
 
@@ -567,15 +567,7 @@ class HansServer:
         self.server.server_close()
 
 
-def _port(text: str) -> int:
-    """argparse type: a TCP port 0..65535 (0 = pick a free one)."""
-    try:
-        p = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= p <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {p}")
-    return p
+_port = port_arg  # argparse type for ports
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -595,15 +587,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cannot listen on {args.host}:{args.port}: {e.strerror}", file=sys.stderr)
         return 2
     print(f"PORT {srv.port}", flush=True)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    print("READY", flush=True)
-    try:
-        done.wait()
-    except KeyboardInterrupt:
-        pass
-    srv.close()
-    return 0
+    return serve_until_signalled(srv.close)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ import argparse
 import asyncio
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -23,6 +22,7 @@ from functools import partial
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from cellctl.drivers.sim.simcli import port_arg, serve_until_signalled
 from cellctl.config import ConfigError
 from cellctl.drivers.robot.modbus import Flags, RegisterMap, dh_fk, load_register_map
 from cellctl.drivers.sim.hans_controller import (DH_A, DH_ALPHA, DH_D, HOME_DEG, ROT_ACCEL_DEG, ROT_SPEED_DEG, ik,
@@ -406,15 +406,7 @@ class ControlServer:
         self.server.server_close()
 
 
-def _port(text: str) -> int:
-    """argparse type: a TCP port 0..65535 (0 = pick a free one)."""
-    try:
-        p = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= p <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {p}")
-    return p
+_port = port_arg  # argparse type for ports
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -450,17 +442,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"PORT {srv.port}", flush=True)
     if ctl is not None:
         print(f"CONTROL {ctl.port}", flush=True)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    print("READY", flush=True)
-    try:
-        done.wait()
-    except KeyboardInterrupt:
-        pass
-    if ctl is not None:
-        ctl.close()
-    srv.close()
-    return 0
+
+    def close():
+        if ctl is not None:
+            ctl.close()
+        srv.close()
+    return serve_until_signalled(close)
 
 
 if __name__ == "__main__":

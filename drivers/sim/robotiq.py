@@ -16,13 +16,13 @@ from __future__ import annotations
 import argparse
 import os
 import select
-import signal
 import socket
 import struct
 import sys
 import threading
 import time
 import tty
+from cellctl.drivers.sim.simcli import port_arg, serve_until_signalled
 
 OUTPUT_ADDR = 0x03E8
 INPUT_ADDR = 0x07D0
@@ -378,15 +378,7 @@ class TcpServer:
         self._thread.join(1.0)
 
 
-def _port(text: str) -> int:
-    """argparse type: a TCP port 0..65535 (0 = pick a free one)."""
-    try:
-        p = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= p <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {p}")
-    return p
+_port = port_arg  # argparse type for ports
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -423,15 +415,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"cannot listen on {host}:{port}: {e.strerror}", file=sys.stderr)
             return 2
         print(f"PORT {srv.port}", flush=True)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    print("READY", flush=True)
-    try:
-        done.wait()
-    except KeyboardInterrupt:
-        pass
-    srv.close()
-    return 0
+    return serve_until_signalled(srv.close)
 
 
 if __name__ == "__main__":

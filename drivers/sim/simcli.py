@@ -1,0 +1,31 @@
+"""Command-line plumbing shared by the simulated devices: port arguments and serve-until-SIGTERM."""
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from typing import Callable
+
+
+def port_arg(text: str) -> int:
+    """argparse type: a TCP port 0..65535 (0 = pick a free one)."""
+    try:
+        p = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {p}")
+    return p
+
+
+def serve_until_signalled(close: Callable[[], None]) -> int:
+    """Print READY, block until SIGTERM or Ctrl-C, then call ``close``. Returns the exit code 0."""
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    print("READY", flush=True)
+    try:
+        done.wait()
+    except KeyboardInterrupt:
+        pass
+    close()
+    return 0
