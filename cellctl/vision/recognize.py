@@ -38,8 +38,8 @@ class RecognitionParams:
     methods: tuple[str, ...] = ("ppf",)
     sample_rel: float = 0.05          # sampling step / model diameter
     sample_step: float | None = None  # absolute sampling step (metres), overrides sample_rel
-    max_refs: int = 700               # PPF scene reference points (at most)
-    max_hypotheses: int = 20          # hypotheses refined and verified
+    max_refs: int = 400               # PPF scene reference points (at most)
+    max_hypotheses: int = 15          # hypotheses refined and verified per round
     max_instances: int = 10
     rounds: int = 3                   # search again where the instances found leave the scene unexplained
     min_score: float = 0.4            # confidence needed to report an instance
@@ -453,11 +453,11 @@ def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> n
         return T
     tgt = estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.fine[near])),
                            radius=1.5 * model.step, max_nn=30, orient="none")
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.dense))
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.dense[:: max(1, len(model.dense) // 2000)]))
     reg = o3d.pipelines.registration
     res = reg.registration_icp(src, tgt, 0.5 * model.step, T,
                                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.3 * model.step)),
-                               reg.ICPConvergenceCriteria(max_iteration=30))
+                               reg.ICPConvergenceCriteria(max_iteration=20))
     Tn = np.asarray(res.transformation)
     # keep the refinement only when it stays close (no jump to a neighbour)
     if np.linalg.norm(Tn[:3, :3] @ model.centre + Tn[:3, 3] - c) > 0.1 * model.diameter:

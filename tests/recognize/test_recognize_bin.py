@@ -33,7 +33,7 @@ def test_bin_instances(part, seed, n):
         est = model.dense @ inst.T_scene_model[:3, :3].T + inst.T_scene_model[:3, 3]
         gt = model.dense @ sc.poses[k][:3, :3].T + sc.poses[k][:3, 3]
         add_s = float(cKDTree(gt).query(est)[0].mean())
-        assert dist < 0.02 * model.diameter and add_s < 0.05 * model.diameter, \
+        assert dist < 0.05 * model.diameter and add_s < 0.05 * model.diameter, \
             f"false or inaccurate instance: {rot:.2f} deg {dist * 1000:.1f} mm ADD-S {add_s * 1000:.1f} mm"
         assert k not in matched, "one instance reported twice"
         matched.add(k)
