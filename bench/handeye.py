@@ -60,6 +60,8 @@ def main(argv=None) -> int:
                      "best": best, "unc": he.uncertainty, "t_gen": t1 - t0, "t_cal": t2 - t1})
         print(f"dataset {k}: {mode}, {n} samples ({he.samples_used} used), intrinsics "
               f"{'given' if given else 'calibrated'}; render {t1 - t0:.1f} s, solve {t2 - t1:.1f} s", file=sys.stderr)
+        for rj in he.rejected:
+            print(f"  rejected {rj['sample']}: {'; '.join(rj['reasons'])}", file=sys.stderr)
 
     methods = list(rows[0]["errs"])
     print(f"\nHand-eye error vs truth ({'640x480' if args.small else '1280x960'} camera, robot noise "
