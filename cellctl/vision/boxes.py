@@ -347,6 +347,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         return np.pad(a.astype(np.uint8), pad, constant_values=val)
     onP, freeP, neutP = P(on), P(free), P(neutral, 1)
     occoutP = P((st == R.OCC) | (st == R.OUT), 1)
+    I_unk = _integral(P(st == R.UNK))
     # free cells that are part of a line or an area (not isolated noise) block runs
     nfree = cv2.boxFilter(freeP.astype(np.float32), -1, (3, 3), normalize=False)
     hardfree = (freeP > 0) & (nfree >= 3)
@@ -433,12 +434,20 @@ def _tile(R: _Raster, options, opts, face_areas):
         sup = np.zeros(vis.shape)
         cnt = np.zeros(vis.shape)
         side = []
-        for (dy0, dx0, dy1, dx1) in ((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0), (0, wx, wy, wx + bw)):
+        for si, (dy0, dx0, dy1, dx1) in enumerate(((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0),
+                                                   (0, wx, wy, wx + bw))):
             tot = (dy1 - dy0) * (dx1 - dx0)
             ne = _rs(I_neut, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
             bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1) + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
             if I_seam is not None:
                 bd = bd + 0.5 * _rs(I_seam, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+            if front:
+                # front views: no return (nothing behind the stack) bounds a face on any side;
+                # below a face is what it stands on (the pallet sticks out in front)
+                un = _rs(I_unk, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+                add = ne if si < 2 else un
+                bd = bd + add
+                ne = ne - add
             bd = np.minimum(bd, tot - ne)
             sup += bd
             cnt += tot - ne
@@ -476,6 +485,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         crossed.append(cross_c | cross_r)
 
     phase_vis = [max(min_vis, 0.95)]
+    front = bool(opts.get("_front", False))
     I_tk = _integral(taken)
     maps = []
     for oi in range(len(options)):
