@@ -120,3 +120,17 @@ def test_franka_real_data_close_to_author():
     A = np.asarray(ref["T_tool_camera"])
     dan = np.asarray(obj["per_method"]["daniilidis"]["T_tool_camera"])
     assert transform_error(dan, A)[1] < 2.0        # the same solver on the same data reproduces the author's
+
+
+def test_cli_plan(tmp_path):
+    out = tmp_path / "poses.json"
+    rc, stdout, _ = _cli("plan", "--mode", "eye-to-hand", "--count", "8", "--json", "--output", str(out),
+                         "--camera-pose", "[[0,-1,0,0.75],[-1,0,0,0],[0,0,-1,1.6],[0,0,0,1]]",
+                         "--board-mount=-0.175,-0.125,0.03,0,0,0", "--distance", "0.6", "0.9")
+    assert rc == 0
+    obj = json.loads(stdout)
+    assert len(obj["poses"]) == 8 and json.loads(out.read_text())["poses"] == obj["poses"]
+    lim = PlanLimits(min=(-1.3, -1.3, -0.45), max=(1.3, 1.3, 1.2), cone_deg=45.0)   # the embedded sim.yaml
+    assert all(lim.allows(np.asarray(T)) for T in obj["poses"])
+    rc, _, err = _cli("plan", "--mode", "eye-in-hand", "--count", "8")
+    assert rc == 2 and "needs" in err
