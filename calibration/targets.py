@@ -222,7 +222,7 @@ class QualityLimits:
 
     min_corners: int = 6
     max_reprojection_px: float = 1.5
-    max_edge_width_px: float = 4.0
+    max_edge_width_px: float = 5.0
     max_view_angle_deg: float = 70.0
 
 

@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--bootstrap", type=int, default=0, help="bootstrap resamplings for the uncertainty (0 = off)")
     h.add_argument("--min-corners", type=int, default=6)
     h.add_argument("--max-reprojection-px", type=float, default=1.5)
-    h.add_argument("--max-edge-width-px", type=float, default=4.0, help="motion-blur limit")
+    h.add_argument("--max-edge-width-px", type=float, default=5.0, help="motion-blur limit (edge width, px)")
     h.add_argument("--max-view-angle-deg", type=float, default=70.0, help="edge-on limit")
 
     pl = sub.add_parser("plan", help="plan robot poses around the board")
