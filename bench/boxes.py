@@ -176,7 +176,7 @@ def main(argv=None):
             ("boxes on empty pallets", "empty_fp", "{:d}")]
     print(f"scenes: {len(plan)} ({args.scenes} x 640x480, {args.sxga} x 1280x1024), required boxes: "
           f"{s['project']['req']}, seed {args.seed}")
-    print(f"| metric | project | baseline | project / baseline |")
+    print("| metric | project | baseline | project / baseline |")
     print("|---|---|---|---|")
     for label, key, fmt in rows:
         a, b = s["project"][key], s["baseline"][key]

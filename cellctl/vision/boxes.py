@@ -419,8 +419,6 @@ def _tile(R: _Raster, options, opts, face_areas):
             tol = 2 + slack * (rh / max(1, m_min))
             if np.min(np.abs(comb - rh)) > tol:
                 bad += 1
-            if opts.get("_debug") == 2:
-                print("  side", k, "rh", round(rh, 1), "ra", round(ra, 1), "tol", round(tol, 1), "near", comb[np.argmin(np.abs(comb - rh))])
         return bad
 
     runs = [run_maps(taken)]
@@ -527,8 +525,6 @@ def _tile(R: _Raster, options, opts, face_areas):
                         maps[oi] = list(scores(oi, I_tk, ya, yb, xa, xb))
                 continue
             break
-        if opts.get("_debug"):
-            print("pick", [(round(c[0], 3), c[1], divmod(c[2], maps[c[1]][0].shape[1])) for c in cands[:4]], "->", best[:4])
         _, oi, y, x, vis, support = best
         wx, wy, kind, fi, _shr = options[oi]
         taken[y:y + wy, x:x + wx] = 1
@@ -589,10 +585,8 @@ def _tile(R: _Raster, options, opts, face_areas):
                 if ring > 0.1 * 2 * (wx + wy) * bw:
                     continue
             keep.append(p)
-        if opts.get("_debug"):
-            print("tiling: refused", len(placements) - len(keep), "of", len(placements), "next to unexplained area")
-            R.debug_placements = placements
-            R.debug_bad = bad
+        # kept on the raster for diagnostics (what was placed before the refusal)
+        R.all_placements, R.unexplained = placements, bad
         placements = keep
     return placements
 
@@ -709,8 +703,6 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
         if cnt < 5:
             continue
         edges[key] = ia + side * 0.5 * fp
-        if opts.get("_debug"):
-            print("side", key, sides[key], "edge", round(edges[key], 4), "raster", round((s_lo if key == "s-" else s_lo + a if key == "s+" else t_lo if key == "t-" else t_lo + b), 4))
         phis.append(-math.atan(ib) if key[0] == "s" else math.atan(ib))
         wts.append(cnt)
     phi = float(np.average(phis, weights=wts)) if phis else 0.0
