@@ -38,8 +38,8 @@ class RecognitionParams:
     methods: tuple[str, ...] = ("ppf",)
     sample_rel: float = 0.05          # sampling step / model diameter
     sample_step: float | None = None  # absolute sampling step (metres), overrides sample_rel
-    max_refs: int = 400               # PPF scene reference points (at most)
-    max_hypotheses: int = 15          # hypotheses refined and verified per round
+    max_refs: int = 700               # PPF scene reference points (at most)
+    max_hypotheses: int = 20          # hypotheses refined and verified per round
     max_instances: int = 10
     rounds: int = 3                   # search again where the instances found leave the scene unexplained
     min_score: float = 0.4            # confidence needed to report an instance
