@@ -111,7 +111,8 @@ def estimate_normals(pcd, radius: float, max_nn: int = 30, orient: str = "viewpo
     frame); "consistent" — propagated over a k-NN graph (closed models; flipped so that most
     point outwards from the centroid); "outward" — away from the centroid; "cluster-outward" —
     away from the centroid of each Euclidean cluster (``cluster_tolerance``, default 2 x radius;
-    for scenes sampled from all sides); "none".
+    for scenes sampled from all sides); "visible" — towards ``viewpoint`` where a point is visible
+    from it (hidden-point removal), "cluster-outward" for the hidden ones; "none".
     Returns a new cloud with normals."""
     o3d = _o3d()
     src = as_pcd(pcd)
@@ -134,6 +135,29 @@ def estimate_normals(pcd, radius: float, max_nn: int = 30, orient: str = "viewpo
             n[flip] *= -1
         elif np.sum(np.sum((p - p.mean(0)) * n, axis=1) < 0) > len(p) / 2:
             n *= -1
+        out.normals = o3d.utility.Vector3dVector(n)
+    elif orient == "visible":
+        # towards the viewpoint where the point is visible from it (hidden-point removal), else
+        # outwards from its cluster's centroid (the far side of objects sampled all round)
+        p = points_of(out)
+        vp = np.asarray(viewpoint, dtype=float)
+        n = np.asarray(out.normals)
+        to_vp = np.sum((vp - p) * n, axis=1) < 0
+        n[to_vp] *= -1
+        D = float(np.linalg.norm(p.max(0) - p.min(0))) + float(np.linalg.norm(p.mean(0) - vp))
+        try:
+            _, vis = out.hidden_point_removal(vp, 1000.0 * D)
+            hidden = np.ones(len(p), dtype=bool)
+            hidden[np.asarray(vis, dtype=np.int64)] = False
+        except RuntimeError:
+            hidden = np.zeros(len(p), dtype=bool)
+        if hidden.mean() > 0.02:
+            from cellctl.vision.segment import euclidean_clusters
+
+            for c in euclidean_clusters(p, cluster_tolerance or 2.0 * radius, min_points=1):
+                h = c[hidden[c]]
+                flip = h[np.sum((p[h] - p[c].mean(0)) * n[h], axis=1) < 0]
+                n[flip] *= -1
         out.normals = o3d.utility.Vector3dVector(n)
     elif orient == "cluster-outward":
         from cellctl.vision.segment import euclidean_clusters

@@ -507,6 +507,20 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         M, v, normal_radius=nr, feature_radius=fr, orient="keep" if keep_normals else "auto")
     sf = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="auto", viewpoint=vp,
                           downsample=False)
+    # a scene sampled all round (many points hidden from the viewpoint) gets a second set of
+    # features with the far sides oriented outwards; both sets give hypotheses
+    sf_alt = None
+    if opt.viewpoint is None and orient_auto(Sd) == "viewpoint" and len(Sd.points) > 50:
+        sp_ = points_of(Sd)
+        span = float(np.linalg.norm(sp_.max(0) - sp_.min(0)) + np.linalg.norm(sp_.mean(0)))
+        try:
+            _, vis = Sd.hidden_point_removal(np.zeros(3), 1000.0 * span)
+            hidden_frac = 1.0 - len(vis) / len(sp_)
+        except RuntimeError:
+            hidden_frac = 0.0
+        if hidden_frac > 0.2:
+            sf_alt = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="visible",
+                                      viewpoint=vp, downsample=False)
     tm["features"] = time.perf_counter() - t0 - tm["scene_prep"]
     # hypotheses
     t1 = time.perf_counter()
@@ -515,6 +529,12 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         for k in range(max(1, opt.hypotheses)):
             hyps.append(coarse_ransac(mf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
                                       confidence=opt.ransac_confidence, seed=opt.seed + k))
+        if sf_alt is not None:
+            for k in range(max(1, opt.hypotheses)):
+                h = coarse_ransac(mf, sf_alt, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
+                                  confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
+                h.method = "ransac-visible"
+                hyps.append(h)
         # segmentation-first: each object-sized Euclidean cluster of the plane-free scene is
         # matched on its own (far fewer wrong correspondences than the whole cluttered scene)
         if opt.clusters > 0:
@@ -547,7 +567,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     t2 = time.perf_counter()
     from scipy.spatial import cKDTree
 
-    s_pts, s_nrm = points_of(sf.pcd), np.asarray(sf.pcd.normals)
+    s_pts, s_nrm = points_of(sf.pcd), np.asarray((sf_alt or sf).pcd.normals)
     s_tree = cKDTree(s_pts)
     m_pts, m_nrm = points_of(mf.pcd), np.asarray(mf.pcd.normals)
 
@@ -684,6 +704,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     tm["total"] = time.perf_counter() - t0
     info = {"voxel": v, "fine_voxel": vf, "diameter": D, "planes_removed": planes_removed,
             "scene_coarse_points": len(sf.pcd.points), "model_coarse_points": len(mf.pcd.points),
-            "hypotheses": len(hyps), "coarse_method": distinct[0][3], "revolution_search": fine_sym}
+            "hypotheses": len(hyps), "coarse_method": distinct[0][3], "revolution_search": fine_sym,
+            "all_round_scene": sf_alt is not None}
     return LocateResult(T_scene_model=T, fitness=qual["fitness"], rmse=rmse, inlier_distance=d_in, quality=qual,
                         alternatives=alts, timings=tm, info=info)

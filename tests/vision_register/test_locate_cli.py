@@ -92,3 +92,25 @@ def test_bad_input_exits_2(tmp_path, capsys):
             scene.write_text("")
         rc, out, err = _run(capsys, "--model", model, "--scene", scene, "--json")
         assert rc == 2 and out == "", err
+
+
+def test_bop_mesh_in_mm_sampled_all_round_into_a_cluttered_scene(tmp_path, capsys):
+    from conftest import SHARED
+
+    model = SHARED / "bop-lmo-sample" / "models_eval" / "obj_000008.ply"
+    if not model.exists():
+        pytest.skip(f"shared data not found at {model.parent}")
+    mesh = io.read_mesh(model, units="mm")
+    tpl = Mo.template_from_mesh(mesh, seed=2)
+    rng = np.random.default_rng(2)
+    T = random_T(2, 0.3)
+    T[2, 3] += 0.8
+    obj = tpl.points[rng.choice(len(tpl.points), 8000, replace=False)] @ T[:3, :3].T + T[:3, 3]
+    boxes = [np.asarray(o3d.geometry.TriangleMesh.create_box(0.1, 0.08, 0.06).sample_points_uniformly(3000).points)
+             + T[:3, 3] + rng.uniform(-0.3, 0.3, 3) for _ in range(3)]
+    scene = np.vstack([obj, *boxes]) + rng.normal(0, 0.001, (17000, 3))
+    io.write_cloud(tmp_path / "scene.ply", scene * 1000.0)
+    rc, out, err = _run(capsys, "--model", model, "--scene", tmp_path / "scene.ply", "--json")
+    assert rc == 0, err
+    ang, dist = pose_error(np.array(json.loads(out)["T_scene_model"]), T)
+    assert ang < 1.0 and dist < 0.002
