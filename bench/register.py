@@ -14,7 +14,7 @@ the model diameter (the pin shaft, a body of revolution, is scored on its axis a
 centre; the 4-hole flange up to 90 deg about its axis; strict rates are printed too).
 Prints per-case rows, a summary with p50/p95 errors, success rates and the time ratio.
 
-Run: .venv/bin/python bench/locate.py [--trials N] [--parts a,b] [--sigmas 0.5,1,2] [--no-real]
+Run: .venv/bin/python bench/register.py [--trials N] [--parts a,b] [--sigmas 0.5,1,2] [--no-real]
 Data from ../shared/data (skipped with a message when absent).
 """
 from __future__ import annotations
