@@ -73,7 +73,7 @@ def board_views(n: int, center: np.ndarray, *, distance: tuple[float, float] = (
 
 def plan_poses(n: int, mode: str, *, T_base_target: np.ndarray | None = None, T_tool_camera: np.ndarray | None = None,
                T_base_camera: np.ndarray | None = None, T_tool_target: np.ndarray | None = None,
-               board_center: np.ndarray = np.zeros(3), limits: PlanLimits | None = None,
+               board_center: np.ndarray | None = None, limits: PlanLimits | None = None,
                distance: tuple[float, float] = (0.35, 0.6), max_tilt_deg: float = 35.0,
                max_roll_deg: float = 45.0, seed: int = 0) -> list[np.ndarray]:
     """Robot poses T_base_tool for a calibration run, inside ``limits``.
@@ -83,6 +83,7 @@ def plan_poses(n: int, mode: str, *, T_base_target: np.ndarray | None = None, T_
     Candidates failing the workspace checks are skipped; raises ValueError when fewer than n fit.
     """
     limits = limits or PlanLimits()
+    board_center = np.zeros(3) if board_center is None else np.asarray(board_center, float)
     if mode == "eye-in-hand":
         if T_base_target is None or T_tool_camera is None:
             raise ValueError("eye-in-hand planning needs T_base_target and T_tool_camera")

@@ -138,7 +138,7 @@ def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarra
     p = np.zeros(o_rob + 6 * n)
     sig = pixel_sigma or 0.3
     for _pass in range(1 if pixel_sigma else 2):
-        p, _it = _lm_huber(lambda q: residuals(q, sig), lambda q: jac(q, sig), p, huber, iters=30)
+        p, _it = _lm_huber(lambda q, s_=sig: residuals(q, s_), lambda q, s_=sig: jac(q, s_), p, huber, iters=30)
         if pixel_sigma is None:
             e = np.abs(reproj(p))
             sig = max(1.4826 * float(np.median(e)), 0.02)

@@ -1,7 +1,6 @@
 """Shared fixtures for the calibration tests: small synthetic datasets rendered with the sim board."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from cellctl.calibration.synthetic import make_synthetic_dataset
