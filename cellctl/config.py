@@ -392,6 +392,34 @@ class SimWorldConfig(Strict):
     grasp_tolerance_mm: float = Field(20.0, gt=0, le=200)
     grasp_tolerance_deg: float = Field(8.0, gt=0, le=90)
     seed: int = 1
+    board: "SimBoardConfig | None" = Field(None, description="a calibration board in the world")
+
+
+class SimBoardConfig(Strict):
+    """A ChArUco/chessboard target for calibration in the simulated cell (drivers/sim/board.py):
+    fixed in the cell (T_base_board, eye-in-hand) or carried by the tool (T_tool_board, eye-to-hand)."""
+    type: Literal["charuco", "chessboard"] = "charuco"
+    squares_x: int = Field(7, ge=3, le=40)
+    squares_y: int = Field(5, ge=3, le=40)
+    square_length: float = Field(0.04, gt=0, le=0.5, description="m")
+    marker_length: float = Field(0.03, gt=0, le=0.5, description="m")
+    dictionary: str = "DICT_5X5_100"
+    T_base_board: Matrix4 | None = None
+    T_tool_board: Matrix4 | None = None
+
+    @model_validator(mode="after")
+    def _mount(self):
+        if (self.T_base_board is None) == (self.T_tool_board is None):
+            raise ValueError("give exactly one of T_base_board (fixed) or T_tool_board (carried by the tool)")
+        if self.marker_length >= self.square_length:
+            raise ValueError("marker_length must be smaller than square_length")
+        for T in (self.T_base_board, self.T_tool_board):
+            if T is not None:
+                _check_rigid(T)
+        return self
+
+
+SimWorldConfig.model_rebuild()
 
 
 class SimURConfig(Strict):

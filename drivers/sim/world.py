@@ -71,6 +71,9 @@ class World:
         w = cls(floor_z=wc.floor_z, pallet_center=tuple(wc.pallet_center), pallet_size=tuple(wc.pallet_size),
                 pallet_yaw=np.deg2rad(wc.pallet_yaw_deg), grasp_tol_m=wc.grasp_tolerance_mm / 1000.0,
                 grasp_tol_rad=np.deg2rad(wc.grasp_tolerance_deg))
+        board = getattr(wc, "board", None)
+        if board is not None:
+            w.extra["board"] = {k: v for k, v in board.model_dump().items() if v is not None}
         L, W, H = wc.boxes.size
         nx, ny = wc.boxes.grid
         g = wc.boxes.gap
