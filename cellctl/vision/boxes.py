@@ -285,6 +285,13 @@ def _edge_angle(mask):
     return float(np.mod(th0, np.pi / 2))
 
 
+def _median(a):
+    """Median of a small 1-D array (as np.median, without its overhead)."""
+    a = np.sort(a)
+    n = len(a)
+    return float(a[(n - 1) // 2] + a[n // 2]) / 2
+
+
 def _integral(a):
     return cv2.integral(a.astype(np.uint8) if a.dtype == bool else a, sdepth=cv2.CV_32S)
 
@@ -410,8 +417,8 @@ def _tile(R: _Raster, options, opts, face_areas):
         sides = ((0, (y - 1, slice(x, x + wx)), comb_y), (1, (y + wy, slice(x, x + wx)), comb_y),
                  (2, (slice(y, y + wy), x - 1), comb_x), (3, (slice(y, y + wy), x + wx), comb_x))
         for k, ix, comb in sides:
-            rh = float(np.median(hard[k][ix]))
-            ra = float(np.median(anyb[k][ix]))
+            rh = _median(hard[k][ix])
+            ra = _median(anyb[k][ix])
             if ra < rh - 2:
                 continue      # open-ended: the strip runs into an occluder / unknown area
             if rh <= 3:
@@ -423,20 +430,23 @@ def _tile(R: _Raster, options, opts, face_areas):
 
     runs = [run_maps(taken)]
 
-    def scores(oi, I_tk, ya, yb, xa, xb):
+    sides_off = lambda wx, wy: ((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0), (0, wx, wy, wx + bw))
+    static = {}
+
+    def static_terms(oi):
+        """Score terms that do not depend on the placed boxes, over the option's whole range."""
+        if oi in static:
+            return static[oi]
         wx, wy, *_ = options[oi]
-        A = wx * wy
-        vis = _rs(I_on, ya, yb, xa, xb, 0, 0, wy, wx) / A
-        tk = _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) / A
+        ya, yb, xa, xb = ranges[oi]
+        vis = _rs(I_on, ya, yb, xa, xb, 0, 0, wy, wx) / (wx * wy)
         fr = _rs(I_free, ya, yb, xa, xb, 1, 1, wy - 1, wx - 1) / max(1, (wx - 2) * (wy - 2))
-        sup = np.zeros(vis.shape)
         cnt = np.zeros(vis.shape)
         side = []
-        for si, (dy0, dx0, dy1, dx1) in enumerate(((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0),
-                                                   (0, wx, wy, wx + bw))):
+        for si, (dy0, dx0, dy1, dx1) in enumerate(sides_off(wx, wy)):
             tot = (dy1 - dy0) * (dx1 - dx0)
             ne = _rs(I_neut, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
-            bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1) + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+            bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1).astype(np.float64)
             if I_seam is not None:
                 bd = bd + 0.5 * _rs(I_seam, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
             if front:
@@ -446,9 +456,25 @@ def _tile(R: _Raster, options, opts, face_areas):
                 add = ne if si < 2 else un
                 bd = bd + add
                 ne = ne - add
-            bd = np.minimum(bd, tot - ne)
+            cap = (tot - ne).astype(np.float64)
+            cnt += cap
+            side.append((bd, cap, tot))
+        static[oi] = (vis, fr, cnt, side)
+        return static[oi]
+
+    def scores(oi, I_tk, ya, yb, xa, xb):
+        wx, wy, *_ = options[oi]
+        A = wx * wy
+        vis0, fr0, cnt0, side0 = static_terms(oi)
+        r0, c0 = ranges[oi][0], ranges[oi][2]
+        win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
+        vis, fr, cnt = vis0[win], fr0[win], cnt0[win]
+        tk = _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) / A
+        sup = np.zeros(vis.shape)
+        side = []
+        for (dy0, dx0, dy1, dx1), (bd0, cap, tot) in zip(sides_off(wx, wy), side0):
+            bd = np.minimum(bd0[win] + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
             sup += bd
-            cnt += tot - ne
             side.append(bd / tot)
         support = np.where(cnt > 0, sup / np.maximum(cnt, 1), 0.0)
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
@@ -457,7 +483,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         n_bound = sum((sd >= 0.5).astype(np.int32) for sd in side)
         anchored &= (vis >= 0.85) | (n_bound >= 3)
         ok = (vis >= phase_vis[0]) & (tk <= 0.03) & (fr <= max_free) & (support >= min_sup) & anchored
-        ok &= ~crossed[oi][ya - ranges[oi][0]:yb - ranges[oi][0], xa - ranges[oi][2]:xb - ranges[oi][2]]
+        ok &= ~crossed[oi][win]
         # prefer length faces (front views) and nominal sizes over the shrunk ones
         bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
         return np.where(ok, support + 0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus, -1.0), vis, support
@@ -494,19 +520,25 @@ def _tile(R: _Raster, options, opts, face_areas):
         maps.append(list(scores(oi, I_tk, ya, yb, xa, xb)))
     for _ in range(400):
         # lazy greedy: the sliver penalty only lowers a score, so evaluate it on the best first
-        cands = []
+        c_sc, c_oi, c_j = [], [], []
         for oi, m in enumerate(maps):
             if m is None:
                 continue
             flat = m[0].ravel()
             k = min(3000, flat.size)
             idx = np.argpartition(-flat, k - 1)[:k]
-            for j in idx:
-                if flat[j] > 0:
-                    cands.append((float(flat[j]), oi, int(j)))
-        cands.sort(key=lambda c: -c[0])
+            idx = idx[flat[idx] > 0]
+            c_sc.append(flat[idx])
+            c_oi.append(np.full(len(idx), oi))
+            c_j.append(idx)
         best = None
-        for sc0, oi, j in cands:
+        if c_sc:
+            c_sc, c_oi, c_j = np.concatenate(c_sc), np.concatenate(c_oi), np.concatenate(c_j)
+            order = np.argsort(-c_sc, kind="stable")
+            cand_iter = ((float(c_sc[q]), int(c_oi[q]), int(c_j[q])) for q in order)
+        else:
+            cand_iter = iter(())
+        for sc0, oi, j in cand_iter:
             if best is not None and sc0 <= best[0]:
                 break
             ya, yb, xa, xb = ranges[oi]
