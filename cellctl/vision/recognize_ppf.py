@@ -137,8 +137,10 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     neigh = tree.query_ball_point(S[ref_idx], r=model.diameter, return_sorted=False)
     counts = np.fromiter((len(x) for x in neigh), dtype=np.int64, count=len(neigh))
     out_R, out_t, out_v = [], [], []
-    # model entry weights: a bucket with many entries votes with less weight per entry
-    ukeys, ustart, ucount = np.unique(model.keys, return_index=True, return_counts=True)
+    lut = _lookup(model)
+    ustart, ucount, ref_a, alpha32 = lut["start"], lut["count"], lut["ref_a"], lut["alpha"]
+    n_keys = len(ustart)
+    a_scale = np.float32(A / (2 * np.pi))
     stats_total = [0]
     start = 0
     while start < len(ref_idx):
@@ -155,11 +157,14 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
         loc, nb, r_glob = loc[keep], nb[keep], r_glob[keep]
         d = S[nb] - S[r_glob]
         key = _keys(d, Ns[r_glob], Ns[nb], model.dist_step, model.angle_bins, model.signed)
-        a_s = _alpha(R_s_all[start:stop][loc], d)
-        pos = np.searchsorted(ukeys, key)
-        pos = np.minimum(pos, len(ukeys) - 1)
-        hit = ukeys[pos] == key
-        loc, a_s, pos = loc[hit], a_s[hit], pos[hit]
+        # dense key table: direct lookup of the model bucket (no search)
+        inside = key < n_keys
+        loc, d, key = loc[inside], d[inside], key[inside]
+        c_all = ucount[key]
+        hit = c_all > 0
+        loc, d, key = loc[hit], d[hit], key[hit]
+        a_s = _alpha(R_s_all[start:stop][loc], d).astype(np.float32)
+        pos = key
         cnt = np.minimum(ucount[pos], max_bucket)
         total = int(cnt.sum())
         stats_total[0] += total
@@ -175,10 +180,16 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
             # spread picks over large buckets instead of always the first entries
             stride = np.maximum(ucount[pos] // cnt, 1)
             entry = ustart[pos][rep] + offs * stride[rep]
-            w = (1.0 / np.maximum(ucount[pos] / cnt, 1.0))[rep]
-            ab = np.floor(((a_s[rep] - model.alpha[entry]) % (2 * np.pi)) / (2 * np.pi) * A).astype(np.int64) % A
-            idx = loc[rep] * cells + model.ref[entry] * A + ab
-            acc = np.bincount(idx, weights=w, minlength=(stop - start) * cells).reshape(stop - start, cells)
+            wm = 1.0 / np.maximum(ucount[pos] / cnt, 1.0)
+            x = a_s[rep]
+            x -= alpha32[entry]
+            x *= a_scale
+            ab = np.floor(x, out=x).astype(np.int32)
+            ab %= A
+            ab += ref_a[entry]
+            ab += (loc * cells).astype(np.int32)[rep]
+            w = wm[rep] if (wm < 1.0).any() else None
+            acc = np.bincount(ab, weights=w, minlength=(stop - start) * cells).reshape(stop - start, cells)
             if peaks_per_ref == 1:
                 top = acc.argmax(axis=1)[:, None]
             else:
@@ -204,6 +215,23 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     if not out_R:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
     return np.concatenate(out_R), np.concatenate(out_t), np.concatenate(out_v)
+
+
+def _lookup(model: PPFModel) -> dict:
+    """Dense bucket table of a PPF model (start and count per key) and per-entry vote codes,
+    built once per model."""
+    lut = getattr(model, "_lut", None)
+    if lut is None:
+        n_keys = int(model.keys.max()) + 1 if len(model.keys) else 1
+        ukeys, ustart, ucount = np.unique(model.keys, return_index=True, return_counts=True)
+        start = np.zeros(n_keys, dtype=np.int64)
+        count = np.zeros(n_keys, dtype=np.int64)
+        start[ukeys], count[ukeys] = ustart, ucount
+        lut = {"start": start, "count": count,
+               "ref_a": (model.ref * model.alpha_bins).astype(np.int32),
+               "alpha": model.alpha.astype(np.float32)}
+        model._lut = lut
+    return lut
 
 
 def cluster_poses(R: np.ndarray, t: np.ndarray, votes: np.ndarray, centre: np.ndarray, *,
