@@ -574,10 +574,23 @@ def _tile(R: _Raster, options, opts, face_areas):
             x0, x1 = max(xa, x - wxj - bw), min(xb, x + wx + bw + 1)
             if y1 <= y0 or x1 <= x0:
                 continue
-            sc, vi, su = scores(oj, I_tk, y0, y1, x0, x1)
-            m[0][y0 - ya:y1 - ya, x0 - xa:x1 - xa] = sc
-            m[1][y0 - ya:y1 - ya, x0 - xa:x1 - xa] = vi
-            m[2][y0 - ya:y1 - ya, x0 - xa:x1 - xa] = su
+            # positions whose rectangle overlaps the new box by >= 20 % along both axes are
+            # covered more than 3 % (taken only grows): refused for good, no need to rescore
+            ky, kx = int(math.ceil(0.2 * wyj)), int(math.ceil(0.2 * wxj))
+            iy0, iy1 = max(y0, y - wyj + ky), min(y1, y + wy - ky + 1)
+            ix0, ix1 = max(x0, x - wxj + kx), min(x1, x + wx - kx + 1)
+            if ky <= min(wy, wyj) and kx <= min(wx, wxj) and iy1 > iy0 and ix1 > ix0:
+                m[0][iy0 - ya:iy1 - ya, ix0 - xa:ix1 - xa] = -1.0
+                strips = ((y0, iy0, x0, x1), (iy1, y1, x0, x1), (iy0, iy1, x0, ix0), (iy0, iy1, ix1, x1))
+            else:
+                strips = ((y0, y1, x0, x1),)
+            for sy0, sy1, sx0, sx1 in strips:
+                if sy1 <= sy0 or sx1 <= sx0:
+                    continue
+                sc, vi, su = scores(oj, I_tk, sy0, sy1, sx0, sx1)
+                m[0][sy0 - ya:sy1 - ya, sx0 - xa:sx1 - xa] = sc
+                m[1][sy0 - ya:sy1 - ya, sx0 - xa:sx1 - xa] = vi
+                m[2][sy0 - ya:sy1 - ya, sx0 - xa:sx1 - xa] = su
     # boxes next to unexplained plane area (part of a bigger box, or a wrong-size box) are refused
     tk = taken[pad:-pad, pad:-pad].astype(bool)
     left = on & ~tk
