@@ -1,6 +1,8 @@
 """Cell-level fault handling over the real protocols: protective stop and e-stop latch the cell;
 leaving them needs an explicit reset through CONNECTING; motion tasks need a calibration."""
 import json
+import subprocess
+import sys
 import time
 
 from cellctl.drivers.sim.ur_controller import inject
@@ -67,9 +69,18 @@ def test_protective_stop_and_estop_latch_until_reset(make_cell):
     assert cell.terminate() == 0
 
 
-def test_motion_tasks_refused_without_calibration(make_cell):
+def test_motion_tasks_refused_without_calibration(make_cell, tmp_path):
     cell = make_cell("127.0.0.7", overrides=[*SMALL, "calibration=[]"]).start()
     r = cell.client.submit({**REQ, "request_id": "nocal"})
     assert r["accepted"] is False and "calibration" in r["error"]
     assert cell.db_rows("SELECT COUNT(*) FROM tasks")[0][0] == 0
+    # the WMS integrator's command-line client sees the same
+    task = tmp_path / "task.json"
+    task.write_text(json.dumps({**REQ, "request_id": "nocal-cli"}))
+    conn = ["--cell", cell.cell_id, "--connect", cell.endpoint]
+    p = subprocess.run([sys.executable, "-m", "cellctl", "submit", str(task), *conn], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and json.loads(p.stdout)["accepted"] is False
+    p = subprocess.run([sys.executable, "-m", "cellctl", "status", *conn], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and json.loads(p.stdout)["state"] == "IDLE"
     assert cell.terminate() == 0
