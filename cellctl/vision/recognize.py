@@ -404,7 +404,9 @@ def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarra
         return T
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points[near]))
     tgt.normals = o3d.utility.Vector3dVector(scene.normals[near])
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
+    src = model._cache.get("icp_src")
+    if src is None:
+        src = model._cache["icp_src"] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=model.step))
     for dist, it in ((2.0 * model.step, 15), (0.8 * model.step, 10)):
@@ -473,7 +475,8 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
         # visible model points: nearest to the camera in their (splatted) bin, facing it
         zb = scene.zbuf
         iu, iv, r = zb.coords(P)
-        iu, iv = iu - iu.min() + 1, iv - iv.min() + 1
+        iu0, iv0 = iu.min() - 1, iv.min() - 1
+        iu, iv = iu - iu0, iv - iv0
         img = np.full((iu.max() + 2, iv.max() + 2), np.inf)
         np.minimum.at(img, (iu, iv), r)
         img = minimum_filter(img, size=3, mode="constant", cval=np.inf)
@@ -482,7 +485,12 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
         Nw = model.dense_normals @ T[:3, :3].T
         facing = np.einsum("ij,ij->i", Nw, zb.c - P) / np.maximum(r, 1e-9)
         vis &= facing > 0.05
-        zs, rr = zb.lookup(P)
+        # the scene's range in the same bins (free-space test)
+        ju, jv = iu + (iu0 - zb.u0), iv + (iv0 - zb.v0)
+        inside = (ju >= 0) & (jv >= 0) & (ju < zb.shape[0]) & (jv < zb.shape[1])
+        zs = np.full(len(P), np.inf)
+        zs[inside] = zb.img[ju[inside], jv[inside]]
+        rr = r
     else:
         vis = np.ones(len(P), dtype=bool)
         zs, rr = np.full(len(P), np.inf), np.zeros(len(P))

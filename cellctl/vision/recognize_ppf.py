@@ -134,8 +134,12 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     A = model.alpha_bins
     cells = n_ref_signed * A
     R_s_all = align_to_x(Ns[ref_idx])
-    neigh = tree.query_ball_point(S[ref_idx], r=model.diameter, return_sorted=False)
-    counts = np.fromiter((len(x) for x in neigh), dtype=np.int64, count=len(neigh))
+    # all (reference, neighbour) pairs within the model diameter in one call, grouped by reference
+    pairs = cKDTree(S[ref_idx]).sparse_distance_matrix(tree, model.diameter, output_type="ndarray")
+    order = np.argsort(pairs["i"], kind="stable")
+    nb_all = pairs["j"][order].astype(np.int64)
+    counts = np.bincount(pairs["i"], minlength=len(ref_idx)).astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
     out_R, out_t, out_v = [], [], []
     lut = _lookup(model)
     ustart, ucount, ref_a, alpha32 = lut["start"], lut["count"], lut["ref_a"], lut["alpha"]
@@ -151,7 +155,7 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
             tot += counts[stop]
             stop += 1
         loc = np.repeat(np.arange(stop - start), counts[start:stop])
-        nb = np.concatenate([np.asarray(x, dtype=np.int64) for x in neigh[start:stop]]) if tot else np.zeros(0, np.int64)
+        nb = nb_all[offsets[start]:offsets[stop]]
         r_glob = ref_idx[start:stop][loc]
         keep = nb != r_glob
         loc, nb, r_glob = loc[keep], nb[keep], r_glob[keep]
