@@ -458,35 +458,38 @@ def _tile(R: _Raster, options, opts, face_areas):
                 ne = ne - add
             cap = (tot - ne).astype(np.float64)
             cnt += cap
-            side.append((bd, cap, tot))
-        static[oi] = (vis, fr, cnt, side)
+            side.append((bd, cap, 0.5 * tot))
+        # prefer length faces (front views) and nominal sizes over the shrunk ones
+        bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
+        base = 0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus
+        ok0 = (fr <= max_free) & ~crossed[oi]
+        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85)
         return static[oi]
 
     def scores(oi, I_tk, ya, yb, xa, xb):
         wx, wy, *_ = options[oi]
         A = wx * wy
-        vis0, fr0, cnt0, side0 = static_terms(oi)
+        vis0, cntm0, side0, base0, ok00, vis85 = static_terms(oi)
         r0, c0 = ranges[oi][0], ranges[oi][2]
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
-        vis, fr, cnt = vis0[win], fr0[win], cnt0[win]
-        tk = _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) / A
-        sup = np.zeros(vis.shape)
-        side = []
-        for (dy0, dx0, dy1, dx1), (bd0, cap, tot) in zip(sides_off(wx, wy), side0):
+        vis = vis0[win]
+        ok = ok00[win] & (vis >= phase_vis[0])
+        ok &= _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) <= 0.03 * A
+        sup = None
+        bnd = []
+        for (dy0, dx0, dy1, dx1), (bd0, cap, half) in zip(sides_off(wx, wy), side0):
             bd = np.minimum(bd0[win] + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
-            sup += bd
-            side.append(bd / tot)
-        support = np.where(cnt > 0, sup / np.maximum(cnt, 1), 0.0)
+            sup = bd if sup is None else sup + bd
+            bnd.append(bd >= half)
+        # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
+        support = sup / cntm0[win]
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
-        anchored = (np.maximum(side[0], side[1]) >= 0.5) & (np.maximum(side[2], side[3]) >= 0.5)
+        ok &= (bnd[0] | bnd[1]) & (bnd[2] | bnd[3])
         # a partly seen face needs bounds on three sides (else it may be a strip of pallet deck)
-        n_bound = sum((sd >= 0.5).astype(np.int32) for sd in side)
-        anchored &= (vis >= 0.85) | (n_bound >= 3)
-        ok = (vis >= phase_vis[0]) & (tk <= 0.03) & (fr <= max_free) & (support >= min_sup) & anchored
-        ok &= ~crossed[oi][win]
-        # prefer length faces (front views) and nominal sizes over the shrunk ones
-        bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
-        return np.where(ok, support + 0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus, -1.0), vis, support
+        n_bound = bnd[0].astype(np.int8) + bnd[1] + bnd[2] + bnd[3]
+        ok &= vis85[win] | (n_bound >= 3)
+        ok &= support >= min_sup
+        return np.where(ok, support + base0[win], -1.0), vis, support
 
     # rectangles crossed by a line of free cells (a visible seam between two boxes) are refused
     from scipy.ndimage import maximum_filter1d
