@@ -372,7 +372,14 @@ class LocateOptions:
     RMSE (default 1.5 fine voxels); hypotheses: RANSAC runs with seeds seed..seed+n-1, each refined
     and scored, the best kept; clusters: up to that many object-sized scene clusters matched on
     their own as extra hypotheses; retry_below / retry_divisor: a second search at voxel
-    D / retry_divisor when the confidence is below retry_below; coarse: "ransac", "fgr", "ransac+fgr" or "constellation"."""
+    D / retry_divisor when the confidence is below retry_below; coarse: "ransac", "fgr", "ransac+fgr" or "constellation";
+    view_features: for a complete model (mesh template), RANSAC matches FPFH computed per
+    simulated camera view from that many directions (0 = FPFH of the whole model);
+    surface_verify: hypotheses of a complete model are refined on its camera-facing surface
+    samples and scored by normal-consistent fitness less the fraction of model points lying in
+    front of the surface the camera saw (free-space violations); final_spacing: a scan used as
+    model gets a last point-to-plane pass with both clouds thinned to that many scan spacings
+    (1 = full resolution; only crops of more than 8000 points are thinned)."""
 
     voxel: float | None = None
     voxel_divisor: float = 25.0
@@ -386,6 +393,9 @@ class LocateOptions:
     ransac_iterations: int = 40000
     ransac_confidence: float = 0.999
     hypotheses: int = 3
+    view_features: int = 16
+    surface_verify: bool = True
+    final_spacing: float = 1.5
     clusters: int = 8
     retry_below: float = 0.35
     retry_divisor: float | None = 40.0
@@ -493,6 +503,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     # coarse stage: downsample, remove big planes, features
     Sd = voxel_down(S, v)
     Sd = remove_statistical_outliers(Sd, 16, 2.5)
+    Sd_all = Sd
     planes_removed = 0
     if opt.remove_planes and len(Sd.points) > 50:
         rest, planes = remove_planes(Sd, 0.8 * v, max_planes=opt.max_planes, min_inliers=0.08,
@@ -521,17 +532,23 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         if hidden_frac > 0.2:
             sf_alt = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="visible",
                                       viewpoint=vp, downsample=False)
+    # a complete model is matched with the descriptors a camera would see (one side of a thin
+    # wall per view), not those of both faces at once
+    rf = mf
+    if opt.view_features > 0 and keep_normals:
+        rf = multiview_features(points_of(M), np.asarray(M.normals), v, n_views=opt.view_features,
+                                feature_radius=fr)
     tm["features"] = time.perf_counter() - t0 - tm["scene_prep"]
     # hypotheses
     t1 = time.perf_counter()
     hyps: list[Registration] = []
     if opt.coarse in ("ransac", "ransac+fgr"):
         for k in range(max(1, opt.hypotheses)):
-            hyps.append(coarse_ransac(mf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
+            hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
                                       confidence=opt.ransac_confidence, seed=opt.seed + k))
         if sf_alt is not None:
             for k in range(max(1, opt.hypotheses)):
-                h = coarse_ransac(mf, sf_alt, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
+                h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
                                   confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
                 h.method = "ransac-visible"
                 hyps.append(h)
@@ -547,7 +564,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             if len(cands) > 1 or (cands and len(cands[0]) < 0.9 * len(sp)):
                 for j, c in enumerate(cands[: opt.clusters]):
                     sub = Features(pcd=sf.pcd.select_by_index(c.tolist()), fpfh=sf.fpfh[c], voxel=v)
-                    h = coarse_ransac(mf, sub, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations // 2,
+                    h = coarse_ransac(rf, sub, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations // 2,
                                       confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
                     h.method = "ransac-cluster"
                     hyps.append(h)
@@ -569,20 +586,75 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
 
     s_pts, s_nrm = points_of(sf.pcd), np.asarray((sf_alt or sf).pcd.normals)
     s_tree = cKDTree(s_pts)
-    m_pts, m_nrm = points_of(mf.pcd), np.asarray(mf.pcd.normals)
+    # hypotheses are refined and scored on real surface samples of the model with their own
+    # normals (voxel centroids of a wall thinner than a voxel mix both faces); in a camera view
+    # only the model side facing the camera is registered, so the two faces of a plate separate
+    Mv = mf.pcd
+    camera_view = opt.viewpoint is not None or orient_auto(Sd) == "viewpoint"
+    if opt.surface_verify and keep_normals and M.has_normals():
+        from cellctl.vision.features import uniform_keypoints as _uk
+
+        Mv = M.select_by_index(_uk(M, 0.5 * v).tolist())
+    m_pts, m_nrm = points_of(Mv), np.asarray(Mv.normals)
+    vp_arr = np.asarray(vp, dtype=float)
+
+    # free-space check (camera views): the nearest scene depth per viewing direction; a model
+    # point facing the camera clearly in front of the surface the camera saw there is a
+    # contradiction (the camera looked through it)
+    depth_map = None
+    if Mv is not mf.pcd and camera_view:
+        ap_ = points_of(Sd_all) - vp_arr
+        ok_ = ap_[:, 2] > 1e-6
+        if ok_.sum() > 50:
+            ap_ = ap_[ok_]
+            pix = 1.5 * v / float(np.median(ap_[:, 2]))
+            keys = np.floor(ap_[:, :2] / ap_[:, 2:3] / pix).astype(np.int64)
+            lin = keys[:, 0] * 1_000_003 + keys[:, 1]
+            order = np.lexsort((ap_[:, 2], lin))
+            u, first = np.unique(lin[order], return_index=True)
+            depth_map = (pix, u, ap_[order][first, 2])
+
+    def violations(q, facing):
+        pix, u, zmin = depth_map
+        a = q[facing] - vp_arr
+        a = a[a[:, 2] > 1e-6]
+        if len(a) == 0:
+            return 0
+        keys = np.floor(a[:, :2] / a[:, 2:3] / pix).astype(np.int64)
+        lin = keys[:, 0] * 1_000_003 + keys[:, 1]
+        k = np.clip(np.searchsorted(u, lin), 0, len(u) - 1)
+        hit = u[k] == lin
+        return int(np.sum(hit & (a[:, 2] < zmin[k] - 2.0 * v)))
 
     def score(T):
-        # fraction of model points with a scene point within 1.5 voxels whose normal agrees
+        # fraction of model points with a scene point within 1.5 voxels whose normal agrees,
+        # less the fraction that would hide surfaces the camera saw
         q = m_pts @ T[:3, :3].T + T[:3, 3]
         d, j = s_tree.query(q, distance_upper_bound=1.5 * v)
         ok = np.isfinite(d)
         jj = np.minimum(j, len(s_pts) - 1)
-        agree = np.sum((m_nrm @ T[:3, :3].T) * s_nrm[jj], axis=1) > 0.3
-        return float(np.mean(ok & agree))
+        n_s = m_nrm @ T[:3, :3].T
+        agree = np.sum(n_s * s_nrm[jj], axis=1) > 0.3
+        f = float(np.mean(ok & agree))
+        if depth_map is not None:
+            facing = np.sum(n_s * (vp_arr - q), axis=1) > 0.0
+            f -= violations(q, facing) / len(q)
+        return f
+
+    def facing_source(T):
+        q = m_pts @ T[:3, :3].T + T[:3, 3]
+        f = np.sum((m_nrm @ T[:3, :3].T) * (vp_arr - q), axis=1) > 0.0
+        return Mv.select_by_index(np.flatnonzero(f).tolist()) if f.sum() >= 10 else Mv
 
     def refined(T0, its):
-        r = refine_icp(mf.pcd, sf.pcd, T0, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
-                       max_iterations=its)
+        if Mv is not mf.pcd and camera_view:
+            r = refine_icp(facing_source(T0), sf.pcd, T0, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
+                           max_iterations=its // 2)
+            r = refine_icp(facing_source(r.T), sf.pcd, r.T, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
+                           max_iterations=its - its // 2)
+        else:
+            r = refine_icp(Mv, sf.pcd, T0, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
+                           max_iterations=its)
         return (score(r.T), -r.rmse, r)
 
     scored = []
@@ -687,9 +759,18 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     if not keep_normals and len(crop.points) >= 10:
         # a scan used as model: one last point-to-plane pass at full resolution on both sides
         # (a model cut out of the scene then lands on the very same points)
+        # (both sides thinned to ``final_spacing`` scan spacings: point-to-plane keeps the
+        # accuracy at a fraction of the cost)
+        from cellctl.vision.features import uniform_keypoints as _uk
+
         res_m = resolution(M)
-        Mfull = estimate_normals(M, max(3.0 * res_m, 1e-6), max_nn=20, orient="none")
-        r = refine_icp(crop, Mfull, T_ms, max(2.0 * max(res_s, res_m), 0.5 * d_in), method="point_to_plane",
+        src_full, Mfull = crop, M
+        if opt.final_spacing > 1.0 and len(crop.points) > 8000:
+            src_full = crop.select_by_index(_uk(crop, opt.final_spacing * res_s).tolist())
+            Mfull = M.select_by_index(_uk(M, opt.final_spacing * res_m).tolist())
+        Mfull = estimate_normals(Mfull, max(3.0 * res_m * max(1.0, opt.final_spacing), 1e-6), max_nn=20,
+                                 orient="none")
+        r = refine_icp(src_full, Mfull, T_ms, max(2.0 * max(res_s, res_m), 0.5 * d_in), method="point_to_plane",
                        kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6)
         if r.fitness > 0:
             T_ms = r.T
