@@ -112,21 +112,27 @@ class _View:
         num = cv2.boxFilter(z, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         den = cv2.boxFilter(wv, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         zs = np.where(den > 0.7 * k * k, num / np.maximum(den, 1e-6), 0).astype(np.float32)
-        Ps = np.stack([self.rx * zs, self.ry * zs, zs], axis=-1)
+        # central differences per component, normal = d/dy x d/dx (component-wise: no H x W x 3 temporaries)
         s = 2
-        dx = np.zeros_like(Ps)
-        dy = np.zeros_like(Ps)
-        dx[:, s:-s] = Ps[:, 2 * s:] - Ps[:, :-2 * s]
-        dy[s:-s, :] = Ps[2 * s:, :] - Ps[:-2 * s, :]
-        n = np.cross(dy, dx)
-        nn = np.linalg.norm(n, axis=-1)
-        ok = (zs > 0) & (nn > 1e-12)
+        dxs, dys = [], []
+        for comp in (self.rx * zs, self.ry * zs, zs):
+            dxc = np.zeros_like(comp)
+            dyc = np.zeros_like(comp)
+            dxc[:, s:-s] = comp[:, 2 * s:] - comp[:, :-2 * s]
+            dyc[s:-s, :] = comp[2 * s:, :] - comp[:-2 * s, :]
+            dxs.append(dxc)
+            dys.append(dyc)
+        n = np.stack([dys[1] * dxs[2] - dys[2] * dxs[1], dys[2] * dxs[0] - dys[0] * dxs[2],
+                      dys[0] * dxs[1] - dys[1] * dxs[0]], axis=-1)
+        nn = np.sqrt(np.einsum("ijk,ijk->ij", n, n))
+        zp = zs > 0
+        ok = zp & (nn > 1e-12)
         ok[:, :s] = ok[:, -s:] = False
         ok[:s, :] = ok[-s:, :] = False
-        for sh in ((0, s), (0, -s), (s, 0), (-s, 0)):
-            ok &= np.roll(zs, sh, axis=(0, 1)) > 0
-        n = n / np.maximum(nn, 1e-12)[..., None]
-        self.n = n.astype(np.float32)
+        ok[:, s:-s] &= zp[:, 2 * s:] & zp[:, :-2 * s]
+        ok[s:-s, :] &= zp[2 * s:, :] & zp[:-2 * s, :]
+        n /= np.maximum(nn, 1e-12)[..., None]
+        self.n = n.astype(np.float32, copy=False)
         self.nvalid = ok
         # depth steps: local 3x3 range of the median depth above a noise-dependent threshold
         big = np.where(self.valid, zm, 1e3).astype(np.float32)
