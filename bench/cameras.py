@@ -8,6 +8,7 @@ The structured-light / GenTL figures are in bench/sl_cameras.py.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -43,21 +44,24 @@ def bench_conversion(repeat: int) -> list[tuple]:
         pf = ac.aravis().PIXEL_FORMAT_MONO_16 if hasattr(ac.aravis(), "PIXEL_FORMAT_MONO_16") else 0x01100007
         parts = {"range": (raw.astype(np.float32), pf, 1, 1), "confidence": (conf, pf, 1, 1)}
         cam._to_frame(parts)                      # warm-up (caches the ray grid)
-        t_ours = []
+        t_ours, c_ours = [], []
         for _ in range(repeat):
             p = {"range": (raw.astype(np.float32), pf, 1, 1), "confidence": (conf, pf, 1, 1)}
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             f = cam._to_frame(p)
             t_ours.append((time.perf_counter() - t0) * 1000)
-        t_base = []
+            c_ours.append((time.thread_time() - c0) * 1000)
+        t_base, c_base = [], []
         for _ in range(repeat):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             d = raw.astype(np.float32) * np.float32(0.000125)
             d[conf < 500] = 0
             pts = depth_to_points(d, cam._intr)
             t_base.append((time.perf_counter() - t0) * 1000)
+            c_base.append((time.thread_time() - c0) * 1000)
         assert len(pts) == len(f.points)
-        rows.append((f"{w}x{h}", statistics.median(t_ours), statistics.median(t_base)))
+        rows.append((f"{w}x{h}", statistics.median(t_ours), statistics.median(t_base),
+                     statistics.median(c_ours), statistics.median(c_base)))
     return rows
 
 
@@ -97,10 +101,11 @@ def main(argv=None) -> int:
     ap.add_argument("--host", default="127.0.0.38")
     ap.add_argument("--count", type=int, default=10)
     args = ap.parse_args(argv)
-    print("depth -> points + confidence filter (median ms per frame)")
-    print(f"{'frame':>10} {'driver':>8} {'baseline':>9} {'ratio':>6}   (target 640x480 <= 5 ms)")
-    for name, ours, base in bench_conversion(args.repeat):
-        print(f"{name:>10} {ours:8.2f} {base:9.2f} {ours / base:6.2f}")
+    print("depth -> points + confidence filter, median ms per frame (wall and this thread's CPU time;")
+    print(f"the CPU figure is the one to read on a shared machine; load average {os.getloadavg()[0]:.1f})")
+    print(f"{'frame':>10} {'driver':>8} {'baseline':>9} {'ratio':>6} {'drv cpu':>8} {'base cpu':>9}   (target 640x480 <= 5 ms)")
+    for name, ours, base, cours, cbase in bench_conversion(args.repeat):
+        print(f"{name:>10} {ours:8.2f} {base:9.2f} {ours / base:6.2f} {cours:8.2f} {cbase:9.2f}")
     if args.stream:
         s = bench_stream(args.host, args.count)
         print(f"simulated blaze over loopback (640x480, 3 components, noise on): {s['fps']:.1f} frames/s, "

@@ -430,9 +430,10 @@ class BlazeCamera:
         self.last_error = f"{self._who()}: no complete frame within the timeout"
         raise DeviceUnavailable(self.last_error)
 
-    def _points(self, depth: np.ndarray) -> np.ndarray:
+    def _points(self, depth: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
         """Valid points N x 3 float32 (same as cellctl.frame.depth_to_points, with the per-pixel
-        ray slopes cached for the camera's intrinsics)."""
+        ray slopes cached for the camera's intrinsics). ``idx``: flat indices of the valid pixels
+        when the caller has them already."""
         intr = self._intr
         if self._grid is None or self._grid[0] != intr:
             gx = np.tile((np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx),
@@ -442,7 +443,8 @@ class BlazeCamera:
             self._grid = (intr, gx, gy)
         _, gx, gy = self._grid
         z = depth.ravel()
-        idx = np.flatnonzero(z)
+        if idx is None:
+            idx = np.flatnonzero(z)
         zz = z[idx]
         out = np.empty((len(idx), 3), np.float32)
         np.multiply(gx[idx], zz, out=out[:, 0])
@@ -454,30 +456,36 @@ class BlazeCamera:
         intr = self._intr
         raw, pf, stamp_ns, fid = parts["range"] if "range" in parts else (None, None, None, None)
         depth = None
+        valid = None
+        intensity = parts.get("intensity", (None,))[0]
+        confidence = parts.get("confidence", (None,))[0]
         if raw is not None:
+            # one validity mask (invalid value, non-positive or NaN depth, low confidence), one pass
             name = ac.pixel_format_name(pf)
             depth = raw * np.float32(self._scale_mm / 1000.0)
             if self._offset_mm:
                 depth += np.float32(self._offset_mm / 1000.0)
-            invalid = ~(depth > 0)                       # also NaN
+            valid = depth > 0                            # False for NaN too
             if self._invalid_value is not None:
-                invalid |= raw == (np.float32(self._invalid_value) if name.endswith("32f") else int(self._invalid_value))
-            depth[invalid] = 0
-        intensity = parts.get("intensity", (None,))[0]
-        confidence = parts.get("confidence", (None,))[0]
-        if depth is not None and confidence is not None and self.cfg.min_confidence is not None:
-            depth[confidence < self.cfg.min_confidence] = 0
+                valid &= raw != (np.float32(self._invalid_value) if name.endswith("32f") else int(self._invalid_value))
+            if confidence is not None and self.cfg.min_confidence is not None:
+                valid &= confidence >= self.cfg.min_confidence
+            if name.endswith("32f"):
+                depth = np.where(valid, depth, np.float32(0))     # a product would keep NaN
+            else:
+                np.multiply(depth, valid, out=depth)              # integer raw data: no NaN
         if stamp_ns is None:
             first = next(iter(parts.values()))
             stamp_ns, fid = first[2], first[3]
         meta = {"frame_id": int(fid), "serial": self._info.get("serial"),
                 "pixel_formats": {c: ac.pixel_format_name(p[1]) for c, p in parts.items()}}
         if depth is not None:
-            frac = float(np.count_nonzero(depth == 0)) / depth.size
+            idx = np.flatnonzero(valid)
+            frac = 1.0 - len(idx) / depth.size
             meta["invalid_fraction"] = frac
             meta["too_many_invalid"] = frac > self.cfg.max_invalid_fraction
             self.last_invalid_fraction, self.last_too_many_invalid = frac, meta["too_many_invalid"]
-            points = self._points(depth)
+            points = self._points(depth, idx)
         else:
             points = np.zeros((0, 3), np.float32)
         self.frames += 1
