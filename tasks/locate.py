@@ -73,8 +73,10 @@ def locate_in_points(points: np.ndarray, model: str, *, units: str = "auto", see
     has_n = tpl.is_complete and len(tpl.normals) == len(tpl.points)
     feats = lib.features(tpl, tpl.diameter / opt.voxel_divisor) if has_n else None
     fine = prepare_fine_model(tpl.to_o3d(), max(tpl.diameter / 120.0, tpl.spacing), has_normals=True) if has_n else None
+    views = (lib.view_features(tpl, tpl.diameter / opt.voxel_divisor, opt.view_features)
+             if has_n and opt.view_features > 0 else None)
     res = locate(tpl.to_o3d(), np.asarray(points, dtype=np.float64), model_has_normals=has_n,
-                 model_features=feats, fine_model=fine, options=opt)
+                 model_features=feats, fine_model=fine, options=opt, model_view_features=views)
     return res, tpl
 
 

@@ -93,6 +93,7 @@ def locate_files(model_path, scene_path, *, units: str = "auto", seed: int = 0, 
         fine = None
         if has_n:
             fine = prepare_fine_model(tpl.to_o3d(), max(D / 120.0, tpl.spacing), has_normals=True)
+        views = lib.view_features(tpl, v, opt.view_features) if has_n and opt.view_features > 0 else None
         result = locate(tpl.to_o3d(), scene.points, model_has_normals=has_n, model_features=feats,
-                        fine_model=fine, options=opt)
+                        fine_model=fine, options=opt, model_view_features=views)
     return result, {"model_unit": tpl.unit, "scene_unit": scene.unit}

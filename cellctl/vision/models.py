@@ -216,6 +216,27 @@ class ModelLibrary:
         return f
 
 
+    def view_features(self, template: Template, voxel: float, n_views: int = 16, *,
+                      feature_radius: float | None = None):
+        """register.multiview_features of a complete template at ``voxel`` (metres) from
+        ``n_views`` directions (FPFH per simulated camera view), cached on disk like ``features``."""
+        from cellctl.vision.io import to_o3d
+        from cellctl.vision.register import Features, multiview_features
+
+        fr = feature_radius or 5.0 * voxel
+        key = hashlib.sha256(f"{template.key}|mv|{voxel:.9g}|{fr:.9g}|{int(n_views)}".encode()).hexdigest()[:32]
+        if key in self._mem:
+            return self._mem[key]
+        z = self._load(key) if template.is_complete and template.key else None
+        if z is not None:
+            f = Features(pcd=to_o3d(z["points"], z["normals"]), fpfh=z["fpfh"], voxel=voxel)
+        else:
+            f = multiview_features(template.points, template.normals, voxel, n_views=n_views, feature_radius=fr)
+            if template.is_complete and template.key:
+                self._store(key, points=np.asarray(f.pcd.points), normals=np.asarray(f.pcd.normals), fpfh=f.fpfh)
+        self._mem[key] = f
+        return f
+
 # ---------------------------------------------------------------- CAD-like parts (metres)
 def _merge(meshes):
     o3d = _o3d()

@@ -446,17 +446,20 @@ def prepare_fine_model(model, fine_voxel: float, *, has_normals: bool):
 
 
 def locate(model, scene, *, model_has_normals: bool | None = None, model_features: Features | None = None,
-           fine_model=None, options: LocateOptions | None = None) -> LocateResult:
+           fine_model=None, options: LocateOptions | None = None,
+           model_view_features: Features | None = None) -> LocateResult:
     """Find the rigid pose of ``model`` (PointCloud / N x 3, metres; a template from
     vision.models or a scan) in ``scene`` (PointCloud / N x 3, metres); see ``locate_once``.
     When the confidence stays below ``options.retry_below``, the search is repeated once with the
     finer coarse voxel D / ``options.retry_divisor`` (small overlaps need more detail) and the
-    more confident result is kept (``info["retried"]``)."""
+    more confident result is kept (``info["retried"]``). ``model_view_features``: precomputed
+    ``multiview_features`` of a complete model at the coarse voxel (e.g. from the model library's
+    cache); computed here when None."""
     from dataclasses import replace
 
     opt = options or LocateOptions()
     first = locate_once(model, scene, model_has_normals=model_has_normals, model_features=model_features,
-                        fine_model=fine_model, options=opt)
+                        fine_model=fine_model, options=opt, model_view_features=model_view_features)
     first.info["retried"] = False
     if (opt.retry_divisor and opt.voxel is None and first.quality["confidence"] < opt.retry_below
             and opt.retry_divisor != opt.voxel_divisor):
@@ -473,7 +476,8 @@ def locate(model, scene, *, model_has_normals: bool | None = None, model_feature
 
 
 def locate_once(model, scene, *, model_has_normals: bool | None = None, model_features: Features | None = None,
-                fine_model=None, options: LocateOptions | None = None) -> LocateResult:
+                fine_model=None, options: LocateOptions | None = None,
+                model_view_features: Features | None = None) -> LocateResult:
     """Find the rigid pose of ``model`` (PointCloud / N x 3, metres; a template from
     vision.models or a scan) in ``scene`` (PointCloud / N x 3, metres). The model may be a small
     part of a cluttered scene, in any pose.
@@ -535,7 +539,9 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     # a complete model is matched with the descriptors a camera would see (one side of a thin
     # wall per view), not those of both faces at once
     rf = mf
-    if opt.view_features > 0 and keep_normals:
+    if opt.view_features > 0 and keep_normals and model_view_features is not None:
+        rf = model_view_features
+    elif opt.view_features > 0 and keep_normals:
         rf = multiview_features(points_of(M), np.asarray(M.normals), v, n_views=opt.view_features,
                                 feature_radius=fr)
     tm["features"] = time.perf_counter() - t0 - tm["scene_prep"]
