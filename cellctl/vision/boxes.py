@@ -398,8 +398,9 @@ def _tile(R: _Raster, options, opts, face_areas):
     slack = 0.005 / R.g
 
     hh, ww = H, W
-    yy = np.arange(hh, dtype=np.int32)[:, None].repeat(ww, 1)
-    xx = np.arange(ww, dtype=np.int32)[None, :].repeat(hh, 0)
+    itype = np.int16 if max(hh, ww) < 32000 else np.int32
+    yy = np.arange(hh, dtype=itype)[:, None].repeat(ww, 1)
+    xx = np.arange(ww, dtype=itype)[None, :].repeat(hh, 0)
 
     def run_maps(taken):
         """Run lengths towards -y, +y, -x, +x of cells not blocked (by free space or boxes), and
@@ -534,9 +535,10 @@ def _tile(R: _Raster, options, opts, face_areas):
             if m is None:
                 continue
             flat = m[0].ravel()
-            k = min(3000, flat.size)
-            idx = np.argpartition(-flat, k - 1)[:k]
-            idx = idx[flat[idx] > 0]
+            # the (at most 3000) best positive positions, in raster order among equal scores
+            idx = np.flatnonzero(flat > 0)
+            if len(idx) > 3000:
+                idx = np.sort(idx[np.argpartition(-flat[idx], 2999)[:3000]])
             c_sc.append(flat[idx])
             c_oi.append(np.full(len(idx), oi))
             c_j.append(idx)
