@@ -546,6 +546,8 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         for R, t, _, method in hyps:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R, t
+            if rnd and any(np.linalg.norm(R @ model.centre + t - c2) < 0.1 * model.diameter for c2 in centres):
+                continue   # an instance accepted in an earlier round
             # cheap pre-check before ICP: some model points must land on the scene
             d, _ = scene.all_tree.query(model.points @ R.T + t, k=1, distance_upper_bound=1.5 * model.step)
             if np.mean(d < np.inf) < 0.08:

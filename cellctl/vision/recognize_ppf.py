@@ -79,9 +79,9 @@ def _keys(d: np.ndarray, n_r: np.ndarray, n_i: np.ndarray, dist_step: float, ang
 
 
 def _alpha(R_ref: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Angle of d (rotated by R_ref) about x, in [-pi, pi]."""
-    p = np.einsum("nij,nj->ni", R_ref, d)
-    return np.arctan2(p[:, 2], p[:, 1])
+    """Angle of d (rotated by R_ref, N x 3 x 3 or its rows 1-2 as N x 2 x 3) about x, in [-pi, pi]."""
+    p = np.einsum("nij,nj->ni", R_ref if R_ref.shape[1] == 2 else R_ref[:, 1:3, :], d)
+    return np.arctan2(p[:, 1], p[:, 0])
 
 
 def build_model(points: np.ndarray, normals: np.ndarray, *, dist_step: float,
@@ -167,7 +167,7 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
         c_all = ucount[key]
         hit = c_all > 0
         loc, d, key = loc[hit], d[hit], key[hit]
-        a_s = _alpha(R_s_all[start:stop][loc], d).astype(np.float32)
+        a_s = _alpha(R_s_all[start:stop][:, 1:3, :][loc], d).astype(np.float32)
         pos = key
         cnt = np.minimum(ucount[pos], max_bucket)
         total = int(cnt.sum())
