@@ -448,27 +448,27 @@ def _tile(R: _Raster, options, opts, face_areas):
         ya, yb, xa, xb = ranges[oi]
         vis = _rs(I_on, ya, yb, xa, xb, 0, 0, wy, wx) / (wx * wy)
         fr = _rs(I_free, ya, yb, xa, xb, 1, 1, wy - 1, wx - 1) / max(1, (wx - 2) * (wy - 2))
-        cnt = np.zeros(vis.shape)
+        cnt = np.zeros(vis.shape, np.float32)
         side = []
         for si, (dy0, dx0, dy1, dx1) in enumerate(sides_off(wx, wy)):
             tot = (dy1 - dy0) * (dx1 - dx0)
             ne = _rs(I_neut, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
-            bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1).astype(np.float64)
+            bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1).astype(np.float32)
             if I_seam is not None:
-                bd = bd + 0.5 * _rs(I_seam, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+                bd = bd + np.float32(0.5) * _rs(I_seam, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
             if front:
                 # front views: no return (nothing behind the stack) bounds a face on any side;
                 # below a face is what it stands on (the pallet sticks out in front)
                 un = _rs(I_unk, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
                 add = ne if si < 2 else un
-                bd = bd + add
+                bd = bd + add.astype(np.float32)
                 ne = ne - add
-            cap = (tot - ne).astype(np.float64)
+            cap = (tot - ne).astype(np.float32)
             cnt += cap
             side.append((bd, cap, 0.5 * tot))
         # prefer length faces (front views) and nominal sizes over the shrunk ones
         bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
-        base = 0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus
+        base = (0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32)
         ok0 = (fr <= max_free) & ~crossed[oi]
         static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85)
         return static[oi]
@@ -520,7 +520,7 @@ def _tile(R: _Raster, options, opts, face_areas):
 
     phase_vis = [max(min_vis, 0.95)]
     front = bool(opts.get("_front", False))
-    I_tk = _integral(taken)
+    I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
     maps = []
     for oi in range(len(options)):
         ya, yb, xa, xb = ranges[oi]
@@ -573,7 +573,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         taken[y:y + wy, x:x + wx] = 1
         placements.append({"opt": fi, "x": x - pad, "y": y - pad, "wx": wx, "wy": wy, "kind": kind,
                            "vis": vis, "support": support})
-        I_tk = _integral(taken)
+        I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
         runs[0] = run_maps(taken)
         # only positions whose rectangle or band touches the new box change
         for oj, m in enumerate(maps):
