@@ -402,17 +402,28 @@ def _tile(R: _Raster, options, opts, face_areas):
     yy = np.arange(hh, dtype=itype)[:, None].repeat(ww, 1)
     xx = np.arange(ww, dtype=itype)[None, :].repeat(hh, 0)
 
-    def run_maps(taken):
+    def run_maps(taken, box=None):
         """Run lengths towards -y, +y, -x, +x of cells not blocked (by free space or boxes), and
         of cells not blocked by anything (also occluded / unknown): a shorter second run means
-        the strip ends at an occluder or the image border (open-ended)."""
-        out = []
-        for blocked in (hardfree | (taken > 0), hardfree | (taken > 0) | (occoutP > 0)):
-            last_up = np.maximum.accumulate(np.where(blocked, yy, -1), axis=0)
-            next_dn = np.minimum.accumulate(np.where(blocked, yy, hh)[::-1], axis=0)[::-1]
-            last_lf = np.maximum.accumulate(np.where(blocked, xx, -1), axis=1)
-            next_rt = np.minimum.accumulate(np.where(blocked, xx, ww)[:, ::-1], axis=1)[:, ::-1]
-            out.append((yy - last_up, next_dn - yy, xx - last_lf, next_rt - xx))
+        the strip ends at an occluder or the image border (open-ended). With ``box`` (y0, y1,
+        x0, x1, the newly taken cells) only the columns and rows through it are updated."""
+        if box is None:
+            out = [[np.zeros((hh, ww), itype) for _ in range(4)] for _ in range(2)]
+            cols, rows = slice(0, ww), slice(0, hh)
+        else:
+            out = runs[0]
+            cols, rows = slice(box[2], box[3]), slice(box[0], box[1])
+        for m, blocked in zip(out, (hardfree | (taken > 0), hardfree | (taken > 0) | (occoutP > 0))):
+            bc, yc = blocked[:, cols], yy[:, cols]
+            last_up = np.maximum.accumulate(np.where(bc, yc, -1), axis=0)
+            next_dn = np.minimum.accumulate(np.where(bc, yc, hh)[::-1], axis=0)[::-1]
+            m[0][:, cols] = yc - last_up
+            m[1][:, cols] = next_dn - yc
+            br, xr = blocked[rows], xx[rows]
+            last_lf = np.maximum.accumulate(np.where(br, xr, -1), axis=1)
+            next_rt = np.minimum.accumulate(np.where(br, xr, ww)[:, ::-1], axis=1)[:, ::-1]
+            m[2][rows] = xr - last_lf
+            m[3][rows] = next_rt - xr
         return out
 
     def sliver(runs, oi, y, x):
@@ -574,7 +585,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         placements.append({"opt": fi, "x": x - pad, "y": y - pad, "wx": wx, "wy": wy, "kind": kind,
                            "vis": vis, "support": support})
         I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
-        runs[0] = run_maps(taken)
+        runs[0] = run_maps(taken, (y, y + wy, x, x + wx))
         # only positions whose rectangle or band touches the new box change
         for oj, m in enumerate(maps):
             if m is None:
