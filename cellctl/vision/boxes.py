@@ -448,7 +448,10 @@ def _tile(R: _Raster, options, opts, face_areas):
 
     runs = [run_maps(taken)]
 
-    sides_off = lambda wx, wy: ((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0), (0, wx, wy, wx + bw))
+    def sides_off(wx, wy):
+        """Outline bands (dy0, dx0, dy1, dx1) of a wx x wy rectangle: -y, +y, -x, +x."""
+        return ((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0), (0, wx, wy, wx + bw))
+
     static = {}
 
     def static_terms(oi):
@@ -598,7 +601,7 @@ def _tile(R: _Raster, options, opts, face_areas):
                 continue
             # positions whose rectangle overlaps the new box by >= 20 % along both axes are
             # covered more than 3 % (taken only grows): refused for good, no need to rescore
-            ky, kx = int(math.ceil(0.2 * wyj)), int(math.ceil(0.2 * wxj))
+            ky, kx = math.ceil(0.2 * wyj), math.ceil(0.2 * wxj)
             iy0, iy1 = max(y0, y - wyj + ky), min(y1, y + wy - ky + 1)
             ix0, ix1 = max(x0, x - wxj + kx), min(x1, x + wx - kx + 1)
             if ky <= min(wy, wyj) and kx <= min(wx, wxj) and iy1 > iy0 and ix1 > ix0:
