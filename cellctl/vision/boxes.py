@@ -533,6 +533,21 @@ def _tile(R: _Raster, options, opts, face_areas):
         crossed.append(cross_c | cross_r)
 
     phase_vis = [max(min_vis, 0.95)]
+
+    def full_map(oi):
+        """Score maps of one option over its whole range; positions seen less than the phase's
+        visibility (outside the bounding box of the others) score -1 without being evaluated."""
+        vis0 = static_terms(oi)[0]
+        seen = vis0 >= phase_vis[0]
+        ys, xs = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+        out = [np.full(vis0.shape, -1.0, np.float32), np.zeros(vis0.shape), np.zeros(vis0.shape, np.float32)]
+        if len(ys) and len(xs):
+            ya, xa = ranges[oi][0], ranges[oi][2]
+            y0, y1, x0, x1 = ys[0], ys[-1] + 1, xs[0], xs[-1] + 1
+            for arr, val in zip(out, scores(oi, I_tk, ya + y0, ya + y1, xa + x0, xa + x1)):
+                arr[y0:y1, x0:x1] = val
+        return out
+
     front = bool(opts.get("_front", False))
     I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
     maps = []
@@ -541,7 +556,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         if yb <= ya or xb <= xa:
             maps.append(None)
             continue
-        maps.append(list(scores(oi, I_tk, ya, yb, xa, xb)))
+        maps.append(full_map(oi))
     for _ in range(400):
         # lazy greedy: the sliver penalty only lowers a score, so evaluate it on the best first
         c_sc, c_oi, c_j = [], [], []
@@ -579,7 +594,7 @@ def _tile(R: _Raster, options, opts, face_areas):
                 for oi in range(len(options)):
                     ya, yb, xa, xb = ranges[oi]
                     if maps[oi] is not None:
-                        maps[oi] = list(scores(oi, I_tk, ya, yb, xa, xb))
+                        maps[oi] = full_map(oi)
                 continue
             break
         _, oi, y, x, vis, support = best
