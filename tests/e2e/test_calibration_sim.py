@@ -82,3 +82,51 @@ def test_eye_to_hand_calibration_in_the_simulated_cell(tmp_path):
     assert p.returncode == 0, p.stderr
     from cellctl.calibration.store import load_calibration
     assert load_calibration(tmp_path / "cal.yaml").is_valid_for(cfg.cameras["overhead"].serial, mode="eye-to-hand")
+
+
+def test_eye_in_hand_calibration_in_the_simulated_cell(tmp_path):
+    """Camera on the tool, board lying on the pallet: T_tool_camera recovered over the real protocols."""
+    from tests_e2e_helpers import ensure_free_ur_host
+    host = "127.0.0.9"
+    ensure_free_ur_host(host)
+    T_base_board = [[1, 0, 0, 0.61], [0, -1, 0, 0.10], [0, 0, -1, -0.352], [0, 0, 0, 1]]   # printed side up
+    T_tool_camera = [[1, 0, 0, 0.0], [0, 1, 0, 0.06], [0, 0, 1, 0.0], [0, 0, 0, 1]]
+    cfg = load_config(None, [f"sim.ur.host={host}", f"robot.host={host}", f"sim.camera.host={host}",
+                             f"cameras.overhead.address={host}", "sim.world.boxes.layers=0",
+                             f"sim.world.board={json.dumps({'T_base_board': T_base_board})}",
+                             f"sim.camera.T_tool_camera={json.dumps(T_tool_camera)}"])
+    cell_yaml = tmp_path / "cell.yaml"
+    cell_yaml.write_text(dump_config(cfg))
+    board = tmp_path / "board.yaml"
+    board.write_text(yaml.safe_dump(BOARD))
+    sim = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "--config", str(cell_yaml)],
+                           stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        for line in sim.stdout:
+            if line.startswith("simulated cell running"):
+                break
+        else:
+            raise AssertionError("simulated cell did not start")
+        # rough guesses: board about 1 cm off, camera mount 1 cm off
+        p = cli("calibrate", "plan", "--mode", "eye-in-hand", "--config", str(cell_yaml), "--count", "8",
+                "--board", str(board), "--board-pose", json.dumps([[1, 0, 0, 0.62], [0, -1, 0, 0.09],
+                                                                   [0, 0, -1, -0.35], [0, 0, 0, 1]]),
+                "--camera-mount", "0,0.05,0,0,0,0", "--distance", "0.4", "0.55",
+                "--output", str(tmp_path / "poses.json"))
+        assert p.returncode == 0, p.stderr
+        p = cli("calibrate", "collect", "--config", str(cell_yaml), "--poses", str(tmp_path / "poses.json"),
+                "--board", str(board), "--out", str(tmp_path / "ds"), "--speed", "0.5")
+        assert p.returncode == 0, p.stderr
+        p = cli("calibrate", "handeye", "--dataset", str(tmp_path / "ds"), "--mode", "eye-in-hand", "--json")
+        assert p.returncode == 0, p.stderr
+        res = json.loads(p.stdout)
+    finally:
+        sim.terminate()
+        sim.wait(30)
+    T, truth = np.asarray(res["T_tool_camera"]), np.asarray(T_tool_camera, dtype=float)
+    dt_mm = float(np.linalg.norm(T[:3, 3] - truth[:3, 3]) * 1000)
+    dr_deg = float(np.degrees(rotation_angle(T[:3, :3], truth[:3, :3])))
+    print(f"sim eye-in-hand: {dt_mm:.2f} mm, {dr_deg:.3f} deg from the true mount")
+    assert dt_mm < 2.0 and dr_deg < 0.2
+    Tb = np.asarray(res["T_base_target"])
+    assert np.linalg.norm(Tb[:3, 3] - np.asarray(T_base_board)[:3, 3]) < 0.003
