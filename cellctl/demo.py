@@ -20,18 +20,12 @@ import numpy as np
 
 from cellctl.bus import BusClient, free_tcp_port
 from cellctl.config import load_config
+from cellctl.simcell import ur_ports_free
 
-UR_PORTS = (30004, 29999, 30003)
-
-
-def _free(host: str, ports) -> bool:
-    for port in ports:
-        with socket.socket() as s:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                s.bind((host, port))
-            except OSError:
-                return False
+def _free(host: str) -> bool:
+    """The UR ports and the GigE Vision control port (UDP 3956) are free on ``host``."""
+    if not ur_ports_free(host):
+        return False
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
         try:
             u.bind((host, 3956))
@@ -43,7 +37,7 @@ def _free(host: str, ports) -> bool:
 def pick_host(preferred: str) -> str:
     """The configured loopback address, or another free 127.0.0.x when another cell uses it."""
     for host in [preferred] + [f"127.0.0.{i}" for i in range(70, 90)]:
-        if _free(host, UR_PORTS):
+        if _free(host):
             return host
     raise SystemExit("demo: no free loopback address for the simulated UR controller and camera")
 

@@ -22,6 +22,22 @@ class SimError(RuntimeError):
     pass
 
 
+UR_PORTS = (30004, 29999, 30003)     # fixed in ur-rtde: RTDE, dashboard, script
+
+
+def ur_ports_free(host: str) -> bool:
+    """True when the fixed UR ports on ``host`` can be bound (no other fake or robot uses them)."""
+    import socket
+    for port in UR_PORTS:
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((host, port))
+            except OSError:
+                return False
+    return True
+
+
 def ensure_loopback_address(host: str) -> None:
     """The fake GigE Vision camera binds an address of a local interface: add host/32 to lo when
     it is a 127.x address that is missing (needs root). Raises SimError when it cannot."""

@@ -86,3 +86,15 @@ class Gripper(Lifecycle, Protocol):
     def grip(self, *, force: float | None = None) -> GripResult: ...
 
     def holding(self) -> bool: ...
+
+
+class ShutdownViaCleanup:
+    """Lifecycle mixin for drivers whose shutdown is their cleanup(): runs it, never raises,
+    and leaves ``_state`` at "shutdown"."""
+
+    def shutdown(self) -> None:
+        try:
+            self.cleanup()
+        except Exception:  # shutdown never raises
+            pass
+        self._state = "shutdown"

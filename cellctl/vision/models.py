@@ -195,47 +195,48 @@ class ModelLibrary:
                  normal_radius: float | None = None):
         """register.Features of a template at ``voxel`` (metres), cached on disk for mesh templates."""
         from cellctl.vision.io import to_o3d
-        from cellctl.vision.register import Features, prepare_features
+        from cellctl.vision.register import prepare_features
 
         fr = feature_radius or 5.0 * voxel
         nr = normal_radius or 2.0 * voxel
         key = hashlib.sha256(f"{template.key}|f|{voxel:.9g}|{fr:.9g}|{nr:.9g}".encode()).hexdigest()[:32]
+
+        def compute():
+            has_n = len(template.normals) == len(template.points)
+            src = to_o3d(template.points, template.normals if has_n else None)
+            return prepare_features(src, voxel, normal_radius=nr, feature_radius=fr,
+                                    orient="keep" if has_n and template.is_complete else "auto")
+        return self._cached_features(key, template, voxel, compute)
+
+    def _cached_features(self, key: str, template: Template, voxel: float, compute):
+        """Features under ``key``: from memory, else from the disk cache (complete templates with
+        a key only), else ``compute()`` and store them."""
+        from cellctl.vision.io import to_o3d
+        from cellctl.vision.register import Features
+
         if key in self._mem:
             return self._mem[key]
-        z = self._load(key) if template.is_complete and template.key else None
+        cacheable = template.is_complete and template.key
+        z = self._load(key) if cacheable else None
         if z is not None:
             f = Features(pcd=to_o3d(z["points"], z["normals"]), fpfh=z["fpfh"], voxel=voxel)
         else:
-            has_n = len(template.normals) == len(template.points)
-            src = to_o3d(template.points, template.normals if has_n else None)
-            f = prepare_features(src, voxel, normal_radius=nr, feature_radius=fr,
-                                 orient="keep" if has_n and template.is_complete else "auto")
-            if template.is_complete and template.key:
+            f = compute()
+            if cacheable:
                 self._store(key, points=np.asarray(f.pcd.points), normals=np.asarray(f.pcd.normals), fpfh=f.fpfh)
         self._mem[key] = f
         return f
-
 
     def view_features(self, template: Template, voxel: float, n_views: int = 16, *,
                       feature_radius: float | None = None):
         """register.multiview_features of a complete template at ``voxel`` (metres) from
         ``n_views`` directions (FPFH per simulated camera view), cached on disk like ``features``."""
-        from cellctl.vision.io import to_o3d
-        from cellctl.vision.register import Features, multiview_features
+        from cellctl.vision.register import multiview_features
 
         fr = feature_radius or 5.0 * voxel
         key = hashlib.sha256(f"{template.key}|mv|{voxel:.9g}|{fr:.9g}|{int(n_views)}".encode()).hexdigest()[:32]
-        if key in self._mem:
-            return self._mem[key]
-        z = self._load(key) if template.is_complete and template.key else None
-        if z is not None:
-            f = Features(pcd=to_o3d(z["points"], z["normals"]), fpfh=z["fpfh"], voxel=voxel)
-        else:
-            f = multiview_features(template.points, template.normals, voxel, n_views=n_views, feature_radius=fr)
-            if template.is_complete and template.key:
-                self._store(key, points=np.asarray(f.pcd.points), normals=np.asarray(f.pcd.normals), fpfh=f.fpfh)
-        self._mem[key] = f
-        return f
+        return self._cached_features(key, template, voxel, lambda: multiview_features(
+            template.points, template.normals, voxel, n_views=n_views, feature_radius=fr))
 
 # ---------------------------------------------------------------- CAD-like parts (metres)
 def _merge(meshes):

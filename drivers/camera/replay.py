@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cellctl.drivers.base import ShutdownViaCleanup
 from cellctl.errors import DeviceFault, DeviceUnavailable
 from cellctl.frame import Frame, Intrinsics, depth_to_points
 from cellctl.frameio import (FrameIOError, fit_pinhole, read_depth_png, read_extrinsics, read_intrinsics,
@@ -21,7 +22,7 @@ from cellctl.frameio import (FrameIOError, fit_pinhole, read_depth_png, read_ext
 log = logging.getLogger(__name__)
 
 
-class ReplayCamera:
+class ReplayCamera(ShutdownViaCleanup):
     """Camera over a directory of recorded frames.
 
     ``cfg``: cellctl.config.ReplayConfig. ``configure()`` scans the directory and reads the first
@@ -93,13 +94,6 @@ class ReplayCamera:
         self._active = False
         self._frames = []
         self._state = "unconfigured"
-
-    def shutdown(self) -> None:
-        try:
-            self.cleanup()
-        except Exception:  # shutdown never raises
-            pass
-        self._state = "shutdown"
 
     def status(self) -> dict:
         return {"name": self.name, "type": "replay", "state": self._state, "path": str(self.path),

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cellctl.drivers.base import ShutdownViaCleanup
 from cellctl.errors import DeviceFault, DeviceUnavailable
 from cellctl.frame import Frame, Intrinsics
 from cellctl.frameio import fit_pinhole
@@ -201,7 +202,7 @@ def _aravis():
     return Aravis
 
 
-class GenICam3DCamera:
+class GenICam3DCamera(ShutdownViaCleanup):
     """A GenICam 3D camera (structured light, stereo, laser) on GigE Vision through Aravis.
 
     ``cfg``: cellctl.config.GenICam3DConfig. The camera is found by ``address`` (direct), else
@@ -444,13 +445,6 @@ class GenICam3DCamera:
         self._dev = None
         self._cam = None
 
-    def shutdown(self) -> None:
-        try:
-            self.cleanup()
-        except Exception:  # shutdown never raises
-            pass
-        self._state = "shutdown"
-
     def status(self) -> dict:
         stats = {}
         if self._stream is not None:
@@ -546,7 +540,7 @@ class GenICam3DCamera:
 
 
 # ====================================================================== GenTL (harvesters)
-class GenTLCamera:
+class GenTLCamera(ShutdownViaCleanup):
     """Any GenTL producer (.cti) through harvesters.
 
     ``cfg``: cellctl.config.GenTLConfig. The device is chosen by ``serial`` or ``index``;
@@ -730,13 +724,6 @@ class GenTLCamera:
             except Exception:
                 pass
         self._ia = self._h = None
-
-    def shutdown(self) -> None:
-        try:
-            self.cleanup()
-        except Exception:  # shutdown never raises
-            pass
-        self._state = "shutdown"
 
     def status(self) -> dict:
         return {"name": self.name, "type": "gentl", "state": self._state, **self._info, "cti": self.cfg.cti,

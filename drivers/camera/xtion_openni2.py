@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+from cellctl.drivers.base import ShutdownViaCleanup
 from cellctl.errors import DeviceFault, DeviceUnavailable
 from cellctl.frame import Frame, Intrinsics, depth_to_points
 
@@ -42,7 +43,7 @@ def intrinsics_from_fov(width: int, height: int, hfov_rad: float, vfov_rad: floa
     return Intrinsics(width, height, fx, fy, (width - 1) / 2.0, (height - 1) / 2.0)
 
 
-class XtionCamera:
+class XtionCamera(ShutdownViaCleanup):
     """An OpenNI2 RGB-D camera (Asus Xtion, PrimeSense Carmine; OpenNI2's Dummy device for tests).
 
     ``cfg``: cellctl.config.XtionConfig. ``configure()`` opens ``uri`` (the first device when
@@ -235,13 +236,6 @@ class XtionCamera:
             except Exception:
                 pass
         self._dev = self._depth = self._color = None
-
-    def shutdown(self) -> None:
-        try:
-            self.cleanup()
-        except Exception:  # shutdown never raises
-            pass
-        self._state = "shutdown"
 
     def status(self) -> dict:
         return {"name": self.name, "type": "xtion_openni2", "state": self._state, **self._info,

@@ -1,7 +1,6 @@
 """Start the whole cell (`cellctl run`: daemon + simulated UR controller + ToF camera) on loopback."""
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -10,17 +9,7 @@ import time
 import pytest
 
 from cellctl.bus import BusClient, free_tcp_port
-
-
-def _ur_ports_free(host):
-    for port in (30004, 29999, 30003):
-        with socket.socket() as s:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                s.bind((host, port))
-            except OSError:
-                return False
-    return True
+from tests_e2e_helpers import ensure_free_ur_host
 
 
 class Cell:
@@ -36,8 +25,7 @@ class Cell:
         self.client = None
 
     def start(self, timeout=120):
-        if not _ur_ports_free(self.host):
-            pytest.skip(f"UR ports on {self.host} are taken by another process")
+        ensure_free_ur_host(self.host)
         cmd = [sys.executable, "-m", "cellctl", "run"]
         for o in self.overrides:
             cmd += ["--set", o]

@@ -2,6 +2,7 @@
 UR10 through them (ur_rtde) while the fake ToF camera (Aravis) images a ChArUco board carried by
 the tool, solve eye-to-hand, check the result against the camera's true mount, verify online on
 new poses, and hand the stored result to the config the daemon loads."""
+import contextlib
 import json
 import subprocess
 import sys
@@ -19,6 +20,23 @@ BOARD = {"type": "charuco", "squares_x": 7, "squares_y": 5, "square_length": 0.0
 T_TOOL_BOARD = [[1, 0, 0, -0.14], [0, 1, 0, -0.10], [0, 0, 1, 0.005], [0, 0, 0, 1]]
 
 
+@contextlib.contextmanager
+def running_sim(cell_yaml):
+    """`cellctl sim --config CELL` (fake UR controller + fake ToF camera) while the block runs."""
+    sim = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "--config", str(cell_yaml)],
+                           stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        for line in sim.stdout:
+            if line.startswith("simulated cell running"):
+                break
+        else:
+            raise AssertionError("simulated cell did not start")
+        yield sim
+    finally:
+        sim.terminate()
+        sim.wait(30)
+
+
 def cli(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "cellctl", *args], capture_output=True, text=True, timeout=timeout)
 
@@ -34,16 +52,9 @@ def test_eye_to_hand_calibration_in_the_simulated_cell(tmp_path):
     cell_yaml.write_text(dump_config(cfg))
     board = tmp_path / "board.yaml"
     board.write_text(yaml.safe_dump(BOARD))
-    sim = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "--config", str(cell_yaml)],
-                           stdout=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        for line in sim.stdout:
-            if line.startswith("simulated cell running"):
-                break
-        else:
-            raise AssertionError("simulated cell did not start")
+    with running_sim(cell_yaml):
         # the planner needs only rough guesses of the camera and board mounts
-        guess_cam = json.dumps((truth + np.diag([0, 0, 0, 0]) + np.array(
+        guess_cam = json.dumps((truth + np.array(
             [[0, 0, 0, 0.03], [0, 0, 0, -0.02], [0, 0, 0, 0.05], [0, 0, 0, 0]])).tolist())
         for name, seed, count in (("poses", 0, 8), ("verify_poses", 7, 4)):
             p = cli("calibrate", "plan", "--mode", "eye-to-hand", "--config", str(cell_yaml), "--count", str(count),
@@ -70,9 +81,6 @@ def test_eye_to_hand_calibration_in_the_simulated_cell(tmp_path):
         p = cli("calibrate", "verify", "--calibration", str(tmp_path / "cal.yaml"), "--config", str(cell_yaml),
                 "--poses", str(tmp_path / "verify_poses.json"), "--board", str(board), "--json")
         assert p.returncode == 0, p.stdout + p.stderr
-    finally:
-        sim.terminate()
-        sim.wait(30)
     # the stored result is what a cell config names; the daemon's check accepts it for this camera
     cell2 = tmp_path / "cell2.yaml"
     doc = yaml.safe_load(cell_yaml.read_text())
@@ -99,14 +107,7 @@ def test_eye_in_hand_calibration_in_the_simulated_cell(tmp_path):
     cell_yaml.write_text(dump_config(cfg))
     board = tmp_path / "board.yaml"
     board.write_text(yaml.safe_dump(BOARD))
-    sim = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "--config", str(cell_yaml)],
-                           stdout=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        for line in sim.stdout:
-            if line.startswith("simulated cell running"):
-                break
-        else:
-            raise AssertionError("simulated cell did not start")
+    with running_sim(cell_yaml):
         # rough guesses: board about 1 cm off, camera mount 1 cm off
         p = cli("calibrate", "plan", "--mode", "eye-in-hand", "--config", str(cell_yaml), "--count", "8",
                 "--board", str(board), "--board-pose", json.dumps([[1, 0, 0, 0.62], [0, -1, 0, 0.09],
@@ -120,9 +121,6 @@ def test_eye_in_hand_calibration_in_the_simulated_cell(tmp_path):
         p = cli("calibrate", "handeye", "--dataset", str(tmp_path / "ds"), "--mode", "eye-in-hand", "--json")
         assert p.returncode == 0, p.stderr
         res = json.loads(p.stdout)
-    finally:
-        sim.terminate()
-        sim.wait(30)
     T, truth = np.asarray(res["T_tool_camera"]), np.asarray(T_tool_camera, dtype=float)
     dt_mm = float(np.linalg.norm(T[:3, 3] - truth[:3, 3]) * 1000)
     dr_deg = float(np.degrees(rotation_angle(T[:3, :3], truth[:3, :3])))

@@ -5,7 +5,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 
 SMALL = ["sim.world.boxes.grid=[2, 1]", "sim.world.boxes.layers=1"]
 REQ = {"schema": 1, "type": "depalletize", "params": {"box_size": [0.40, 0.30, 0.25]}}
