@@ -435,6 +435,8 @@ def _tile(R: _Raster, options, opts, face_areas):
         sides = ((0, (y - 1, slice(x, x + wx)), comb_y), (1, (y + wy, slice(x, x + wx)), comb_y),
                  (2, (slice(y, y + wy), x - 1), comb_x), (3, (slice(y, y + wy), x + wx), comb_x))
         for k, ix, comb in sides:
+            if k == 0 and front:
+                continue      # front views: below a face may be its coplanar support (pallet deck, blocks)
             rh = _median(hard[k][ix])
             ra = _median(anyb[k][ix])
             if ra < rh - 2:
@@ -717,7 +719,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     s_c, t_c = s_lo + p["wx"] * g / 2, t_lo + p["wy"] * g / 2
     e1, e2, n, o = R.e1, R.e2, layer_n, R.o
     # raw on-plane pixels inside the rectangle's image footprint (plus a margin)
-    corners = np.array([o + (s_c + da * (a / 2 + 3 * g)) * e1 + (t_c + db * (b / 2 + 3 * g)) * e2
+    mg = (max(3, int(round(0.02 / g))) + 3) * g
+    corners = np.array([o + (s_c + da * (a / 2 + mg)) * e1 + (t_c + db * (b / 2 + mg)) * e2
                         for da in (-1, 1) for db in (-1, 1)])
     Zc = corners[:, 2]
     if np.any(Zc <= 0):
@@ -737,10 +740,46 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     Pz = Pz[on]
     if len(Pz) < 30:
         return None
+    # which sides are real edges (free band beyond them)? The band is searched up to 2 cm either
+    # side of the placed outline (greedy placements drift by a cell or two per box)
+    st = R.status
+    x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
+    front = bool(opts.get("_front", False))
+    def band_free(y0, y1, x0, x1, unk=False):
+        y0, y1, x0, x1 = max(0, y0), min(R.ny, y1), max(0, x0), min(R.nx, x1)
+        if y1 <= y0 or x1 <= x0:
+            return 0.0
+        blk = st[y0:y1, x0:x1]
+        return float(((blk == R.FREE) | ((blk == R.UNK) & unk)).mean())
+    kd = max(3, int(round(0.02 / g)))
+    # front views: no return beside or above a face (nothing behind the stack) is an edge too
+    bands = {"s-": lambda d: band_free(y, y + wy, x - 3 - d, x - d, front),
+             "s+": lambda d: band_free(y, y + wy, x + wx + d, x + wx + 3 + d, front),
+             "t-": lambda d: band_free(y - 3 - d, y - d, x, x + wx),
+             "t+": lambda d: band_free(y + wy + d, y + wy + 3 + d, x, x + wx, front)}
+    offs = {}
+    for key, fn in bands.items():
+        for d in sorted(range(-kd, kd + 1), key=lambda v: (abs(v), -v)):
+            if fn(d) >= 0.5:
+                offs[key] = d
+                break
+    # the point window: the nominal face around the placement, widened or cut to a found edge
+    s0, s1 = s_c - a / 2 - 1.5 * g, s_c + a / 2 + 1.5 * g
+    t0, t1 = t_c - b / 2 - 1.5 * g, t_c + b / 2 + 1.5 * g
+    def lim(d):
+        return d * g + (1.5 if d >= 0 else 0.5) * g
+    if "s-" in offs:
+        s0 = s_lo - lim(offs["s-"]) if offs["s-"] < 0 else min(s0, s_lo - lim(offs["s-"]))
+    if "s+" in offs:
+        s1 = s_lo + wx * g + lim(offs["s+"]) if offs["s+"] < 0 else max(s1, s_lo + wx * g + lim(offs["s+"]))
+    if "t-" in offs:
+        t0 = t_lo - lim(offs["t-"]) if offs["t-"] < 0 else min(t0, t_lo - lim(offs["t-"]))
+    if "t+" in offs:
+        t1 = t_lo + wy * g + lim(offs["t+"]) if offs["t+"] < 0 else max(t1, t_lo + wy * g + lim(offs["t+"]))
     rel = Pz - o
     s = rel @ e1
     t = rel @ e2
-    inside = (np.abs(s - s_c) <= a / 2 + 1.5 * g) & (np.abs(t - t_c) <= b / 2 + 1.5 * g)
+    inside = (s >= s0) & (s <= s1) & (t >= t0) & (t <= t1)
     # other placed rectangles (touching neighbours) are not part of this box
     for (os_c, ot_c, oa, ob) in taken_rects:
         inside &= ~((np.abs(s - os_c) < oa / 2 - 0.5 * g) & (np.abs(t - ot_c) < ob / 2 - 0.5 * g))
@@ -756,29 +795,31 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     if nb @ n < 0:
         nb, cb = -nb, -cb
     fp = float(np.median(Pin[:, 2])) / view.fx
-    # which sides are real edges (free band beyond them)?
-    st = R.status
-    x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
-    def band_free(y0, y1, x0, x1):
-        y0, y1, x0, x1 = max(0, y0), min(R.ny, y1), max(0, x0), min(R.nx, x1)
-        if y1 <= y0 or x1 <= x0:
-            return 0.0
-        blk = st[y0:y1, x0:x1]
-        return float((blk == R.FREE).mean())
-    sides = {"s-": band_free(y, y + wy, x - 3, x), "s+": band_free(y, y + wy, x + wx, x + wx + 3),
-             "t-": band_free(y - 3, y, x, x + wx), "t+": band_free(y + wy, y + wy + 3, x, x + wx)}
     edges = {}
     phis, wts = [], []
     # sides: along s (edge lines parallel to e2) and along t (parallel to e1)
     for key, side in (("s-", -1), ("s+", 1), ("t-", -1), ("t+", 1)):
-        if sides[key] < 0.5:
+        if key not in offs:
             continue
+        # only the stretches of the side where the band beyond sees free space (not where an
+        # occluder, a neighbour or the image border bounds it)
+        d = offs[key]
         if key[0] == "s":
-            sel = np.abs(t - t_c) <= 0.4 * b
+            xb0 = x - 3 - d if side < 0 else x + wx + d
+            blk = st[max(0, y):min(R.ny, y + wy), max(0, xb0):max(0, min(R.nx, xb0 + 3))]
+            row_ok = ((blk == R.FREE) | ((blk == R.UNK) & front)).sum(axis=1) >= 2
+            idx = np.floor((t - R.t0) / g).astype(np.int64) - max(0, y)
+            ok_t = row_ok[np.clip(idx, 0, len(row_ok) - 1)] if len(row_ok) else np.zeros(len(t), bool)
+            sel = (np.abs(t - t_c) <= 0.4 * b) & ok_t
             near = (s - s_c) * side > 0
             prof = _edge_profile(s[sel & near], t[sel & near], side, fp)
         else:
-            sel = np.abs(s - s_c) <= 0.4 * a
+            yb0 = y - 3 - d if side < 0 else y + wy + d
+            blk = st[max(0, yb0):max(0, min(R.ny, yb0 + 3)), max(0, x):min(R.nx, x + wx)]
+            col_ok = ((blk == R.FREE) | ((blk == R.UNK) & (front and side > 0))).sum(axis=0) >= 2
+            idx = np.floor((s - R.s0) / g).astype(np.int64) - max(0, x)
+            ok_s = col_ok[np.clip(idx, 0, len(col_ok) - 1)] if len(col_ok) else np.zeros(len(s), bool)
+            sel = (np.abs(s - s_c) <= 0.4 * a) & ok_s
             near = (t - t_c) * side > 0
             prof = _edge_profile(t[sel & near], s[sel & near], side, fp)
         if prof is None:
@@ -1056,7 +1097,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     for i, p in enumerate(placements):
         a, b, tag = faces[p["opt"]]
         others = rects[:i] + rects[i + 1:]
-        r = _refine_box(view, R, p, (a, b), n, tol_fn, o, others)
+        r = _refine_box(view, R, p, (a, b), n, tol_fn, dict(o, _front=(kind == "front")), others)
         if r is not None:
             meas.append(r)
             kept.append(p)
