@@ -745,21 +745,24 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     st = R.status
     x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
     front = bool(opts.get("_front", False))
-    def band_free(y0, y1, x0, x1, unk=False):
+    def band_free(y0, y1, x0, x1, unk=False, occ=False):
         y0, y1, x0, x1 = max(0, y0), min(R.ny, y1), max(0, x0), min(R.nx, x1)
         if y1 <= y0 or x1 <= x0:
             return 0.0
         blk = st[y0:y1, x0:x1]
-        return float(((blk == R.FREE) | ((blk == R.UNK) & unk)).mean())
+        return float(((blk == R.FREE) | ((blk == R.UNK) & unk) | ((blk == R.OCC) & occ)).mean())
     kd = max(3, int(round(0.02 / g)))
-    # front views: no return beside or above a face (nothing behind the stack) is an edge too
+    # front views: no return beside or above a face (nothing behind the stack) is an edge too, and
+    # so is something in front right below a face (the surface it stands on, seen from above)
     bands = {"s-": lambda d: band_free(y, y + wy, x - 3 - d, x - d, front),
              "s+": lambda d: band_free(y, y + wy, x + wx + d, x + wx + 3 + d, front),
-             "t-": lambda d: band_free(y - 3 - d, y - d, x, x + wx),
+             "t-": lambda d: band_free(y - 3 - d, y - d, x, x + wx, occ=front),
              "t+": lambda d: band_free(y + wy + d, y + wy + 3 + d, x, x + wx, front)}
     offs = {}
     for key, fn in bands.items():
-        for d in sorted(range(-kd, kd + 1), key=lambda v: (abs(v), -v)):
+        # front views: not outwards below a face (a coplanar support's lower edge is no box edge)
+        hi = 1 if front and key == "t-" else kd
+        for d in sorted(range(-kd, hi + 1), key=lambda v: (abs(v), -v)):
             if fn(d) >= 0.5:
                 offs[key] = d
                 break
@@ -816,7 +819,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
         else:
             yb0 = y - 3 - d if side < 0 else y + wy + d
             blk = st[max(0, yb0):max(0, min(R.ny, yb0 + 3)), max(0, x):min(R.nx, x + wx)]
-            col_ok = ((blk == R.FREE) | ((blk == R.UNK) & (front and side > 0))).sum(axis=0) >= 2
+            col_ok = ((blk == R.FREE) | ((blk == R.UNK) & (front and side > 0))
+                      | ((blk == R.OCC) & (front and side < 0))).sum(axis=0) >= 2
             idx = np.floor((s - R.s0) / g).astype(np.int64) - max(0, x)
             ok_s = col_ok[np.clip(idx, 0, len(col_ok) - 1)] if len(col_ok) else np.zeros(len(s), bool)
             sel = (np.abs(s - s_c) <= 0.4 * a) & ok_s
@@ -837,9 +841,10 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     return {"edges": edges, "phi": phi, "n": nb, "c": cb, "rms": rms, "fit": fit}
 
 
-def _solve_centres(placements, meas, faces, R):
+def _solve_centres(placements, meas, faces, R, front=False):
     """Least-squares face centres (s, t) of the boxes of one layer from measured edges, touching
-    neighbours (shared seams) and the raster positions."""
+    neighbours (shared seams) and the raster positions. ``front``: a wall of front faces, whose
+    rows stand on each other (no gap along the vertical axis t)."""
     n = len(placements)
     out = np.zeros((n, 2))
     tol_c = max(3, int(round(0.03 / R.g)))
@@ -889,7 +894,8 @@ def _solve_centres(placements, meas, faces, R):
             rows.append(row); rhs.append((ai + aj) / 2); wts.append(0.5)
         row = np.zeros(n + 1)
         row[n] = 1
-        rows.append(row); rhs.append(gap0); wts.append(0.2 if gaps else 0.05)
+        rows.append(row); rhs.append(0.0 if front and axis == 1 else gap0)
+        wts.append(100.0 if front and axis == 1 else (0.2 if gaps else 0.05))
         A = np.array(rows) * np.array(wts)[:, None]
         bvec = np.array(rhs) * np.array(wts)
         sol, *_ = np.linalg.lstsq(A, bvec, rcond=None)
@@ -1103,7 +1109,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             kept.append(p)
     if not kept:
         return []
-    centres = _solve_centres(kept, meas, faces, R)
+    centres = _solve_centres(kept, meas, faces, R, front=(kind == "front"))
     size_tol = o["size_tol"]
     for p, r, (s_c, t_c) in zip(kept, meas, centres):
         a, b, tag = faces[p["opt"]]
