@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -207,10 +208,11 @@ def main(argv=None) -> int:
     sets = [(n, g) for n, g in sets if any(w in n for w in wanted)]
     rows = []
     for set_name, gen in sets:
-        agg = {m: {"tp_s": 0, "tp_l": 0, "want": 0, "found": 0, "correct": 0, "t": [], "rot": [], "dist": []}
-               for m in methods}
+        agg = {m: {"tp_s": 0, "tp_l": 0, "want": 0, "found": 0, "correct": 0, "t": [], "cpu": [], "rot": [],
+                   "dist": []} for m in methods}
         for case_name, model, pts, vp, truth, vis in gen():
             for m in methods:
+                c0 = time.process_time()
                 if m == "ours":
                     found, dt = run_ours(model, pts, vp)
                 elif m == "ours+fpfh":
@@ -221,8 +223,10 @@ def main(argv=None) -> int:
                     found, dt = run_cv_ppf(model, pts, vp, len(truth))
                 else:
                     raise SystemExit(f"unknown method {m}")
+                cpu = time.process_time() - c0
                 r = match(found, truth, model.centre, model.diameter, vis)
                 a = agg[m]
+                a["cpu"].append(cpu)
                 a["tp_s"] += r["tp_strict"]
                 a["tp_l"] += r["tp_loose"]
                 a["want"] += r["n_want"]
@@ -233,7 +237,8 @@ def main(argv=None) -> int:
                 a["dist"] += r["dist"]
                 print(f"{case_name:14s} {m:9s} n={len(truth):2d} found={r['n_found']:2d} "
                       f"strict={r['tp_strict']}/{r['n_want']} loose={r['tp_loose']}/{r['n_want']} fp={r['fp']} "
-                      f"{dt * 1000:.0f} ms", file=sys.stderr, flush=True)
+                      f"{dt * 1000:.0f} ms (cpu {cpu * 1000:.0f} ms) load {os.getloadavg()[0]:.1f}",
+                      file=sys.stderr, flush=True)
         for m in methods:
             a = agg[m]
             rows.append((set_name, m, len(a["t"]), a["want"],
@@ -241,14 +246,22 @@ def main(argv=None) -> int:
                          a["correct"] / max(a["found"], 1) if a["found"] else float("nan"),
                          float(np.median(a["rot"])) if a["rot"] else float("nan"),
                          float(np.median(a["dist"])) * 100 if a["dist"] else float("nan"),
-                         float(np.median(a["t"])) * 1000))
+                         float(np.median(a["t"])) * 1000, float(np.median(a["cpu"])) * 1000))
     hdr = ("| scenes | method | n scenes | instances >=50% visible | recall strict (2 deg, 1% d) | recall loose "
-           "(5 deg, 5% d) | precision (loose) | median rot err (deg) | median pos err (% d) | median time (ms) |")
-    lines = [hdr, "|" + "---|" * 10]
+           "(5 deg, 5% d) | precision (loose) | median rot err (deg) | median pos err (% d) | median time (ms) | "
+           "median CPU (ms) |")
+    lines = [hdr, "|" + "---|" * 11]
     for r in rows:
         lines.append(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.1%} | {r[5]:.1%} | {r[6]:.1%} | {r[7]:.2f} | "
-                     f"{r[8]:.2f} | {r[9]:.0f} |")
-    # ratio of our time to the baseline on the same scenes
+                     f"{r[8]:.2f} | {r[9]:.0f} | {r[10]:.0f} |")
+    for m in methods:
+        if m != "ours" and "ours" in methods:
+            t_o = [r[9] for r in rows if r[1] == "ours"]
+            t_m = [r[9] for r in rows if r[1] == m]
+            lines.append(f"\nmedian time ours / {m} per set: "
+                         + ", ".join(f"{a / b:.2f}" for a, b in zip(t_o, t_m)))
+    la = os.getloadavg()
+    lines.append(f"\nload average at the end: {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (2 cores shared)")
     table = "\n".join(lines)
     print(table)
     if args.out:

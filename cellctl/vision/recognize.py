@@ -128,6 +128,7 @@ def prepare_model(points: np.ndarray | None = None, normals: np.ndarray | None =
         diam = hull_diameter(np.asarray(mesh.vertices))
         step = params.sample_step or params.sample_rel * diam
         n = int(np.clip(8 * area / (step / 2) ** 2, 2000, 200000))
+        o3d.utility.random.seed(params.seed)   # the same sample (and results) in every run
         pcd = mesh.sample_points_uniformly(number_of_points=n, use_triangle_normal=True)
     else:
         P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -415,35 +416,66 @@ def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarra
     return np.asarray(T)
 
 
-def _clutter(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float) -> float:
-    """Scene surface that continues smoothly past the placed model without being explained by it
-    (a model slid along a wall or a table), per explained scene point."""
+@dataclass(eq=False)
+class _Check:
+    """The terms of one pose's verification, kept so that the clutter term can be re-evaluated
+    when neighbouring instances are accepted (their surface then no longer counts as clutter)."""
+
+    fitness: float
+    vfrac: float                  # free-space violations per visible model point
+    evidence: float               # scale-down of a pose that shows only a sliver of the model
+    rmse: float
+    support: np.ndarray           # fine-scene indices explained (conflicts between instances)
+    explained: np.ndarray         # all_points indices explained (claimed once accepted)
+    loose: np.ndarray             # all_points indices of the ring around the model, not explained
+    smooth: np.ndarray            # per loose point: continues the explained surface smoothly
+
+    def clutter(self, claimed: np.ndarray | None = None) -> float:
+        """Share of the ring that continues the explained surface smoothly, ignoring ``claimed``
+        points (bool over all_points: explained by accepted instances)."""
+        loose, smooth = self.loose, self.smooth
+        if claimed is not None and len(loose):
+            free = ~claimed[loose]
+            loose, smooth = loose[free], smooth[free]
+        if len(self.explained) < 5 or len(loose) == 0:
+            return 0.0
+        return float(smooth.sum()) / max(len(loose), 0.25 * len(self.explained))
+
+    def base(self) -> float:
+        """The score without the clutter term (an upper bound of ``score``)."""
+        return max(0.0, self.fitness - 2.0 * self.vfrac) * self.evidence
+
+    def score(self, claimed: np.ndarray | None = None) -> float:
+        return max(0.0, self.fitness - 2.0 * self.vfrac - 1.5 * self.clutter(claimed)) * self.evidence
+
+
+_EMPTY = np.zeros(0, np.int64)
+
+
+def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float):
+    """Scene points (all_points indices) the placed model explains, the unexplained ring around
+    it, and which ring points continue the explained surface smoothly (a model slid along a wall
+    or a table, or the surface of a neighbouring instance)."""
     mt = cKDTree(P)
     c = P.mean(0)
     r = float(np.sqrt(((P - c) ** 2).sum(1).max())) + 2.0 * model.step
     cand = np.asarray(scene.all_tree.query_ball_point(c, r=r), dtype=np.int64)
     if len(cand) == 0:
-        return 0.0
+        return _EMPTY, _EMPTY, np.zeros(0, bool)
     dm, _ = mt.query(scene.all_points[cand], k=1, distance_upper_bound=2.0 * model.step)
-    cand = cand[dm < np.inf]
-    if len(cand) == 0:
-        return 0.0
-    dm, _ = mt.query(scene.all_points[cand], k=1)
+    near = dm < np.inf
+    cand, dm = cand[near], dm[near]
     explained = cand[dm < thr]
     loose = cand[dm >= 1.5 * thr]
-    if scene.claimed is not None:
-        # surface explained by another instance (parts side by side) is not clutter
-        loose = loose[~scene.claimed[loose]]
     if len(explained) < 5 or len(loose) == 0:
-        return 0.0
+        return explained, loose, np.zeros(len(loose), bool)
     et = cKDTree(scene.all_points[explained])
     _, j = et.query(scene.all_points[loose], k=1)
     e = explained[j]
     n_e = scene.all_normals[e]
     parallel = np.abs(np.einsum("ij,ij->i", n_e, scene.all_normals[loose])) > 0.9
     in_plane = np.abs(np.einsum("ij,ij->i", n_e, scene.all_points[loose] - scene.all_points[e])) < thr
-    # share of the surrounding ring that is a smooth continuation of the explained surface
-    return float((parallel & in_plane).sum()) / max(len(loose), 0.25 * len(explained))
+    return explained, loose, parallel & in_plane
 
 
 def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
@@ -467,8 +499,9 @@ def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> n
     return Tn
 
 
-def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
-    """Explained visible surface, free-space violations and supporting scene points of a pose."""
+def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> _Check:
+    """Explained visible surface, free-space violations, clutter ring and supporting scene points
+    of a pose."""
     P = model.dense @ T[:3, :3].T + T[:3, 3]
     thr = 0.75 * model.step
     if scene.zbuf is not None:
@@ -496,20 +529,146 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
         zs, rr = np.full(len(P), np.inf), np.zeros(len(P))
     nvis = int(vis.sum())
     if nvis < 5:
-        return 0.0, 0.0, 0.0, 0.0, np.zeros(0, np.int64)
+        return _Check(0.0, 0.0, 0.0, 0.0, _EMPTY, _EMPTY, _EMPTY, np.zeros(0, bool))
     d, nn = scene.fine_tree.query(P[vis], k=1, distance_upper_bound=thr)
     sup = d < thr
     viol = (~sup) & np.isfinite(zs[vis]) & (rr[vis] < zs[vis] - 2 * thr)
-    fitness = float(sup.mean())
-    vfrac = float(viol.mean())
-    clutter = _clutter(model, scene, P, thr)
     # a pose that shows only a sliver of the model is weak evidence however well it fits
     evidence = min(1.0, nvis / (0.5 * model.view_fraction * len(P)))
-    score = max(0.0, fitness - 2.0 * vfrac - 1.5 * clutter) * evidence
-    log.debug("verify: fitness %.3f violations %.3f clutter %.3f evidence %.3f -> %.3f",
-              fitness, vfrac, clutter, evidence, score)
     rmse = float(np.sqrt(np.mean(d[sup] ** 2))) if sup.any() else 0.0
-    return score, fitness, rmse, vfrac, np.unique(nn[sup])
+    explained, loose, smooth = _ring(model, scene, P, thr)
+    chk = _Check(float(sup.mean()), float(viol.mean()), evidence, rmse, np.unique(nn[sup]),
+                 explained, loose, smooth)
+    log.debug("verify: fitness %.3f violations %.3f clutter %.3f evidence %.3f -> %.3f",
+              chk.fitness, chk.vfrac, chk.clutter(scene.claimed), evidence, chk.score(scene.claimed))
+    return chk
+
+
+@dataclass(eq=False)
+class _Candidate:
+    """A refined hypothesis with its verification (pool shared by all search rounds)."""
+
+    T: np.ndarray
+    method: str
+    chk: _Check
+    centre: np.ndarray
+
+
+class _Selection:
+    """Greedy, conflict-aware choice of instances from the candidate pool: the scene points of
+    accepted instances count as explained when the others' clutter term is evaluated, so a true
+    instance lying against another is not penalised for its neighbour's surface."""
+
+    def __init__(self, model: PreparedModel, scene: PreparedScene, params: RecognitionParams, limit: int):
+        self.model, self.scene, self.params, self.limit = model, scene, params, limit
+        self.claimed_fine = np.zeros(len(scene.fine), dtype=bool)
+        self.claimed = np.zeros(len(scene.all_points), dtype=bool)
+        self.accepted: list[_Candidate] = []
+
+    def conflicts(self, c: _Candidate, others) -> bool:
+        """Same instance as one of ``others``: its explained points already 30% claimed, or its
+        centre within 15% of the diameter (also merges the equivalent poses of symmetric parts)."""
+        for o in others:
+            if np.linalg.norm(c.centre - o.centre) < 0.15 * self.model.diameter:
+                return True
+        sup = c.chk.support
+        return len(sup) == 0 or bool(self.claimed_fine[sup].mean() > 0.3)
+
+    def _pair_conflict(self, a: _Candidate, b: _Candidate) -> bool:
+        if np.linalg.norm(a.centre - b.centre) < 0.15 * self.model.diameter:
+            return True
+        shared = np.intersect1d(a.chk.support, b.chk.support, assume_unique=True)
+        return len(shared) > 0.3 * min(len(a.chk.support), len(b.chk.support))
+
+    def accept(self, c: _Candidate):
+        self.accepted.append(c)
+        self.claimed_fine[c.chk.support] = True
+        self.claimed[c.chk.explained] = True
+
+    def run(self, pool: list[_Candidate]) -> list[_Candidate]:
+        """Accept instances from ``pool`` until none passes; returns the newly accepted.
+
+        When no candidate passes on the claims so far, the one that passes once the surface of
+        the other compatible candidates counts as explained is accepted tentatively (parts lying
+        against each other, all still unexplained); ``prune`` later keeps it only when the
+        instances actually accepted explain its surroundings."""
+        ms = self.params.min_score
+        new = []
+        while len(self.accepted) < self.limit:
+            free = [c for c in pool if c not in self.accepted and not self.conflicts(c, self.accepted)]
+            scored = [(c.chk.score(self.claimed), c) for c in free]
+            scored = [x for x in scored if x[0] >= ms]
+            if not scored:
+                scored = self._optimistic(free)
+            if not scored:
+                break
+            c = max(scored, key=lambda x: x[0])[1]
+            self.accept(c)
+            new.append(c)
+        return new
+
+    def _optimistic(self, free: list[_Candidate]):
+        """(score, candidate) of blocked candidates scored with the surface of every other free
+        candidate that is not the same instance counted as explained."""
+        ms = self.params.min_score
+        blocked = sorted((c for c in free if c.chk.base() >= ms), key=lambda c: -c.chk.base())[:30]
+        out = []
+        for a in blocked:
+            m = self.claimed.copy()
+            for b in free:
+                if b is not a and not self._pair_conflict(a, b):
+                    m[b.chk.explained] = True
+            s = a.chk.score(m)
+            if s >= ms:
+                out.append((s, a))
+        return out
+
+    def scores(self, pool: list[_Candidate]) -> list[float]:
+        """Score of each accepted instance when the surface of the other accepted instances, and
+        of pool candidates that are neither one of them nor the instance itself (other plausible
+        objects), counts as explained."""
+        free = [c for c in pool if c not in self.accepted and not self.conflicts(c, self.accepted)]
+        out = []
+        for k, a in enumerate(self.accepted):
+            m = self.claimed_except(k)
+            for b in free:
+                if not self._pair_conflict(a, b):
+                    m[b.chk.explained] = True
+            out.append(a.chk.score(m))
+        return out
+
+    def prune(self, pool: list[_Candidate]) -> list[float]:
+        """Drop, weakest first, accepted instances that fail on ``scores``; returns the scores of
+        those kept."""
+        while True:
+            scores = self.scores(pool)
+            bad = [k for k, s in enumerate(scores) if s < self.params.min_score]
+            if not bad:
+                return scores
+            self.accepted.pop(min(bad, key=lambda k: scores[k]))
+            self.reclaim()
+
+    def reclaim(self):
+        """Recompute the claims from the accepted instances' current poses."""
+        self.claimed_fine[:] = False
+        self.claimed[:] = False
+        for a in self.accepted:
+            self.claimed_fine[a.chk.support] = True
+            self.claimed[a.chk.explained] = True
+
+    def claimed_except(self, k: int) -> np.ndarray:
+        """all_points explained by the accepted instances other than the k-th."""
+        m = np.zeros(len(self.scene.all_points), dtype=bool)
+        for j, c in enumerate(self.accepted):
+            if j != k:
+                m[c.chk.explained] = True
+        return m
+
+
+def _same_pose(model: PreparedModel, T: np.ndarray, U: np.ndarray, dist: float, angle_deg: float) -> bool:
+    c = np.linalg.norm(T[:3, :3] @ model.centre + T[:3, 3] - U[:3, :3] @ model.centre - U[:3, 3])
+    cos = (np.trace(T[:3, :3].T @ U[:3, :3]) - 1) / 2
+    return bool(c < dist * model.diameter and cos > np.cos(np.radians(angle_deg)))
 
 
 def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
@@ -530,9 +689,11 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     gen = {"ppf": _hypotheses_ppf, "fpfh": _hypotheses_fpfh, "shot": _hypotheses_shot}
     scene.claimed = None
     limit = max_instances if max_instances is not None else params.max_instances
-    claimed = np.zeros(len(scene.fine), dtype=bool)
-    centres: list[np.ndarray] = []
-    out: list[Instance] = []
+    sel = _Selection(model, scene, params, limit)
+    pool: list[_Candidate] = []
+    refined: set[int] = set()      # ids of accepted candidates already given the fine ICP
+    seen: list[np.ndarray] = []    # every pose refined so far
+    tried: set[int] = set()        # ids of candidates given the fine ICP as rivals
     search = scene
     for rnd in range(max(1, params.rounds)):
         hyps = []
@@ -542,77 +703,89 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
             log.info("round %d %s: %d hypotheses in %.0f ms", rnd, m, len(h), 1000 * (time.perf_counter() - th))
             hyps.extend(h)
         tv = time.perf_counter()
-        verified = []
         for R, t, _, method in hyps:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R, t
-            if rnd and any(np.linalg.norm(R @ model.centre + t - c2) < 0.1 * model.diameter for c2 in centres):
+            c = R @ model.centre + t
+            if rnd and any(np.linalg.norm(c - a.centre) < 0.1 * model.diameter for a in sel.accepted):
                 continue   # an instance accepted in an earlier round
+            if rnd and any(_same_pose(model, T, U, 0.05, 5.0) for U in seen):
+                continue   # refined and verified in an earlier round already
             # cheap pre-check before ICP: some model points must land on the scene
             d, _ = scene.all_tree.query(model.points @ R.T + t, k=1, distance_upper_bound=1.5 * model.step)
             if np.mean(d < np.inf) < 0.08:
                 continue
             if params.icp:
                 T = _icp(model, search if len(search.points) >= 10 else scene, T)
-            score, fit, rmse, vfrac, support = _verify(model, scene, T)
-            if score >= params.min_score:
-                verified.append((Instance(T, score, fit, rmse, method, len(support), vfrac), support))
+            seen.append(T)
+            chk = _verify(model, scene, T)
+            if chk.base() >= params.min_score:
+                pool.append(_Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
         log.info("round %d: verified %d hypotheses in %.0f ms", rnd, len(hyps), 1000 * (time.perf_counter() - tv))
-        # greedy selection: best first, no two instances explaining the same scene points
-        verified.sort(key=lambda x: -x[0].score)
-        new = 0
-        rivals: dict[int, list] = {}
-        start = len(out)
-        for inst, sup in verified:
-            if len(out) >= limit:
-                break
-            if len(sup) == 0:
-                continue
-            c = inst.T_scene_model[:3, :3] @ model.centre + inst.T_scene_model[:3, 3]
-            if claimed[sup].mean() > 0.3 or any(np.linalg.norm(c - c2) < 0.15 * model.diameter for c2 in centres):
-                # a near-equal alternative of an instance accepted in this round (e.g. a flip of an
-                # almost symmetric part): decided after the fine refinement below
-                for j in range(start, len(out)):
-                    if (np.linalg.norm(c - centres[j]) < 0.5 * model.diameter
-                            and inst.score > out[j].score - 0.1):
-                        rivals.setdefault(j, []).append(inst)
-                        break
-                continue
-            claimed[sup] = True
-            centres.append(c)
-            out.append(inst)
-            new += 1
+        start = len(sel.accepted)
+        before = {id(c) for c in sel.accepted}
+        sel.run(pool)
         if params.icp:
-            for j, alts in rivals.items():
-                best = out[j]
-                for alt in [best] + alts[:3]:
-                    T = _refine_fine(model, scene, alt.T_scene_model)
-                    sc, fit, rmse, vf, sup = _verify(model, scene, T)
-                    if alt is best or sc > best.score:
-                        best = Instance(T, sc, fit, rmse, alt.method, len(sup), vf)
-                        best._refined = True  # type: ignore[attr-defined]
-                out[j] = best
-        if new == 0 or len(out) >= limit:
+            _decide_rivals(model, scene, sel, pool, refined, tried)
+        sel.prune(pool)
+        new = [c for c in sel.accepted if id(c) not in before]
+        if not new or len(sel.accepted) >= limit:
             break
         # next round searches what the instances found so far leave unexplained
-        placed = np.concatenate([model.dense @ i.T_scene_model[:3, :3].T + i.T_scene_model[:3, 3] for i in out])
-        dc, _ = cKDTree(placed).query(scene.all_points, k=1, distance_upper_bound=0.75 * model.step)
-        scene.claimed = dc < np.inf
-        d, _ = cKDTree(placed).query(search.points, k=1)
+        placed = np.concatenate([model.dense @ a.T[:3, :3].T + a.T[:3, 3] for a in sel.accepted])
+        ptree = cKDTree(placed)
+        d, _ = ptree.query(search.points, k=1)
         rest = d > 1.5 * model.step
         if rest.sum() < max(20, 0.1 * len(model.points)):
             break
         search = PreparedScene(points=search.points[rest], normals=search.normals[rest],
                                tree=cKDTree(search.points[rest]), fine=scene.fine, fine_tree=scene.fine_tree,
                                viewpoint=scene.viewpoint, zbuf=scene.zbuf, all_points=scene.all_points,
-                               all_normals=scene.all_normals, all_tree=scene.all_tree, claimed=scene.claimed)
+                               all_normals=scene.all_normals, all_tree=scene.all_tree)
+    acc = sel.accepted
     if params.icp:
-        for inst in out:
-            if getattr(inst, "_refined", False):
-                continue
-            inst.T_scene_model = _refine_fine(model, scene, inst.T_scene_model)
-            inst.score, inst.fitness, inst.rmse, inst.violations, sup = _verify(model, scene, inst.T_scene_model)
-            inst.support = len(sup)
-    out = sorted((i for i in out if i.score >= params.min_score), key=lambda x: -x.score)
+        for a in acc:
+            if id(a) not in refined:
+                a.T = _refine_fine(model, scene, a.T)
+                a.chk = _verify(model, scene, a.T)
+                a.centre = a.T[:3, :3] @ model.centre + a.T[:3, 3]
+    # final scores with the other instances' surface explained
+    sel.reclaim()
+    scores = sel.prune(pool)
+    out = [Instance(a.T, s, a.chk.fitness, a.chk.rmse, a.method, len(a.chk.support), a.chk.vfrac)
+           for a, s in zip(acc, scores)]
+    out.sort(key=lambda x: -x.score)
     log.info("recognize: %d instances in %.0f ms", len(out), 1000 * (time.perf_counter() - t0))
     return out
+
+
+def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
+                   refined: set[int], tried: set[int]):
+    """Near-equal alternatives of the accepted instances (a flip of an almost symmetric part, a
+    pose slid along a face) are re-decided after the fine refinement: the best-scoring pose is
+    kept. Each alternative is refined once; instances are refined once."""
+    for k in range(len(sel.accepted)):
+        best = sel.accepted[k]
+        claimed = sel.claimed_except(k)
+        ref_score = best.chk.score(claimed)
+        alts = [c for c in pool if id(c) not in tried and c is not best and c not in sel.accepted
+                and np.linalg.norm(c.centre - best.centre) < 0.5 * model.diameter
+                and sel._pair_conflict(c, best) and c.chk.score(claimed) > ref_score - 0.1]
+        if id(best) in refined and not alts:
+            continue
+        alts.sort(key=lambda c: -c.chk.score(claimed))
+        win, win_s = None, -1.0
+        for alt in [best] + alts[:3]:
+            tried.add(id(alt))
+            if id(alt) in refined:
+                T, chk = alt.T, alt.chk
+            else:
+                T = _refine_fine(model, scene, alt.T)
+                chk = _verify(model, scene, T)
+            s = chk.score(claimed)
+            if win is None or s > win_s:
+                win, win_s = _Candidate(T, alt.method, chk, T[:3, :3] @ model.centre + T[:3, 3]), s
+        sel.accepted[k] = win
+        refined.add(id(win))
+        tried.add(id(win))
+    sel.reclaim()   # the claims follow the refined poses
