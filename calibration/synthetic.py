@@ -16,6 +16,7 @@ from cellctl.geometry import inv_T, make_T
 
 from .dataset import write_board, write_intrinsics, write_sample
 from .plan import board_views
+from .refine import intr_vector, project
 from .targets import BoardSpec
 
 DEFAULT_BOARD = BoardSpec("charuco", 9, 6, 0.04, 0.03, "DICT_5X5_100")
@@ -29,6 +30,35 @@ class SyntheticTruth:
     Y: np.ndarray                 # T_base_target or T_tool_target
     intrinsics: Intrinsics
     names: list[str] = field(default_factory=list)
+    T_base_tool: list[np.ndarray] = field(default_factory=list)   # true (not the reported) robot poses
+    partial: list[str] = field(default_factory=list)              # samples whose board runs off the image
+
+
+def _partial_view(V: np.ndarray, board: BoardSpec, intr: Intrinsics, rng) -> np.ndarray:
+    """Shift the camera sideways (in its own frame, towards a random direction) until only 45-85 %
+    of the board's inner corners project inside the image. V: T_target_camera."""
+    P = board.corner_points()
+    k = intr_vector(intr)
+    keep = rng.uniform(0.45, 0.85)
+    a = rng.uniform(0, 2 * np.pi)
+    direction = np.array([np.cos(a), np.sin(a), 0.0])
+    z = float(np.linalg.norm(V[:3, 3] - board.center()))
+
+    def moved(step: float) -> np.ndarray:
+        out = V.copy()
+        out[:3, 3] = V[:3, 3] + V[:3, :3] @ (direction * step)
+        return out
+
+    def visible(step: float) -> float:
+        Tc = inv_T(moved(step))
+        uv = project(P @ Tc[:3, :3].T + Tc[:3, 3], k)
+        return float(np.mean((uv[:, 0] >= 10) & (uv[:, 0] < intr.width - 10) & (uv[:, 1] >= 10) & (uv[:, 1] < intr.height - 10)))
+
+    lo, hi = 0.0, z                            # camera shift in metres; visible(z) is 0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if visible(mid) > keep else (lo, mid)
+    return moved(lo)
 
 
 def _noisy(T: np.ndarray, rng, trans_m: float, rot_rad: float) -> np.ndarray:
@@ -40,12 +70,14 @@ def make_synthetic_dataset(root: str | Path, mode: str, *, n: int = 15, seed: in
                            board: BoardSpec = DEFAULT_BOARD, intr: Intrinsics = DEFAULT_INTRINSICS,
                            write_intrinsics_file: bool = True, robot_noise_mm: float = 0.1,
                            robot_noise_deg: float = 0.01, photographic: bool = True, distance=(0.45, 0.75),
-                           max_tilt_deg: float = 35.0, bad_samples: dict[int, str] | None = None) -> SyntheticTruth:
+                           max_tilt_deg: float = 35.0, partial_views: float = 0.3,
+                           bad_samples: dict[int, str] | None = None) -> SyntheticTruth:
     """Write a dataset in the project layout under ``root`` and return the truth.
 
     The reported robot poses carry robot_noise_mm / robot_noise_deg (1 sigma per axis) of
     repeatability noise. photographic: optical blur, sensor noise, uneven lighting and contrast
-    spread; views are partly outside the image when the view lands there. bad_samples: sample index ->
+    spread. partial_views: fraction of the samples whose camera is shifted sideways until only
+    45-85 % of the board's corners stay inside the image. bad_samples: sample index ->
     "blur" | "edge-on" | "no-board" to plant known bad samples.
     """
     rng = np.random.default_rng(seed)
@@ -64,8 +96,12 @@ def make_synthetic_dataset(root: str | Path, mode: str, *, n: int = 15, seed: in
     write_board(root, board)
     if write_intrinsics_file:
         write_intrinsics(root, intr)
-    names = []
+    names, true_poses, partial = [], [], []
+    prng = np.random.default_rng([seed, 1])         # own stream: the other draws do not depend on it
     for k, V in enumerate(views):
+        if prng.uniform() < partial_views and k not in bad:
+            V = _partial_view(V, board, intr, prng)
+            partial.append(f"s{k:02d}")
         if bad.get(k) == "edge-on":
             V = V @ make_T(rot([np.radians(78), 0, 0]))
             V[:3, 3] = board.center() - V[:3, 2] * 0.55
@@ -90,7 +126,8 @@ def make_synthetic_dataset(root: str | Path, mode: str, *, n: int = 15, seed: in
         name = f"s{k:02d}"
         write_sample(root, name, img, reported)
         names.append(name)
-    return SyntheticTruth(mode, X, Y, intr, names)
+        true_poses.append(T_base_tool)
+    return SyntheticTruth(mode, X, Y, intr, names, true_poses, partial)
 
 
 def transform_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
