@@ -843,10 +843,12 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
 
 def _solve_centres(placements, meas, faces, R, front=False):
     """Least-squares face centres (s, t) of the boxes of one layer from measured edges, touching
-    neighbours (shared seams) and the raster positions. ``front``: a wall of front faces, whose
+    neighbours (shared seams) and the raster positions -> (centres n x 2, per axis (touching pairs,
+    seam gap)). ``front``: a wall of front faces, whose
     rows stand on each other (no gap along the vertical axis t)."""
     n = len(placements)
     out = np.zeros((n, 2))
+    chains = []
     tol_c = max(3, int(round(0.03 / R.g)))
     for axis, (lo_key, hi_key) in enumerate((("s-", "s+"), ("t-", "t+"))):
         rows, rhs, wts = [], [], []
@@ -906,9 +908,50 @@ def _solve_centres(placements, meas, faces, R, front=False):
             A = np.vstack([A, row * 100.0])
             bvec = np.r_[bvec, 100.0 * float(np.clip(sol[n], 0.0, 0.012))]
             sol, *_ = np.linalg.lstsq(A, bvec, rcond=None)
+        chains.append((adj, float(sol[n])))
         sol = sol[:n]
         out[:, axis] = sol
-    return out
+    return out, chains
+
+
+def _bad_chains(placements, meas, faces, chains, size_tol):
+    """Indices of boxes in rows of seamless touching faces whose measured total extent (the outer
+    edges of the row's end faces) disagrees with the sum of the requested sizes (less the
+    shortfall of the layer's fully measured faces): one bigger box (or boxes of another size)
+    tiled by several requested faces."""
+    # real cartons look smaller than nominal (rounded, blurred edges): the shortfall of the faces
+    # of this layer whose two opposite edges are both measured, per face
+    short = []
+    for i, m in enumerate(meas):
+        for axis, (lo, hi) in enumerate((("s-", "s+"), ("t-", "t+"))):
+            if lo in m["edges"] and hi in m["edges"]:
+                a = faces[placements[i]["opt"]][axis]
+                short.append(float(np.clip(a - (m["edges"][hi] - m["edges"][lo]), 0.0, 0.08 * a)))
+    shrink = _median(np.array(short)) if short else 0.0
+    bad = set()
+    for axis, (adj, gap) in enumerate(chains):
+        lo_key, hi_key = ("s-", "s+") if axis == 0 else ("t-", "t+")
+        nxt, prv = {}, {}
+        for i, j in adj:
+            nxt.setdefault(i, []).append(j)
+            prv.setdefault(j, []).append(i)
+        for start in nxt:
+            if start in prv or len(nxt[start]) != 1:
+                continue
+            row = [start]
+            while row[-1] in nxt and len(nxt[row[-1]]) == 1 and len(prv.get(nxt[row[-1]][0], [])) == 1:
+                row.append(nxt[row[-1]][0])
+            if len(row) < 2 or row[-1] in nxt:
+                continue
+            e0, e1 = meas[row[0]]["edges"], meas[row[-1]]["edges"]
+            if lo_key not in e0 or hi_key not in e1:
+                continue
+            sizes = [faces[placements[i]["opt"]][axis] for i in row]
+            model = sum(sizes) + (len(row) - 1) * max(gap, 0.0) - len(row) * shrink
+            tol = (0.5 if short else 1.0) * size_tol + 0.04 * max(sizes)
+            if abs(e1[hi_key] - e0[lo_key] - model) > tol:
+                bad.update(row)
+    return bad
 
 
 # ----------------------------------------------------------------------------- main entry
@@ -1109,9 +1152,12 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             kept.append(p)
     if not kept:
         return []
-    centres = _solve_centres(kept, meas, faces, R, front=(kind == "front"))
+    centres, chains = _solve_centres(kept, meas, faces, R, front=(kind == "front"))
     size_tol = o["size_tol"]
-    for p, r, (s_c, t_c) in zip(kept, meas, centres):
+    bad = _bad_chains(kept, meas, faces, chains, size_tol)
+    for i, (p, r, (s_c, t_c)) in enumerate(zip(kept, meas, centres)):
+        if i in bad:
+            continue
         a, b, tag = faces[p["opt"]]
         e = r["edges"]
         # measured edge lengths must agree with the requested size
