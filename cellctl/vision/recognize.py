@@ -759,6 +759,24 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     return out
 
 
+def _shifted(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> _Candidate:
+    """The best of ICP restarts from ``c`` shifted by two sampling steps along the model's
+    principal axes: a pose that slid along a flat face (its free-space violations show it) is
+    pulled back where the coarse ICP stalled."""
+    if "axes" not in model._cache:
+        model._cache["axes"] = np.linalg.svd(model.points - model.centre, full_matrices=False)[2]
+    best, best_s = c, c.chk.base()
+    for ax in model._cache["axes"] @ c.T[:3, :3].T:
+        for sgn in (-2.0, 2.0):
+            T = c.T.copy()
+            T[:3, 3] += sgn * model.step * ax
+            T = _icp(model, scene, T)
+            chk = _verify(model, scene, T)
+            if chk.base() > best_s + 0.02:
+                best, best_s = _Candidate(T, c.method, chk, T[:3, :3] @ model.centre + T[:3, 3]), chk.base()
+    return best
+
+
 def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
                    refined: set[int], tried: set[int]):
     """Near-equal alternatives of the accepted instances (a flip of an almost symmetric part, a
@@ -774,8 +792,13 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
         if id(best) in refined and not alts:
             continue
         alts.sort(key=lambda c: -c.chk.score(claimed))
+        alts = alts[:3]
+        if best.chk.vfrac > 0.02 and id(best) not in refined:
+            moved = _shifted(model, scene, best)
+            if moved is not best:
+                alts.append(moved)
         win, win_s = None, -1.0
-        for alt in [best] + alts[:3]:
+        for alt in [best] + alts:
             tried.add(id(alt))
             if id(alt) in refined:
                 T, chk = alt.T, alt.chk
