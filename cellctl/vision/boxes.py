@@ -1090,7 +1090,8 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     o_pt = o_pt - (n @ o_pt - ly.c) * n
     zc = float(np.median(pts[:, 2]))
     fp = zc / view.fx
-    g = o["cell"] or float(np.clip(1.3 * fp, 0.003, 0.012))
+    side_min = min(min(f[0], f[1]) for f in faces)
+    g = o["cell"] or float(np.clip(max(1.3 * fp, side_min / 60), 0.003, 0.012))
     # in-plane basis
     if kind == "front":
         e2 = up - (up @ n) * n
