@@ -105,34 +105,31 @@ class _View:
         zm = cv2.medianBlur(z, 3)
         zm[~self.valid] = 0
         self.zm = zm
-        self.P = np.stack([self.rx * z, self.ry * z, z], axis=-1)
+        self.P = cv2.merge([self.rx * z, self.ry * z, z])
         # smoothed depth by normalised box filter, then normals from central differences
         k = 5 if self.w <= 800 else 7
         wv = self.valid.astype(np.float32)
         num = cv2.boxFilter(z, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         den = cv2.boxFilter(wv, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         zs = np.where(den > 0.7 * k * k, num / np.maximum(den, 1e-6), 0).astype(np.float32)
-        # central differences per component, normal = d/dy x d/dx (component-wise: no H x W x 3 temporaries)
+        # central differences per component (filter2D: -p[u-2] + p[u+2]), normal = d/dy x d/dx
         s = 2
-        dxs, dys = [], []
-        for comp in (self.rx * zs, self.ry * zs, zs):
-            dxc = np.zeros_like(comp)
-            dyc = np.zeros_like(comp)
-            dxc[:, s:-s] = comp[:, 2 * s:] - comp[:, :-2 * s]
-            dyc[s:-s, :] = comp[2 * s:, :] - comp[:-2 * s, :]
-            dxs.append(dxc)
-            dys.append(dyc)
-        n = np.stack([dys[1] * dxs[2] - dys[2] * dxs[1], dys[2] * dxs[0] - dys[0] * dxs[2],
-                      dys[0] * dxs[1] - dys[1] * dxs[0]], axis=-1)
-        nn = np.sqrt(np.einsum("ijk,ijk->ij", n, n))
+        kx = np.array([[-1, 0, 0, 0, 1]], np.float32)
+        comps = (self.rx * zs, self.ry * zs, zs)
+        dxs = [cv2.filter2D(c, -1, kx, borderType=cv2.BORDER_CONSTANT) for c in comps]
+        dys = [cv2.filter2D(c, -1, kx.T, borderType=cv2.BORDER_CONSTANT) for c in comps]
+        nx = dys[1] * dxs[2] - dys[2] * dxs[1]
+        ny = dys[2] * dxs[0] - dys[0] * dxs[2]
+        nz = dys[0] * dxs[1] - dys[1] * dxs[0]
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
         zp = zs > 0
         ok = zp & (nn > 1e-12)
         ok[:, :s] = ok[:, -s:] = False
         ok[:s, :] = ok[-s:, :] = False
         ok[:, s:-s] &= zp[:, 2 * s:] & zp[:, :-2 * s]
         ok[s:-s, :] &= zp[2 * s:, :] & zp[:-2 * s, :]
-        n /= np.maximum(nn, 1e-12)[..., None]
-        self.n = n.astype(np.float32, copy=False)
+        inv = 1.0 / np.maximum(nn, 1e-12)
+        self.n = cv2.merge([nx * inv, ny * inv, nz * inv])
         self.nvalid = ok
         # depth steps: local 3x3 range of the median depth above a noise-dependent threshold
         big = np.where(self.valid, zm, 1e3).astype(np.float32)
@@ -168,8 +165,9 @@ def _fit_plane(P, iters=2):
     for _ in range(iters + 1):
         Q = P[keep]
         m = Q.mean(axis=0)
-        _, _, vt = np.linalg.svd(Q - m, full_matrices=False)
-        n = vt[2]
+        D = Q - m
+        # normal: eigenvector of the smallest eigenvalue of the 3 x 3 scatter matrix
+        n = np.linalg.eigh(D.T @ D)[1][:, 0]
         r = (P - m) @ n
         mad = np.median(np.abs(r[keep])) + 1e-6
         new = np.abs(r) < max(3.0 * 1.4826 * mad, 0.002)
@@ -792,8 +790,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     # plane refit on the inner part (tilt)
     core = (np.abs(s - s_c) <= 0.4 * a) & (np.abs(t - t_c) <= 0.4 * b)
     Pc = Pin[core] if core.sum() >= 30 else Pin
-    if len(Pc) > 4000:
-        Pc = Pc[:: len(Pc) // 4000 + 1]
+    if len(Pc) > 1500:
+        Pc = Pc[:: len(Pc) // 1500 + 1]
     nb, cb, rms, _ = _fit_plane(Pc)
     if nb @ n < 0:
         nb, cb = -nb, -cb
