@@ -119,7 +119,7 @@ def build_model(points: np.ndarray, normals: np.ndarray, *, dist_step: float,
 
 def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx: np.ndarray, *,
          tree: cKDTree | None = None, peaks_per_ref: int = 2, max_pairs: int = 3_000_000,
-         max_bucket: int = 30, max_chunk: int = 32):
+         max_bucket: int = 30, max_chunk: int = 8):
     """Hough voting over (model reference, alpha) for each scene reference point.
 
     Returns (R, t, votes): candidate poses (K x 3 x 3, K x 3, p_scene = R p_model + t) and their
@@ -166,33 +166,36 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
         loc, d, key = loc[inside], d[inside], key[inside]
         c_all = ucount[key]
         hit = c_all > 0
-        loc, d, key = loc[hit], d[hit], key[hit]
+        loc, d, pos, c_all = loc[hit], d[hit], key[hit], c_all[hit]
         a_s = _alpha(R_s_all[start:stop][:, 1:3, :][loc], d).astype(np.float32)
-        pos = key
-        cnt = np.minimum(ucount[pos], max_bucket)
+        cnt = np.minimum(c_all, max_bucket)
         total = int(cnt.sum())
         stats_total[0] += total
         if total > max_pairs:
             # too many matches: keep a random subset of scene pairs
             rng = np.random.default_rng(start)
             sel = rng.random(len(cnt)) < max_pairs / total
-            loc, a_s, pos, cnt = loc[sel], a_s[sel], pos[sel], cnt[sel]
+            loc, a_s, pos, cnt, c_all = loc[sel], a_s[sel], pos[sel], cnt[sel], c_all[sel]
             total = int(cnt.sum())
         if total:
-            rep = np.repeat(np.arange(len(cnt)), cnt)
-            offs = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            # per-match arrays by np.repeat of the per-pair ones (cheaper than gathers by index)
+            offs = np.arange(total, dtype=np.int32)
+            offs -= np.repeat((np.cumsum(cnt) - cnt).astype(np.int32), cnt)
             # spread picks over large buckets instead of always the first entries
-            stride = np.maximum(ucount[pos] // cnt, 1)
-            entry = ustart[pos][rep] + offs * stride[rep]
-            wm = 1.0 / np.maximum(ucount[pos] / cnt, 1.0)
-            x = a_s[rep]
+            ucp = c_all
+            stride = np.maximum(ucp // cnt, 1).astype(np.int32)
+            offs *= np.repeat(stride, cnt)
+            entry = np.repeat(ustart[pos].astype(np.int32), cnt)
+            entry += offs
+            wm = 1.0 / np.maximum(ucp / cnt, 1.0)
+            x = np.repeat(a_s, cnt)
             x -= alpha32[entry]
             x *= a_scale
             ab = np.floor(x, out=x).astype(np.int32)
             ab %= A
             ab += ref_a[entry]
-            ab += (loc * cells).astype(np.int32)[rep]
-            w = wm[rep] if (wm < 1.0).any() else None
+            ab += np.repeat((loc * cells).astype(np.int32), cnt)
+            w = np.repeat(wm, cnt) if (wm < 1.0).any() else None
             acc = np.bincount(ab, weights=w, minlength=(stop - start) * cells).reshape(stop - start, cells)
             if peaks_per_ref == 1:
                 top = acc.argmax(axis=1)[:, None]
