@@ -743,25 +743,55 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     st = R.status
     x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
     front = bool(opts.get("_front", False))
-    def band_free(y0, y1, x0, x1, unk=False, occ=False):
-        y0, y1, x0, x1 = max(0, y0), min(R.ny, y1), max(0, x0), min(R.nx, x1)
-        if y1 <= y0 or x1 <= x0:
-            return 0.0
-        blk = st[y0:y1, x0:x1]
-        return float(((blk == R.FREE) | ((blk == R.UNK) & unk) | ((blk == R.OCC) & occ)).mean())
     kd = max(3, int(round(0.02 / g)))
-    # front views: no return beside or above a face (nothing behind the stack) is an edge too, and
-    # so is something in front right below a face (the surface it stands on, seen from above)
-    bands = {"s-": lambda d: band_free(y, y + wy, x - 3 - d, x - d, front),
-             "s+": lambda d: band_free(y, y + wy, x + wx + d, x + wx + 3 + d, front),
-             "t-": lambda d: band_free(y - 3 - d, y - d, x, x + wx, occ=front),
-             "t+": lambda d: band_free(y + wy + d, y + wy + 3 + d, x, x + wx, front)}
+    # cells that bound a side: free space; in front views also no return beside or above a face
+    # (nothing behind the stack), and something in front right below it (the surface it stands
+    # on, seen from above)
+    if getattr(R, "_bound_masks", None) is None or R._bound_masks[0] != front:
+        fr = st == R.FREE
+        R._bound_masks = (front, fr | (st == R.UNK) if front else fr, fr | (st == R.OCC) if front else fr)
+    _, m_side, m_below = R._bound_masks
+    masks = {"s-": m_side, "s+": m_side, "t-": m_below, "t+": m_side}
+
+    def band_counts(key, lo, hi):
+        """Bounding and total cell counts per line across the side, lines lo..hi-1 (outwards)."""
+        m = masks[key]
+        if key[0] == "s":
+            r0, r1 = max(0, y), min(R.ny, y + wy)
+            cl, ch = max(0, lo), min(R.nx, hi)
+            blk = m[r0:r1, cl:ch].sum(axis=0) if ch > cl and r1 > r0 else np.zeros(0)
+            tot = r1 - r0
+        else:
+            r0, r1 = max(0, x), min(R.nx, x + wx)
+            cl, ch = max(0, lo), min(R.ny, hi)
+            blk = m[cl:ch, r0:r1].sum(axis=1) if ch > cl and r1 > r0 else np.zeros(0)
+            tot = r1 - r0
+        cnt = np.zeros(hi - lo)
+        den = np.zeros(hi - lo)
+        if len(blk):
+            cnt[cl - lo:ch - lo] = blk
+            den[cl - lo:ch - lo] = max(tot, 0)
+        return cnt, den
+
     offs = {}
-    for key, fn in bands.items():
+    for key in ("s-", "s+", "t-", "t+"):
         # front views: not outwards below a face (a coplanar support's lower edge is no box edge)
         hi = 1 if front and key == "t-" else kd
+        if key == "s-":
+            lo_line, ref = x - 3 - kd, x      # band for offset d: lines [ref - 3 - d, ref - d)
+        elif key == "t-":
+            lo_line, ref = y - 3 - kd, y
+        elif key == "s+":
+            lo_line, ref = x + wx - kd, x + wx     # band for d: [ref + d, ref + d + 3)
+        else:
+            lo_line, ref = y + wy - kd, y + wy
+        cnt, den = band_counts(key, lo_line, lo_line + 2 * kd + 3)
+        c3 = np.convolve(cnt, np.ones(3), "valid")
+        d3 = np.convolve(den, np.ones(3), "valid")
+        frac = np.where(d3 > 0, c3 / np.maximum(d3, 1), 0.0)
         for d in sorted(range(-kd, hi + 1), key=lambda v: (abs(v), -v)):
-            if fn(d) >= 0.5:
+            start = (ref - 3 - d if key[1] == "-" else ref + d) - lo_line
+            if frac[start] >= 0.5:
                 offs[key] = d
                 break
     # the point window: the nominal face around the placement, widened or cut to a found edge
@@ -807,8 +837,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
         d = offs[key]
         if key[0] == "s":
             xb0 = x - 3 - d if side < 0 else x + wx + d
-            blk = st[max(0, y):min(R.ny, y + wy), max(0, xb0):max(0, min(R.nx, xb0 + 3))]
-            row_ok = ((blk == R.FREE) | ((blk == R.UNK) & front)).sum(axis=1) >= 2
+            blk = m_side[max(0, y):min(R.ny, y + wy), max(0, xb0):max(0, min(R.nx, xb0 + 3))]
+            row_ok = blk.sum(axis=1) >= 2
             idx = np.floor((t - R.t0) / g).astype(np.int64) - max(0, y)
             ok_t = row_ok[np.clip(idx, 0, len(row_ok) - 1)] if len(row_ok) else np.zeros(len(t), bool)
             sel = (np.abs(t - t_c) <= 0.4 * b) & ok_t
@@ -816,9 +846,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
             prof = _edge_profile(s[sel & near], t[sel & near], side, fp)
         else:
             yb0 = y - 3 - d if side < 0 else y + wy + d
-            blk = st[max(0, yb0):max(0, min(R.ny, yb0 + 3)), max(0, x):min(R.nx, x + wx)]
-            col_ok = ((blk == R.FREE) | ((blk == R.UNK) & (front and side > 0))
-                      | ((blk == R.OCC) & (front and side < 0))).sum(axis=0) >= 2
+            blk = masks[key][max(0, yb0):max(0, min(R.ny, yb0 + 3)), max(0, x):min(R.nx, x + wx)]
+            col_ok = blk.sum(axis=0) >= 2
             idx = np.floor((s - R.s0) / g).astype(np.int64) - max(0, x)
             ok_s = col_ok[np.clip(idx, 0, len(col_ok) - 1)] if len(col_ok) else np.zeros(len(s), bool)
             sel = (np.abs(s - s_c) <= 0.4 * a) & ok_s
