@@ -4,14 +4,17 @@ Photographic rendering (board texture through a distorted camera, optical blur, 
 uneven lighting, contrast spread, partial views), robot repeatability noise (0.1 mm / 0.01 deg
 by default), eye-in-hand and eye-to-hand, 12-25 samples, with and without given intrinsics.
 Prints the rotation / translation error of every OpenCV method and of the joint refinement,
-and the ratio of the refined translation error to the best OpenCV method's.
+and the ratio of the refined mean translation error to the best single OpenCV method's (the
+method with the lowest mean over the datasets), besides the harder per-dataset-best baseline;
+also the error the refinement's own covariance predicts, CPU and wall time and the load average.
 
-    .venv/bin/python bench/handeye.py [--datasets 8] [--small]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/handeye.py [--datasets 8] [--small] [--partial-views 0.3]
 """
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import tempfile
 import time
@@ -19,9 +22,36 @@ import time
 import numpy as np
 
 from cellctl.calibration.dataset import load_dataset
-from cellctl.calibration.handeye import calibrate_handeye, names_for
-from cellctl.calibration.synthetic import DEFAULT_INTRINSICS, make_synthetic_dataset, transform_error
+from cellctl.calibration.handeye import calibrate_handeye, motion, names_for, reprojection_rms, solve_opencv
+from cellctl.calibration.refine import refine_handeye
+from cellctl.calibration.synthetic import (DEFAULT_BOARD, DEFAULT_INTRINSICS, make_synthetic_dataset,
+                                           projected_observations, transform_error)
+from cellctl.calibration.targets import BoardObservation, Detection, board_pose
 from cellctl.frame import Intrinsics
+
+
+def solve_projected(mode: str, n: int, seed: int, intr: Intrinsics, args) -> tuple[dict, dict, int, int]:
+    """The same solvers on projected corners (no rendering): (errors per method, uncertainty,
+    samples, partial views). Initial guess for the refinement as in calibrate_handeye (the OpenCV
+    solution with the lowest reprojection error)."""
+    truth, samples = projected_observations(mode, n=n, seed=seed, intr=intr, pixel_noise=args.projected,
+                                            robot_noise_mm=args.robot_noise_mm, robot_noise_deg=args.robot_noise_deg,
+                                            partial_views=args.partial_views)
+    obs = []
+    for P, uv, _T in samples:
+        det = Detection(np.arange(len(P)), uv, P)
+        T, rms = board_pose(det, intr)
+        obs.append(BoardObservation(det, T, rms, 0.0))
+    M = [motion(T, mode) for _P, _uv, T in samples]
+    sols = solve_opencv(M, [o.T_cam_target for o in obs])
+    init = min(sols, key=lambda m: float(np.sqrt(np.mean(reprojection_rms(*sols[m], M, obs, intr) ** 2))))
+    ref = refine_handeye([P for P, _uv, _T in samples], [uv for _P, uv, _T in samples], [T for _P, _uv, T in samples],
+                         mode, *sols[init], intr, robot_sigma_mm=max(args.robot_noise_mm, 0.02),
+                         robot_sigma_deg=max(args.robot_noise_deg, 0.002))
+    errs = {m: transform_error(X, truth.X) for m, (X, _Y) in sols.items()}
+    errs["refined"] = transform_error(ref.X, truth.X)
+    _r, t = ref.sigma_X()
+    return errs, {"translation_mm_total": float(np.linalg.norm(t))}, len(samples), len(truth.partial)
 
 
 def main(argv=None) -> int:
@@ -31,42 +61,61 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--robot-noise-mm", type=float, default=0.1)
     ap.add_argument("--robot-noise-deg", type=float, default=0.01)
+    ap.add_argument("--partial-views", type=float, default=0.3,
+                    help="fraction of samples with the board partly outside the image")
+    ap.add_argument("--projected", type=float, default=None, metavar="PX",
+                    help="no rendering: corners by exact projection plus PX px (per coordinate) of Gaussian "
+                         "noise (fast; for many datasets, to see the methods' expected errors)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     intr = DEFAULT_INTRINSICS
     if args.small:
         intr = Intrinsics(640, 480, 575.0, 574.0, 322.0, 239.0, intr.dist)
     rows = []
-    t_all = time.time()
+    t_all, c_all = time.time(), time.process_time()
     for k in range(args.datasets):
         seed = args.seed + k
         rng = np.random.default_rng(seed)
         mode = ("eye-in-hand", "eye-to-hand")[k % 2]
         given = (k // 2) % 2 == 0
         n = int(rng.integers(12, 26))
+        if args.projected is not None:
+            c1 = time.process_time()
+            t1 = time.time()
+            errs, unc, used, partial = solve_projected(mode, n, seed, intr, args)
+            cv = {m: e for m, e in errs.items() if m != "refined"}
+            rows.append({"k": k, "mode": mode, "given": True, "n": n, "used": used, "errs": errs,
+                         "best": min(cv, key=lambda m: cv[m][1]), "unc": unc, "t_gen": 0.0,
+                         "t_cal": time.time() - t1, "c_cal": time.process_time() - c1, "partial": partial})
+            continue
         with tempfile.TemporaryDirectory() as d:
             t0 = time.time()
             truth = make_synthetic_dataset(d, mode, n=n, seed=seed, intr=intr, write_intrinsics_file=given,
-                                           robot_noise_mm=args.robot_noise_mm, robot_noise_deg=args.robot_noise_deg)
-            t1 = time.time()
+                                           robot_noise_mm=args.robot_noise_mm, robot_noise_deg=args.robot_noise_deg,
+                                           partial_views=args.partial_views)
+            t1, c1 = time.time(), time.process_time()
             he = calibrate_handeye(load_dataset(d), mode, robot_sigma_mm=max(args.robot_noise_mm, 0.02),
                                    robot_sigma_deg=max(args.robot_noise_deg, 0.002))
-            t2 = time.time()
+            t2, c2 = time.time(), time.process_time()
         xn = names_for(mode)[0]
         errs = {m: transform_error(np.asarray(v[xn]), truth.X) for m, v in he.per_method.items()}
         cv = {m: e for m, e in errs.items() if m != "refined"}
         best = min(cv, key=lambda m: cv[m][1])
         rows.append({"k": k, "mode": mode, "given": given, "n": n, "used": he.samples_used, "errs": errs,
-                     "best": best, "unc": he.uncertainty, "t_gen": t1 - t0, "t_cal": t2 - t1})
-        print(f"dataset {k}: {mode}, {n} samples ({he.samples_used} used), intrinsics "
-              f"{'given' if given else 'calibrated'}; render {t1 - t0:.1f} s, solve {t2 - t1:.1f} s", file=sys.stderr)
+                     "best": best, "unc": he.uncertainty, "t_gen": t1 - t0, "t_cal": t2 - t1, "c_cal": c2 - c1,
+                     "partial": len(truth.partial)})
+        print(f"dataset {k}: {mode}, {n} samples ({he.samples_used} used, {len(truth.partial)} partial views), "
+              f"intrinsics {'given' if given else 'calibrated'}; render {t1 - t0:.1f} s, solve {t2 - t1:.1f} s "
+              f"wall / {c2 - c1:.1f} s CPU", file=sys.stderr)
         for rj in he.rejected:
             print(f"  rejected {rj['sample']}: {'; '.join(rj['reasons'])}", file=sys.stderr)
 
     methods = list(rows[0]["errs"])
-    print(f"\nHand-eye error vs truth ({'640x480' if args.small else '1280x960'} camera, robot noise "
-          f"{args.robot_noise_mm} mm / {args.robot_noise_deg} deg); rotation deg / translation mm")
-    head = f"{'#':>2} {'mode':11s} {'K':4s} {'n':>3}  " + "  ".join(f"{m:>15s}" for m in methods) + "  ratio  sigma(mm)"
+    print(f"\nHand-eye error vs truth ({'640x480' if args.small else '1280x960'} camera, "
+          f"{'rendered images' if args.projected is None else f'projected corners + {args.projected} px noise'}, robot noise "
+          f"{args.robot_noise_mm} mm / {args.robot_noise_deg} deg, {args.partial_views:.0%} partial views); "
+          "rotation deg / translation mm")
+    head = f"{'#':>2} {'mode':11s} {'K':4s} {'n':>3} {'pv':>2}  " + "  ".join(f"{m:>15s}" for m in methods) + "  ratio  sigma(mm)"
     print(head)
     ratios = []
     for r in rows:
@@ -74,20 +123,39 @@ def main(argv=None) -> int:
         ratio = e["refined"][1] / max(e[r["best"]][1], 1e-9)
         ratios.append(ratio)
         cells = "  ".join(f"{e[m][0]:6.3f}/{e[m][1]:7.3f}" for m in methods)
-        print(f"{r['k']:>2} {r['mode']:11s} {'giv' if r['given'] else 'cal':4s} {r['n']:>3}  {cells}  {ratio:5.2f}  "
+        print(f"{r['k']:>2} {r['mode']:11s} {'giv' if r['given'] else 'cal':4s} {r['n']:>3} {r['partial']:>2}  {cells}  {ratio:5.2f}  "
               f"{r['unc']['translation_mm_total']:.3f}")
     ref_t = np.array([r["errs"]["refined"][1] for r in rows])
     ref_r = np.array([r["errs"]["refined"][0] for r in rows])
     best_t = np.array([r["errs"][r["best"]][1] for r in rows])
     print(f"\nrefined: rotation max {ref_r.max():.4f} deg (target <= 0.05), translation max {ref_t.max():.3f} mm "
           f"(target <= 0.5)")
-    print(f"translation: refined mean {ref_t.mean():.3f} mm vs best OpenCV (per dataset, chosen with truth) mean "
-          f"{best_t.mean():.3f} mm; ratio of means {ref_t.mean() / best_t.mean():.2f}, mean of ratios "
-          f"{np.mean(ratios):.2f} (target <= 0.8)")
+    mean_t = {m: float(np.mean([r["errs"][m][1] for r in rows])) for m in methods}
+    single = min((m for m in methods if m != "refined"), key=mean_t.get)
+    print(f"translation: refined mean {ref_t.mean():.3f} mm vs best single OpenCV method ({single}) mean "
+          f"{mean_t[single]:.3f} mm: ratio {ref_t.mean() / mean_t[single]:.2f} (target <= 0.8)")
+    print(f"  per-dataset best OpenCV method (chosen with the truth) mean {best_t.mean():.3f} mm; ratio of means "
+          f"{ref_t.mean() / best_t.mean():.2f}, mean of ratios {np.mean(ratios):.2f}")
+    sig = np.array([r["unc"]["translation_mm_total"] for r in rows])
+    print(f"  the refinement's own uncertainty (0.92 x mean 1-sigma total) predicts a mean translation error "
+          f"of about {0.92 * sig.mean():.3f} mm")
     for m in methods:
         print(f"  {m:12s} mean rotation {np.mean([r['errs'][m][0] for r in rows]):.4f} deg, "
-              f"mean translation {np.mean([r['errs'][m][1] for r in rows]):.3f} mm")
-    print(f"total {time.time() - t_all:.0f} s")
+              f"mean translation {mean_t[m]:.3f} mm")
+    for mode in ("eye-in-hand", "eye-to-hand"):
+        sub = [r for r in rows if r["mode"] == mode]
+        if not sub:
+            continue
+        mt = {m: float(np.mean([r["errs"][m][1] for r in sub])) for m in methods}
+        mr = {m: float(np.mean([r["errs"][m][0] for r in sub])) for m in methods}
+        b = min((m for m in methods if m != "refined"), key=mt.get)
+        print(f"{mode} ({len(sub)} datasets), mean rotation deg / translation mm: "
+              + ", ".join(f"{m} {mr[m]:.4f}/{mt[m]:.3f}" for m in methods)
+              + f"; ratio refined / {b} {mt['refined'] / mt[b]:.2f}")
+    la = os.getloadavg()
+    print(f"solve: {sum(r['t_cal'] for r in rows):.0f} s wall / {sum(r['c_cal'] for r in rows):.0f} s CPU; "
+          f"load average {la[0]:.1f} {la[1]:.1f} {la[2]:.1f}")
+    print(f"total {time.time() - t_all:.0f} s wall / {time.process_time() - c_all:.0f} s CPU")
     return 0
 
 

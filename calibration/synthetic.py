@@ -66,6 +66,49 @@ def _noisy(T: np.ndarray, rng, trans_m: float, rot_rad: float) -> np.ndarray:
     return make_T(dR @ T[:3, :3], T[:3, 3] + rng.normal(0, trans_m, 3))
 
 
+def truth_transforms(mode: str, rng) -> tuple[np.ndarray, np.ndarray]:
+    """The true (X, Y) of the synthetic set-ups: eye-in-hand (T_tool_camera, T_base_target),
+    eye-to-hand (T_base_camera, T_tool_target); the fixed board's pose varies a little with rng."""
+    rot = lambda rv: Rotation.from_rotvec(rv).as_matrix()
+    if mode == "eye-in-hand":
+        X = make_T(rot([0.02, -0.03, 1.57]), [0.045, -0.012, 0.065])
+        Y = make_T(rot([np.pi, 0, 0.3]) @ rot(rng.normal(0, 0.05, 3)), [0.55, -0.12, 0.02])
+    elif mode == "eye-to-hand":
+        X = make_T(rot([np.pi - 0.35, 0.1, 0.2]), [0.65, 0.05, 1.15])
+        Y = make_T(rot([0.03, 0.02, 0.4]), [0.01, -0.02, 0.09])
+    else:
+        raise ValueError(f"unknown mode {mode!r}")
+    return X, Y
+
+
+def projected_observations(mode: str, *, n: int = 15, seed: int = 0, board: BoardSpec = DEFAULT_BOARD,
+                           intr: Intrinsics = DEFAULT_INTRINSICS, pixel_noise: float = 0.03,
+                           robot_noise_mm: float = 0.1, robot_noise_deg: float = 0.01, distance=(0.45, 0.75),
+                           max_tilt_deg: float = 35.0, partial_views: float = 0.3) -> tuple[SyntheticTruth, list]:
+    """The geometry of make_synthetic_dataset without images: corners by exact projection plus
+    Gaussian noise (pixel_noise px per coordinate), those outside the image dropped.
+    Returns (truth, [(object_points N x 3, image_points N x 2, reported T_base_tool)] per sample)."""
+    rng = np.random.default_rng(seed)
+    X, Y = truth_transforms(mode, rng)
+    k = intr_vector(intr)
+    P = board.corner_points()
+    prng = np.random.default_rng([seed, 1])
+    truth = SyntheticTruth(mode, X, Y, intr)
+    out = []
+    for i, V in enumerate(board_views(n, board.center(), distance=distance, max_tilt_deg=max_tilt_deg, seed=seed + 7)):
+        if prng.uniform() < partial_views:
+            V = _partial_view(V, board, intr, prng)
+            truth.partial.append(f"s{i:02d}")
+        T_base_tool = Y @ V @ inv_T(X) if mode == "eye-in-hand" else X @ inv_T(V) @ inv_T(Y)
+        Tc = inv_T(V)
+        uv = project(P @ Tc[:3, :3].T + Tc[:3, 3], k) + rng.normal(0, pixel_noise, (len(P), 2))
+        vis = (uv[:, 0] >= 0) & (uv[:, 0] <= intr.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= intr.height - 1)
+        truth.names.append(f"s{i:02d}")
+        truth.T_base_tool.append(T_base_tool)
+        out.append((P[vis], uv[vis], _noisy(T_base_tool, rng, robot_noise_mm / 1000, np.radians(robot_noise_deg))))
+    return truth, out
+
+
 def make_synthetic_dataset(root: str | Path, mode: str, *, n: int = 15, seed: int = 0,
                            board: BoardSpec = DEFAULT_BOARD, intr: Intrinsics = DEFAULT_INTRINSICS,
                            write_intrinsics_file: bool = True, robot_noise_mm: float = 0.1,
@@ -81,15 +124,8 @@ def make_synthetic_dataset(root: str | Path, mode: str, *, n: int = 15, seed: in
     "blur" | "edge-on" | "no-board" to plant known bad samples.
     """
     rng = np.random.default_rng(seed)
+    X, Y = truth_transforms(mode, rng)
     rot = lambda rv: Rotation.from_rotvec(rv).as_matrix()
-    if mode == "eye-in-hand":
-        X = make_T(rot([0.02, -0.03, 1.57]) , [0.045, -0.012, 0.065])                 # T_tool_camera
-        Y = make_T(rot([np.pi, 0, 0.3]) @ rot(rng.normal(0, 0.05, 3)), [0.55, -0.12, 0.02])  # T_base_target
-    elif mode == "eye-to-hand":
-        X = make_T(rot([np.pi - 0.35, 0.1, 0.2]), [0.65, 0.05, 1.15])                  # T_base_camera
-        Y = make_T(rot([0.03, 0.02, 0.4]), [0.01, -0.02, 0.09])                        # T_tool_target
-    else:
-        raise ValueError(mode)
     views = board_views(n, board.center(), distance=distance, max_tilt_deg=max_tilt_deg, seed=seed + 7)
     bad = bad_samples or {}
     spec = {**board.to_dict()}
