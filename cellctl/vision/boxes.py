@@ -696,17 +696,23 @@ def _edge_profile(s, t, side, fp):
 
 def _robust_line(t, s):
     """s = a + b t, robust to outliers -> (a, b, inlier count)."""
-    A = np.stack([np.ones_like(t), t], 1)
+    t = np.asarray(t, np.float64)
+    s = np.asarray(s, np.float64)
     keep = np.ones(len(t), bool)
-    coef = np.zeros(2)
+    a = b = 0.0
     for _ in range(3):
         if keep.sum() < 4:
             break
-        coef, *_ = np.linalg.lstsq(A[keep], s[keep], rcond=None)
-        r = s - A @ coef
-        mad = np.median(np.abs(r[keep])) + 1e-5
+        # closed-form least squares of the kept points
+        tk, sk = t[keep], s[keep]
+        tm, sm = tk.mean(), sk.mean()
+        var = float(((tk - tm) ** 2).sum())
+        b = float(((tk - tm) * (sk - sm)).sum() / var) if var > 1e-12 else 0.0
+        a = float(sm - b * tm)
+        r = s - (a + b * t)
+        mad = _median(np.abs(r[keep])) + 1e-5
         keep = np.abs(r) < 3 * 1.4826 * mad + 1e-4
-    return float(coef[0]), float(coef[1]), int(keep.sum())
+    return a, b, int(keep.sum())
 
 
 def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_rects):
@@ -813,6 +819,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     inside = (s >= s0) & (s <= s1) & (t >= t0) & (t <= t1)
     # other placed rectangles (touching neighbours) are not part of this box
     for (os_c, ot_c, oa, ob) in taken_rects:
+        if os_c + oa / 2 < s0 or os_c - oa / 2 > s1 or ot_c + ob / 2 < t0 or ot_c - ob / 2 > t1:
+            continue      # no overlap with the window
         inside &= ~((np.abs(s - os_c) < oa / 2 - 0.5 * g) & (np.abs(t - ot_c) < ob / 2 - 0.5 * g))
     s, t, Pin = s[inside], t[inside], Pz[inside]
     if len(s) < 30:
