@@ -623,19 +623,23 @@ class _Selection:
                 out.append((s, a))
         return out
 
+    def context(self, k: int, pool: list[_Candidate], free: list[_Candidate] | None = None) -> np.ndarray:
+        """all_points counted as explained around the k-th accepted instance: the surface of the
+        other accepted instances and of pool candidates that are neither one of them nor this
+        instance (other plausible objects)."""
+        a = self.accepted[k]
+        if free is None:
+            free = [c for c in pool if c not in self.accepted and not self.conflicts(c, self.accepted)]
+        m = self.claimed_except(k)
+        for b in free:
+            if not self._pair_conflict(a, b):
+                m[b.chk.explained] = True
+        return m
+
     def scores(self, pool: list[_Candidate]) -> list[float]:
-        """Score of each accepted instance when the surface of the other accepted instances, and
-        of pool candidates that are neither one of them nor the instance itself (other plausible
-        objects), counts as explained."""
+        """Score of each accepted instance in its ``context``."""
         free = [c for c in pool if c not in self.accepted and not self.conflicts(c, self.accepted)]
-        out = []
-        for k, a in enumerate(self.accepted):
-            m = self.claimed_except(k)
-            for b in free:
-                if not self._pair_conflict(a, b):
-                    m[b.chk.explained] = True
-            out.append(a.chk.score(m))
-        return out
+        return [a.chk.score(self.context(k, pool, free)) for k, a in enumerate(self.accepted)]
 
     def prune(self, pool: list[_Candidate]) -> list[float]:
         """Drop, weakest first, accepted instances that fail on ``scores``; returns the scores of
@@ -763,10 +767,8 @@ def _shifted(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> _Cand
     """The best of ICP restarts from ``c`` shifted by two sampling steps along the model's
     principal axes: a pose that slid along a flat face (its free-space violations show it) is
     pulled back where the coarse ICP stalled."""
-    if "axes" not in model._cache:
-        model._cache["axes"] = np.linalg.svd(model.points - model.centre, full_matrices=False)[2]
     best, best_s = c, c.chk.base()
-    for ax in model._cache["axes"] @ c.T[:3, :3].T:
+    for ax in _model_axes(model) @ c.T[:3, :3].T:
         for sgn in (-2.0, 2.0):
             T = c.T.copy()
             T[:3, 3] += sgn * model.step * ax
@@ -777,6 +779,35 @@ def _shifted(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> _Cand
     return best
 
 
+def _model_axes(model: PreparedModel) -> np.ndarray:
+    """Principal axes of the sampled model (rows, model frame)."""
+    if "axes" not in model._cache:
+        model._cache["axes"] = np.linalg.svd(model.points - model.centre, full_matrices=False)[2]
+    return model._cache["axes"]
+
+
+def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> list[_Candidate]:
+    """Half turns of a complete model about its principal axes that explain the scene about as
+    well as ``c`` (a part seen from an almost symmetric side), refined by ICP, as rivals."""
+    if "box" not in model._cache:
+        from cellctl.vision.measure import minimal_box
+
+        box = minimal_box(model.points)[0]     # a CAD part's symmetry axes are its box edges
+        model._cache["box"] = (box.axes.T.copy(), box.centre.copy())
+    axes, mid = model._cache["box"]
+    out = []
+    for a in axes:
+        F = np.eye(4)
+        F[:3, :3] = 2.0 * np.outer(a, a) - np.eye(3)      # rotation by pi about a through mid
+        F[:3, 3] = mid - F[:3, :3] @ mid
+        T = c.T @ F
+        if _verify(model, scene, T).base() < c.chk.base() - 0.1:
+            continue
+        T = _icp(model, scene, T)
+        out.append(_Candidate(T, c.method, _verify(model, scene, T), T[:3, :3] @ model.centre + T[:3, 3]))
+    return out
+
+
 def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
                    refined: set[int], tried: set[int]):
     """Near-equal alternatives of the accepted instances (a flip of an almost symmetric part, a
@@ -784,7 +815,7 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
     kept. Each alternative is refined once; instances are refined once."""
     for k in range(len(sel.accepted)):
         best = sel.accepted[k]
-        claimed = sel.claimed_except(k)
+        claimed = sel.context(k, pool)
         ref_score = best.chk.score(claimed)
         alts = [c for c in pool if id(c) not in tried and c is not best and c not in sel.accepted
                 and np.linalg.norm(c.centre - best.centre) < 0.5 * model.diameter
@@ -793,6 +824,8 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
             continue
         alts.sort(key=lambda c: -c.chk.score(claimed))
         alts = alts[:3]
+        if model.oriented and id(best) not in refined:
+            alts += _half_turns(model, scene, best)
         if best.chk.vfrac > 0.02 and id(best) not in refined:
             moved = _shifted(model, scene, best)
             if moved is not best:
@@ -806,6 +839,7 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
                 T = _refine_fine(model, scene, alt.T)
                 chk = _verify(model, scene, T)
             s = chk.score(claimed)
+            log.debug("rival %d: score %.4f base %.4f fit %.4f centre %s", k, s, chk.base(), chk.fitness, (T[:3, :3] @ model.centre + T[:3, 3]).round(4))
             if win is None or s > win_s:
                 win, win_s = _Candidate(T, alt.method, chk, T[:3, :3] @ model.centre + T[:3, 3]), s
         sel.accepted[k] = win
