@@ -217,7 +217,9 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
     zmed = view.zm
     comps = []
     flat_lab = lab.ravel()
-    order = np.argsort(flat_lab, kind="stable")
+    # pixels of the components of at least 30 pixels, grouped by label (raster order inside)
+    big = np.flatnonzero((stats[:, cv2.CC_STAT_AREA] >= 30)[flat_lab] & (flat_lab > 0))
+    order = big[np.argsort(flat_lab[big], kind="stable")]
     bounds = np.searchsorted(flat_lab[order], np.arange(ncomp + 1))
     for i in range(1, ncomp):
         area = stats[i, cv2.CC_STAT_AREA]
