@@ -1116,6 +1116,56 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     return kept
 
 
+def _enum_faces(faces):
+    """(index, face) of the face options in use (None marks an option ruled out)."""
+    return [(i, f) for i, f in enumerate(faces) if f is not None]
+
+
+def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
+    """Which front face ("L": the length face, box depth W; "W": box depth L) a wall of front faces
+    shows, judged from the top surface seen behind the wall's upper edge (a camera above the
+    stack): its depth must be a whole number of box depths. None when the top is not seen well
+    enough or both fit."""
+    h = pts @ up
+    h_top = float(np.percentile(h, 99.5))
+    P = view.P.reshape(-1, 3)
+    P = P[P[:, 2] > 0]
+    ph = P @ up
+    zr = float(np.median(pts[:, 2]))
+    tol = max(0.012, 3 * _sigma(zr))
+    near = np.abs(ph - h_top) < tol
+    if near.sum() < 30:
+        return None
+    Q = P[near]
+    behind = c - Q @ n                       # distance behind the wall plane (m)
+    lat = Q @ e1 - float(np.mean(pts @ e1)) + float(np.mean(s))
+    keep = (behind > -0.01) & (behind < 2.5) & (lat >= s.min()) & (lat <= s.max())
+    bh = np.sort(behind[keep])
+    if len(bh) < 30:
+        return None
+    # heights are relative to the camera: h_top < 0 when the camera is above the top; at a
+    # grazing view the image rows sample the top surface every r^2 / (f dh) metres
+    if h_top >= 0:
+        return None
+    r_far = float(np.max(Q[keep][:, 2])) + 0.5
+    spacing = r_far * r_far / (view.fy * -h_top)
+    if spacing > 0.1:
+        return None
+    # the surface seen from the front edge backwards, up to the first gap wider than the sampling
+    gaps = np.flatnonzero(np.diff(bh) > max(0.06, 1.5 * spacing))
+    if len(gaps) and bh[gaps[0]] < 0.05:
+        return None                          # nothing attached to the front edge
+    D = float(bh[gaps[0]] if len(gaps) else bh[-1])
+    err = {}
+    for tag, depth in depth_off.items():
+        k = max(1, round(D / depth))
+        err[tag] = abs(D - k * depth - (k - 1) * 0.004)
+    tags = sorted(err, key=err.get)
+    if err[tags[0]] < 0.03 and err[tags[1]] > 0.06:
+        return tags[0]
+    return None
+
+
 def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas):
     n = ly.n
     Pf = view.P.reshape(-1, 3)
@@ -1144,6 +1194,10 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         e2 = np.cross(n, e1)
     rel = pts - o_pt
     s, t = rel @ e1, rel @ e2
+    if kind == "front" and len(faces) == 2:
+        tag = _front_orientation(view, pts, n, ly.c, up, e1, s, depth_off)
+        if tag is not None:
+            faces = [f if f[2] == tag else None for f in faces]
     if kind == "top":
         # dominant edge direction from a coarse raster of the seed points
         gc = max(g, 0.005)
@@ -1157,7 +1211,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         th = _edge_angle(M)
         e1, e2 = math.cos(th) * e1 + math.sin(th) * e2, -math.sin(th) * e1 + math.cos(th) * e2
         s, t = rel @ e1, rel @ e2
-    dmax = max(max(f[0], f[1]) for f in faces)
+    dmax = max(max(f[0], f[1]) for _, f in _enum_faces(faces))
     s_rng = (float(s.min()) - 0.5 * dmax, float(s.max()) + 0.5 * dmax)
     t_rng = (float(t.min()) - 0.5 * dmax, float(t.max()) + 0.5 * dmax)
     ncell = (s_rng[1] - s_rng[0]) * (t_rng[1] - t_rng[0]) / (g * g)
@@ -1166,11 +1220,11 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     R = _Raster(view, o_pt, e1, e2, n, s_rng, t_rng, g, tol_fn, o.get("_unknown_free", False))
     # nominal faces, and faces a little smaller (real cartons: rounded edges, blurred depth edges)
     options = []
-    for fi, (a, b, tag) in enumerate(faces):
+    for fi, (a, b, tag) in _enum_faces(faces):
         options.append((max(3, int(round(a / g))), max(3, int(round(b / g))), tag, fi, False))
     shrink = o["shrink"]
     if shrink > 0:
-        for fi, (a, b, tag) in enumerate(faces):
+        for fi, (a, b, tag) in _enum_faces(faces):
             da, db = max(2 * shrink, 0.08 * a), max(2 * shrink, 0.08 * b)
             options.append((max(3, int(round((a - da) / g))), max(3, int(round((b - db) / g))), tag, fi, True))
     placements = _tile(R, options, dict(o, _front=(kind == "front")), face_areas)
