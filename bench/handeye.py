@@ -24,8 +24,8 @@ import numpy as np
 from cellctl.calibration.dataset import load_dataset
 from cellctl.calibration.handeye import calibrate_handeye, motion, names_for, reprojection_rms, solve_opencv
 from cellctl.calibration.refine import refine_handeye
-from cellctl.calibration.synthetic import (DEFAULT_BOARD, DEFAULT_INTRINSICS, make_synthetic_dataset,
-                                           projected_observations, transform_error)
+from cellctl.calibration.synthetic import (DEFAULT_INTRINSICS, make_synthetic_dataset, projected_observations,
+                                           transform_error)
 from cellctl.calibration.targets import BoardObservation, Detection, board_pose
 from cellctl.frame import Intrinsics
 
