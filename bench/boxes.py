@@ -130,7 +130,9 @@ def main(argv=None):
     times = {"project": {"vga": [], "sxga": []}, "baseline": {"vga": [], "sxga": []}}
     cpu = {"project": {"vga": [], "sxga": []}, "baseline": {"vga": [], "sxga": []}}
     empty_fp = {"project": 0, "baseline": 0}
+    cpu_seq = []
     plan = scene_plan(args.scenes, args.sxga)
+    load0 = os.getloadavg()
     # warm-up (imports, first-call costs) outside the timings
     warm = sp.make_scene(np.random.default_rng(999), kind="stack")
     detect_boxes(warm.depth, warm.intr, warm.box_size, T_base_camera=warm.T_base_camera)
@@ -141,6 +143,8 @@ def main(argv=None):
             dets = fn(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
             times[name][cam].append((time.perf_counter() - t0) * 1e3)
             cpu[name][cam].append((time.process_time() - c0) * 1e3)
+            if name == "project":
+                cpu_seq.append(cpu[name][cam][-1])
             r = evaluate(dets, sc)
             res[name].append(r)
             if kind == "empty":
@@ -165,6 +169,7 @@ def main(argv=None):
                 "ce95": pc(ce, 95), "yaw95": pc(yaw, 95), "tilt95": pc(tilt, 95),
                 "t50": pc(times[name]["vga"], 50), "t95": pc(times[name]["vga"], 95),
                 "c50": pc(cpu[name]["vga"], 50), "t50x": pc(times[name]["sxga"], 50),
+                "c50x": pc(cpu[name]["sxga"], 50),
                 "empty_fp": empty_fp[name], "req": req, "dets": tp + fp}
 
     s = {n: summary(n) for n in res}
@@ -173,9 +178,13 @@ def main(argv=None):
             ("yaw error p95 (deg)", "yaw95", "{:.2f}"), ("tilt error p95 (deg)", "tilt95", "{:.2f}"),
             ("time p50 640x480 (ms, wall)", "t50", "{:.0f}"), ("time p95 640x480 (ms, wall)", "t95", "{:.0f}"),
             ("CPU time p50 640x480 (ms)", "c50", "{:.0f}"), ("time p50 1280x1024 (ms, wall)", "t50x", "{:.0f}"),
+            ("CPU time p50 1280x1024 (ms)", "c50x", "{:.0f}"),
             ("boxes on empty pallets", "empty_fp", "{:d}")]
+    load1 = os.getloadavg()
     print(f"scenes: {len(plan)} ({args.scenes} x 640x480, {args.sxga} x 1280x1024), required boxes: "
-          f"{s['project']['req']}, seed {args.seed}")
+          f"{s['project']['req']}, seed {args.seed}; load average (1/5/15 min) at start "
+          f"{load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f}, at end {load1[0]:.1f}/{load1[1]:.1f}/{load1[2]:.1f} "
+          f"on {os.cpu_count()} cores")
     print("| metric | project | baseline | project / baseline |")
     print("|---|---|---|---|")
     for label, key, fmt in rows:
@@ -184,10 +193,11 @@ def main(argv=None):
         print(f"| {label} | {fmt.format(a)} | {fmt.format(b)} | {ratio:.2f} |")
     # the project by view
     print()
-    print("| project, by view | scenes | required | precision | recall | centre p95 (mm) | yaw p95 (deg) | tilt p95 (deg) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| project, by view | scenes | required | precision | recall | centre p95 (mm) | yaw p95 (deg) | tilt p95 (deg) | CPU p50 640x480 (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for view in ("top", "front"):
         rs = [r for r, (k, v, c) in zip(res["project"], plan) if v == view]
+        cv = [t for t, (k, v, c) in zip(cpu_seq, plan) if v == view and c == "vga"]
         if not rs:
             continue
         tp, fp = sum(r["tp"] for r in rs), sum(r["fp"] for r in rs)
@@ -197,7 +207,7 @@ def main(argv=None):
         tl = np.array([e for r in rs for e in r["tilt"]])
         q = (lambda a: float(np.percentile(a, 95)) if len(a) else float("nan"))
         print(f"| {view} | {len(rs)} | {req} | {tp / max(1, tp + fp):.1%} | {found / max(1, req):.1%} | "
-              f"{q(ce):.1f} | {q(yw):.2f} | {q(tl):.2f} |")
+              f"{q(ce):.1f} | {q(yw):.2f} | {q(tl):.2f} | {float(np.median(cv)) if cv else float('nan'):.0f} |")
     return 0
 
 
