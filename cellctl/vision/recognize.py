@@ -47,6 +47,7 @@ class RecognitionParams:
     icp: bool = True
     viewpoint: tuple[float, float, float] | None = None
     seed: int = 0
+    workers: int = 2                  # threads for PPF voting and hypothesis refinement (same results for any)
 
 
 @dataclass
@@ -329,11 +330,24 @@ def _hypotheses_ppf(model: PreparedModel, scene: PreparedScene, params: Recognit
     n = len(scene.points)
     step = max(1, int(np.ceil(n / params.max_refs)))
     refs = np.arange(np.random.default_rng(params.seed).integers(step), n, step)
-    R, t, v = ppf.vote(table, scene.points, scene.normals, refs, tree=scene.tree, peaks_per_ref=1)
+    parts = _map(lambda r: ppf.vote(table, scene.points, scene.normals, r, tree=scene.tree, peaks_per_ref=1),
+                 [r for r in np.array_split(refs, max(1, params.workers)) if len(r)], params.workers)
+    R, t, v = (np.concatenate([p[i] for p in parts]) for i in range(3))
     keep = np.argsort(-v)[: 4000]
     cl = ppf.cluster_poses(R[keep], t[keep], v[keep], model.centre, dist_thresh=0.1 * model.diameter,
                            angle_thresh=np.radians(25), max_clusters=4 * params.max_hypotheses)
     return [(Ri, ti, s, "ppf") for Ri, ti, s in _diverse(cl, model, params.max_hypotheses)]
+
+
+def _map(fn, items: list, workers: int) -> list:
+    """``[fn(x) for x in items]``, on ``workers`` threads (numpy, scipy and Open3D release the GIL
+    in their heavy loops); the order, and so the result, does not depend on ``workers``."""
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        return list(ex.map(fn, items))
 
 
 def _diverse(hyps, model: PreparedModel, limit: int, per_place: int = 3):
@@ -397,6 +411,15 @@ def _hypotheses_shot(model: PreparedModel, scene: PreparedScene, params: Recogni
     return [(R, t, s, "shot") for R, t, s in groups]
 
 
+def _icp_source(model: PreparedModel):
+    """The model's sampled points as an Open3D cloud (built once, shared by the ICP threads)."""
+    src = model._cache.get("icp_src")
+    if src is None:
+        o3d = _o3d()
+        src = model._cache["icp_src"] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
+    return src
+
+
 def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
     o3d = _o3d()
     c = T[:3, :3] @ model.centre + T[:3, 3]
@@ -405,9 +428,7 @@ def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarra
         return T
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points[near]))
     tgt.normals = o3d.utility.Vector3dVector(scene.normals[near])
-    src = model._cache.get("icp_src")
-    if src is None:
-        src = model._cache["icp_src"] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
+    src = _icp_source(model)
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=model.step))
     for dist, it in ((2.0 * model.step, 15), (0.8 * model.step, 10)):
@@ -694,6 +715,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     scene.claimed = None
     limit = max_instances if max_instances is not None else params.max_instances
     sel = _Selection(model, scene, params, limit)
+    _icp_source(model)
     pool: list[_Candidate] = []
     refined: set[int] = set()      # ids of accepted candidates already given the fine ICP
     seen: list[np.ndarray] = []    # every pose refined so far
@@ -707,6 +729,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
             log.info("round %d %s: %d hypotheses in %.0f ms", rnd, m, len(h), 1000 * (time.perf_counter() - th))
             hyps.extend(h)
         tv = time.perf_counter()
+        todo = []
         for R, t, _, method in hyps:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R, t
@@ -719,10 +742,15 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
             d, _ = scene.all_tree.query(model.points @ R.T + t, k=1, distance_upper_bound=1.5 * model.step)
             if np.mean(d < np.inf) < 0.08:
                 continue
-            if params.icp:
-                T = _icp(model, search if len(search.points) >= 10 else scene, T)
+            todo.append((T, method))
+        target = search if len(search.points) >= 10 else scene
+
+        def refine_verify(h, target=target):
+            T = _icp(model, target, h[0]) if params.icp else h[0]
+            return T, _verify(model, scene, T)
+
+        for (T, chk), (_, method) in zip(_map(refine_verify, todo, params.workers), todo):
             seen.append(T)
-            chk = _verify(model, scene, T)
             if chk.base() >= params.min_score:
                 pool.append(_Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
         log.info("round %d: verified %d hypotheses in %.0f ms", rnd, len(hyps), 1000 * (time.perf_counter() - tv))
@@ -790,9 +818,9 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
     """Half turns of a complete model about its principal axes that explain the scene about as
     well as ``c`` (a part seen from an almost symmetric side), refined by ICP, as rivals."""
     if "box" not in model._cache:
-        from cellctl.vision.measure import minimal_box
+        from cellctl.vision.measure import caliper_box
 
-        box = minimal_box(model.points)[0]     # a CAD part's symmetry axes are its box edges
+        box = caliper_box(model.points, max_faces=100)   # a CAD part's symmetry axes: its box edges
         model._cache["box"] = (box.axes.T.copy(), box.centre.copy())
     axes, mid = model._cache["box"]
     out = []
@@ -804,7 +832,9 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
         if _verify(model, scene, T).base() < c.chk.base() - 0.1:
             continue
         T = _icp(model, scene, T)
-        out.append(_Candidate(T, c.method, _verify(model, scene, T), T[:3, :3] @ model.centre + T[:3, 3]))
+        chk = _verify(model, scene, T)
+        if chk.base() >= c.chk.base() - 0.03:    # near-equal: decided after the fine refinement
+            out.append(_Candidate(T, c.method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
     return out
 
 
