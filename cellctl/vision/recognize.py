@@ -740,7 +740,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
                 continue   # refined and verified in an earlier round already
             # cheap pre-check before ICP: some model points must land on the scene
             d, _ = scene.all_tree.query(model.points @ R.T + t, k=1, distance_upper_bound=1.5 * model.step)
-            if np.mean(d < np.inf) < 0.08:
+            if np.mean(d < np.inf) < 0.15:
                 continue
             todo.append((T, method))
         target = search if len(search.points) >= 10 else scene
