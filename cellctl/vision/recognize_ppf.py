@@ -142,8 +142,9 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     offsets = np.concatenate([[0], np.cumsum(counts)])
     out_R, out_t, out_v = [], [], []
     lut = _lookup(model)
-    ustart, ucount, ref_a, alpha32 = lut["start"], lut["count"], lut["ref_a"], lut["alpha"]
-    n_keys = len(ustart)
+    ucount = lut["count"]
+    cstart, ccount, cweight, ref_a, alpha32 = _capped(model, max_bucket)
+    n_keys = len(ucount)
     a_scale = np.float32(A / (2 * np.pi))
     stats_total = [0]
     start = 0
@@ -166,28 +167,21 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
         loc, d, key = loc[inside], d[inside], key[inside]
         c_all = ucount[key]
         hit = c_all > 0
-        loc, d, pos, c_all = loc[hit], d[hit], key[hit], c_all[hit]
+        loc, d, pos = loc[hit], d[hit], key[hit]
         a_s = _alpha(R_s_all[start:stop][:, 1:3, :][loc], d).astype(np.float32)
-        cnt = np.minimum(c_all, max_bucket)
+        cnt = ccount[pos]
         total = int(cnt.sum())
         stats_total[0] += total
         if total > max_pairs:
             # too many matches: keep a random subset of scene pairs
             rng = np.random.default_rng(start)
             sel = rng.random(len(cnt)) < max_pairs / total
-            loc, a_s, pos, cnt, c_all = loc[sel], a_s[sel], pos[sel], cnt[sel], c_all[sel]
+            loc, a_s, pos, cnt = loc[sel], a_s[sel], pos[sel], cnt[sel]
             total = int(cnt.sum())
         if total:
             # per-match arrays by np.repeat of the per-pair ones (cheaper than gathers by index)
-            offs = np.arange(total, dtype=np.int32)
-            offs -= np.repeat((np.cumsum(cnt) - cnt).astype(np.int32), cnt)
-            # spread picks over large buckets instead of always the first entries
-            ucp = c_all
-            stride = np.maximum(ucp // cnt, 1).astype(np.int32)
-            offs *= np.repeat(stride, cnt)
-            entry = np.repeat(ustart[pos].astype(np.int32), cnt)
-            entry += offs
-            wm = 1.0 / np.maximum(ucp / cnt, 1.0)
+            entry = np.repeat((cstart[pos] - (np.cumsum(cnt) - cnt)).astype(np.int32), cnt)
+            entry += np.arange(total, dtype=np.int32)
             x = np.repeat(a_s, cnt)
             x -= alpha32[entry]
             x *= a_scale
@@ -195,6 +189,7 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
             ab %= A
             ab += ref_a[entry]
             ab += np.repeat((loc * cells).astype(np.int32), cnt)
+            wm = cweight[pos]
             w = np.repeat(wm, cnt) if (wm < 1.0).any() else None
             acc = np.bincount(ab, weights=w, minlength=(stop - start) * cells).reshape(stop - start, cells)
             if peaks_per_ref == 1:
@@ -239,6 +234,25 @@ def _lookup(model: PPFModel) -> dict:
                "alpha": model.alpha.astype(np.float32)}
         model._lut = lut
     return lut
+
+
+def _capped(model: PPFModel, max_bucket: int):
+    """The model entries voted per key: at most ``max_bucket`` per bucket, spread evenly over a
+    crowded bucket, stored contiguously; with the per-key start, count and down-weighting
+    (built once per model and cap)."""
+    cache = model.__dict__.setdefault("_capped_cache", {})
+    if max_bucket not in cache:
+        lut = _lookup(model)
+        count, start = lut["count"], lut["start"]
+        cnt = np.minimum(count, max_bucket)
+        stride = np.maximum(count // np.maximum(cnt, 1), 1)
+        total = int(cnt.sum())
+        offs = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        chosen = np.repeat(start, cnt) + offs * np.repeat(stride, cnt)
+        cstart = (np.cumsum(cnt) - cnt).astype(np.int64)
+        weight = 1.0 / np.maximum(count / np.maximum(cnt, 1), 1.0)
+        cache[max_bucket] = (cstart, cnt, weight, lut["ref_a"][chosen], lut["alpha"][chosen])
+    return cache[max_bucket]
 
 
 def cluster_poses(R: np.ndarray, t: np.ndarray, votes: np.ndarray, centre: np.ndarray, *,
