@@ -116,6 +116,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--detail", action="store_true",
+                    help="per case: our stage times and, for a failure, whether a correct pose was among "
+                         "the scored hypotheses (ranked wrong) or not (never hypothesised)")
     a = ap.parse_args(argv)
     o3d.utility.set_max_threads(a.threads)
     tmp = Path(tempfile.mkdtemp(prefix="cellctl-bench-"))
@@ -124,20 +127,37 @@ def main(argv=None) -> int:
 
     def run_case(group, name, model, scene_pts, G, D, sym=None, model_path=None, sigma=None):
         t0 = time.perf_counter()
+        c0 = time.process_time()
+        r = None
         try:
             r = ours(model_path if model_path is not None else model, scene_pts, lib)
             T1 = r.T_scene_model
         except ValueError:
             T1 = np.eye(4)
         t1 = time.perf_counter() - t0
+        cpu1 = time.process_time() - c0
         t0 = time.perf_counter()
         T2 = tutorial_pipeline(model if not hasattr(model, "points") else np.asarray(model.points), scene_pts)
         t2 = time.perf_counter() - t0
         a1, d1, ok1, st1 = scores(T1, G, D, sym)
         a2, d2, ok2, st2 = scores(T2, G, D, sym)
-        rows.append(dict(group=group, name=name, sigma=sigma, ours=(a1, d1, ok1, t1, st1), base=(a2, d2, ok2, t2, st2)))
+        rows.append(dict(group=group, name=name, sigma=sigma, ours=(a1, d1, ok1, t1, st1), base=(a2, d2, ok2, t2, st2),
+                         cpu=cpu1))
         print(f"{group:5s} {name:28s} ours {'OK ' if ok1 else 'BAD'} {a1:7.3f} deg {d1 * 1000:8.3f} mm {t1:6.2f} s"
               f" | tutorial {'OK ' if ok2 else 'BAD'} {a2:7.3f} deg {d2 * 1000:8.3f} mm {t2:6.2f} s", flush=True)
+        if a.detail and r is not None:
+            tm = " ".join(f"{k} {v:.2f}" for k, v in r.timings.items() if k != "total")
+            line = f"      stages: {tm} | cpu {cpu1:.2f} s | retried {r.info.get('retried')} | {r.info.get('coarse_method')}"
+            if not ok1:
+                errs = [scores(alt["T"], G, D, sym) for alt in r.alternatives]
+                hit = [k for k, e in enumerate(errs) if e[2]]
+                line += (f" | FAIL: correct pose ranked #{hit[0]} of {len(errs)} (score {r.alternatives[hit[0]]['fitness']:.3f}"
+                         f" vs best {r.alternatives[0]['fitness']:.3f})" if hit else
+                         f" | FAIL: no correct pose among the {len(errs)} best hypotheses"
+                         f" (best {errs[0][0]:.1f} deg {errs[0][1] * 1000:.1f} mm, score {r.alternatives[0]['fitness']:.3f})")
+                if errs and errs[0][2]:
+                    line += " (fine stage lost it)"
+            print(line, flush=True)
 
     if not a.no_real:
         sb, sp = SHARED / "stanford-bunny", SHARED / "pcl"
@@ -199,6 +219,10 @@ def main(argv=None) -> int:
                              sc.T_camera_model, tpl.diameter, sym=sym, model_path=path, sigma=sg)
 
     # summary
+    import os
+
+    print(f"\nload average {' / '.join(f'{x:.1f}' for x in os.getloadavg())}; our CPU time p50 "
+          f"{pct([r['cpu'] for r in rows], 50):.2f} s")
     print("\nsuccess: rotation < 2 deg and translation < 1% of the diameter, up to the part's symmetry "
           "(pin: axis; flange: 90 deg); 'strict' ignores the symmetry")
     print("\n| set | cases | ours success (strict) | tutorial success (strict) | ours rot p50/p95 deg | ours trans p50/p95 mm |"

@@ -11,6 +11,8 @@ Public API (stable):
 - ``coarse_ransac(src, dst, distance, *, mutual=True, max_iterations=100000, confidence=0.999,
   edge_length=0.9, normal_angle_deg=None, seed=0) -> Registration``
 - ``coarse_fgr(src, dst, distance, *, iterations=64, seed=0) -> Registration``
+- ``coarse_ppf(model, scene_features, voxel, diameter, *, top_k=8, ref_step=5) -> list[Registration]``
+  — point-pair-feature voting (``build_ppf_table``, ``ppf_vote``, ``cluster_pose_votes``).
 - ``coarse_constellation(src_kp, dst_kp, *, tolerance, n_subsets=..., top_k=15, src_verify=None,
   dst_verify=None, seed=0) -> list[Registration]`` — the keypoint-constellation matcher.
 - ``refine_icp(src, dst, T_init, distance, *, method="point_to_plane", kernel="tukey",
@@ -197,6 +199,210 @@ def kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return T
 
 
+@dataclass
+class PPFTable:
+    """Point-pair features of a model (Drost et al. 2010) with consistently oriented (outward)
+    normals: ``points``/``normals`` (M x 3, metres), the sorted quantised pair ``keys`` with the
+    reference index ``ref`` and the angle ``alpha`` (radians) of each ordered pair, the
+    quantisation (``dist_step`` metres, ``angle_bins`` over [0, pi], ``alpha_bins`` over 2 pi)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    keys: np.ndarray
+    ref: np.ndarray
+    alpha: np.ndarray
+    dist_step: float
+    angle_bins: int
+    alpha_bins: int
+
+
+def _to_x(n: np.ndarray) -> np.ndarray:
+    """Rotations (N x 3 x 3) taking each unit normal of ``n`` onto +x (the PPF reference frame)."""
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    x = np.array([1.0, 0.0, 0.0])
+    axis = np.cross(n, x)
+    s = np.linalg.norm(axis, axis=1)
+    c = n[:, 0]
+    ang = np.arctan2(s, c)
+    k = np.where(s[:, None] > 1e-9, axis / np.maximum(s, 1e-12)[:, None], np.array([0.0, 0.0, 1.0]))
+    return Rotation.from_rotvec(k * ang[:, None]).as_matrix()
+
+
+def _ppf_keys(d, n1, n2, dist_step, bins):
+    dist = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(dist, 1e-12)[:, None]
+    q = bins / math.pi
+
+    def b(cosv):
+        return np.minimum((np.arccos(np.clip(cosv, -1.0, 1.0)) * q).astype(np.int64), bins - 1)
+
+    f2, f3, f4 = b(np.sum(n1 * u, 1)), b(np.sum(n2 * u, 1)), b(np.sum(n1 * n2, 1))
+    return (((dist / dist_step).astype(np.int64) * bins + f2) * bins + f3) * bins + f4
+
+
+def _ppf_alpha(R, d):
+    """Angle about x of the pair vector ``d`` in its reference frame (``R`` N x 3 x 3)."""
+    y = np.einsum("nj,nj->n", R[:, 1], d)
+    z = np.einsum("nj,nj->n", R[:, 2], d)
+    return np.arctan2(z, y)
+
+
+def build_ppf_table(points, normals, *, dist_step: float, angle_bins: int = 30, alpha_bins: int = 30) -> PPFTable:
+    """PPF table of every ordered pair of the sampled model (metres; normals outward)."""
+    P = np.asarray(points, dtype=np.float64)
+    N = np.asarray(normals, dtype=np.float64)
+    N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    i, j = np.nonzero(~np.eye(len(P), dtype=bool))
+    d = P[j] - P[i]
+    keys = _ppf_keys(d, N[i], N[j], dist_step, angle_bins)
+    alpha = _ppf_alpha(_to_x(N)[i], d)
+    order = np.argsort(keys, kind="stable")
+    return PPFTable(P, N, keys[order], i[order].astype(np.int32), alpha[order].astype(np.float32),
+                    float(dist_step), int(angle_bins), int(alpha_bins))
+
+
+def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, max_bucket: int = 24,
+             chunk: int = 24):
+    """Hough voting of scene reference points ``ref_idx`` (each paired with every scene point
+    within ``radius`` metres) over (model reference, alpha). Returns the peak pose of each
+    reference: (R K x 3 x 3, t K x 3, votes K), p_scene = R p_model + t. Buckets of more than
+    ``max_bucket`` model pairs (flat areas) are thinned to that many evenly spread entries, so
+    large flat regions do not drown the vote."""
+    from scipy.spatial import cKDTree
+
+    S = np.asarray(scene_pts, dtype=np.float64)
+    Ns = np.asarray(scene_nrm, dtype=np.float64)
+    Ns = Ns / np.maximum(np.linalg.norm(Ns, axis=1, keepdims=True), 1e-12)
+    ref_idx = np.asarray(ref_idx, dtype=np.int64)
+    M, A = len(table.points), table.alpha_bins
+    ukeys, ustart, ucount = np.unique(table.keys, return_index=True, return_counts=True)
+    R_s = _to_x(Ns[ref_idx])
+    R_m = _to_x(table.normals)
+    tree = cKDTree(S)
+    nbrs = tree.query_ball_point(S[ref_idx], radius)
+    outR, outt, outv = [], [], []
+    for c0 in range(0, len(ref_idx), chunk):
+        rows = range(c0, min(c0 + chunk, len(ref_idx)))
+        loc = np.concatenate([np.full(len(nbrs[r]), r - c0, dtype=np.int64) for r in rows])
+        nb = np.concatenate([np.asarray(nbrs[r], dtype=np.int64) for r in rows])
+        rg = ref_idx[c0 + loc]
+        keep = nb != rg
+        loc, nb, rg = loc[keep], nb[keep], rg[keep]
+        d = S[nb] - S[rg]
+        key = _ppf_keys(d, Ns[rg], Ns[nb], table.dist_step, table.angle_bins)
+        pos = np.searchsorted(ukeys, key)
+        pos = np.minimum(pos, len(ukeys) - 1)
+        hit = ukeys[pos] == key
+        loc, d, pos = loc[hit], d[hit], pos[hit]
+        if len(pos) == 0:
+            continue
+        a_s = _ppf_alpha(R_s[c0 + loc], d)
+        full = ucount[pos]
+        cnt = np.minimum(full, max_bucket)
+        rep = np.repeat(np.arange(len(pos)), cnt)
+        k_in = np.arange(len(rep)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        entry = ustart[pos][rep] + (k_in * (full[rep] // cnt[rep]))
+        ab = np.floor((a_s[rep] - table.alpha[entry]) % (2 * np.pi) * (A / (2 * np.pi))).astype(np.int64) % A
+        cell = (loc[rep] * M + table.ref[entry]) * A + ab
+        n_rows = len(rows)
+        acc = np.bincount(cell, minlength=n_rows * M * A).reshape(n_rows, M * A)
+        best = acc.argmax(1)
+        v = acc[np.arange(n_rows), best].astype(np.float64)
+        ok = v > 0
+        r_loc, best, v = np.flatnonzero(ok), best[ok], v[ok]
+        m = best // A
+        al = (best % A + 0.5) * (2 * np.pi / A)
+        ca, sa = np.cos(al), np.sin(al)
+        Rx = np.zeros((len(al), 3, 3))
+        Rx[:, 0, 0] = 1.0
+        Rx[:, 1, 1], Rx[:, 1, 2], Rx[:, 2, 1], Rx[:, 2, 2] = ca, -sa, sa, ca
+        R = np.swapaxes(R_s[c0 + r_loc], 1, 2) @ Rx @ R_m[m]
+        t = S[ref_idx[c0 + r_loc]] - np.einsum("nij,nj->ni", R, table.points[m])
+        outR.append(R)
+        outt.append(t)
+        outv.append(v)
+    if not outR:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
+    return np.concatenate(outR), np.concatenate(outt), np.concatenate(outv)
+
+
+def cluster_pose_votes(R, t, votes, centre, *, distance: float, angle_deg: float, max_clusters: int = 10):
+    """Greedy clustering of voted poses (strongest first): a pose joins the first cluster whose
+    representative moves the model ``centre`` to within ``distance`` metres and turns by less than
+    ``angle_deg``. Returns [(T 4x4, summed votes)], strongest first; each T is the vote-weighted
+    mean of its members (rotation projected back by SVD)."""
+    order = np.lexsort((np.arange(len(votes)), -votes))
+    c_all = np.einsum("nij,j->ni", R, centre) + t
+    cos_min = math.cos(math.radians(angle_deg))
+    rep_R = np.zeros((0, 3, 3))
+    rep_c = np.zeros((0, 3))
+    members: list[list[int]] = []
+    for k in order[: 4000]:
+        if len(rep_R):
+            tr = np.einsum("nij,ij->n", rep_R, R[k])
+            ok = (np.linalg.norm(rep_c - c_all[k], axis=1) < distance) & ((tr - 1.0) / 2.0 > cos_min)
+            if ok.any():
+                members[int(np.flatnonzero(ok)[0])].append(k)
+                continue
+        rep_R = np.concatenate([rep_R, R[k][None]])
+        rep_c = np.concatenate([rep_c, c_all[k][None]])
+        members.append([k])
+    sums = np.array([votes[m].sum() for m in members])
+    out = []
+    for j in np.lexsort((np.arange(len(sums)), -sums))[:max_clusters]:
+        mem = np.asarray(members[j])
+        w = votes[mem]
+        U, _, Vt = np.linalg.svd(np.einsum("n,nij->ij", w, R[mem]))
+        Ra = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+        ca = (w[:, None] * c_all[mem]).sum(0) / w.sum()
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Ra, ca - Ra @ centre
+        out.append((T, float(sums[j])))
+    return out
+
+
+_PPF_TABLES: dict = {}
+
+
+def ppf_table(model, voxel: float) -> PPFTable:
+    """``build_ppf_table`` of a complete model with outward normals sampled at ``voxel`` (metres),
+    kept in memory per model and voxel."""
+    import hashlib
+
+    from cellctl.vision.features import uniform_keypoints
+
+    M = as_pcd(model)
+    P = points_of(M)
+    key = (hashlib.sha1(np.ascontiguousarray(P).tobytes()).hexdigest(), round(float(voxel), 9))
+    if key not in _PPF_TABLES:
+        sel = uniform_keypoints(P, voxel)
+        if len(_PPF_TABLES) >= 8:
+            _PPF_TABLES.pop(next(iter(_PPF_TABLES)))
+        _PPF_TABLES[key] = build_ppf_table(P[sel], np.asarray(M.normals)[sel], dist_step=voxel)
+    return _PPF_TABLES[key]
+
+
+def coarse_ppf(model, scene: Features, voxel: float, diameter: float, *, top_k: int = 8,
+               ref_step: int = 5) -> list[Registration]:
+    """Point-pair-feature voting (Drost 2010) of a complete model with outward normals in a scene
+    whose normals face outwards (a camera view): every ``ref_step``-th scene point votes, the
+    per-reference poses are clustered (0.1 D, 20 deg) and the ``top_k`` strongest returned as
+    Registrations T_scene_model (fitness = share of the votes). Needs no descriptors, so flat
+    parts with few distinctive regions (plates, brackets) still get hypotheses. Deterministic."""
+    table = ppf_table(model, voxel)
+    sp, sn = points_of(scene.pcd), np.asarray(scene.pcd.normals)
+    if len(sp) < 10:
+        return []
+    refs = np.arange(0, len(sp), max(1, int(ref_step)))
+    R, t, votes = ppf_vote(table, sp, sn, refs, radius=diameter)
+    if len(votes) == 0:
+        return []
+    cl = cluster_pose_votes(R, t, votes, table.points.mean(0), distance=0.1 * diameter, angle_deg=20.0,
+                            max_clusters=top_k)
+    total = float(votes.sum()) or 1.0
+    return [Registration(T, sc / total, math.inf, "ppf", {"votes": sc}) for T, sc in cl]
+
+
 def coarse_constellation(src_kp: np.ndarray, dst_kp: np.ndarray, *, tolerance: float,
                          subset_size: int | None = None, n_subsets: int = 200, top_k: int = 15,
                          src_verify=None, dst_verify=None, verify_distance: float | None = None,
@@ -379,7 +585,10 @@ class LocateOptions:
     samples and scored by normal-consistent fitness less the fraction of model points lying in
     front of the surface the camera saw (free-space violations); final_spacing: a scan used as
     model gets a last point-to-plane pass with both clouds thinned to that many scan spacings
-    (1 = full resolution; only crops of more than 8000 points are thinned)."""
+    (1 = full resolution; only crops of more than 8000 points are thinned); ppf_hypotheses: for a
+    complete model, that many point-pair-feature voting poses (``coarse_ppf``, every
+    ``ppf_ref_step``-th scene point votes) join the hypotheses, and then only
+    ``hypotheses_with_ppf`` whole-scene RANSAC runs and ``clusters_with_ppf`` cluster runs are made."""
 
     voxel: float | None = None
     voxel_divisor: float = 25.0
@@ -390,6 +599,12 @@ class LocateOptions:
     remove_planes: bool = True
     max_planes: int = 2
     coarse: str = "ransac"
+    ppf_hypotheses: int = 8
+    ppf_ref_step: int = 5
+    hypotheses_with_ppf: int = 1
+    clusters_with_ppf: int = 4
+    verify_icp_spacing: float = 0.5
+    rerank_ratio: float = 0.85
     ransac_iterations: int = 40000
     ransac_confidence: float = 0.999
     hypotheses: int = 3
@@ -510,8 +725,16 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     Sd_all = Sd
     planes_removed = 0
     if opt.remove_planes and len(Sd.points) > 50:
-        rest, planes = remove_planes(Sd, 0.8 * v, max_planes=opt.max_planes, min_inliers=0.08,
-                                     min_extent=1.5 * D, seed=opt.seed)
+        # planes are searched in a sparser copy (2 voxels; tables dominate the point count), then
+        # every point of the scene within the inlier distance of a found plane is removed
+        sd_pts = points_of(Sd)
+        sparse = voxel_down(Sd, 2.0 * v) if len(sd_pts) > 4000 else Sd
+        _, planes = remove_planes(sparse, 0.8 * v, max_planes=opt.max_planes, min_inliers=0.08,
+                                  min_extent=1.5 * D, seed=opt.seed)
+        on_plane = np.zeros(len(sd_pts), dtype=bool)
+        for pl in planes:
+            on_plane |= np.abs(sd_pts @ pl.normal + pl.d) <= 0.8 * v
+        rest = np.flatnonzero(~on_plane)
         if planes and len(rest) >= 0.3 * len(voxel_down(M, v).points):
             Sd = Sd.select_by_index(rest.tolist())
             planes_removed = len(planes)
@@ -549,18 +772,21 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     t1 = time.perf_counter()
     hyps: list[Registration] = []
     if opt.coarse in ("ransac", "ransac+fgr"):
-        for k in range(max(1, opt.hypotheses)):
+        use_ppf = opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation"
+        n_runs = opt.hypotheses_with_ppf if use_ppf else opt.hypotheses
+        n_clusters = opt.clusters_with_ppf if use_ppf else opt.clusters
+        for k in range(max(1, n_runs)):
             hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
                                       confidence=opt.ransac_confidence, seed=opt.seed + k))
         if sf_alt is not None:
-            for k in range(max(1, opt.hypotheses)):
+            for k in range(max(1, n_runs)):
                 h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
                                   confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
                 h.method = "ransac-visible"
                 hyps.append(h)
         # segmentation-first: each object-sized Euclidean cluster of the plane-free scene is
         # matched on its own (far fewer wrong correspondences than the whole cluttered scene)
-        if opt.clusters > 0:
+        if n_clusters > 0:
             from cellctl.vision.segment import euclidean_clusters
 
             sp = points_of(sf.pcd)
@@ -568,12 +794,16 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             cands = [c for c in euclidean_clusters(sp, 2.0 * v, min_points=n_min)
                      if 0.25 * D <= np.linalg.norm(sp[c].max(0) - sp[c].min(0)) <= 3.0 * D]
             if len(cands) > 1 or (cands and len(cands[0]) < 0.9 * len(sp)):
-                for j, c in enumerate(cands[: opt.clusters]):
+                for j, c in enumerate(cands[:n_clusters]):
                     sub = Features(pcd=sf.pcd.select_by_index(c.tolist()), fpfh=sf.fpfh[c], voxel=v)
                     h = coarse_ransac(rf, sub, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations // 2,
                                       confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
                     h.method = "ransac-cluster"
                     hyps.append(h)
+    if opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation":
+        t_ppf = time.perf_counter()
+        hyps.extend(coarse_ppf(M, sf_alt or sf, v, D, top_k=opt.ppf_hypotheses, ref_step=opt.ppf_ref_step))
+        tm["ppf"] = time.perf_counter() - t_ppf
     if opt.coarse in ("fgr", "ransac+fgr"):
         hyps.append(coarse_fgr(mf, sf, 1.5 * v, seed=opt.seed))
     if opt.coarse == "constellation":
@@ -647,10 +877,19 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             f -= violations(q, facing) / len(q)
         return f
 
+    # the hypothesis ICP runs on the surface samples thinned to one voxel (the score keeps all)
+    if Mv is not mf.pcd:
+        from cellctl.vision.features import uniform_keypoints as _uk
+
+        Mi = Mv.select_by_index(_uk(Mv, opt.verify_icp_spacing * v).tolist())
+    else:
+        Mi = Mv
+    mi_pts, mi_nrm = points_of(Mi), np.asarray(Mi.normals)
+
     def facing_source(T):
-        q = m_pts @ T[:3, :3].T + T[:3, 3]
-        f = np.sum((m_nrm @ T[:3, :3].T) * (vp_arr - q), axis=1) > 0.0
-        return Mv.select_by_index(np.flatnonzero(f).tolist()) if f.sum() >= 10 else Mv
+        q = mi_pts @ T[:3, :3].T + T[:3, 3]
+        f = np.sum((mi_nrm @ T[:3, :3].T) * (vp_arr - q), axis=1) > 0.0
+        return Mi.select_by_index(np.flatnonzero(f).tolist()) if f.sum() >= 10 else Mi
 
     def refined(T0, its):
         if Mv is not mf.pcd and camera_view:
@@ -659,7 +898,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             r = refine_icp(facing_source(r.T), sf.pcd, r.T, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
                            max_iterations=its - its // 2)
         else:
-            r = refine_icp(Mv, sf.pcd, T0, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
+            r = refine_icp(Mi, sf.pcd, T0, 1.5 * v, method="point_to_plane", kernel=opt.kernel,
                            max_iterations=its)
         return (score(r.T), -r.rmse, r)
 
@@ -674,6 +913,33 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             distinct.append(item)
     if not distinct:
         raise ValueError("no registration hypothesis")
+    # close contenders (score within ``rerank_ratio`` of the best) of a complete model are
+    # re-ranked by score x sqrt(explained share of the scene points inside the model's box at
+    # the pose, planes included): a pose that lays part of the model over clutter explains
+    # as much surface but leaves the scene around it unexplained
+    sa_pts = points_of(Sd_all)
+    m_tree = cKDTree(m_pts) if Mv is not mf.pcd else None
+    m_lo, m_hi = m_pts.min(0) - 0.75 * v, m_pts.max(0) + 0.75 * v
+
+    def explained(T):
+        q = (sa_pts - T[:3, 3]) @ T[:3, :3]
+        inside = np.all((q >= m_lo) & (q <= m_hi), axis=1)
+        if not inside.any():
+            return 0.0
+        dd, _ = m_tree.query(q[inside], distance_upper_bound=0.75 * v)
+        return float(np.mean(np.isfinite(dd)))
+
+    def rerank(items):
+        if m_tree is None or len(items) < 2 or opt.rerank_ratio >= 1.0:
+            return items
+        top = items[0][0]
+        close = [it for it in items if it[0] >= opt.rerank_ratio * top and top > 0]
+        rest = items[len(close):]
+        keyed = [(round(it[0] * math.sqrt(explained(it[2].T)), 4), k, it) for k, it in enumerate(close)]
+        keyed.sort(key=lambda t: (-t[0], t[1]))
+        return [it for _, _, it in keyed] + rest
+
+    distinct = rerank(distinct)
     # symmetry probes: the best pose turned 180 deg and +-90 deg about each principal axis;
     # a probe that fits better replaces the best, one that fits as well marks ambiguity
     c = m_pts.mean(0)
@@ -691,6 +957,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     for item in pool:
         if not any(_pose_close(item[2].T, d[2].T, 5.0, 0.05 * D) for d in distinct):
             distinct.append(item)
+    distinct = rerank(distinct)
     candidates = [(d[2].T, d[0]) for d in distinct]
     tm["verify"] = time.perf_counter() - t2
     best = distinct[0][2]
@@ -744,20 +1011,42 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         facing = np.isfinite(d) & (np.sum((mf_nrm @ T_sm[:3, :3].T) * s_nrm[jj], axis=1) > 0.0)
         target = Mf.select_by_index(np.flatnonzero(facing).tolist()) if facing.sum() >= 10 else Mf
         dist = max(2.0 * vf, 1.5 * d_in)
-        tries = []
-        for k in range(24):
-            Rp = Rotation.from_rotvec(ax * math.radians(15.0 * k)).as_matrix()
+        # every 5 deg step scored against one KD-tree of the model side (no ICP), the best
+        # distinct steps refined by ICP and scored again
+        from scipy.spatial import cKDTree
+
+        t_pts = points_of(target)
+        t_tree = cKDTree(t_pts)
+        c_pts = points_of(crop_c)
+
+        def inlier_frac(T_):
+            dd, _ = t_tree.query(c_pts @ T_[:3, :3].T + T_[:3, 3], distance_upper_bound=d_in)
+            return float(np.mean(np.isfinite(dd)))
+
+        def step_T(deg):
+            Rp = Rotation.from_rotvec(ax * math.radians(deg)).as_matrix()
             P = np.eye(4)
             P[:3, :3] = Rp
             P[:3, 3] = c_m - Rp @ c_m
-            r = refine_icp(crop_c, target, np.linalg.inv(P) @ T_ms, dist, method=opt.icp_method,
+            return np.linalg.inv(P) @ T_ms
+
+        steps = [(inlier_frac(step_T(5.0 * k)), k) for k in range(72)]
+        steps.sort(key=lambda t: (-round(t[0], 4), t[1]))
+        picked: list = []
+        for f0, k in steps:
+            if all(min(abs(k - j), 72 - abs(k - j)) > 2 for _, j in picked):
+                picked.append((f0, k))
+            if len(picked) >= 6:
+                break
+        tries = []
+        for _, k in picked:
+            r = refine_icp(crop_c, target, step_T(5.0 * k), dist, method=opt.icp_method,
                            kernel=opt.kernel, max_iterations=10, relative_rmse=1e-6)
-            f_in, _ = evaluate(crop_c, target, r.T, d_in)
-            tries.append((round(f_in, 4), -r.rmse, k, r.T))
+            tries.append((round(inlier_frac(r.T), 4), -r.rmse, k, r.T))
         tries.sort(key=lambda t: (-t[0], -t[1], t[2]))
         T_ms = refine_icp(crop_f, target, tries[0][3], dist, method=opt.icp_method, kernel=opt.kernel,
                           max_iterations=20, relative_rmse=1e-6).T
-        fine_sym = {"axis": ax.tolist(), "best_step_deg": 15 * tries[0][2],
+        fine_sym = {"axis": ax.tolist(), "best_step_deg": 5 * tries[0][2],
                     "equal_steps": sum(1 for t in tries if t[0] >= 0.99 * tries[0][0])}
         if fine_sym["equal_steps"] > 1:
             candidates = candidates + [(np.linalg.inv(t[3]), distinct[0][0]) for t in tries[1:]

@@ -22,3 +22,44 @@ def test_l_bracket_plates_are_told_apart_in_a_cluttered_view(tmp_path):
     ang, dist = pose_error(res.T_scene_model, sc.T_camera_model)
     assert ang < 2.0 and dist < 0.01 * tpl.diameter, (ang, dist)
     assert res.quality["confidence"] >= 0.35
+
+
+def test_l_bracket_whose_descriptors_match_clutter_is_found_by_point_pair_voting(tmp_path):
+    # seed 10001: 45 % visible, noise 1 mm; FPFH + RANSAC hypotheses only ever landed 35-165 deg
+    # off (0.5 % of the descriptor matches are right), the point-pair voting finds the plates
+    mesh = Mo.l_bracket()
+    mesh.compute_vertex_normals()
+    path = tmp_path / "bracket.ply"
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    lib = Mo.ModelLibrary(tmp_path / "cache")
+    tpl = lib.template(path, units="m")
+    sc = Mo.synthetic_scene(mesh, seed=10001, template=tpl, noise_sigma=0.001, outlier_fraction=0.01)
+    res, _ = locate_in_points(sc.points, str(path), units="m", cache_dir=lib.cache_dir)
+    ang, dist = pose_error(res.T_scene_model, sc.T_camera_model)
+    assert ang < 2.0 and dist < 0.01 * tpl.diameter, (ang, dist)
+
+
+def test_point_pair_voting_finds_a_partial_noisy_view_of_a_plate_part():
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.vision.features import uniform_keypoints
+    from cellctl.vision.io import to_o3d
+    from cellctl.vision.register import Features, coarse_ppf
+
+    tpl = Mo.template_from_mesh(Mo.l_bracket(), seed=0)
+    D = tpl.diameter
+    v = D / 25
+    rng = np.random.default_rng(7)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=11).as_matrix()
+    T[:3, 3] = [0.05, -0.02, 0.6]
+    P = tpl.points @ T[:3, :3].T + T[:3, 3]
+    N = tpl.normals @ T[:3, :3].T
+    seen = np.sum(N * -P, axis=1) > 0                      # faces turned to a camera at the origin
+    P, N = P[seen] + rng.normal(0, 0.001, (seen.sum(), 3)), N[seen]
+    sel = uniform_keypoints(P, v)
+    hyps = coarse_ppf(to_o3d(tpl.points, tpl.normals), Features(to_o3d(P[sel], N[sel]), np.zeros((len(sel), 33)), v),
+                      v, D, top_k=3)
+    errs = [pose_error(h.T, T) for h in hyps]
+    assert any(a < 8.0 and d < 0.05 * D for a, d in errs), errs
