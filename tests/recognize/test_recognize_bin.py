@@ -17,10 +17,15 @@ def part():
     return mesh, rec.prepare_model(mesh=mesh)
 
 
-@pytest.mark.parametrize("seed,n", [(4, 5)])
-def test_bin_instances(part, seed, n):
+@pytest.mark.parametrize("seed,n,spread,noise", [
+    (4, 5, 0.7, 0.0005),
+    # a dense pile: parts lying against each other, whose surfaces continue one another (the
+    # verification must not count a neighbour's surface as clutter)
+    (9, 9, 0.65, 0.0008),
+])
+def test_bin_instances(part, seed, n, spread, noise):
     mesh, model = part
-    sc = random_bin(mesh, n, seed=seed, spread=0.7, shape=(240, 320), fx=286.0, noise=0.0005)
+    sc = random_bin(mesh, n, seed=seed, spread=spread, shape=(240, 320), fx=286.0, noise=noise)
     vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
     found = rec.recognize(model, sc.points, viewpoint=vp)
     matched = set()
