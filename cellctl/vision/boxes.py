@@ -725,7 +725,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     s_c, t_c = s_lo + p["wx"] * g / 2, t_lo + p["wy"] * g / 2
     e1, e2, n, o = R.e1, R.e2, layer_n, R.o
     # raw on-plane pixels inside the rectangle's image footprint (plus a margin)
-    mg = (max(3, int(round(0.02 / g))) + 3) * g
+    mg = (max(3, round(0.02 / g)) + 3) * g
     corners = np.array([o + (s_c + da * (a / 2 + mg)) * e1 + (t_c + db * (b / 2 + mg)) * e2
                         for da in (-1, 1) for db in (-1, 1)])
     Zc = corners[:, 2]
@@ -751,7 +751,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     st = R.status
     x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
     front = bool(opts.get("_front", False))
-    kd = max(3, int(round(0.02 / g)))
+    kd = max(3, round(0.02 / g))
     # cells that bound a side: free space; in front views also no return beside or above a face
     # (nothing behind the stack), and something in front right below it (the surface it stands
     # on, seen from above)
@@ -972,8 +972,8 @@ def _bad_chains(placements, meas, faces, chains, size_tol):
         for i, j in adj:
             nxt.setdefault(i, []).append(j)
             prv.setdefault(j, []).append(i)
-        for start in nxt:
-            if start in prv or len(nxt[start]) != 1:
+        for start, succ in nxt.items():
+            if start in prv or len(succ) != 1:
                 continue
             row = [start]
             while row[-1] in nxt and len(nxt[row[-1]]) == 1 and len(prv.get(nxt[row[-1]][0], [])) == 1:
