@@ -5,8 +5,10 @@ support planes from the search set; generate pose hypotheses with point-pair-fea
 (Drost et al. 2010), FPFH matching with geometric-consistency grouping and/or SHOT-like
 descriptors with Hough voting in local reference frames; refine each with ICP; verify each
 against the whole scene (explained model surface, free-space violations along the camera rays,
-occlusion is not penalised); keep the best non-conflicting hypotheses (symmetric equivalents
-explain the same scene points, so they count once).
+occlusion is not penalised, scene surface continuing the model smoothly is clutter); choose the
+instances jointly and conflict-aware: the surface of accepted and of other plausible instances is
+not clutter, and non-conflicting choices only (symmetric equivalents explain the same scene
+points, so they count once).
 
 Conventions: metres inside; a pose ``T_scene_model`` maps model coordinates to the scene
 (p_scene = T @ p_model). The scene is a single view whose camera centre is ``viewpoint``
@@ -254,7 +256,6 @@ class PreparedScene:
     all_points: np.ndarray = None     # whole scene at the model step (planes kept), for the clutter test
     all_normals: np.ndarray = None
     all_tree: cKDTree = None
-    claimed: np.ndarray | None = None  # all_points already explained by accepted instances
 
 
 def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: RecognitionParams | None = None,
@@ -561,7 +562,7 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> _Check
     chk = _Check(float(sup.mean()), float(viol.mean()), evidence, rmse, np.unique(nn[sup]),
                  explained, loose, smooth)
     log.debug("verify: fitness %.3f violations %.3f clutter %.3f evidence %.3f -> %.3f",
-              chk.fitness, chk.vfrac, chk.clutter(scene.claimed), evidence, chk.score(scene.claimed))
+              chk.fitness, chk.vfrac, chk.clutter(), evidence, chk.score())
     return chk
 
 
@@ -712,7 +713,6 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         if m not in METHODS:
             raise ValueError(f"unknown recognition method {m!r}; known: {', '.join(METHODS)}")
     gen = {"ppf": _hypotheses_ppf, "fpfh": _hypotheses_fpfh, "shot": _hypotheses_shot}
-    scene.claimed = None
     limit = max_instances if max_instances is not None else params.max_instances
     sel = _Selection(model, scene, params, limit)
     _icp_source(model)
@@ -754,7 +754,6 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
             if chk.base() >= params.min_score:
                 pool.append(_Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
         log.info("round %d: verified %d hypotheses in %.0f ms", rnd, len(hyps), 1000 * (time.perf_counter() - tv))
-        start = len(sel.accepted)
         before = {id(c) for c in sel.accepted}
         sel.run(pool)
         if params.icp:
