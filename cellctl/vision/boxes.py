@@ -503,7 +503,10 @@ def _tile(R: _Raster, options, opts, face_areas):
         for (dy0, dx0, dy1, dx1), (bd0, cap, half) in zip(sides_off(wx, wy), side0):
             bd = np.minimum(bd0[win] + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
             sup = bd if sup is None else sup + bd
-            bnd.append(bd >= half)
+            # a placed neighbour bounds a side also across a seam gap of up to two cells (the
+            # greedy raster positions are a cell or two off; the refinement solves them)
+            bdn = np.minimum(bd0[win] + _rs(I_tkd[0], ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
+            bnd.append(bdn >= half)
         # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
         support = sup / cntm0[win]
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
@@ -552,6 +555,8 @@ def _tile(R: _Raster, options, opts, face_areas):
 
     front = bool(opts.get("_front", False))
     I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
+    k_gap = np.ones((5, 5), np.uint8)
+    I_tkd = [I_tk]
     maps = []
     for oi in range(len(options)):
         ya, yb, xa, xb = ranges[oi]
@@ -605,15 +610,16 @@ def _tile(R: _Raster, options, opts, face_areas):
         placements.append({"opt": fi, "x": x - pad, "y": y - pad, "wx": wx, "wy": wy, "kind": kind,
                            "vis": vis, "support": support})
         I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
+        I_tkd[0] = cv2.integral(cv2.dilate(taken, k_gap), sdepth=cv2.CV_32F)
         runs[0] = run_maps(taken, (y, y + wy, x, x + wx))
-        # only positions whose rectangle or band touches the new box change
+        # only positions whose rectangle or band touches the new box (or its seam-gap margin) change
         for oj, m in enumerate(maps):
             if m is None:
                 continue
             wxj, wyj, *_ = options[oj]
             ya, yb, xa, xb = ranges[oj]
-            y0, y1 = max(ya, y - wyj - bw), min(yb, y + wy + bw + 1)
-            x0, x1 = max(xa, x - wxj - bw), min(xb, x + wx + bw + 1)
+            y0, y1 = max(ya, y - wyj - bw - 2), min(yb, y + wy + bw + 3)
+            x0, x1 = max(xa, x - wxj - bw - 2), min(xb, x + wx + bw + 3)
             if y1 <= y0 or x1 <= x0:
                 continue
             # positions whose rectangle overlaps the new box by >= 20 % along both axes are
