@@ -119,11 +119,10 @@ def decide_units(points: np.ndarray, units: str = "auto") -> tuple[float, str, s
     pts = np.asarray(points, dtype=np.float64)
     diag = float(np.linalg.norm(pts.max(0) - pts.min(0))) if len(pts) else 0.0
     far = float(np.abs(pts).max()) if len(pts) else 0.0
+    what = f"auto: extent diagonal {diag:.4g}, farthest coordinate {far:.4g}: the larger"
     if max(diag, far) > AUTO_MM_THRESHOLD:
-        return 0.001, "mm", (f"auto: extent diagonal {diag:.4g}, farthest coordinate {far:.4g} "
-                             f"> {AUTO_MM_THRESHOLD:g} -> millimetres")
-    return 1.0, "m", (f"auto: extent diagonal {diag:.4g}, farthest coordinate {far:.4g} "
-                      f"<= {AUTO_MM_THRESHOLD:g} -> metres")
+        return 0.001, "mm", f"{what} > {AUTO_MM_THRESHOLD:g} -> millimetres"
+    return 1.0, "m", f"{what} <= {AUTO_MM_THRESHOLD:g} -> metres"
 
 
 def _check_path(path, suffixes) -> Path:
@@ -165,9 +164,113 @@ def _pcd_header(p: Path) -> dict:
     try:
         w = int(hdr.get("WIDTH", ["0"])[0])
         h = int(hdr.get("HEIGHT", ["1"])[0])
+        sizes = [int(v) for v in hdr.get("SIZE", ["4"] * len(fields))]
+        counts = [int(v) for v in hdr.get("COUNT", ["1"] * len(fields))]
+        points = int(hdr.get("POINTS", [str(w * h)])[0])
     except ValueError:
-        raise CloudIOError(f"{p}: bad WIDTH/HEIGHT in PCD header") from None
-    return {"fields": fields, "format": fmt, "width": w, "height": h}
+        raise CloudIOError(f"{p}: bad WIDTH/HEIGHT/SIZE/COUNT/POINTS in PCD header") from None
+    types = [t.upper() for t in hdr.get("TYPE", ["F"] * len(fields))]
+    if not (len(sizes) == len(types) == len(counts) == len(fields)):
+        raise CloudIOError(f"{p}: PCD header FIELDS/SIZE/TYPE/COUNT lengths differ")
+    return {"fields": fields, "format": fmt, "width": w, "height": h, "sizes": sizes, "types": types,
+            "counts": counts, "points": points}
+
+
+_PCD_KINDS = {"F": "f", "I": "i", "U": "u"}
+
+
+def _pcd_dtype(p: Path, hdr: dict) -> np.dtype:
+    """The per-point record of a PCD file as a numpy structured dtype (little-endian)."""
+    cols = []
+    for i, (name, size, kind, count) in enumerate(zip(hdr["fields"], hdr["sizes"], hdr["types"], hdr["counts"])):
+        if kind not in _PCD_KINDS or size not in (1, 2, 4, 8) or (kind == "F" and size not in (4, 8)):
+            raise CloudIOError(f"{p}: unsupported PCD field {name!r} (TYPE {kind}, SIZE {size})")
+        base = np.dtype(f"<{_PCD_KINDS[kind]}{size}")
+        cols.append((f"{i}_{name}", base, (count,)) if count > 1 else (f"{i}_{name}", base))
+    return np.dtype(cols)
+
+
+def _lzf_decompress(data: bytes, out_len: int) -> bytes:
+    """Decompress LZF (the codec of PCD binary_compressed)."""
+    out = bytearray(out_len)
+    i = o = 0
+    n = len(data)
+    while i < n:
+        ctrl = data[i]
+        i += 1
+        if ctrl < 32:
+            run = ctrl + 1
+            out[o:o + run] = data[i:i + run]
+            i += run
+            o += run
+            continue
+        length = ctrl >> 5
+        if length == 7:
+            length += data[i]
+            i += 1
+        ref = o - ((ctrl & 0x1F) << 8) - data[i] - 1
+        i += 1
+        length += 2
+        if ref < 0 or o + length > out_len:
+            raise ValueError("corrupt LZF stream")
+        if ref + length <= o:
+            out[o:o + length] = out[ref:ref + length]
+        else:
+            for k in range(length):
+                out[o + k] = out[ref + k]
+        o += length
+    if o != out_len:
+        raise ValueError(f"LZF stream gave {o} bytes, header says {out_len}")
+    return bytes(out)
+
+
+def _read_pcd_numpy(p: Path, hdr: dict) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read x y z (and normals when present) of any valid PCD v0.7 file with numpy.
+
+    Used for files Open3D's reader mishandles (coordinates stored as doubles or integers)."""
+    dt = _pcd_dtype(p, hdr)
+    n = hdr["points"]
+    raw = p.read_bytes()
+    start = raw.find(b"\nDATA")
+    start = raw.find(b"\n", start + 1) + 1 if start >= 0 else -1
+    if start <= 0:
+        raise CloudIOError(f"{p}: no DATA line")
+    body = raw[start:]
+    try:
+        if hdr["format"] == "ascii":
+            flat = [c for c, cnt in zip(hdr["fields"], hdr["counts"]) for _ in range(cnt)]
+            table = np.loadtxt(body.decode("ascii", errors="replace").splitlines(), ndmin=2, dtype=np.float64)
+            if table.shape[1] != len(flat):
+                raise CloudIOError(f"{p}: ASCII rows have {table.shape[1]} values, header says {len(flat)}")
+            col = {name: table[:, flat.index(name)] for name in set(flat) if flat.count(name) == 1}
+        else:
+            if hdr["format"] == "binary":
+                if len(body) < n * dt.itemsize:
+                    raise CloudIOError(f"{p}: binary data shorter than {n} points")
+                rec = np.frombuffer(body, dtype=dt, count=n)
+                col = {name.split("_", 1)[1]: rec[name].astype(np.float64) for name in dt.names
+                       if rec[name].ndim == 1}
+            else:
+                if len(body) < 8:
+                    raise CloudIOError(f"{p}: binary_compressed data too short")
+                csize, usize = np.frombuffer(body[:8], dtype="<u4")
+                if usize != n * dt.itemsize:
+                    raise CloudIOError(f"{p}: compressed size header does not match {n} points")
+                plain = _lzf_decompress(body[8:8 + int(csize)], int(usize))
+                col, off = {}, 0
+                for name in dt.names:
+                    fdt = dt.fields[name][0]
+                    arr = np.frombuffer(plain, dtype=fdt.base, count=n * max(1, int(np.prod(fdt.shape))), offset=off)
+                    off += arr.nbytes
+                    if not fdt.shape:
+                        col[name.split("_", 1)[1]] = arr.astype(np.float64)
+    except (ValueError, IndexError) as e:
+        raise CloudIOError(f"{p}: unreadable PCD data ({e})") from None
+    pts = np.stack([col["x"], col["y"], col["z"]], axis=1)
+    normals = None
+    if all(k in col for k in ("normal_x", "normal_y", "normal_z")):
+        normals = np.stack([col["normal_x"], col["normal_y"], col["normal_z"]], axis=1)
+    return pts, normals
 
 
 def read_cloud(path, units: str = "auto") -> Cloud:
@@ -184,19 +287,28 @@ def read_cloud(path, units: str = "auto") -> Cloud:
         hdr = _pcd_header(p)
         if hdr["height"] > 1 and hdr["width"] > 1:
             organized = (hdr["height"], hdr["width"])
-    try:
-        with quiet_stdout():
-            pcd = o3d.io.read_point_cloud(str(p), remove_nan_points=False, remove_infinite_points=False)
-    except Exception as e:  # Open3D raises RuntimeError on some malformed files
-        raise CloudIOError(f"{p}: unreadable ({e})") from None
-    pts = np.asarray(pcd.points, dtype=np.float64)
+        xyz = [hdr["fields"].index(k) for k in ("x", "y", "z")]
+        own_reader = any(hdr["types"][i] != "F" or hdr["sizes"][i] != 4 or hdr["counts"][i] != 1 for i in xyz)
+    else:
+        own_reader = False
+    if own_reader:
+        # Open3D reads only 4-byte float coordinates correctly (doubles come back as zeros).
+        pts, normals = _read_pcd_numpy(p, hdr)
+        colors = None
+    else:
+        try:
+            with quiet_stdout():
+                pcd = o3d.io.read_point_cloud(str(p), remove_nan_points=False, remove_infinite_points=False)
+        except Exception as e:  # Open3D raises RuntimeError on some malformed files
+            raise CloudIOError(f"{p}: unreadable ({e})") from None
+        pts = np.asarray(pcd.points, dtype=np.float64)
+        normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
+        colors = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
     if pts.size == 0:
         raise CloudIOError(f"{p}: no points could be read (empty or malformed file)")
     ok = np.isfinite(pts).all(axis=1)
     if not ok.any():
         raise CloudIOError(f"{p}: all {len(pts)} points are NaN/infinite")
-    normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
-    colors = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
     if normals is not None:
         normals = normals[ok]
         bad = ~np.isfinite(normals).all(axis=1)
