@@ -757,7 +757,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         before = {id(c) for c in sel.accepted}
         sel.run(pool)
         if params.icp:
-            _decide_rivals(model, scene, sel, pool, refined, tried)
+            _decide_rivals(model, scene, sel, pool, refined, tried, params.workers)
         sel.prune(pool)
         new = [c for c in sel.accepted if id(c) not in before]
         if not new or len(sel.accepted) >= limit:
@@ -813,15 +813,20 @@ def _model_axes(model: PreparedModel) -> np.ndarray:
     return model._cache["axes"]
 
 
-def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> list[_Candidate]:
-    """Half turns of a complete model about its principal axes that explain the scene about as
-    well as ``c`` (a part seen from an almost symmetric side), refined by ICP, as rivals."""
+def _model_box(model: PreparedModel):
+    """Edge directions (rows) and centre of the model's minimal box: a CAD part's symmetry axes."""
     if "box" not in model._cache:
         from cellctl.vision.measure import caliper_box
 
-        box = caliper_box(model.points, max_faces=100)   # a CAD part's symmetry axes: its box edges
+        box = caliper_box(model.points, max_faces=100)
         model._cache["box"] = (box.axes.T.copy(), box.centre.copy())
-    axes, mid = model._cache["box"]
+    return model._cache["box"]
+
+
+def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> list[_Candidate]:
+    """Half turns of a complete model about its principal axes that explain the scene about as
+    well as ``c`` (a part seen from an almost symmetric side), refined by ICP, as rivals."""
+    axes, mid = _model_box(model)
     out = []
     for a in axes:
         F = np.eye(4)
@@ -838,10 +843,12 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
 
 
 def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
-                   refined: set[int], tried: set[int]):
+                   refined: set[int], tried: set[int], workers: int = 1):
     """Near-equal alternatives of the accepted instances (a flip of an almost symmetric part, a
-    pose slid along a face) are re-decided after the fine refinement: the best-scoring pose is
-    kept. Each alternative is refined once; instances are refined once."""
+    pose slid along a face) are re-decided after the fine refinement: the pose with the best
+    score in the instance's context (taken before any of them moves) is kept. Each alternative
+    is refined once, each instance once; the instances are decided on ``workers`` threads."""
+    jobs = []
     for k in range(len(sel.accepted)):
         best = sel.accepted[k]
         claimed = sel.context(k, pool)
@@ -851,26 +858,34 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
                 and sel._pair_conflict(c, best) and c.chk.score(claimed) > ref_score - 0.1]
         if id(best) in refined and not alts:
             continue
-        alts.sort(key=lambda c: -c.chk.score(claimed))
-        alts = alts[:3]
-        if model.oriented and id(best) not in refined:
-            alts += _half_turns(model, scene, best)
-        if best.chk.vfrac > 0.02 and id(best) not in refined:
+        alts = sorted(alts, key=lambda c: -c.chk.score(claimed))[:3]
+        tried.update(id(c) for c in alts)
+        jobs.append((k, best, claimed, alts, id(best) not in refined))
+    if model.oriented:
+        _model_box(model)
+    _model_axes(model)
+
+    def decide(job):
+        k, best, claimed, alts, fresh = job
+        if fresh and model.oriented:
+            alts = alts + _half_turns(model, scene, best)
+        if fresh and best.chk.vfrac > 0.02:
             moved = _shifted(model, scene, best)
             if moved is not best:
-                alts.append(moved)
+                alts = alts + [moved]
         win, win_s = None, -1.0
         for alt in [best] + alts:
-            tried.add(id(alt))
             if id(alt) in refined:
                 T, chk = alt.T, alt.chk
             else:
                 T = _refine_fine(model, scene, alt.T)
                 chk = _verify(model, scene, T)
-            s = chk.score(claimed)
-            log.debug("rival %d: score %.4f base %.4f fit %.4f centre %s", k, s, chk.base(), chk.fitness, (T[:3, :3] @ model.centre + T[:3, 3]).round(4))
-            if win is None or s > win_s:
-                win, win_s = _Candidate(T, alt.method, chk, T[:3, :3] @ model.centre + T[:3, 3]), s
+            sc = chk.score(claimed)
+            if win is None or sc > win_s:
+                win, win_s = _Candidate(T, alt.method, chk, T[:3, :3] @ model.centre + T[:3, 3]), sc
+        return k, win
+
+    for k, win in _map(decide, jobs, workers):
         sel.accepted[k] = win
         refined.add(id(win))
         tried.add(id(win))
