@@ -214,6 +214,8 @@ class PPFTable:
     dist_step: float
     angle_bins: int
     alpha_bins: int
+    lut_start: np.ndarray = None      # dense key -> first entry in ``keys`` (all possible keys)
+    lut_count: np.ndarray = None      # dense key -> number of entries
 
 
 def _to_x(n: np.ndarray) -> np.ndarray:
@@ -228,15 +230,25 @@ def _to_x(n: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(k * ang[:, None]).as_matrix()
 
 
+def _angle_bin_lut(bins: int, size: int = 4096) -> np.ndarray:
+    """Angle bin (of arccos over [0, pi] in ``bins`` bins) for cosines quantised to ``size`` steps."""
+    c = (np.arange(size) + 0.5) / size * 2.0 - 1.0
+    return np.minimum((np.arccos(c) * (bins / math.pi)).astype(np.int32), bins - 1)
+
+
 def _ppf_keys(d, n1, n2, dist_step, bins):
-    dist = np.linalg.norm(d, axis=1)
-    u = d / np.maximum(dist, 1e-12)[:, None]
-    q = bins / math.pi
+    """Quantised PPF (distance, angle(n1, d), angle(n2, d), angle(n1, n2)) as one integer key."""
+    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    inv = 1.0 / np.maximum(dist, 1e-12)
+    lut = _angle_bin_lut(bins)
+    size = len(lut)
 
-    def b(cosv):
-        return np.minimum((np.arccos(np.clip(cosv, -1.0, 1.0)) * q).astype(np.int64), bins - 1)
+    def b(dot):
+        return lut[np.clip(((dot + 1.0) * (size / 2.0)).astype(np.int32), 0, size - 1)]
 
-    f2, f3, f4 = b(np.sum(n1 * u, 1)), b(np.sum(n2 * u, 1)), b(np.sum(n1 * n2, 1))
+    f2 = b(np.einsum("ij,ij->i", n1, d) * inv)
+    f3 = b(np.einsum("ij,ij->i", n2, d) * inv)
+    f4 = b(np.einsum("ij,ij->i", n1, n2))
     return (((dist / dist_step).astype(np.int64) * bins + f2) * bins + f3) * bins + f4
 
 
@@ -257,8 +269,12 @@ def build_ppf_table(points, normals, *, dist_step: float, angle_bins: int = 30, 
     keys = _ppf_keys(d, N[i], N[j], dist_step, angle_bins)
     alpha = _ppf_alpha(_to_x(N)[i], d)
     order = np.argsort(keys, kind="stable")
-    return PPFTable(P, N, keys[order], i[order].astype(np.int32), alpha[order].astype(np.float32),
-                    float(dist_step), int(angle_bins), int(alpha_bins))
+    keys = keys[order]
+    n_keys = int(keys[-1]) + 1 if len(keys) else 1
+    lut_start = np.searchsorted(keys, np.arange(n_keys)).astype(np.int64)
+    lut_count = (np.searchsorted(keys, np.arange(n_keys), side="right") - lut_start).astype(np.int64)
+    return PPFTable(P, N, keys, i[order].astype(np.int32), alpha[order].astype(np.float32),
+                    float(dist_step), int(angle_bins), int(alpha_bins), lut_start, lut_count)
 
 
 def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, max_bucket: int = 24,
@@ -275,8 +291,9 @@ def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, m
     Ns = Ns / np.maximum(np.linalg.norm(Ns, axis=1, keepdims=True), 1e-12)
     ref_idx = np.asarray(ref_idx, dtype=np.int64)
     M, A = len(table.points), table.alpha_bins
-    ukeys, ustart, ucount = np.unique(table.keys, return_index=True, return_counts=True)
+    n_keys = len(table.lut_start)
     R_s = _to_x(Ns[ref_idx])
+    R_sy, R_sz = np.ascontiguousarray(R_s[:, 1]), np.ascontiguousarray(R_s[:, 2])
     R_m = _to_x(table.normals)
     tree = cKDTree(S)
     nbrs = tree.query_ball_point(S[ref_idx], radius)
@@ -290,18 +307,19 @@ def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, m
         loc, nb, rg = loc[keep], nb[keep], rg[keep]
         d = S[nb] - S[rg]
         key = _ppf_keys(d, Ns[rg], Ns[nb], table.dist_step, table.angle_bins)
-        pos = np.searchsorted(ukeys, key)
-        pos = np.minimum(pos, len(ukeys) - 1)
-        hit = ukeys[pos] == key
-        loc, d, pos = loc[hit], d[hit], pos[hit]
-        if len(pos) == 0:
+        inside = key < n_keys
+        key = np.where(inside, key, 0)
+        full = np.where(inside, table.lut_count[key], 0)
+        hit = full > 0
+        loc, d, key, full = loc[hit], d[hit], key[hit], full[hit]
+        if len(key) == 0:
             continue
-        a_s = _ppf_alpha(R_s[c0 + loc], d)
-        full = ucount[pos]
+        start_e = table.lut_start[key]
+        a_s = np.arctan2(np.einsum("nj,nj->n", R_sz[c0 + loc], d), np.einsum("nj,nj->n", R_sy[c0 + loc], d))
         cnt = np.minimum(full, max_bucket)
-        rep = np.repeat(np.arange(len(pos)), cnt)
+        rep = np.repeat(np.arange(len(key)), cnt)
         k_in = np.arange(len(rep)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        entry = ustart[pos][rep] + (k_in * (full[rep] // cnt[rep]))
+        entry = start_e[rep] + (k_in * (full[rep] // cnt[rep]))
         ab = np.floor((a_s[rep] - table.alpha[entry]) % (2 * np.pi) * (A / (2 * np.pi))).astype(np.int64) % A
         cell = (loc[rep] * M + table.ref[entry]) * A + ab
         n_rows = len(rows)
@@ -775,11 +793,11 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         use_ppf = opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation"
         n_runs = opt.hypotheses_with_ppf if use_ppf else opt.hypotheses
         n_clusters = opt.clusters_with_ppf if use_ppf else opt.clusters
-        for k in range(max(1, n_runs)):
+        for k in range(n_runs if use_ppf else max(1, n_runs)):
             hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
                                       confidence=opt.ransac_confidence, seed=opt.seed + k))
         if sf_alt is not None:
-            for k in range(max(1, n_runs)):
+            for k in range(n_runs if use_ppf else max(1, n_runs)):
                 h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
                                   confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
                 h.method = "ransac-visible"
