@@ -27,6 +27,43 @@ class TargetError(ValueError):
     """A board definition is invalid."""
 
 
+def _dictionary_ids() -> dict[int, str]:
+    ids: dict[int, str] = {}
+    for n in sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_")):
+        v = getattr(cv2.aruco, n)
+        if isinstance(v, int) and (v not in ids or n.upper() == n):
+            ids[v] = n                      # the upper-case spelling of aliases (DICT_APRILTAG_36H11)
+    return ids
+
+
+DICTIONARY_IDS = _dictionary_ids()
+
+
+def dictionary_name(d) -> str:
+    """Name of a predefined ArUco dictionary given by its name ("DICT_5X5_100", case-insensitive)
+    or by its OpenCV id (the value of cv2.aruco.DICT_*, e.g. 5). Raises TargetError otherwise."""
+    if isinstance(d, bool):
+        raise TargetError(f"ArUco dictionary must be a DICT_* name or an OpenCV dictionary id, got {d!r}")
+    if isinstance(d, str) and d.strip().lstrip("+").isdigit():
+        d = int(d)
+    if isinstance(d, int):
+        if d not in DICTIONARY_IDS:
+            raise TargetError(f"unknown ArUco dictionary id {d} (OpenCV ids are "
+                              f"{min(DICTIONARY_IDS)}-{max(DICTIONARY_IDS)}: "
+                              + ", ".join(f"{k} {v}" for k, v in sorted(DICTIONARY_IDS.items())) + ")")
+        return DICTIONARY_IDS[d]
+    if isinstance(d, str):
+        name = d.strip()
+        if not name.upper().startswith("DICT_"):
+            name = "DICT_" + name
+        for n in DICTIONARY_IDS.values():
+            if n.upper() == name.upper():
+                return n
+        raise TargetError(f"unknown ArUco dictionary {d!r} (known: {', '.join(v for _, v in sorted(DICTIONARY_IDS.items()))}; "
+                          "or give the OpenCV id, e.g. 5 for DICT_5X5_100)")
+    raise TargetError(f"ArUco dictionary must be a DICT_* name or an OpenCV dictionary id, got {d!r}")
+
+
 @dataclass(frozen=True)
 class BoardSpec:
     """A calibration board. Lengths in metres. ``dictionary`` None = find it from the images."""
@@ -36,7 +73,7 @@ class BoardSpec:
     squares_y: int = 7
     square_length: float = 0.04
     marker_length: float = 0.03
-    dictionary: str | None = "DICT_6X6_250"
+    dictionary: str | None = "DICT_6X6_250"    # a DICT_* name; an OpenCV id (int) is turned into its name
     legacy_pattern: bool = False
 
     def __post_init__(self):
@@ -49,8 +86,8 @@ class BoardSpec:
         if self.type == "charuco":
             if not 0 < self.marker_length < self.square_length:
                 raise TargetError("marker_length must be > 0 and smaller than square_length")
-            if self.dictionary is not None and not hasattr(cv2.aruco, self.dictionary):
-                raise TargetError(f"unknown ArUco dictionary {self.dictionary!r}")
+            if self.dictionary is not None:
+                object.__setattr__(self, "dictionary", dictionary_name(self.dictionary))
 
     @classmethod
     def from_dict(cls, d: dict) -> "BoardSpec":

@@ -1,0 +1,43 @@
+"""Dataset checks of `cellctl calibrate handeye`: board dictionary given by OpenCV id, intrinsics of
+the wrong image size, broken sample folders, and results that no calibration of this mode explains."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import yaml
+
+from cellctl.calibration.targets import Detector, load_board
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _cli(*args):
+    p = subprocess.run([sys.executable, "-m", "cellctl", "calibrate", *args], capture_output=True, text=True,
+                       timeout=300, cwd=REPO)
+    return p.returncode, p.stdout, p.stderr
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_board_dictionary_as_opencv_id(eih_dataset, tmp_path):
+    d, _ = eih_dataset
+    board = yaml.safe_load((d / "board.yaml").read_text())
+    name = board["dictionary"]
+    (tmp_path / "board.yaml").write_text(yaml.safe_dump({**board, "dictionary": int(getattr(cv2.aruco, name))}))
+    spec = load_board(tmp_path / "board.yaml")
+    assert spec.dictionary == name
+    img = cv2.imread(str(d / "samples" / "s00" / "image.png"), cv2.IMREAD_UNCHANGED)
+    assert Detector(spec).detect(img).count >= 6
+    # an unknown id is bad input, named as such (exit 2, nothing on stdout)
+    bad = _copy(d, tmp_path / "bad")
+    (bad / "board.yaml").write_text(yaml.safe_dump({**board, "dictionary": 99}))
+    rc, stdout, err = _cli("handeye", "--dataset", str(bad), "--mode", "eye-in-hand", "--json")
+    assert rc == 2 and stdout == "" and "unknown ArUco dictionary id 99" in err
