@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from cellctl.frame import Intrinsics
 from cellctl.geometry import T_to_json, inv_T, rotation_angle
 
-from .dataset import Dataset
+from .dataset import Dataset, DatasetError
 from .intrinsics import calibrate_intrinsics
 from .refine import RefineResult, refine_handeye
 from .targets import BoardObservation, Detector, QualityLimits, observe, resolve_dictionary
@@ -147,6 +147,21 @@ def _summ(rot, tr, rms_px) -> dict:
             "reprojection_px_rms": float(np.sqrt(np.mean(np.asarray(rms_px) ** 2)))}
 
 
+def check_image_sizes(dataset: Dataset, images: list[np.ndarray]) -> None:
+    """Raise DatasetError when an image's size differs from the given intrinsics' width x height
+    (or, without intrinsics, from the first image's)."""
+    intr = dataset.intrinsics
+    for s, im in zip(dataset.samples, images):
+        w, h = im.shape[1], im.shape[0]
+        if intr is not None and (w, h) != (intr.width, intr.height):
+            raise DatasetError(f"{dataset.root}: the intrinsics are for {intr.width}x{intr.height} images, but "
+                               f"sample {s.name} is {w}x{h} (give the intrinsics of this camera mode, or leave "
+                               "intrinsics.json out to calibrate them from the images)")
+        if intr is None and (w, h) != (images[0].shape[1], images[0].shape[0]):
+            raise DatasetError(f"{dataset.root}: images differ in size: sample {dataset.samples[0].name} is "
+                               f"{images[0].shape[1]}x{images[0].shape[0]}, sample {s.name} is {w}x{h}")
+
+
 def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | None = None,
                       refine_intrinsics: bool | None = None, min_samples: int = 3,
                       bootstrap: int = 0, seed: int = 0, robot_sigma_mm: float = 0.1,
@@ -160,12 +175,14 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
     and the refinement repeated. refine_intrinsics: default True when the intrinsics came from the
     images. robot_sigma_mm / robot_sigma_deg: accuracy of the reported robot poses (1 sigma per
     axis) used by the refinement. bootstrap: number of resamplings of the samples for a bootstrap uncertainty (0 = off).
-    Raises CalibrationFailed with fewer than ``min_samples`` good samples.
+    Raises CalibrationFailed with fewer than ``min_samples`` good samples; DatasetError when the
+    images do not match the given intrinsics' size.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     limits = limits or QualityLimits()
     images = [s.image() for s in dataset.samples]
+    check_image_sizes(dataset, images)
     spec = resolve_dictionary(dataset.board, images)
     detector = Detector(spec)
     dets = [detector.detect(im) for im in images]

@@ -41,3 +41,15 @@ def test_board_dictionary_as_opencv_id(eih_dataset, tmp_path):
     (bad / "board.yaml").write_text(yaml.safe_dump({**board, "dictionary": 99}))
     rc, stdout, err = _cli("handeye", "--dataset", str(bad), "--mode", "eye-in-hand", "--json")
     assert rc == 2 and stdout == "" and "unknown ArUco dictionary id 99" in err
+
+
+def test_intrinsics_of_another_image_size_are_bad_input(eih_dataset, tmp_path):
+    d, _ = eih_dataset
+    bad = _copy(d, tmp_path / "half")
+    intr = json.loads((d / "intrinsics.json").read_text())
+    half = {**intr, "width": intr["width"] // 2, "height": intr["height"] // 2,
+            **{k: intr[k] / 2 for k in ("fx", "fy", "cx", "cy")}}
+    (bad / "intrinsics.json").write_text(json.dumps(half))
+    rc, stdout, err = _cli("handeye", "--dataset", str(bad), "--mode", "eye-in-hand", "--json")
+    assert rc == 2 and stdout == ""
+    assert f"intrinsics are for {half['width']}x{half['height']}" in err and f"{intr['width']}x{intr['height']}" in err
