@@ -18,6 +18,7 @@ franka-handeye layout::
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +30,8 @@ from cellctl.frame import Intrinsics
 from cellctl.geometry import T_from_json, T_to_json
 
 from .targets import BoardSpec, TargetError, load_board
+
+log = logging.getLogger(__name__)
 
 
 class DatasetError(ValueError):
@@ -58,6 +61,7 @@ class Dataset:
     intrinsics: Intrinsics | None = None
     layout: str = "cellctl"
     meta: dict = field(default_factory=dict)
+    rejected: list[dict] = field(default_factory=list)   # sample folders not loaded: {"sample", "reasons"}
 
 
 def _read_json(p: Path) -> dict:
@@ -113,15 +117,26 @@ def _load_cellctl(root: Path) -> Dataset:
     sdir = root / "samples"
     if not sdir.is_dir():
         raise DatasetError(f"{sdir}: samples directory not found")
-    samples = []
-    for d in sorted(p for p in sdir.iterdir() if p.is_dir()):
-        img = d / "image.png"
-        if not img.exists():
-            raise DatasetError(f"{img}: image not found")
-        samples.append(Sample(d.name, img, _pose_from(_read_json(d / "pose.json"), d / "pose.json")))
-    if not samples:
+    dirs = sorted(p for p in sdir.iterdir() if p.is_dir())
+    if not dirs:
         raise DatasetError(f"{sdir}: no samples")
-    return Dataset(root, board, samples, intr, "cellctl")
+    samples, rejected = [], []
+    for d in dirs:
+        s = _load_sample(d, d / "image.png", d / "pose.json")
+        (samples if isinstance(s, Sample) else rejected).append(s)
+    return Dataset(root, board, samples, intr, "cellctl", rejected=rejected)
+
+
+def _load_sample(d: Path, img: Path, pose: Path) -> Sample | dict:
+    """One sample folder: the Sample, or {"sample": name, "reasons": [...]} when it is incomplete."""
+    reasons = [f"{f.name} missing" for f in (img, pose) if not f.is_file()]
+    if not reasons:
+        try:
+            return Sample(d.name, img, _pose_from(_read_json(pose), pose))
+        except DatasetError as e:
+            reasons.append(str(e).replace(f"{pose}: ", f"{pose.name}: "))
+    log.warning("sample %s left out: %s", d.name, ", ".join(reasons))
+    return {"sample": d.name, "reasons": reasons}
 
 
 def _load_franka(root: Path) -> Dataset:
@@ -135,13 +150,15 @@ def _load_franka(root: Path) -> Dataset:
         board = BoardSpec.from_dict(bd)
     except (yaml.YAMLError, TargetError) as e:
         raise DatasetError(f"{bfile}: {e}") from None
-    samples, intr = [], None
+    samples, rejected, intr = [], [], None
     for d in sorted(p for p in (root / "captured-data").iterdir() if p.is_dir()):
         img, js = d / "image.png", d / "data.json"
-        if not (img.exists() and js.exists()):
+        s = _load_sample(d, img, js)
+        if not isinstance(s, Sample):
+            rejected.append(s)
             continue
+        samples.append(s)
         data = _read_json(js)
-        samples.append(Sample(d.name, img, _pose_from(data, js)))
         if intr is None and "camera_intrinsics" in data:
             K = np.asarray(data["camera_intrinsics"], dtype=float).reshape(3, 3)
             im = cv2.imread(str(img), cv2.IMREAD_UNCHANGED)
@@ -150,11 +167,11 @@ def _load_franka(root: Path) -> Dataset:
             dist = data.get("dist_coeffs")
             intr = Intrinsics(im.shape[1], im.shape[0], K[0, 0], K[1, 1], K[0, 2], K[1, 2],
                               tuple(float(v) for v in np.ravel(dist)) if dist is not None else None)
-    if not samples:
+    if not samples and not rejected:
         raise DatasetError(f"{root / 'captured-data'}: no samples (pose_XX/image.png + data.json)")
     ref = root / "calibration_result_by_author.json"
     meta = {"author_result": str(ref)} if ref.exists() else {}
-    return Dataset(root, board, samples, intr, "franka", meta)
+    return Dataset(root, board, samples, intr, "franka", meta, rejected)
 
 
 # ---------------------------------------------------------------- writing (cellctl layout)

@@ -6,7 +6,7 @@ Eye-to-hand (camera fixed, board on the tool): solves T_base_camera and T_tool_t
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -162,6 +162,11 @@ def check_image_sizes(dataset: Dataset, images: list[np.ndarray]) -> None:
                                f"{images[0].shape[1]}x{images[0].shape[0]}, sample {s.name} is {w}x{h}")
 
 
+def _too_few(n: int, need: int, rejected: list[dict], what: str = "good samples") -> str:
+    return (f"only {n} {what} (need {need}); rejected: "
+            + "; ".join(f"{r['sample']}: {', '.join(r['reasons'])}" for r in rejected))
+
+
 def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | None = None,
                       refine_intrinsics: bool | None = None, min_samples: int = 3,
                       bootstrap: int = 0, seed: int = 0, robot_sigma_mm: float = 0.1,
@@ -181,12 +186,21 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     limits = limits or QualityLimits()
-    images = [s.image() for s in dataset.samples]
+    rejected: list[dict] = [dict(r) for r in dataset.rejected]
+    samples, images = [], []
+    for s in dataset.samples:
+        try:
+            images.append(s.image())
+            samples.append(s)
+        except DatasetError:
+            rejected.append({"sample": s.name, "reasons": ["cannot read image.png"]})
+    dataset = replace(dataset, samples=samples)
+    if len(samples) < min_samples:
+        raise CalibrationFailed(_too_few(len(samples), min_samples, rejected, "readable samples"))
     check_image_sizes(dataset, images)
     spec = resolve_dictionary(dataset.board, images)
     detector = Detector(spec)
     dets = [detector.detect(im) for im in images]
-    rejected: list[dict] = []
     intr, intr_src = dataset.intrinsics, "given"
     if intr is None:
         h, w = images[0].shape[:2]
@@ -210,8 +224,7 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
             continue
         good.append((i, o))
     if len(good) < min_samples:
-        raise CalibrationFailed(f"only {len(good)} good samples (need {min_samples}); rejected: "
-                                + "; ".join(f"{r['sample']}: {', '.join(r['reasons'])}" for r in rejected))
+        raise CalibrationFailed(_too_few(len(good), min_samples, rejected))
 
     for _round in range(2):
         idx = [i for i, _ in good]

@@ -53,3 +53,22 @@ def test_intrinsics_of_another_image_size_are_bad_input(eih_dataset, tmp_path):
     rc, stdout, err = _cli("handeye", "--dataset", str(bad), "--mode", "eye-in-hand", "--json")
     assert rc == 2 and stdout == ""
     assert f"intrinsics are for {half['width']}x{half['height']}" in err and f"{intr['width']}x{intr['height']}" in err
+
+
+def test_broken_sample_folder_is_rejected_not_fatal(eih_dataset, tmp_path):
+    d, truth = eih_dataset
+    ds = _copy(d, tmp_path / "broken")
+    (ds / "samples" / "s03" / "pose.json").unlink()
+    (ds / "samples" / "s05" / "pose.json").write_text("{not json")
+    (ds / "samples" / "s07" / "image.png").write_bytes(b"not a png")
+    rc, stdout, err = _cli("handeye", "--dataset", str(ds), "--mode", "eye-in-hand", "--json")
+    assert rc == 0, err
+    obj = json.loads(stdout)
+    assert obj["samples_used"] == 9
+    reasons = {r["sample"]: " ".join(r["reasons"]) for r in obj["samples_rejected"]}
+    assert "pose.json missing" in reasons["s03"] and "not valid JSON" in reasons["s05"]
+    assert "cannot read image" in reasons["s07"]
+    # a malformed dataset (no board.yaml) stays bad input
+    (ds / "board.yaml").unlink()
+    rc, stdout, err = _cli("handeye", "--dataset", str(ds), "--mode", "eye-in-hand", "--json")
+    assert rc == 2 and stdout == "" and "board.yaml" in err
