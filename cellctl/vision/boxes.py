@@ -450,6 +450,41 @@ def _tile(R: _Raster, options, opts, face_areas):
 
     runs = [run_maps(taken)]
 
+    # sides fixed by counting: where the plane strip beyond a side runs, unoccluded, to free
+    # space, and its length is a whole number (1..2) of box sides, whole boxes fill it exactly
+    # and the side is a seam even if none is seen (the layer's outer edge bounds the row)
+    def count_maps():
+        hard, anyb = runs[0]
+        out = []
+        for k in range(4):
+            comb = comb_y if k < 2 else comb_x
+            dims = sorted({o[1] if k < 2 else o[0] for o in options if not o[4]})
+            lim = 2.05 * dims[-1]
+            rh, ra = hard[k].astype(np.float32), anyb[k].astype(np.float32)
+            k2 = k ^ 1                       # the opposite direction along the same axis
+            rh2, ra2 = hard[k2].astype(np.float32), anyb[k2].astype(np.float32)
+            closed = (ra >= rh - 2) & (rh > 3) & (ra2 >= rh2 - 2)
+            tol = 2 + slack * (rh / max(1, m_min))
+            near = np.abs(comb[np.clip(np.searchsorted(comb, rh), 1, len(comb) - 1) - 1] - rh)
+            near = np.minimum(near, np.abs(comb[np.clip(np.searchsorted(comb, rh), 0, len(comb) - 1)] - rh))
+            match = closed & (rh <= lim) & (near <= tol)
+            # the whole strip between the two free boundaries must split into box sides in one
+            # way only (e.g. 1.2 m = 3 x 0.4 = 4 x 0.3 does not fix where the seams are)
+            total = rh + rh2 - 1
+            ttol = 2 + slack * (total / max(1, m_min))
+            n_ways = np.zeros(total.shape, np.int8)
+            if len(dims) == 1:
+                n_ways += (np.abs(total - np.round(total / dims[0]) * dims[0]) <= ttol)
+            else:
+                for i in range(int(np.max(total, initial=0) // dims[1]) + 2):
+                    rest = total - i * dims[1]
+                    j = np.round(rest / dims[0])
+                    n_ways += (j >= 0) & (np.abs(rest - j * dims[0]) <= ttol)
+            match &= n_ways == 1
+            out.append((_integral(match), _integral(closed)))
+        return out
+    I_count = count_maps() if not bool(opts.get("_front", False)) else None
+
     def sides_off(wx, wy):
         """Outline bands (dy0, dx0, dy1, dx1) of a wx x wy rectangle: -y, +y, -x, +x."""
         return ((-bw, 0, 0, wx), (wy, 0, wy + bw, wx), (0, -bw, wy, 0), (0, wx, wy, wx + bw))
@@ -486,13 +521,20 @@ def _tile(R: _Raster, options, opts, face_areas):
         bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
         base = (0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32)
         ok0 = (fr <= max_free) & ~crossed[oi]
-        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85)
+        counted = []
+        if I_count is not None:
+            lines = ((-1, 0, 0, wx), (wy, 0, wy + 1, wx), (0, -1, wy, 0), (0, wx, wy, wx + 1))
+            for (Im, Ic), off, n_line in zip(I_count, lines, (wx, wx, wy, wy)):
+                nm = _rs(Im, ya, yb, xa, xb, *off)
+                nc = _rs(Ic, ya, yb, xa, xb, *off)
+                counted.append((nm >= max(3, 0.1 * n_line)) & (nm >= 0.7 * nc))
+        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, counted)
         return static[oi]
 
     def scores(oi, I_tk, ya, yb, xa, xb):
         wx, wy, *_ = options[oi]
         A = wx * wy
-        vis0, cntm0, side0, base0, ok00, vis85 = static_terms(oi)
+        vis0, cntm0, side0, base0, ok00, vis85, counted = static_terms(oi)
         r0, c0 = ranges[oi][0], ranges[oi][2]
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
         vis = vis0[win]
@@ -507,6 +549,8 @@ def _tile(R: _Raster, options, opts, face_areas):
             # greedy raster positions are a cell or two off; the refinement solves them)
             bdn = np.minimum(bd0[win] + _rs(I_tkd[0], ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
             bnd.append(bdn >= half)
+        for k, c in enumerate(counted):
+            bnd[k] = bnd[k] | c[win]
         # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
         support = sup / cntm0[win]
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
