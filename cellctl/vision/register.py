@@ -623,6 +623,8 @@ class LocateOptions:
     clusters_with_ppf: int = 4
     verify_icp_spacing: float = 0.5
     rerank_ratio: float = 0.85
+    probe_gate: float = 0.3
+    ransac_iterations_with_ppf: int = 20000
     ransac_iterations: int = 40000
     ransac_confidence: float = 0.999
     hypotheses: int = 3
@@ -738,8 +740,9 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     v = opt.voxel or D / opt.voxel_divisor
     keep_normals = M.has_normals() if model_has_normals is None else model_has_normals
     # coarse stage: downsample, remove big planes, features
+    # the voxelised scene with its planes is kept for the free-space and explained-share
+    # checks; the statistical filter runs on what is left once the planes are gone (fewer points)
     Sd = voxel_down(S, v)
-    Sd = remove_statistical_outliers(Sd, 16, 2.5)
     Sd_all = Sd
     planes_removed = 0
     if opt.remove_planes and len(Sd.points) > 50:
@@ -756,6 +759,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         if planes and len(rest) >= 0.3 * len(voxel_down(M, v).points):
             Sd = Sd.select_by_index(rest.tolist())
             planes_removed = len(planes)
+    Sd = remove_statistical_outliers(Sd, 16, 2.5)
     tm["scene_prep"] = time.perf_counter() - t0
     vp = opt.viewpoint if opt.viewpoint is not None else (0.0, 0.0, 0.0)
     fr, nr = opt.feature_radius_voxels * v, opt.normal_radius_voxels * v
@@ -793,12 +797,13 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         use_ppf = opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation"
         n_runs = opt.hypotheses_with_ppf if use_ppf else opt.hypotheses
         n_clusters = opt.clusters_with_ppf if use_ppf else opt.clusters
+        n_iter = opt.ransac_iterations_with_ppf if use_ppf else opt.ransac_iterations
         for k in range(n_runs if use_ppf else max(1, n_runs)):
-            hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
+            hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=n_iter,
                                       confidence=opt.ransac_confidence, seed=opt.seed + k))
         if sf_alt is not None:
             for k in range(n_runs if use_ppf else max(1, n_runs)):
-                h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations,
+                h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=n_iter,
                                   confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
                 h.method = "ransac-visible"
                 hyps.append(h)
@@ -814,7 +819,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             if len(cands) > 1 or (cands and len(cands[0]) < 0.9 * len(sp)):
                 for j, c in enumerate(cands[:n_clusters]):
                     sub = Features(pcd=sf.pcd.select_by_index(c.tolist()), fpfh=sf.fpfh[c], voxel=v)
-                    h = coarse_ransac(rf, sub, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations // 2,
+                    h = coarse_ransac(rf, sub, 1.5 * v, mutual=True, max_iterations=n_iter // 2,
                                       confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
                     h.method = "ransac-cluster"
                     hyps.append(h)
@@ -969,7 +974,11 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             P = np.eye(4)
             P[:3, :3] = Rp
             P[:3, 3] = c - Rp @ c
-            probes.append((*refined(distinct[0][2].T @ P, 20), "probe"))
+            Tp = distinct[0][2].T @ P
+            # a turn that explains far less than the best before any refinement is no duplicate
+            if score(Tp) < opt.probe_gate * distinct[0][0]:
+                continue
+            probes.append((*refined(Tp, 20), "probe"))
     pool = sorted(distinct + probes, key=lambda s: (-round(s[0], 4), -s[1]))
     distinct = []
     for item in pool:
