@@ -1,0 +1,312 @@
+"""Physical plausibility of detected boxes: a box of height H must stand on something at its bottom, and the drop seen beside its sides must fit H.
+
+A detection reports a box whose top face is seen; its bottom lies the box height H below. This
+module looks at the measured surface just outside each side of the box footprint (the "drop"
+beside a free edge) and decides, per side:
+
+- ``support``: a surface at the box's bottom (drop = H): floor, pallet deck or the layer below;
+- ``consistent``: a lower surface explained by what a box of height H can stand on that is
+  hidden under it — a stack of k boxes of the same height (drop = (k + 1) H), or, on the floor,
+  a pallet (drop = k H + a pallet height);
+- ``penetrates``: the floor (the lowest large horizontal surface) is seen beside the box above
+  the box's bottom — a box of that height would reach through the floor (e.g. a solid pallet top
+  tiled as box tops);
+- ``floating``: the surface beside is lower than the bottom by an amount no support explains —
+  the carton is taller than H (e.g. a 0.35 m carton reported as a 0.25 m one);
+- ``hidden`` (a neighbour or occluder at the top's height), ``unseen`` (too few points),
+  ``unclear`` (no dominant surface level, or a shorter neighbour).
+
+A box with any ``support`` or ``consistent`` side is kept; a box with only ``penetrates`` or
+``floating`` evidence is rejected. Boxes whose sides are all hidden (interior boxes of a layer)
+follow their layer: a layer (touching boxes with the same top height) none of whose boxes shows
+a good side, and in which at least one box was rejected, is rejected as a whole.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DEFAULTS = {
+    "tol": 0.03,                   # height agreement (m); grows to 3 sigma of the depth noise
+    "band": (0.015, 0.06),         # outward band beside a side in which the drop is measured (m)
+    "edge_margin": 0.02,           # band shortened at both ends of a side (m), corners excluded
+    "min_band_points": 25,         # fewer points beside a side: the side is unseen
+    "min_band_coverage": 0.3,      # fraction of the side's length the band points must span
+    "high_frac": 0.3,              # fraction of band points at the top's height: a neighbour
+    "level_frac": 0.2,             # fraction of band points a surface level needs to count
+    "ground_frac": 0.03,           # fraction of all points the floor's height bin needs
+    "pallet_height": (0.09, 0.20),  # pallet heights under a box whose deck is hidden (m)
+    "min_floating_sides": 2,       # floating sides (of a box, or of its layer) needed to reject
+    "max_points": 80000,          # depth images are subsampled to about this many points
+}
+
+
+@dataclass
+class SupportCheck:
+    """Result of :func:`verify_support`.
+
+    ``kept``: detections that are physically plausible (input order). ``rejected``: list of
+    (detection, reason). ``ground``: height (m, along "up") of the floor found in the scene, or
+    None. ``up``: the unit "up" vector of the frame the detections are in.
+    """
+
+    kept: list
+    rejected: list = field(default_factory=list)
+    ground: float | None = None
+    up: np.ndarray | None = None
+
+
+def _sigma(z):
+    """ToF-like depth noise model (m) at range z (m), as in the detector."""
+    return 0.001 + 0.0015 * z
+
+
+def _points_from_depth(depth, intr, max_points):
+    z = np.asarray(depth, dtype=np.float32)
+    if z.ndim != 2:
+        raise ValueError(f"depth must be a 2-D image, got shape {z.shape}")
+    if z.shape != (intr.height, intr.width):
+        raise ValueError(f"depth image is {z.shape[1]}x{z.shape[0]} but intrinsics say {intr.width}x{intr.height}")
+    step = max(1, int(math.ceil(math.sqrt(z.size / max_points))))
+    v, u = np.mgrid[0:z.shape[0]:step, 0:z.shape[1]:step]
+    zz = z[::step, ::step]
+    ok = np.isfinite(zz) & (zz > 0)
+    zz, u, v = zz[ok].astype(np.float64), u[ok], v[ok]
+    return np.stack([(u - intr.cx) / intr.fx * zz, (v - intr.cy) / intr.fy * zz, zz], 1)
+
+
+def _ground_height(h, frac):
+    """Height of the lowest horizontal surface holding at least ``frac`` of the points (1 cm bins)."""
+    if len(h) < 100:
+        return None
+    lo, hi = np.percentile(h, [0.1, 99.9])
+    if not hi > lo:
+        return float(np.median(h))
+    edges = np.arange(lo - 0.01, hi + 0.02, 0.01)
+    cnt, _ = np.histogram(h, edges)
+    c3 = np.convolve(cnt, np.ones(3), mode="same")
+    need = max(50.0, frac * len(h))
+    idx = np.flatnonzero(c3 >= need)
+    if len(idx) == 0:
+        return None
+    # the local maximum of the first dense run
+    i = int(idx[0])
+    while i + 1 < len(c3) and c3[i + 1] >= c3[i]:
+        i += 1
+    centre = 0.5 * (edges[i] + edges[i + 1])
+    sel = np.abs(h - centre) <= 0.015
+    return float(np.median(h[sel]))
+
+
+def _box_up(dets):
+    zs = np.array([np.asarray(d.T, float)[:3, 2] for d in dets])
+    m = zs.sum(axis=0)
+    return m / max(np.linalg.norm(m), 1e-12)
+
+
+def _side_verdicts(Ploc, Hw, size, opts, tol, ground, supports_at_bottom):
+    """Per-side verdicts of one box: list of (side name, verdict, drop in m or None)."""
+    l, w, h = size
+    zt = h / 2
+    e0, e1 = opts["band"]
+    tol_n = max(0.02, 0.6 * tol)
+    out = []
+    for a, half, other, names in ((0, l / 2, w / 2, ("+x", "-x")), (1, w / 2, l / 2, ("+y", "-y"))):
+        for sgn, name in zip((1.0, -1.0), names):
+            s = sgn * Ploc[:, a] - half
+            t = Ploc[:, 1 - a]
+            tmax = other - opts["edge_margin"] if other > 2 * opts["edge_margin"] else other
+            sel = (s >= e0) & (s <= e1) & (np.abs(t) <= tmax)
+            n = int(sel.sum())
+            if n < opts["min_band_points"]:
+                out.append((name, "unseen", None))
+                continue
+            z, zw, tt = Ploc[sel, 2], Hw[sel], t[sel]
+            nbins = max(1, int(math.ceil(2 * tmax / 0.02)))
+            occ = np.unique(np.clip(((tt + tmax) / 0.02).astype(int), 0, nbins - 1))
+            if len(occ) < opts["min_band_coverage"] * nbins:
+                out.append((name, "unseen", None))
+                continue
+            if np.mean(z >= zt - tol_n) >= opts["high_frac"]:
+                out.append((name, "hidden", None))
+                continue
+            low = z < zt - tol_n
+            zl = z[low]
+            if len(zl) < opts["level_frac"] * n:
+                out.append((name, "unclear", None))
+                continue
+            edges = np.arange(zl.min() - 0.01, zl.max() + 0.02, 0.01)
+            cnt, _ = np.histogram(zl, edges)
+            c3 = np.convolve(cnt, np.ones(3), mode="same")
+            idx = np.flatnonzero(c3 >= opts["level_frac"] * n)
+            if len(idx) == 0:
+                out.append((name, "unclear", None))
+                continue
+            i = int(idx[-1])                       # the highest dense level beside the box
+            while i - 1 >= 0 and c3[i - 1] > c3[i]:
+                i -= 1
+            centre = 0.5 * (edges[i] + edges[i + 1])
+            lv = np.abs(zl - centre) <= 0.015
+            z_s = float(np.median(zl[lv]))
+            zw_s = float(np.median(zw[low][lv]))
+            d = zt - z_s
+            on_ground = ground is not None and abs(zw_s - ground) <= tol
+            if abs(d - h) <= tol:
+                verdict = "support"
+            elif d < h - tol:
+                verdict = "penetrates" if on_ground else "unclear"
+            else:
+                g = d - h
+                k = max(1, round(g / h))
+                stacked = abs(g - k * h) <= tol
+                pal_lo, pal_hi = opts["pallet_height"]
+                on_pallet = on_ground and any(pal_lo - tol <= g - j * h <= pal_hi + tol
+                                              for j in range(0, int(g // h) + 1))
+                verdict = "consistent" if (stacked or on_pallet or supports_at_bottom) else "floating"
+            out.append((name, verdict, round(d, 4)))
+    return out
+
+
+def verify_support(detections, depth=None, intr=None, *, points=None, T_base_camera=None, box_size=None,
+                   **opts) -> SupportCheck:
+    """Keep the detected boxes that can physically be boxes of the given height where they are.
+
+    ``detections``: objects with ``T`` (4x4 box pose: origin at the centre, z up, in the base
+    frame when ``T_base_camera`` is given, else in the camera frame) and ``size`` [l, w, h] (m),
+    e.g. :class:`cellctl.vision.boxes.BoxDetection`. The scene is given either as ``depth`` (H x W
+    metres along z, 0/NaN invalid) with ``intr`` (:class:`cellctl.frame.Intrinsics`), or as
+    ``points`` (N x 3, metres, camera frame — or the cloud's frame that ``T_base_camera`` maps to
+    the base). ``T_base_camera``: optional 4x4, p_base = T p_camera; "up" is then base +z, else
+    the mean z axis of the detections (the detector's seen top-face normal). ``box_size``:
+    optional (L, W, H) m overriding each detection's size. ``opts``: see DEFAULTS.
+
+    Pure function: the detections are not modified except that ``det.info["support"]`` (when the
+    detection has an ``info`` dict) receives the per-side verdicts. Returns a
+    :class:`SupportCheck` with the kept detections (input order) and the rejected ones with a
+    reason.
+    """
+    o = dict(DEFAULTS)
+    unknown = set(opts) - set(DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown verify_support options: {', '.join(sorted(unknown))}")
+    o.update(opts)
+    dets = list(detections)
+    if not dets:
+        return SupportCheck(kept=[], rejected=[])
+    if points is not None:
+        P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        P = P[np.all(np.isfinite(P), axis=1)]
+        if len(P) > o["max_points"]:
+            P = P[:: int(math.ceil(len(P) / o["max_points"]))]
+    elif depth is not None and intr is not None:
+        P = _points_from_depth(depth, intr, o["max_points"])
+    else:
+        raise ValueError("verify_support needs depth with intrinsics, or points")
+    if T_base_camera is not None:
+        T = np.asarray(T_base_camera, float)
+        if T.shape != (4, 4):
+            raise ValueError("T_base_camera must be 4x4")
+        P = P @ T[:3, :3].T + T[:3, 3]
+        cam = T[:3, 3].copy()
+        up = np.array([0.0, 0.0, 1.0])
+    else:
+        cam = np.zeros(3)
+        up = _box_up(dets)
+    Hw = P @ up
+    # two horizontal axes: the prefilter of the points beside each box
+    a0 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a0 /= np.linalg.norm(a0)
+    E = np.stack([a0, np.cross(up, a0)], 1)
+    Ph = P @ E
+    ground = _ground_height(Hw, o["ground_frac"])
+
+    sizes, tops, bottoms, centres, verdicts = [], [], [], [], []
+    for d in dets:
+        sz = np.asarray(box_size if box_size is not None else d.size, float)
+        Td = np.asarray(d.T, float)
+        zax = Td[:3, 2]
+        sizes.append(sz)
+        centres.append(Td[:3, 3])
+        tops.append(float((Td[:3, 3] + zax * sz[2] / 2) @ up))
+        bottoms.append(float((Td[:3, 3] - zax * sz[2] / 2) @ up))
+    for i, d in enumerate(dets):
+        Td = np.asarray(d.T, float)
+        sz = sizes[i]
+        c = centres[i]
+        r = 0.5 * math.hypot(sz[0], sz[1]) + o["band"][1] + 0.01
+        ch = c @ E
+        near = np.flatnonzero((np.abs(Ph[:, 0] - ch[0]) <= r) & (np.abs(Ph[:, 1] - ch[1]) <= r))
+        Ploc = (P[near] - c) @ Td[:3, :3]
+        e0, e1 = o["band"]
+        ax, ay = np.abs(Ploc[:, 0]), np.abs(Ploc[:, 1])
+        ring = ((ax <= sz[0] / 2 + e1) & (ay <= sz[1] / 2 + e1)
+                & ((ax >= sz[0] / 2 + e0) | (ay >= sz[1] / 2 + e0)) & (Ploc[:, 2] <= sz[2] + 0.5))
+        near, Ploc = near[ring], Ploc[ring]
+        rng = float(np.linalg.norm(c - cam))
+        tol = max(o["tol"], 3.0 * _sigma(rng))
+        # a detected box below this one whose top is at this box's bottom (interlocked layers)
+        below = any(j != i and abs(tops[j] - bottoms[i]) <= tol
+                    and np.linalg.norm((centres[j] - c) - ((centres[j] - c) @ up) * up)
+                    < 0.5 * (math.hypot(*sz[:2]) + math.hypot(*sizes[j][:2]))
+                    for j in range(len(dets)))
+        v = _side_verdicts(Ploc, Hw[near], sz, o, tol, ground, below)
+        verdicts.append(v)
+        if isinstance(getattr(d, "info", None), dict):
+            d.info["support"] = {name: (verdict, drop) for name, verdict, drop in v}
+
+    good = [any(x[1] in ("support", "consistent") for x in v) for v in verdicts]
+    n_bad = [sum(x[1] in ("penetrates", "floating") for x in v) for v in verdicts]
+    strong = [any(x[1] == "penetrates" for x in v) or nb >= o["min_floating_sides"]
+              for v, nb in zip(verdicts, n_bad)]
+    reason: dict[int, str] = {}
+    explain: dict[int, str] = {}
+    for i, v in enumerate(verdicts):
+        if good[i]:
+            continue
+        bad = [x for x in v if x[1] in ("penetrates", "floating")]
+        if bad:
+            name, verdict, drop = min(bad, key=lambda x: x[1] != "penetrates")
+            h = sizes[i][2]
+            if verdict == "penetrates":
+                explain[i] = (f"the floor is seen {drop:.3f} m below the top beside side {name}: a box "
+                              f"{h:.3f} m high would reach {h - drop:.3f} m through it")
+            else:
+                explain[i] = (f"the surface beside side {name} is {drop:.3f} m below the top; a box "
+                              f"{h:.3f} m high would float {drop - h:.3f} m above it (the carton is taller)")
+            if strong[i]:
+                reason[i] = explain[i]
+    # layers: touching boxes with the same top height share their outer sides' evidence
+    n = len(dets)
+    parent = list(range(n))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            tol = max(o["tol"], 3.0 * _sigma(float(np.linalg.norm(centres[i] - cam))))
+            if abs(tops[i] - tops[j]) > tol:
+                continue
+            dv = centres[j] - centres[i]
+            dh = np.linalg.norm(dv - (dv @ up) * up)
+            if dh <= 0.5 * (max(sizes[i][:2]) + max(sizes[j][:2])) + 0.03:
+                parent[find(i)] = find(j)
+    comps: dict[int, list[int]] = {}
+    for i in range(n):
+        comps.setdefault(find(i), []).append(i)
+    for members in comps.values():
+        if any(good[i] for i in members):
+            continue
+        if not (any(strong[i] for i in members) or sum(n_bad[i] for i in members) >= o["min_floating_sides"]):
+            continue
+        first = next(i for i in members if i in explain)
+        for i in members:
+            reason.setdefault(i, f"its layer's outer sides contradict the box height ({explain[first]})")
+    kept = [d for i, d in enumerate(dets) if i not in reason]
+    rejected = [(d, reason[i]) for i, d in enumerate(dets) if i in reason]
+    return SupportCheck(kept=kept, rejected=rejected, ground=ground, up=up)
