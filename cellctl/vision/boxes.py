@@ -455,32 +455,28 @@ def _tile(R: _Raster, options, opts, face_areas):
     # and the side is a seam even if none is seen (the layer's outer edge bounds the row)
     def count_maps():
         hard, anyb = runs[0]
+        n = np.arange(max(hh, ww) * 2 + 2, dtype=np.float64)
+        tol = 2 + slack * (n / max(1, m_min))
         out = []
         for k in range(4):
             comb = comb_y if k < 2 else comb_x
             dims = sorted({o[1] if k < 2 else o[0] for o in options if not o[4]})
-            lim = 2.05 * dims[-1]
-            rh, ra = hard[k].astype(np.float32), anyb[k].astype(np.float32)
-            k2 = k ^ 1                       # the opposite direction along the same axis
-            rh2, ra2 = hard[k2].astype(np.float32), anyb[k2].astype(np.float32)
-            closed = (ra >= rh - 2) & (rh > 3) & (ra2 >= rh2 - 2)
-            tol = 2 + slack * (rh / max(1, m_min))
-            near = np.abs(comb[np.clip(np.searchsorted(comb, rh), 1, len(comb) - 1) - 1] - rh)
-            near = np.minimum(near, np.abs(comb[np.clip(np.searchsorted(comb, rh), 0, len(comb) - 1)] - rh))
-            match = closed & (rh <= lim) & (near <= tol)
+            # run lengths (cells) that are a whole number of box sides, up to two long sides
+            near = np.min(np.abs(comb[None, :] - n[:, None]), axis=1)
+            run_ok = (near <= tol) & (n <= 2.05 * dims[-1]) & (n > 3)
             # the whole strip between the two free boundaries must split into box sides in one
             # way only (e.g. 1.2 m = 3 x 0.4 = 4 x 0.3 does not fix where the seams are)
-            total = rh + rh2 - 1
-            ttol = 2 + slack * (total / max(1, m_min))
-            n_ways = np.zeros(total.shape, np.int8)
-            if len(dims) == 1:
-                n_ways += (np.abs(total - np.round(total / dims[0]) * dims[0]) <= ttol)
-            else:
-                for i in range(int(np.max(total, initial=0) // dims[1]) + 2):
-                    rest = total - i * dims[1]
-                    j = np.round(rest / dims[0])
-                    n_ways += (j >= 0) & (np.abs(rest - j * dims[0]) <= ttol)
-            match &= n_ways == 1
+            n_ways = np.zeros(len(n), np.int16)
+            for i in range(int(n[-1] // dims[-1]) + 2):
+                rest = n - i * dims[-1]
+                j = np.round(rest / dims[0])
+                n_ways += (j >= 0) & (np.abs(rest - j * dims[0]) <= tol)
+                if len(dims) == 1:
+                    break
+            k2 = k ^ 1                       # the opposite direction along the same axis
+            rh, rh2 = hard[k], hard[k2]
+            closed = (anyb[k] >= rh - 2) & (anyb[k2] >= rh2 - 2) & (rh > 3)
+            match = closed & run_ok[rh] & (n_ways[rh + rh2 - 1] == 1)
             out.append((_integral(match), _integral(closed)))
         return out
     I_count = count_maps() if not bool(opts.get("_front", False)) else None
