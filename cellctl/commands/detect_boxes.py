@@ -16,6 +16,24 @@ class BadInput(ValueError):
     """Input that cannot be used (exit 2)."""
 
 
+# box sizes are metres: a carton side above WARN_SIDE_M is unusual on a pallet, one above
+# MAX_SIDE_M is no pallet load at all (millimetres or centimetres given by mistake)
+WARN_SIDE_M = 1.5
+MAX_SIDE_M = 3.0
+
+
+def check_size_units(size) -> None:
+    """Refuse (BadInput) a box size that is clearly not in metres; warn on stderr when it looks odd."""
+    big = max(size)
+    if big > MAX_SIDE_M:
+        mm = " ".join(f"{v / 1000:g}" for v in size)
+        raise BadInput(f"box size {' '.join(f'{v:g}' for v in size)} is not in metres (a side over "
+                       f"{MAX_SIDE_M:g} m; if these are millimetres, use --box-size {mm})")
+    if big > WARN_SIDE_M:
+        print(f"cellctl detect-boxes: warning: box size {' '.join(f'{v:g}' for v in size)} has a side over "
+              f"{WARN_SIDE_M:g} m; --box-size is in metres", file=sys.stderr)
+
+
 def add_arguments(p):
     src = p.add_argument_group("input (either --depth + --intrinsics, or --cloud)")
     src.add_argument("--depth", metavar="DEPTH.png", help="16-bit PNG, millimetres along z, 0 = invalid")
@@ -27,6 +45,8 @@ def add_arguments(p):
     p.add_argument("--cam-to-base", metavar="EXTR.json",
                    help='{"T_base_camera": 4x4 row-major} (also {"cam2root": 4x4}); poses then in the base frame')
     p.add_argument("--view", choices=("auto", "top", "front"), default="auto", help="which faces to look for")
+    p.add_argument("--no-support-check", action="store_true",
+                   help="report boxes without checking that their height fits what they stand on (diagnostics)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -101,6 +121,7 @@ def _run(args) -> int:
         size = check_box_size(args.box_size)
     except ValueError as e:
         raise BadInput(str(e)) from None
+    check_size_units(size)
     if args.cloud and (args.depth or args.intrinsics):
         raise BadInput("give either --cloud or --depth with --intrinsics, not both")
     if not args.cloud and not (args.depth and args.intrinsics):
@@ -119,6 +140,7 @@ def _run(args) -> int:
         if cloud.organized_shape is not None and cloud.grid_index is not None:
             organized = (*cloud.organized_shape, cloud.grid_index)
         dets = detect_boxes_in_cloud(cloud.points, size, T_base_cloud=T_bc, organized=organized, **opts)
+        scene = {"points": cloud.points}
     else:
         depth = read_depth_png(args.depth)
         intr = read_intrinsics(args.intrinsics)
@@ -139,6 +161,14 @@ def _run(args) -> int:
                 color = color[..., :3]
         t0 = time.perf_counter()
         dets = detect_boxes(depth, intr, size, T_base_camera=T_bc, color=color, **opts)
+        scene = {"depth": depth, "intr": intr}
+    if not args.no_support_check:
+        from cellctl.vision.boxsupport import verify_support
+
+        chk = verify_support(dets, **scene, T_base_camera=T_bc, box_size=size)
+        for d, why in chk.rejected:
+            log.warning("box at %s not reported: %s", np.round(d.T[:3, 3], 3).tolist(), why)
+        dets = chk.kept
     dt = (time.perf_counter() - t0) * 1e3
     out = {"boxes": [d.to_json() for d in dets], "time_ms": round(dt, 2)}
     log.info("%d boxes in %.1f ms", len(dets), dt)
