@@ -163,14 +163,56 @@ def check_image_sizes(dataset: Dataset, images: list[np.ndarray]) -> None:
 
 
 def _too_few(n: int, need: int, rejected: list[dict], what: str = "good samples") -> str:
-    return (f"only {n} {what} (need {need}); rejected: "
+    return (f"only {n} {what} (need {need})" + ("; rejected: " if rejected else "")
             + "; ".join(f"{r['sample']}: {', '.join(r['reasons'])}" for r in rejected))
+
+
+@dataclass(frozen=True)
+class CredibilityLimits:
+    """When a solution counts as credible. The reprojection error of the solution at the reported
+    robot poses may be at most ``max_residual_px_ratio`` x the median per-sample PnP reprojection
+    error (taken no lower than 0.1 px: what the corner detection explains) plus 3 sigma of the
+    robot's accuracy seen in the image (focal length x (sigma_mm / board distance + sigma_rad));
+    the rms pose residuals at most ``max_residual_deg`` and ``max_residual_mm``."""
+
+    max_residual_deg: float = 2.0
+    max_residual_mm: float = 10.0
+    max_residual_px_ratio: float = 20.0
+
+    def pixel_limit(self, pnp_px: float, intr: Intrinsics, distance_m: float, robot_sigma_mm: float,
+                    robot_sigma_deg: float) -> float:
+        """Largest credible reprojection rms (px) of a hand-eye solution."""
+        f = 0.5 * (intr.fx + intr.fy)
+        robot_px = 3 * f * (robot_sigma_mm * 1e-3 / max(distance_m, 1e-3) + np.radians(robot_sigma_deg))
+        return self.max_residual_px_ratio * max(pnp_px, 0.1) + robot_px
+
+    def problems(self, res: dict, px_limit: float, pnp_px: float) -> list[str]:
+        """What makes residuals {rotation_deg_rms, translation_mm_rms, reprojection_px_rms} not credible."""
+        out = []
+        if not res["reprojection_px_rms"] <= px_limit:
+            out.append(f"reprojection error {res['reprojection_px_rms']:.2f} px rms, more than the {px_limit:.2f} px "
+                       f"the corner detection (PnP {pnp_px:.2f} px median) and the robot accuracy explain")
+        if not res["rotation_deg_rms"] <= self.max_residual_deg:
+            out.append(f"rotation residual {res['rotation_deg_rms']:.2f} deg rms > {self.max_residual_deg} deg")
+        if not res["translation_mm_rms"] <= self.max_residual_mm:
+            out.append(f"translation residual {res['translation_mm_rms']:.2f} mm rms > {self.max_residual_mm} mm")
+        return out
+
+
+def _best_linear(M, C, obs, intr, center):
+    """The OpenCV solver with the lowest reprojection error: (name, residual summary) or None."""
+    best = None
+    for name, (X, Y) in solve_opencv(M, C).items():
+        res = _summ(*pose_residuals(X, Y, M, C, center), reprojection_rms(X, Y, M, obs, intr))
+        if best is None or res["reprojection_px_rms"] < best[1]["reprojection_px_rms"]:
+            best = (name, res)
+    return best
 
 
 def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | None = None,
                       refine_intrinsics: bool | None = None, min_samples: int = 3,
                       bootstrap: int = 0, seed: int = 0, robot_sigma_mm: float = 0.1,
-                      robot_sigma_deg: float = 0.01) -> HandEyeResult:
+                      robot_sigma_deg: float = 0.01, credibility: CredibilityLimits | None = None) -> HandEyeResult:
     """Full hand-eye calibration of a dataset.
 
     Steps: detect corners in every image; calibrate the intrinsics from the same images when the
@@ -180,6 +222,9 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
     and the refinement repeated. refine_intrinsics: default True when the intrinsics came from the
     images. robot_sigma_mm / robot_sigma_deg: accuracy of the reported robot poses (1 sigma per
     axis) used by the refinement. bootstrap: number of resamplings of the samples for a bootstrap uncertainty (0 = off).
+    credibility: limits on the refined solution's residuals (see CredibilityLimits); beyond them
+    CalibrationFailed names the problems and, when the other mode's linear solution fits within
+    them, that mode.
     Raises CalibrationFailed with fewer than ``min_samples`` good samples; DatasetError when the
     images do not match the given intrinsics' size.
     """
@@ -264,6 +309,25 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
              for i, o in good]
     rot, tr = pose_residuals(ref.X, ref.Y, M, C, spec.center())
     residuals = _summ(rot, tr, ref.per_sample_rms_px)
+    credibility = credibility or CredibilityLimits()
+    pnp_px = float(np.median([o.reprojection_rms_px for o in obs]))
+    dist_m = float(np.median([np.linalg.norm(c[:3, :3] @ spec.center() + c[:3, 3]) for c in C]))
+    px_limit = credibility.pixel_limit(pnp_px, intr_final, dist_m, robot_sigma_mm, robot_sigma_deg)
+    problems = credibility.problems(residuals, px_limit, pnp_px)
+    if problems:
+        other = MODES[1 - MODES.index(mode)]
+        alt = _best_linear([motion(dataset.samples[i].T_base_tool, other) for i in idx], C, obs, intr_final,
+                           spec.center())
+        msg = f"no credible {mode} result from {len(good)} samples: " + "; ".join(problems)
+        if alt is not None:
+            a = alt[1]
+            fit = (f"{alt[0]}: {a['rotation_deg_rms']:.3f} deg, {a['translation_mm_rms']:.2f} mm, "
+                   f"{a['reprojection_px_rms']:.2f} px rms")
+            if not credibility.problems(a, px_limit, pnp_px):
+                msg += f". The data fit --mode {other} well ({fit}): wrong --mode?"
+            else:
+                msg += f". --mode {other} does not fit either ({fit}): check the robot poses and the board"
+        raise CalibrationFailed(msg)
     per_method["refined"] = {names_for(mode)[0]: T_to_json(ref.X), names_for(mode)[1]: T_to_json(ref.Y),
                              "residuals": residuals, "initial": best}
     per_sample = [{"sample": dataset.samples[i].name, "corners": o.detection.count,

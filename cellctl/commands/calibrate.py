@@ -46,6 +46,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--max-reprojection-px", type=float, default=1.5)
     h.add_argument("--max-edge-width-px", type=float, default=5.0, help="motion-blur limit (edge width, px)")
     h.add_argument("--max-view-angle-deg", type=float, default=70.0, help="edge-on limit")
+    h.add_argument("--max-residual-deg", type=float, default=2.0,
+                   help="no credible result (exit 3) above this rotation residual rms, deg")
+    h.add_argument("--max-residual-mm", type=float, default=10.0,
+                   help="no credible result (exit 3) above this translation residual rms, mm")
+    h.add_argument("--max-residual-px-ratio", type=float, default=20.0,
+                   help="no credible result (exit 3) when the reprojection rms exceeds this many times the "
+                        "median PnP reprojection error (at least 0.1 px) plus 3 sigma of the robot accuracy in px")
 
     pl = sub.add_parser("plan", help="plan robot poses around the board")
     pl.add_argument("--mode", required=True, choices=["eye-in-hand", "eye-to-hand"])
@@ -118,7 +125,7 @@ def _reference(ds, he) -> dict | None:
 
 def _handeye(args) -> int:
     from cellctl.calibration.dataset import DatasetError, load_dataset
-    from cellctl.calibration.handeye import CalibrationFailed, calibrate_handeye
+    from cellctl.calibration.handeye import CalibrationFailed, CredibilityLimits, calibrate_handeye
     from cellctl.calibration.store import result_from_handeye, save_calibration
     from cellctl.calibration.targets import QualityLimits, TargetError
 
@@ -131,7 +138,9 @@ def _handeye(args) -> int:
     refine = {"auto": None, "yes": True, "no": False}[args.refine_intrinsics]
     try:
         he = calibrate_handeye(ds, args.mode, limits=limits, refine_intrinsics=refine, bootstrap=args.bootstrap,
-                               robot_sigma_mm=args.robot_sigma_mm, robot_sigma_deg=args.robot_sigma_deg)
+                               robot_sigma_mm=args.robot_sigma_mm, robot_sigma_deg=args.robot_sigma_deg,
+                               credibility=CredibilityLimits(args.max_residual_deg, args.max_residual_mm,
+                                                             args.max_residual_px_ratio))
     except CalibrationFailed as e:
         print(f"cellctl calibrate handeye: {e}", file=sys.stderr)
         if args.json:

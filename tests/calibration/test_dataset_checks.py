@@ -72,3 +72,16 @@ def test_broken_sample_folder_is_rejected_not_fatal(eih_dataset, tmp_path):
     (ds / "board.yaml").unlink()
     rc, stdout, err = _cli("handeye", "--dataset", str(ds), "--mode", "eye-in-hand", "--json")
     assert rc == 2 and stdout == "" and "board.yaml" in err
+
+
+def test_wrong_mode_is_no_credible_result_and_names_the_right_one(eih_dataset):
+    d, _ = eih_dataset
+    rc, stdout, err = _cli("handeye", "--dataset", str(d), "--mode", "eye-to-hand", "--json")
+    assert rc == 3, err
+    assert "no credible eye-to-hand result" in err and "fit --mode eye-in-hand well" in err
+    assert set(json.loads(stdout)) == {"error"}
+    # the limits are the operator's: wide enough, the same solve is accepted
+    rc, stdout, err = _cli("handeye", "--dataset", str(d), "--mode", "eye-to-hand", "--json",
+                           "--max-residual-deg", "180", "--max-residual-mm", "1e6", "--max-residual-px-ratio", "1e6")
+    assert rc == 0, err
+    assert json.loads(stdout)["residuals"]["rotation_deg_rms"] > 2.0
