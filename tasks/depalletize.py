@@ -6,10 +6,10 @@ import logging
 import time
 
 import numpy as np
+from cellctl.tasks.base import Perception, StepResult, TaskContext
 
 from cellctl.errors import PerceptionFailed
 from cellctl.geometry import T_to_json, ur_pose_to_T
-from cellctl.tasks.base import Perception, StepResult, TaskContext
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +26,22 @@ def _detect(frame, T_base_camera, box_size, cfg):
     from cellctl.vision.toplayer import find_top_faces
     return find_top_faces(frame.depth, frame.intrinsics, T_base_camera, box_size,
                           size_tol=cfg.tasks.depalletize.size_tolerance)
+
+
+def _plausible(boxes, frame, T_base_camera, box_size):
+    """Boxes whose height fits what they stand on (cellctl.vision.boxsupport), and the refused
+    ones as [{"T": 4x4 list, "reason": str}]; detections without a pose and size pass unchecked."""
+    if not boxes or not all(hasattr(b, "T") and hasattr(b, "size") for b in boxes):
+        return boxes, []
+    from cellctl.vision.boxsupport import verify_support
+
+    chk = verify_support(boxes, frame.depth, frame.intrinsics, T_base_camera=T_base_camera,
+                         box_size=tuple(box_size))
+    refused = []
+    for b, why in chk.rejected:
+        log.info("box at %s refused: %s", np.round(np.asarray(b.T)[:3, 3], 3).tolist(), why)
+        refused.append({"T": T_to_json(np.asarray(b.T)), "reason": why})
+    return chk.kept, refused
 
 
 def _plan(boxes, dcfg, tool_T):
@@ -126,12 +142,13 @@ class DepalletizeTask:
             return Perception(False, reason="no camera-to-base transform")
         t0 = time.perf_counter()
         boxes = _detect(f, ctx.T_base_camera, ctx.params["box_size"], ctx.config)
+        boxes, rejected = _plausible(boxes, f, ctx.T_base_camera, ctx.params["box_size"])
         if self.cfg.pallet_roi_min is not None:
             lo, hi = np.asarray(self.cfg.pallet_roi_min), np.asarray(self.cfg.pallet_roi_max)
             boxes = [b for b in boxes if np.all(b.T[:3, 3] >= lo) and np.all(b.T[:3, 3] <= hi)]
         ms = (time.perf_counter() - t0) * 1000
-        log.info("detected %d boxes in %.0f ms", len(boxes), ms)
-        return Perception(True, objects=boxes, info={"detect_ms": ms})
+        log.info("detected %d boxes in %.0f ms (%d refused by the support check)", len(boxes), ms, len(rejected))
+        return Perception(True, objects=boxes, info={"detect_ms": ms, "rejected": rejected})
 
     def execute(self, ctx: TaskContext, p: Perception) -> StepResult:
         want = self.count
