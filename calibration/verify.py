@@ -2,6 +2,7 @@
 board plane in the point cloud vs the calibrated prediction."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -10,8 +11,8 @@ import numpy as np
 from cellctl.frame import Intrinsics, depth_to_points
 from cellctl.geometry import inv_T, rotation_angle
 
-from .dataset import Dataset
-from .handeye import motion
+from .dataset import Dataset, DatasetError
+from .handeye import check_image_sizes, motion
 from .store import CalibrationResult
 from .targets import Detector, QualityLimits, observe, resolve_dictionary
 
@@ -54,17 +55,27 @@ def board_plane_check(depth_m: np.ndarray, intr: Intrinsics, T_cam_target: np.nd
 def verify_dataset(cal: CalibrationResult, dataset: Dataset, *, intr: Intrinsics | None = None) -> dict:
     """Compare the calibration's prediction with every sample of a dataset (ideally poses not used
     for the calibration). Returns per-sample errors and their RMS (rotation deg, board centre mm,
-    reprojection px); with depth.png in a sample also the depth plane check."""
+    reprojection px); with depth.png in a sample also the depth plane check. Sample folders the
+    dataset could not load and unreadable images are listed in "skipped"; images of another size
+    than the intrinsics raise DatasetError."""
     intr = intr or dataset.intrinsics
     if intr is None and cal.intrinsics:
         intr = Intrinsics.from_json(cal.intrinsics)
     if intr is None:
         raise ValueError("verification needs intrinsics (dataset intrinsics.json or the calibration file)")
-    images = [s.image() for s in dataset.samples]
+    skipped = [{"sample": r["sample"], "reason": ", ".join(r["reasons"])} for r in dataset.rejected]
+    samples, images = [], []
+    for s in dataset.samples:
+        try:
+            images.append(s.image())
+            samples.append(s)
+        except DatasetError:
+            skipped.append({"sample": s.name, "reason": "cannot read image.png"})
+    check_image_sizes(replace(dataset, samples=samples, intrinsics=intr), images)
     spec = resolve_dictionary(dataset.board, images)
     det = Detector(spec)
-    rows, skipped = [], []
-    for s, im in zip(dataset.samples, images):
+    rows = []
+    for s, im in zip(samples, images):
         o = observe(im, det.detect(im), intr, spec, QualityLimits(4, 1e9, 1e9, 89))
         if o is None or not np.isfinite(o.reprojection_rms_px):
             skipped.append({"sample": s.name, "reason": "board not found"})

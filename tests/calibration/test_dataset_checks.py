@@ -85,3 +85,21 @@ def test_wrong_mode_is_no_credible_result_and_names_the_right_one(eih_dataset):
                            "--max-residual-deg", "180", "--max-residual-mm", "1e6", "--max-residual-px-ratio", "1e6")
     assert rc == 0, err
     assert json.loads(stdout)["residuals"]["rotation_deg_rms"] > 2.0
+
+
+def test_verify_checks_image_size_and_skips_broken_samples(eih_dataset, tmp_path):
+    from cellctl.calibration.store import CalibrationResult, save_calibration
+    d, truth = eih_dataset
+    cal = tmp_path / "cal.yaml"
+    save_calibration(CalibrationResult("eye-in-hand", truth.X, truth.Y, method="truth", samples_used=12,
+                                       intrinsics=json.loads((d / "intrinsics.json").read_text())), cal)
+    ds = _copy(d, tmp_path / "new")
+    (ds / "samples" / "s02" / "pose.json").unlink()
+    rc, stdout, err = _cli("verify", "--calibration", str(cal), "--dataset", str(ds), "--json")
+    assert rc == 0, err
+    out = json.loads(stdout)
+    assert out["samples_checked"] == 11 and {"sample": "s02", "reason": "pose.json missing"} in out["skipped"]
+    intr = json.loads((d / "intrinsics.json").read_text())
+    (ds / "intrinsics.json").write_text(json.dumps({**intr, "width": 2 * intr["width"], "height": 2 * intr["height"]}))
+    rc, stdout, err = _cli("verify", "--calibration", str(cal), "--dataset", str(ds), "--json")
+    assert rc == 2 and stdout == "" and "intrinsics are for" in err
