@@ -45,6 +45,7 @@ def test_point_pair_voting_finds_a_partial_noisy_view_of_a_plate_part():
 
     from cellctl.vision.features import uniform_keypoints
     from cellctl.vision.io import to_o3d
+    from cellctl.vision import register as R
     from cellctl.vision.register import Features, coarse_ppf
 
     tpl = Mo.template_from_mesh(Mo.l_bracket(), seed=0)
@@ -59,7 +60,11 @@ def test_point_pair_voting_finds_a_partial_noisy_view_of_a_plate_part():
     seen = np.sum(N * -P, axis=1) > 0                      # faces turned to a camera at the origin
     P, N = P[seen] + rng.normal(0, 0.001, (seen.sum(), 3)), N[seen]
     sel = uniform_keypoints(P, v)
-    hyps = coarse_ppf(to_o3d(tpl.points, tpl.normals), Features(to_o3d(P[sel], N[sel]), np.zeros((len(sel), 33)), v),
-                      v, D, top_k=3)
+    scene = Features(to_o3d(P[sel], N[sel]), np.zeros((len(sel), 33)), v)
+    hyps = coarse_ppf(to_o3d(tpl.points, tpl.normals), scene, v, D, top_k=3)
     errs = [pose_error(h.T, T) for h in hyps]
     assert any(a < 8.0 and d < 0.05 * D for a, d in errs), errs
+    # identical inputs, identical hypotheses (table rebuilt from scratch)
+    R._PPF_TABLES.clear()
+    again = coarse_ppf(to_o3d(tpl.points, tpl.normals), scene, v, D, top_k=3)
+    assert [h.T.tolist() for h in again] == [h.T.tolist() for h in hyps]
