@@ -115,9 +115,12 @@ class _View:
         # central differences per component (filter2D: -p[u-2] + p[u+2]), normal = d/dy x d/dx
         s = 2
         kx = np.array([[-1, 0, 0, 0, 1]], np.float32)
-        comps = (self.rx * zs, self.ry * zs, zs)
-        dxs = [cv2.filter2D(c, -1, kx, borderType=cv2.BORDER_CONSTANT) for c in comps]
-        dys = [cv2.filter2D(c, -1, kx.T, borderType=cv2.BORDER_CONSTANT) for c in comps]
+        # (x = rx z, y = ry z, z): rx is constant along a column and ry along a row, so
+        # d(rx z)/dv = rx dz/dv and d(ry z)/du = ry dz/du
+        dzx = cv2.filter2D(zs, -1, kx, borderType=cv2.BORDER_CONSTANT)
+        dzy = cv2.filter2D(zs, -1, kx.T, borderType=cv2.BORDER_CONSTANT)
+        dxs = [cv2.filter2D(self.rx * zs, -1, kx, borderType=cv2.BORDER_CONSTANT), self.ry * dzx, dzx]
+        dys = [self.rx * dzy, cv2.filter2D(self.ry * zs, -1, kx.T, borderType=cv2.BORDER_CONSTANT), dzy]
         nx = dys[1] * dxs[2] - dys[2] * dxs[1]
         ny = dys[2] * dxs[0] - dys[0] * dxs[2]
         nz = dys[0] * dxs[1] - dys[1] * dxs[0]
@@ -462,8 +465,10 @@ def _tile(R: _Raster, options, opts, face_areas):
             comb = comb_y if k < 2 else comb_x
             dims = sorted({o[1] if k < 2 else o[0] for o in options if not o[4]})
             # run lengths (cells) that are a whole number of box sides, up to two long sides
-            near = np.min(np.abs(comb[None, :] - n[:, None]), axis=1)
-            run_ok = (near <= tol) & (n <= 2.05 * dims[-1]) & (n > 3)
+            m_run = int(min(len(n), 2.05 * dims[-1] + 1))
+            near = np.min(np.abs(comb[None, :] - n[:m_run, None]), axis=1)
+            run_ok = np.zeros(len(n), bool)
+            run_ok[:m_run] = (near <= tol[:m_run]) & (n[:m_run] <= 2.05 * dims[-1]) & (n[:m_run] > 3)
             # the whole strip between the two free boundaries must split into box sides in one
             # way only (e.g. 1.2 m = 3 x 0.4 = 4 x 0.3 does not fix where the seams are)
             n_ways = np.zeros(len(n), np.int16)
@@ -488,14 +493,29 @@ def _tile(R: _Raster, options, opts, face_areas):
     static = {}
 
     def static_terms(oi):
-        """Score terms that do not depend on the placed boxes, over the option's whole range."""
+        """Score terms that do not depend on the placed boxes, over the option's whole range
+        (evaluated only over the bounding box of the positions seen enough to be placed)."""
         if oi in static:
             return static[oi]
         wx, wy, *_ = options[oi]
         ya, yb, xa, xb = ranges[oi]
         vis = _rs(I_on, ya, yb, xa, xb, 0, 0, wy, wx) / (wx * wy)
+        shape = vis.shape
+        seen = vis >= min_vis
+        ys, xs = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+        if len(ys):
+            by0, by1, bx0, bx1 = int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+        else:
+            by0 = by1 = bx0 = bx1 = 0
+        ya, yb, xa, xb = ya + by0, ya + by1, xa + bx0, xa + bx1
+        sub = (slice(by0, by1), slice(bx0, bx1))
+
+        def full(arr, fill=0):
+            out = np.full(shape, fill, arr.dtype)
+            out[sub] = arr
+            return out
         fr = _rs(I_free, ya, yb, xa, xb, 1, 1, wy - 1, wx - 1) / max(1, (wx - 2) * (wy - 2))
-        cnt = np.zeros(vis.shape, np.float32)
+        cnt = np.zeros(fr.shape, np.float32)
         side = []
         for si, (dy0, dx0, dy1, dx1) in enumerate(sides_off(wx, wy)):
             tot = (dy1 - dy0) * (dx1 - dx0)
@@ -512,19 +532,19 @@ def _tile(R: _Raster, options, opts, face_areas):
                 ne = ne - add
             cap = (tot - ne).astype(np.float32)
             cnt += cap
-            side.append((bd, cap, 0.5 * tot))
+            side.append((full(bd), full(cap), 0.5 * tot))
         # prefer length faces (front views) and nominal sizes over the shrunk ones
         bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
-        base = (0.5 * vis + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32)
-        ok0 = (fr <= max_free) & ~crossed[oi]
+        base = full((0.5 * vis[sub] + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32))
+        ok0 = full((fr <= max_free) & ~crossed[oi][sub], False)
         counted = []
         if I_count is not None:
             lines = ((-1, 0, 0, wx), (wy, 0, wy + 1, wx), (0, -1, wy, 0), (0, wx, wy, wx + 1))
             for (Im, Ic), off, n_line in zip(I_count, lines, (wx, wx, wy, wy)):
                 nm = _rs(Im, ya, yb, xa, xb, *off)
                 nc = _rs(Ic, ya, yb, xa, xb, *off)
-                counted.append((nm >= max(3, 0.1 * n_line)) & (nm >= 0.7 * nc))
-        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, counted)
+                counted.append(full((nm >= max(3, 0.1 * n_line)) & (nm >= 0.7 * nc), False))
+        static[oi] = (vis, full(np.maximum(cnt, 1), np.float32(1)), side, base, ok0, vis >= 0.85, counted)
         return static[oi]
 
     def scores(oi, I_tk, ya, yb, xa, xb):
