@@ -18,6 +18,40 @@ def add_arguments(p) -> None:
     p.add_argument("--planes", type=int, default=2, help="support planes to remove at most (default 2)")
     p.add_argument("--min-points", type=int, default=50, help="smallest cluster, in sampled points (default 50)")
     p.add_argument("--no-split", action="store_true", help="plain Euclidean clustering (no split of touching objects)")
+    p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="camera position in the scene's frame, metres (default: the PCD VIEWPOINT header when "
+                        "it is not the identity, the origin for an organized cloud, else estimated)")
+
+
+def _pcd_viewpoint(path: str) -> tuple[float, float, float] | None:
+    """Sensor position from a PCD header's VIEWPOINT (tx ty tz qw qx qy qz, file units); None when
+    the file is not a PCD, has no VIEWPOINT or the default identity one (no information)."""
+    if not path.lower().endswith(".pcd"):
+        return None
+    try:
+        with open(path, "rb") as f:
+            for _ in range(64):
+                line = f.readline().decode("ascii", errors="replace").split()
+                if not line or line[0].upper() == "DATA":
+                    return None
+                if line[0].upper() == "VIEWPOINT" and len(line) >= 4:
+                    t = tuple(float(v) for v in line[1:4])
+                    return None if t == (0.0, 0.0, 0.0) else t
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def _viewpoint(args, cloud):
+    """Camera position (metres, scene frame) for orienting normals, or None when unknown."""
+    if args.viewpoint is not None:
+        return tuple(args.viewpoint)
+    vp = _pcd_viewpoint(str(args.scene))
+    if vp is not None:
+        return tuple(cloud.scale * v for v in vp)
+    if cloud.organized_shape is not None:
+        return (0.0, 0.0, 0.0)
+    return None
 
 
 def _fail(args, msg: str) -> int:
@@ -46,7 +80,8 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         return _fail(args, f"{out}: exists and is not a directory")
     params = SegmentationParams(voxel=args.voxel, tolerance=args.tolerance, plane_distance=args.plane_distance,
-                                max_planes=args.planes, min_points=args.min_points, split=not args.no_split)
+                                max_planes=args.planes, min_points=args.min_points, split=not args.no_split,
+                                viewpoint=_viewpoint(args, cloud))
     try:
         with vio.quiet_stdout():
             segs, _labels, planes = segment_scene(cloud.points, params)
@@ -63,6 +98,7 @@ def run(args) -> int:
     summary = {"clusters": clusters,
                "planes": [{"normal": pl.normal.round(6).tolist(), "d": round(pl.d, 6),
                            "points": int(len(pl.inliers))} for pl in planes],
+               "viewpoint": list(params.viewpoint) if params.viewpoint is not None else None,
                "time_ms": round(1000 * (time.perf_counter() - t0), 1)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     if args.json:

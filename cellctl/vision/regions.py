@@ -5,8 +5,11 @@ Euclidean clustering joins objects that touch (stacked boxes, parts side by side
 touching convex objects the surface folds inwards (a concave crease); inside one object it is
 smooth or folds outwards. ``split_touching`` removes the points on concave creases, takes the
 connected components of what remains, and gives the crease points back to the nearest component.
+A concave crease is also found inside one non-convex object (an L-bracket's inner corner), so
+parts are kept apart only where one part's surface runs on past the end of their crease.
 
-Metres inside; normals oriented towards the viewpoint (the camera).
+Metres inside; normals oriented towards the viewpoint (the camera) when it is known or the cloud
+looks like a view from the origin, else outwards from each cluster.
 """
 from __future__ import annotations
 
@@ -38,7 +41,10 @@ class Segment:
 class SegmentationParams:
     """Lengths in metres. ``voxel`` sampling; ``plane_distance`` plane inlier band; planes are
     removed while they hold >= ``plane_min_fraction`` of the points and span >= ``plane_min_extent``;
-    ``tolerance`` Euclidean clustering gap; ``split`` touching objects at concave creases."""
+    ``tolerance`` Euclidean clustering gap; ``split`` touching objects at concave creases, with
+    normals oriented towards ``viewpoint`` (the camera position in the cloud's frame). ``None``:
+    unknown; the origin when the cloud looks like a view from it (camera frame), else normals point
+    out of each cluster (clouds sampled on all sides, viewpoint unknown)."""
 
     voxel: float = 0.005
     plane_distance: float = 0.01
@@ -50,25 +56,14 @@ class SegmentationParams:
     split: bool = True
     smooth_deg: float = 15.0
     normal_radius: float | None = None
-    viewpoint: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    viewpoint: tuple[float, float, float] | None = None
     seed: int = 0
 
 
-def split_touching(points: np.ndarray, normals: np.ndarray, *, k: int = 10, smooth_deg: float = 15.0,
-                   min_points: int = 30) -> np.ndarray:
-    """Labels (N,) of the convex parts of one cluster; -1 for points left unassigned.
-
-    A neighbour edge is a crease when the normals differ by more than ``smooth_deg`` degrees and
-    fold inwards ((n_a - n_b) . (p_a - p_b) < 0). Points on creases are removed, the rest split into
-    connected components (at least ``min_points``), and crease points join the nearest component."""
-    P = np.asarray(points, dtype=np.float64)
-    N = np.asarray(normals, dtype=np.float64)
+def _convex_pieces(P, N, nb, k, smooth_deg, min_points):
+    """Labels (N,) of the parts left when points on concave creases are removed (crease points
+    and parts under ``min_points`` join the nearest part), and the crease edges (a, b, is_crease)."""
     n = len(P)
-    if n < 2 * min_points:
-        return np.zeros(n, dtype=np.int64)
-    k = min(k, n - 1)
-    tree = cKDTree(P)
-    _, nb = tree.query(P, k=k + 1)
     a = np.repeat(np.arange(n), k)
     b = nb[:, 1:].ravel()
     d = P[a] - P[b]
@@ -83,22 +78,112 @@ def split_touching(points: np.ndarray, normals: np.ndarray, *, k: int = 10, smoo
     g = coo_matrix((np.ones(int(ok.sum()), dtype=np.int8), (a[ok], b[ok])), shape=(n, n))
     _, lab = connected_components(g, directed=False)
     lab = np.where(crease, -1, lab)
-    # keep components large enough; the rest are reassigned like crease points
-    valid = lab >= 0
-    uniq, cnt = np.unique(lab[valid], return_counts=True)
+    uniq, cnt = np.unique(lab[lab >= 0], return_counts=True)
     big = uniq[cnt >= min_points]
     keep = np.isin(lab, big)
     if not keep.any():
-        return np.zeros(n, dtype=np.int64)
+        return np.zeros(n, dtype=np.int64), a, b, crease_edge
     remap = -np.ones(lab.max() + 1, dtype=np.int64)
     remap[big] = np.arange(len(big))
     out = np.where(keep, remap[np.maximum(lab, 0)], -1)
     rest = np.flatnonzero(~keep)
     if len(rest):
-        kt = cKDTree(P[keep])
-        _, j = kt.query(P[rest], k=1)
+        _, j = cKDTree(P[keep]).query(P[rest], k=1)
         out[rest] = out[np.flatnonzero(keep)[j]]
-    return out
+    return out, a, b, crease_edge
+
+
+def _surface_continues(P, lab, crease_pts, i, j, spacing) -> bool:
+    """True when the surface of part ``i`` or ``j`` runs on past an end of their shared concave
+    crease (fitted as a line): one object's face continues beside the other, so they are two
+    objects touching. Inside one rigid object (an L-bracket's inner corner) both faces end where
+    the crease ends. Creases shorter than 8 sample spacings are no evidence."""
+    if len(crease_pts) < 5:
+        return False
+    Q = P[crease_pts]
+    c0 = Q.mean(0)
+    u = np.linalg.svd(Q - c0, full_matrices=False)[2][0]
+    t = (Q - c0) @ u
+    lo, hi = t.min(), t.max()
+    if hi - lo < 8.0 * spacing:
+        return False  # a short crease: a small feature (a boss on a plate) is kept with its part
+    margin, reach = 3.0 * spacing, 9.0 * spacing
+    need = max(5, 0.1 * len(crease_pts))
+    for part in (i, j):
+        Y = P[lab == part] - c0
+        ty = Y @ u
+        near = np.linalg.norm(Y - np.outer(ty, u), axis=1) < 2.0 * spacing
+        past = ((ty < lo - margin) & (ty > lo - reach)) | ((ty > hi + margin) & (ty < hi + reach))
+        if int((near & past).sum()) >= need:
+            return True
+    return False
+
+
+def split_touching(points: np.ndarray, normals: np.ndarray, *, k: int = 10, smooth_deg: float = 15.0,
+                   min_points: int = 30) -> np.ndarray:
+    """Labels (N,) of the objects in one cluster (0..m-1).
+
+    A neighbour edge is a concave crease when the normals (oriented outwards, e.g. towards the
+    camera) differ by more than ``smooth_deg`` degrees and fold inwards
+    ((n_a - n_b) . (p_a - p_b) < 0). Points on creases are removed and the rest split into connected
+    parts (at least ``min_points``); crease points join the nearest part. A concave crease alone does
+    not tell two touching objects from one non-convex object, so two adjacent parts stay apart only
+    where one part's surface runs on past an end of the crease they share (a box standing on a
+    larger one) and both parts hold at least ``2 * min_points``; otherwise (a bracket's inner
+    corner, a small boss, a crease made by badly oriented normals) they are merged back."""
+    P = np.asarray(points, dtype=np.float64)
+    N = np.asarray(normals, dtype=np.float64)
+    n = len(P)
+    if n < 2 * min_points:
+        return np.zeros(n, dtype=np.int64)
+    k = min(k, n - 1)
+    dist, nb = cKDTree(P).query(P, k=k + 1)
+    lab, a, b, crease_edge = _convex_pieces(P, N, nb, k, smooth_deg, min_points)
+    m = lab.max() + 1
+    if m < 2:
+        return lab
+    spacing = float(np.median(dist[:, k])) / 2.0  # sample spacing (on a grid the k=10th neighbour is 2 steps away)
+    cross = lab[a] != lab[b]
+    lo_, hi_ = np.minimum(lab[a], lab[b]), np.maximum(lab[a], lab[b])
+    pair_id = lo_ * m + hi_
+    edges = np.bincount(pair_id[cross], minlength=m * m)
+    sizes = np.bincount(lab, minlength=m)
+    parent = np.arange(m)
+
+    def root(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for pid in np.flatnonzero(edges >= 2 * k):
+        i, j = divmod(int(pid), m)
+        on = crease_edge & cross & (pair_id == pid)
+        crease_pts = np.unique(np.r_[a[on], b[on]])
+        small = min(sizes[i], sizes[j]) < 2 * min_points
+        if small or not _surface_continues(P, lab, crease_pts, i, j, spacing):
+            parent[root(i)] = root(j)
+    roots = np.array([root(x) for x in range(m)])
+    _, merged = np.unique(roots, return_inverse=True)
+    return merged[lab].astype(np.int64)
+
+
+def _seen_from(points: np.ndarray, viewpoint, spacing: float, max_hidden: float = 0.2) -> bool:
+    """True when ``points`` look like one view from ``viewpoint``: in front of it (+z, camera
+    frame) and few points hidden behind others along nearly the same ray (a cloud sampled on all
+    sides of its objects has their far sides hidden)."""
+    v = np.asarray(points, dtype=np.float64) - np.asarray(viewpoint, dtype=np.float64)
+    r = np.linalg.norm(v, axis=1)
+    if len(v) < 10 or (v[:, 2] > 0).mean() < 0.95 or not (r > 0).all():
+        return False
+    D = v / r[:, None]
+    pairs = cKDTree(D).query_pairs(spacing / np.median(r), output_type="ndarray")
+    if len(pairs) == 0:
+        return True
+    i, j = pairs[:, 0], pairs[:, 1]
+    jump = np.abs(r[i] - r[j]) > 3.0 * spacing
+    hidden = np.unique(np.where(r[i[jump]] > r[j[jump]], i[jump], j[jump]))
+    return len(hidden) / len(v) < max_hidden
 
 
 def segment_scene(points: np.ndarray, params: SegmentationParams | None = None):
@@ -127,10 +212,15 @@ def segment_scene(points: np.ndarray, params: SegmentationParams | None = None):
     if params.split and clusters:
         nr = params.normal_radius or 4 * params.voxel
         cl_all = np.concatenate(clusters)
-        wn = estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(R[cl_all])), radius=nr,
-                              max_nn=40, orient="viewpoint", viewpoint=params.viewpoint)
+        vp = params.viewpoint
+        if vp is None and _seen_from(R[cl_all], (0.0, 0.0, 0.0), params.voxel):
+            vp = (0.0, 0.0, 0.0)
         N_all = np.empty((len(R), 3))
-        N_all[cl_all] = np.asarray(wn.normals)
+        for c in ([cl_all] if vp is not None else clusters):
+            wn = estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(R[c])), radius=nr,
+                                  max_nn=40, orient="outward" if vp is None else "viewpoint",
+                                  viewpoint=vp if vp is not None else (0.0, 0.0, 0.0))
+            N_all[c] = np.asarray(wn.normals)
     for c in clusters:
         if params.split:
             sub = split_touching(R[c], N_all[c], smooth_deg=params.smooth_deg, min_points=params.min_points)

@@ -42,27 +42,36 @@ def test_touching_boxes_need_the_split():
     assert worst < 0.6
 
 
-def test_split_two_touching_cubes():
-    """Two cubes pressed together side by side: one Euclidean blob, two convex parts."""
-    rng = np.random.default_rng(0)
-
-    def cube_top_and_sides(x0):
-        top = np.c_[rng.uniform(x0, x0 + 0.1, 2000), rng.uniform(0, 0.1, 2000), np.full(2000, 0.1)]
-        side = np.c_[np.full(800, x0 + 0.1 if x0 > 0 else x0), rng.uniform(0, 0.1, 800), rng.uniform(0, 0.1, 800)]
-        return top, side
-
-    # a low cube next to a tall one: the tall one's side meets the low one's top in a concave crease
-    low = np.c_[rng.uniform(0, 0.1, 3000), rng.uniform(0, 0.1, 3000), np.full(3000, 0.05)]
-    tall_top = np.c_[rng.uniform(0.1, 0.2, 3000), rng.uniform(0, 0.1, 3000), np.full(3000, 0.15)]
-    wall = np.c_[np.full(2000, 0.1), rng.uniform(0, 0.1, 2000), rng.uniform(0.05, 0.15, 2000)]
+def _step(rng, low_width):
+    """A low top (z 0.05, ``low_width`` deep in y) beside a tall block 0.1 deep (y 0.03..0.13): the
+    tall block's side wall meets the low top in a concave crease along y."""
+    y0 = 0.08 - low_width / 2
+    low = np.c_[rng.uniform(0, 0.1, 3000), rng.uniform(y0, y0 + low_width, 3000), np.full(3000, 0.05)]
+    tall_top = np.c_[rng.uniform(0.1, 0.2, 3000), rng.uniform(0.03, 0.13, 3000), np.full(3000, 0.15)]
+    wall = np.c_[np.full(2000, 0.1), rng.uniform(0.03, 0.13, 2000), rng.uniform(0.05, 0.15, 2000)]
     P = np.r_[low, tall_top, wall]
     N = np.r_[np.tile([0, 0, 1.0], (3000, 1)), np.tile([0, 0, 1.0], (3000, 1)), np.tile([-1.0, 0, 0], (2000, 1))]
     truth = np.r_[np.zeros(3000), np.ones(3000), np.ones(2000)].astype(int)
+    return P, N, truth
+
+
+def test_split_two_touching_cubes():
+    """A low cube against a taller, narrower one: the low top runs on past both ends of the crease
+    where the tall one's wall stands on it, so they are two objects."""
+    P, N, truth = _step(np.random.default_rng(0), low_width=0.16)
     lab = split_touching(P, N, k=10)
     assert len(np.unique(lab[lab >= 0])) == 2
     for t in (0, 1):
         vals, cnt = np.unique(lab[truth == t], return_counts=True)
         assert cnt.max() / (truth == t).sum() > 0.95
+
+
+def test_step_of_one_object_not_split():
+    """The same crease between faces that end together (a step block, an L-bracket's inner corner)
+    is no evidence of two objects: one part."""
+    P, N, _ = _step(np.random.default_rng(0), low_width=0.10)
+    lab = split_touching(P, N, k=10)
+    assert (lab == 0).all()
 
 
 def test_segment_cli_writes_clusters(tmp_path, capsys):
