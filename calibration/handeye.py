@@ -132,6 +132,7 @@ class HandEyeResult:
     samples_used: int
     rejected: list[dict] = field(default_factory=list)
     board: dict = field(default_factory=dict)
+    credibility: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         xn, yn = names_for(self.mode)
@@ -139,7 +140,7 @@ class HandEyeResult:
                 "residuals": self.residuals, "uncertainty": self.uncertainty, "samples_used": self.samples_used,
                 "samples_rejected": self.rejected, "per_sample": self.per_sample, "per_method": self.per_method,
                 "intrinsics": self.intrinsics.to_json(), "intrinsics_source": self.intrinsics_source,
-                "board": self.board}
+                "board": self.board, "credibility": self.credibility}
 
 
 def _summ(rot, tr, rms_px) -> dict:
@@ -328,6 +329,8 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
             else:
                 msg += f". --mode {other} does not fit either ({fit}): check the robot poses and the board"
         raise CalibrationFailed(msg)
+    cred = {"reprojection_px_limit": px_limit, "pnp_reprojection_px_median": pnp_px,
+            "max_residual_deg": credibility.max_residual_deg, "max_residual_mm": credibility.max_residual_mm}
     per_method["refined"] = {names_for(mode)[0]: T_to_json(ref.X), names_for(mode)[1]: T_to_json(ref.Y),
                              "residuals": residuals, "initial": best}
     per_sample = [{"sample": dataset.samples[i].name, "corners": o.detection.count,
@@ -340,7 +343,7 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
         unc["bootstrap"] = _bootstrap(ref, good, [dataset.samples[i].T_base_tool for i, _ in good], mode, intr,
                                       refine_intrinsics, bootstrap, seed, robot_sigma_mm, robot_sigma_deg)
     return HandEyeResult(mode, ref.X, ref.Y, f"joint refinement (from {best})", intr_final, intr_src, per_method,
-                         residuals, per_sample, unc, len(good), rejected, spec.to_dict())
+                         residuals, per_sample, unc, len(good), rejected, spec.to_dict(), cred)
 
 
 def _uncertainty(ref: RefineResult) -> dict:

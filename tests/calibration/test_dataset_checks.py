@@ -84,7 +84,8 @@ def test_wrong_mode_is_no_credible_result_and_names_the_right_one(eih_dataset):
     rc, stdout, err = _cli("handeye", "--dataset", str(d), "--mode", "eye-to-hand", "--json",
                            "--max-residual-deg", "180", "--max-residual-mm", "1e6", "--max-residual-px-ratio", "1e6")
     assert rc == 0, err
-    assert json.loads(stdout)["residuals"]["rotation_deg_rms"] > 2.0
+    obj = json.loads(stdout)
+    assert obj["residuals"]["rotation_deg_rms"] > 2.0 and obj["credibility"]["max_residual_deg"] == 180
 
 
 def test_verify_checks_image_size_and_skips_broken_samples(eih_dataset, tmp_path):
