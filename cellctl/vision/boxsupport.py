@@ -37,7 +37,8 @@ DEFAULTS = {
     "high_frac": 0.3,              # fraction of band points at the top's height: a neighbour
     "level_frac": 0.2,             # fraction of band points a surface level needs to count
     "ground_frac": 0.03,           # fraction of all points the floor's height bin needs
-    "pallet_height": (0.09, 0.20),  # pallet heights under a box whose deck is hidden (m)
+    "pallet_height": (0.10, 0.17),  # pallet heights (noise included) under a stack whose deck is hidden (m)
+    "stack_prior": True,           # boxes with no side seen: bottom = k H above the floor or a pallet
     "min_floating_sides": 2,       # floating sides (of a box, or of its layer) needed to reject
     "max_points": 80000,          # depth images are subsampled to about this many points
 }
@@ -69,7 +70,7 @@ def _points_from_depth(depth, intr, max_points):
         raise ValueError(f"depth must be a 2-D image, got shape {z.shape}")
     if z.shape != (intr.height, intr.width):
         raise ValueError(f"depth image is {z.shape[1]}x{z.shape[0]} but intrinsics say {intr.width}x{intr.height}")
-    step = max(1, int(math.ceil(math.sqrt(z.size / max_points))))
+    step = max(1, math.ceil(math.sqrt(z.size / max_points)))
     v, u = np.mgrid[0:z.shape[0]:step, 0:z.shape[1]:step]
     zz = z[::step, ::step]
     ok = np.isfinite(zz) & (zz > 0)
@@ -124,7 +125,7 @@ def _side_verdicts(Ploc, Hw, size, opts, tol, ground, supports_at_bottom):
                 out.append((name, "unseen", None))
                 continue
             z, zw, tt = Ploc[sel, 2], Hw[sel], t[sel]
-            nbins = max(1, int(math.ceil(2 * tmax / 0.02)))
+            nbins = max(1, math.ceil(2 * tmax / 0.02))
             occ = np.unique(np.clip(((tt + tmax) / 0.02).astype(int), 0, nbins - 1))
             if len(occ) < opts["min_band_coverage"] * nbins:
                 out.append((name, "unseen", None))
@@ -162,8 +163,7 @@ def _side_verdicts(Ploc, Hw, size, opts, tol, ground, supports_at_bottom):
                 k = max(1, round(g / h))
                 stacked = abs(g - k * h) <= tol
                 pal_lo, pal_hi = opts["pallet_height"]
-                on_pallet = on_ground and any(pal_lo - tol <= g - j * h <= pal_hi + tol
-                                              for j in range(0, int(g // h) + 1))
+                on_pallet = on_ground and any(pal_lo <= g - j * h <= pal_hi for j in range(int(g // h) + 1))
                 verdict = "consistent" if (stacked or on_pallet or supports_at_bottom) else "floating"
             out.append((name, verdict, round(d, 4)))
     return out
@@ -199,7 +199,7 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         P = P[np.all(np.isfinite(P), axis=1)]
         if len(P) > o["max_points"]:
-            P = P[:: int(math.ceil(len(P) / o["max_points"]))]
+            P = P[:: math.ceil(len(P) / o["max_points"])]
     elif depth is not None and intr is not None:
         P = _points_from_depth(depth, intr, o["max_points"])
     else:
@@ -231,6 +231,7 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         centres.append(Td[:3, 3])
         tops.append(float((Td[:3, 3] + zax * sz[2] / 2) @ up))
         bottoms.append(float((Td[:3, 3] - zax * sz[2] / 2) @ up))
+    off_floor: dict[int, float] = {}
     for i, d in enumerate(dets):
         Td = np.asarray(d.T, float)
         sz = sizes[i]
@@ -253,6 +254,13 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
                     for j in range(len(dets)))
         v = _side_verdicts(Ploc, Hw[near], sz, o, tol, ground, below)
         verdicts.append(v)
+        # bottom height above the floor: a whole number of box heights, on the floor or on a pallet
+        lift = None if ground is None else bottoms[i] - ground
+        if lift is not None and o["stack_prior"] and not below:
+            ks = range(int(max(lift, 0.0) // sz[2]) + 2)
+            pal_lo, pal_hi = o["pallet_height"]
+            if not any(abs(lift - k * sz[2]) <= tol or pal_lo <= lift - k * sz[2] <= pal_hi for k in ks):
+                off_floor[i] = lift
         if isinstance(getattr(d, "info", None), dict):
             d.info["support"] = {name: (verdict, drop) for name, verdict, drop in v}
 
@@ -277,6 +285,10 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
                               f"{h:.3f} m high would float {drop - h:.3f} m above it (the carton is taller)")
             if strong[i]:
                 reason[i] = explain[i]
+        elif i in off_floor:
+            # no side seen: the layer's height above the floor must still fit a stack of such boxes
+            explain[i] = (f"its bottom would be {off_floor[i]:.3f} m above the floor, which is no whole "
+                          f"number of {sizes[i][2]:.3f} m box heights on the floor or on a pallet")
     # layers: touching boxes with the same top height share their outer sides' evidence
     n = len(dets)
     parent = list(range(n))
@@ -302,7 +314,10 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
     for members in comps.values():
         if any(good[i] for i in members):
             continue
-        if not (any(strong[i] for i in members) or sum(n_bad[i] for i in members) >= o["min_floating_sides"]):
+        side_bad = any(strong[i] for i in members) or sum(n_bad[i] for i in members) >= o["min_floating_sides"]
+        # no side of the layer seen: the layer's height above the floor decides (all its boxes agree)
+        off = all(i in off_floor for i in members)
+        if not (side_bad or off):
             continue
         first = next(i for i in members if i in explain)
         for i in members:
