@@ -88,3 +88,122 @@ def test_segment_cli_writes_clusters(tmp_path, capsys):
     sizes = sorted(len(read_cloud(c["file"])) for c in summary["clusters"])
     assert sizes == sorted(c["points"] for c in summary["clusters"])
     assert main(["segment", str(scene), "--out", str(out), "--voxel", "0"]) == 2
+
+
+def _bracket(size, yaw, at):
+    """An L-bracket mesh (base plate 20 mm thick, upright plate 10 mm; ``size`` = (length, width,
+    height) metres) standing on z = 0, turned by ``yaw`` radians about z, centred at ``at``."""
+    import open3d as o3d
+
+    L, W, H = size
+    base = o3d.geometry.TriangleMesh.create_box(L, W, 0.02)
+    upright = o3d.geometry.TriangleMesh.create_box(0.01, W, H - 0.02)
+    upright.translate((0, 0, 0.02))
+    m = base + upright
+    m.translate((-L / 2, -W / 2, 0))
+    c, s = np.cos(yaw), np.sin(yaw)
+    m.rotate(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), center=(0, 0, 0))
+    m.translate((at[0], at[1], 0))
+    return m
+
+
+def _table_meshes():
+    """A table top (z = 0) with two L-brackets, a box and a cylinder, 0.1 m or more apart."""
+    import open3d as o3d
+
+    table = o3d.geometry.TriangleMesh.create_box(0.9, 0.9, 0.02)
+    table.translate((-0.45, -0.45, -0.02))
+    box = o3d.geometry.TriangleMesh.create_box(0.07, 0.05, 0.04)
+    box.translate((0.08, 0.1, 0))
+    cyl = o3d.geometry.TriangleMesh.create_cylinder(0.025, 0.09)
+    cyl.translate((-0.13, 0.12, 0.045))
+    return [table, _bracket((0.09, 0.06, 0.06), 0.4, (0.0, -0.02)),
+            _bracket((0.07, 0.05, 0.05), 2.6, (0.14, -0.12)), box, cyl]
+
+
+def _raycast(meshes, T_world_cam, w=360, h=270, f=330.0):
+    """Points (camera frame, metres) and geometry ids of a pinhole camera's view (OpenCV axes)."""
+    import open3d as o3d
+
+    sc = o3d.t.geometry.RaycastingScene()
+    for m in meshes:
+        sc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    d = np.stack([(u - w / 2) / f, (v - h / 2) / f, np.ones(u.shape)], -1).reshape(-1, 3)
+    dw = d @ T_world_cam[:3, :3].T
+    rays = np.hstack([np.repeat(T_world_cam[None, :3, 3], len(dw), 0), dw]).astype(np.float32)
+    r = sc.cast_rays(o3d.core.Tensor(rays))
+    t = r["t_hit"].numpy()
+    ok = np.isfinite(t)
+    return d[ok] * t[ok, None], r["geometry_ids"].numpy()[ok].astype(int)
+
+
+def _look_at(eye, target=(0.0, 0.0, 0.02)):
+    """T_world_cam of a camera at ``eye`` looking at ``target`` (OpenCV axes, world z up)."""
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    T[:3, 3] = eye
+    return T
+
+
+def _assert_one_segment_per_object(labels, truth, z_world, n_objects):
+    """Each object (geometry id 1..n) in one segment; points within the table plane's inlier band
+    (z < 12 mm) are removed with the table and not counted."""
+    truth = np.where(z_world < 0.012, 0, truth)
+    objects = [np.array([g]) for g in range(1, n_objects + 1)]
+    for (prec, rec), vals in zip(segment_scores(labels, truth, objects), objects):
+        assert prec > 0.9 and rec > 0.9, f"object {vals[0]}: precision {prec:.3f} recall {rec:.3f}"
+    assert len(np.unique(labels[labels >= 0])) == n_objects
+
+
+def test_non_convex_objects_apart_not_split():
+    """A camera view (camera at the origin) of L-brackets, a box and a cylinder, none touching:
+    the brackets' inner corners are concave creases but no evidence of two objects."""
+    rng = np.random.default_rng(1)
+    T = _look_at(np.array([-0.3, -0.35, 0.45]))
+    P, gid = _raycast(_table_meshes(), T)
+    P = P + rng.normal(0, 0.0005, P.shape)
+    segs, labels, planes = segment_scene(P)
+    assert planes
+    _assert_one_segment_per_object(labels, gid, (P @ T[:3, :3].T + T[:3, 3])[:, 2], 4)
+
+
+def test_unknown_viewpoint_not_split():
+    """Views from six cameras round the table merged in a robot base frame (table top 0.3 m above
+    the origin): no single viewpoint, objects seen from all sides; still one segment per object."""
+    rng = np.random.default_rng(2)
+    meshes = _table_meshes()
+    parts, ids = [], []
+    for az in np.radians([0, 60, 120, 180, 240, 300]):
+        T = _look_at(np.array([0.5 * np.cos(az), 0.5 * np.sin(az), 0.4]))
+        Pc, g = _raycast(meshes, T)
+        parts.append(Pc @ T[:3, :3].T + T[:3, 3])
+        ids.append(g)
+    P = np.concatenate(parts)
+    P = P + rng.normal(0, 0.0005, P.shape)
+    segs, labels, planes = segment_scene(P + [0.35, -0.1, 0.3])
+    assert planes
+    _assert_one_segment_per_object(labels, np.concatenate(ids), P[:, 2], 4)
+
+
+def test_cli_takes_the_pcd_viewpoint(tmp_path, capsys):
+    """A camera view stored in the table frame with the camera position in the PCD VIEWPOINT
+    header: `cellctl segment` orients normals to it (one cluster per object)."""
+    from cellctl.cli import main
+
+    T = _look_at(np.array([-0.3, -0.35, 0.45]))
+    Pc, _ = _raycast(_table_meshes(), T)
+    Pw = (Pc @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+    f = tmp_path / "view.pcd"
+    head = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+            f"WIDTH {len(Pw)}\nHEIGHT 1\nVIEWPOINT {T[0, 3]} {T[1, 3]} {T[2, 3]} 1 0 0 0\n"
+            f"POINTS {len(Pw)}\nDATA binary\n")
+    f.write_bytes(head.encode() + Pw.tobytes())
+    assert main(["segment", str(f), "--out", str(tmp_path / "seg"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["viewpoint"] == pytest.approx(T[:3, 3].tolist())
+    assert len(summary["clusters"]) == 4
