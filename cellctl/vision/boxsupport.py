@@ -38,9 +38,9 @@ DEFAULTS = {
     "level_frac": 0.2,             # fraction of band points a surface level needs to count
     "ground_frac": 0.03,           # fraction of all points the floor's height bin needs
     "pallet_height": (0.10, 0.17),  # pallet heights (noise included) under a stack whose deck is hidden (m)
-    "stack_prior": True,           # boxes with no side seen: bottom = k H above the floor or a pallet
+    "stack_prior": True,           # layers with no side seen: bottom = k H above the floor or a pallet (base frame only)
     "min_floating_sides": 2,       # floating sides (of a box, or of its layer) needed to reject
-    "max_points": 80000,          # depth images are subsampled to about this many points
+    "max_points": 40000,          # depth images are subsampled to about this many points
 }
 
 
@@ -62,6 +62,11 @@ class SupportCheck:
 def _sigma(z):
     """ToF-like depth noise model (m) at range z (m), as in the detector."""
     return 0.001 + 0.0015 * z
+
+
+def _mul(P, M):
+    """P (N x 3) @ M (3 x k) without BLAS (its thread pool stalls on a loaded machine for this shape)."""
+    return P[:, 0:1] * M[0] + P[:, 1:2] * M[1] + P[:, 2:3] * M[2]
 
 
 def _points_from_depth(depth, intr, max_points):
@@ -208,18 +213,18 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         T = np.asarray(T_base_camera, float)
         if T.shape != (4, 4):
             raise ValueError("T_base_camera must be 4x4")
-        P = P @ T[:3, :3].T + T[:3, 3]
+        P = _mul(P, T[:3, :3].T) + T[:3, 3]
         cam = T[:3, 3].copy()
         up = np.array([0.0, 0.0, 1.0])
     else:
         cam = np.zeros(3)
         up = _box_up(dets)
-    Hw = P @ up
+    Hw = _mul(P, up[:, None])[:, 0]
     # two horizontal axes: the prefilter of the points beside each box
     a0 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     a0 /= np.linalg.norm(a0)
     E = np.stack([a0, np.cross(up, a0)], 1)
-    Ph = P @ E
+    Ph = _mul(P, E)
     ground = _ground_height(Hw, o["ground_frac"])
 
     sizes, tops, bottoms, centres, verdicts = [], [], [], [], []
@@ -239,7 +244,7 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         r = 0.5 * math.hypot(sz[0], sz[1]) + o["band"][1] + 0.01
         ch = c @ E
         near = np.flatnonzero((np.abs(Ph[:, 0] - ch[0]) <= r) & (np.abs(Ph[:, 1] - ch[1]) <= r))
-        Ploc = (P[near] - c) @ Td[:3, :3]
+        Ploc = _mul(P[near] - c, Td[:3, :3])
         e0, e1 = o["band"]
         ax, ay = np.abs(Ploc[:, 0]), np.abs(Ploc[:, 1])
         ring = ((ax <= sz[0] / 2 + e1) & (ay <= sz[1] / 2 + e1)
@@ -256,7 +261,7 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         verdicts.append(v)
         # bottom height above the floor: a whole number of box heights, on the floor or on a pallet
         lift = None if ground is None else bottoms[i] - ground
-        if lift is not None and o["stack_prior"] and not below:
+        if lift is not None and o["stack_prior"] and T_base_camera is not None and not below:
             ks = range(int(max(lift, 0.0) // sz[2]) + 2)
             pal_lo, pal_hi = o["pallet_height"]
             if not any(abs(lift - k * sz[2]) <= tol or pal_lo <= lift - k * sz[2] <= pal_hi for k in ks):
