@@ -93,28 +93,45 @@ def _convex_pieces(P, N, nb, k, smooth_deg, min_points):
     return out, a, b, crease_edge
 
 
-def _surface_continues(P, lab, crease_pts, i, j, spacing) -> bool:
-    """True when the surface of part ``i`` or ``j`` runs on past an end of their shared concave
-    crease (fitted as a line): one object's face continues beside the other, so they are two
+def _surface_continues(P, N, lab, crease_pts, i, j, spacing, depth=0) -> bool:
+    """True when the face of part ``i`` or ``j`` along their shared concave crease (fitted as a
+    line) runs on past an end of it: one object's face continues beside the other, so they are two
     objects touching. Inside one rigid object (an L-bracket's inner corner) both faces end where
-    the crease ends. Creases shorter than 8 sample spacings are no evidence."""
+    the crease ends. Only points facing like the part's face beside the crease count (not a side
+    face meeting the crease end); a bent crease is tested arm by arm; creases shorter than 8 sample
+    spacings are no evidence."""
     if len(crease_pts) < 5:
         return False
     Q = P[crease_pts]
     c0 = Q.mean(0)
-    u = np.linalg.svd(Q - c0, full_matrices=False)[2][0]
+    _, sv, vt = np.linalg.svd(Q - c0, full_matrices=False)
+    u = vt[0]
+    if depth < 1 and len(crease_pts) >= 20 and sv[1] / np.sqrt(len(Q)) > 1.5 * spacing:
+        # a bent crease (a box on a box seen across a corner): test each arm, told apart by normals
+        from scipy.cluster.vq import kmeans2
+
+        _, arm = kmeans2(N[crease_pts], 2, seed=0, minit="++")
+        return any(_surface_continues(P, N, lab, crease_pts[arm == g], i, j, spacing, depth + 1) for g in (0, 1))
     t = (Q - c0) @ u
-    lo, hi = t.min(), t.max()
+    lo, hi = np.percentile(t, [2.0, 98.0])
     if hi - lo < 8.0 * spacing:
         return False  # a short crease: a small feature (a boss on a plate) is kept with its part
-    margin, reach = 3.0 * spacing, 9.0 * spacing
-    need = max(5, 0.1 * len(crease_pts))
+    margin, reach = 2.0 * spacing, 8.0 * spacing
+    need = 5
     for part in (i, j):
-        Y = P[lab == part] - c0
+        sel = np.flatnonzero(lab == part)
+        Y = P[sel] - c0
         ty = Y @ u
-        near = np.linalg.norm(Y - np.outer(ty, u), axis=1) < 2.0 * spacing
+        off = np.linalg.norm(Y - np.outer(ty, u), axis=1)
+        beside = (off > 2.0 * spacing) & (off < 6.0 * spacing) & (ty > lo) & (ty < hi)
+        if not beside.any():
+            continue
+        n_face = N[sel[beside]].sum(0)  # the part's face along the crease, clear of blended normals
+        n_face /= max(np.linalg.norm(n_face), 1e-12)
+        near = off < 2.0 * spacing
         past = ((ty < lo - margin) & (ty > lo - reach)) | ((ty > hi + margin) & (ty < hi + reach))
-        if int((near & past).sum()) >= need:
+        same_face = N[sel] @ n_face > np.cos(np.radians(30.0))
+        if int((near & past & same_face).sum()) >= need:
             return True
     return False
 
@@ -161,7 +178,7 @@ def split_touching(points: np.ndarray, normals: np.ndarray, *, k: int = 10, smoo
         on = crease_edge & cross & (pair_id == pid)
         crease_pts = np.unique(np.r_[a[on], b[on]])
         small = min(sizes[i], sizes[j]) < 2 * min_points
-        if small or not _surface_continues(P, lab, crease_pts, i, j, spacing):
+        if small or not _surface_continues(P, N, lab, crease_pts, i, j, spacing):
             parent[root(i)] = root(j)
     roots = np.array([root(x) for x in range(m)])
     _, merged = np.unique(roots, return_inverse=True)
