@@ -207,3 +207,26 @@ def test_cli_takes_the_pcd_viewpoint(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["viewpoint"] == pytest.approx(T[:3, 3].tolist())
     assert len(summary["clusters"]) == 4
+
+
+def test_touching_boxes_camera_view_split():
+    """A camera view of a box standing on a larger one and a taller, narrower box pressed against
+    its side: one Euclidean cluster, three objects (the lower top runs on past both creases)."""
+    import open3d as o3d
+
+    def box(sx, sy, sz, x, y, z):
+        b = o3d.geometry.TriangleMesh.create_box(sx, sy, sz)
+        b.translate((x - sx / 2, y - sy / 2, z))
+        return b
+
+    table = o3d.geometry.TriangleMesh.create_box(0.9, 0.9, 0.02)
+    table.translate((-0.45, -0.45, -0.02))
+    meshes = [table, box(0.2, 0.15, 0.06, 0, 0, 0), box(0.1, 0.08, 0.05, -0.03, 0, 0.06),
+              box(0.08, 0.12, 0.09, 0.14, 0, 0)]
+    T = _look_at(np.array([-0.3, -0.35, 0.45]))
+    P, gid = _raycast(meshes, T)
+    P = P + np.random.default_rng(3).normal(0, 0.0005, P.shape)
+    _, labels, _ = segment_scene(P, SegmentationParams(split=False))
+    assert len(np.unique(labels[labels >= 0])) == 1
+    _, labels, _ = segment_scene(P)
+    _assert_one_segment_per_object(labels, gid, (P @ T[:3, :3].T + T[:3, 3])[:, 2], 3)
