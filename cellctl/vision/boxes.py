@@ -458,6 +458,10 @@ def _tile(R: _Raster, options, opts, face_areas):
     # and the side is a seam even if none is seen (the layer's outer edge bounds the row)
     def count_maps():
         hard, anyb = runs[0]
+        ys, xs = np.flatnonzero(onP.any(axis=1)), np.flatnonzero(onP.any(axis=0))
+        if not len(ys):
+            return None
+        box = (slice(max(0, ys[0] - 2), ys[-1] + 3), slice(max(0, xs[0] - 2), xs[-1] + 3))
         n = np.arange(max(hh, ww) * 2 + 2, dtype=np.float64)
         tol = 2 + slack * (n / max(1, m_min))
         out = []
@@ -479,9 +483,12 @@ def _tile(R: _Raster, options, opts, face_areas):
                 if len(dims) == 1:
                     break
             k2 = k ^ 1                       # the opposite direction along the same axis
-            rh, rh2 = hard[k], hard[k2]
-            closed = (anyb[k] >= rh - 2) & (anyb[k2] >= rh2 - 2) & (rh > 3)
-            match = closed & run_ok[rh] & (n_ways[rh + rh2 - 1] == 1)
+            # only lines next to plane cells matter (the sides of placeable rectangles)
+            rh, rh2 = hard[k][box], hard[k2][box]
+            closed = np.zeros((hh, ww), bool)
+            match = np.zeros((hh, ww), bool)
+            closed[box] = (anyb[k][box] >= rh - 2) & (anyb[k2][box] >= rh2 - 2) & (rh > 3)
+            match[box] = closed[box] & run_ok[rh] & (n_ways[rh + rh2 - 1] == 1)
             out.append((_integral(match), _integral(closed)))
         return out
     I_count = count_maps() if not bool(opts.get("_front", False)) else None
