@@ -725,10 +725,13 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     import time
 
     from cellctl.vision import quality as Q
-    from cellctl.vision.preprocess import diameter, remove_statistical_outliers, resolution
+    from cellctl.vision.preprocess import (
+        diameter,
+        remove_statistical_outliers,
+        resolution,
+    )
     from cellctl.vision.segment import remove_planes
 
-    o3d = _o3d()
     opt = options or LocateOptions()
     t0 = time.perf_counter()
     tm: dict = {}

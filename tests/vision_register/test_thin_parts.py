@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import open3d as o3d
+from cellctl.tasks.locate import locate_in_points
 from conftest import pose_error
 
-from cellctl.tasks.locate import locate_in_points
 from cellctl.vision import models as Mo
 
 
@@ -43,9 +43,9 @@ def test_point_pair_voting_finds_a_partial_noisy_view_of_a_plate_part():
     import numpy as np
     from scipy.spatial.transform import Rotation
 
+    from cellctl.vision import register as R
     from cellctl.vision.features import uniform_keypoints
     from cellctl.vision.io import to_o3d
-    from cellctl.vision import register as R
     from cellctl.vision.register import Features, coarse_ppf
 
     tpl = Mo.template_from_mesh(Mo.l_bracket(), seed=0)
