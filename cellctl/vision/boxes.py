@@ -1201,9 +1201,14 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
     enough or both fit."""
     h = pts @ up
     h_top = float(np.percentile(h, 99.5))
-    P = view.P.reshape(-1, 3)
-    P = P[P[:, 2] > 0]
-    ph = P @ up
+    # valid points and their heights, shared by the walls of one view
+    key = tuple(np.round(up, 12))
+    cache = getattr(view, "_heights", None)
+    if cache is None or cache[0] != key:
+        P = view.P.reshape(-1, 3)
+        P = P[P[:, 2] > 0]
+        cache = view._heights = (key, P, P @ up)
+    _, P, ph = cache
     zr = float(np.median(pts[:, 2]))
     tol = max(0.012, 3 * _sigma(zr))
     near = np.abs(ph - h_top) < tol
