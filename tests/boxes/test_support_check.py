@@ -149,3 +149,21 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="unknown"):
         verify_support([], points=np.zeros((10, 3)), band_width=3)
     assert verify_support([], points=np.zeros((10, 3))).kept == []
+
+
+def test_depalletize_perception_refuses_a_solid_pallet_top(synth):
+    """The depalletize task's perception (detector + support check) sees no box on an empty solid
+    pallet, and names the refused ones, while a real box on it is kept."""
+    from cellctl.frame import Frame
+    from cellctl.tasks.depalletize import _detect, _plausible
+
+    slab = ((1.2, 0.8, 0.144), (0.0, 0.0, 0.072), 0.0)
+    for parts, want in (([slab], 0), ([slab, (SIZE, (0.2, 0.1, 0.144 + 0.125), 0.0)], 1)):
+        depth, T_bc = render_scene(synth, parts, eye=(0.2, -0.1, 2.6), seed=7)
+        frame = Frame(points=np.zeros((0, 3), np.float32), stamp=0.0, camera_id="sim", intrinsics=INTR,
+                      depth=depth)
+        boxes, refused = _plausible(_detect(frame, T_bc, list(SIZE), None), frame, T_bc, SIZE)
+        assert len(boxes) == want
+        assert all(set(r) == {"T", "reason"} and ("floor" in r["reason"] or "layer" in r["reason"]) for r in refused)
+        if want:
+            assert abs(boxes[0].T[2, 3] - (0.144 + 0.125)) < 0.01
