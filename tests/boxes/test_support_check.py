@@ -154,8 +154,9 @@ def test_bad_arguments():
 def test_depalletize_perception_refuses_a_solid_pallet_top(synth):
     """The depalletize task's perception (detector + support check) sees no box on an empty solid
     pallet, and names the refused ones, while a real box on it is kept."""
-    from cellctl.frame import Frame
     from cellctl.tasks.depalletize import _detect, _plausible
+
+    from cellctl.frame import Frame
 
     slab = ((1.2, 0.8, 0.144), (0.0, 0.0, 0.072), 0.0)
     for parts, want in (([slab], 0), ([slab, (SIZE, (0.2, 0.1, 0.144 + 0.125), 0.0)], 1)):
