@@ -457,7 +457,7 @@ def _tile(R: _Raster, options, opts, face_areas):
     # space, and its length is a whole number (1..2) of box sides, whole boxes fill it exactly
     # and the side is a seam even if none is seen (the layer's outer edge bounds the row)
     def count_maps():
-        hard, anyb = runs[0]
+        hard, anyb = runs0
         ys, xs = np.flatnonzero(onP.any(axis=1)), np.flatnonzero(onP.any(axis=0))
         if not len(ys):
             return None
@@ -491,7 +491,10 @@ def _tile(R: _Raster, options, opts, face_areas):
             match[box] = closed[box] & run_ok[rh] & (n_ways[rh + rh2 - 1] == 1)
             out.append((_integral(match), _integral(closed)))
         return out
-    I_count = count_maps() if not bool(opts.get("_front", False)) else None
+    # runs over free space only (before any placement); counted sides are needed only in the
+    # second phase and are computed then
+    runs0 = None if opts.get("_front", False) else [[a.copy() for a in m] for m in runs[0]]
+    I_count = []
 
     def sides_off(wx, wy):
         """Outline bands (dy0, dx0, dy1, dx1) of a wx x wy rectangle: -y, +y, -x, +x."""
@@ -544,20 +547,37 @@ def _tile(R: _Raster, options, opts, face_areas):
         bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
         base = full((0.5 * vis[sub] + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32))
         ok0 = full((fr <= max_free) & ~crossed[oi][sub], False)
+        static[oi] = (vis, full(np.maximum(cnt, 1), np.float32(1)), side, base, ok0, vis >= 0.85,
+                      (ya, yb, xa, xb, full))
+        return static[oi]
+
+    counted_cache = {}
+
+    def counted_terms(oi):
+        """Per side, positions whose side is fixed by counting (see count_maps)."""
+        if oi in counted_cache:
+            return counted_cache[oi]
+        if runs0 is None:
+            counted_cache[oi] = ()
+            return ()
+        if not I_count:
+            I_count.append(count_maps())
+        wx, wy, *_ = options[oi]
+        ya, yb, xa, xb, full = static_terms(oi)[6]
         counted = []
-        if I_count is not None:
+        if I_count[0] is not None:
             lines = ((-1, 0, 0, wx), (wy, 0, wy + 1, wx), (0, -1, wy, 0), (0, wx, wy, wx + 1))
-            for (Im, Ic), off, n_line in zip(I_count, lines, (wx, wx, wy, wy)):
+            for (Im, Ic), off, n_line in zip(I_count[0], lines, (wx, wx, wy, wy)):
                 nm = _rs(Im, ya, yb, xa, xb, *off)
                 nc = _rs(Ic, ya, yb, xa, xb, *off)
                 counted.append(full((nm >= max(3, 0.1 * n_line)) & (nm >= 0.7 * nc), False))
-        static[oi] = (vis, full(np.maximum(cnt, 1), np.float32(1)), side, base, ok0, vis >= 0.85, counted)
-        return static[oi]
+        counted_cache[oi] = counted
+        return counted
 
     def scores(oi, I_tk, ya, yb, xa, xb):
         wx, wy, *_ = options[oi]
         A = wx * wy
-        vis0, cntm0, side0, base0, ok00, vis85, counted = static_terms(oi)
+        vis0, cntm0, side0, base0, ok00, vis85, _ = static_terms(oi)
         r0, c0 = ranges[oi][0], ranges[oi][2]
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
         vis = vis0[win]
@@ -565,14 +585,17 @@ def _tile(R: _Raster, options, opts, face_areas):
         ok &= _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) <= 0.03 * A
         sup = None
         bnd = []
+        # second phase (partly seen faces): a placed neighbour bounds a side also across a seam
+        # gap of up to two cells (the greedy raster positions are a cell or two off; the
+        # refinement solves them), and counted sides bound
+        partly = phase_vis[0] <= min_vis
         for (dy0, dx0, dy1, dx1), (bd0, cap, half) in zip(sides_off(wx, wy), side0):
             bd = np.minimum(bd0[win] + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
             sup = bd if sup is None else sup + bd
-            # a placed neighbour bounds a side also across a seam gap of up to two cells (the
-            # greedy raster positions are a cell or two off; the refinement solves them)
-            bdn = np.minimum(bd0[win] + _rs(I_tkd[0], ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
-            bnd.append(bdn >= half)
-        for k, c in enumerate(counted):
+            if partly:
+                bd = np.minimum(bd0[win] + _rs(I_tkd[0], ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
+            bnd.append(bd >= half)
+        for k, c in enumerate(counted_terms(oi) if partly else ()):
             bnd[k] = bnd[k] | c[win]
         # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
         support = sup / cntm0[win]
