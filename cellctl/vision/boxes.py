@@ -688,6 +688,7 @@ def _tile(R: _Raster, options, opts, face_areas):
             if phase_vis[0] > min_vis:
                 # second phase: partly visible boxes, once every fully visible one is placed
                 phase_vis[0] = min_vis
+                I_tkd[0] = cv2.integral(cv2.dilate(taken, k_gap), sdepth=cv2.CV_32F)
                 for oi in range(len(options)):
                     ya, yb, xa, xb = ranges[oi]
                     if maps[oi] is not None:
@@ -700,7 +701,10 @@ def _tile(R: _Raster, options, opts, face_areas):
         placements.append({"opt": fi, "x": x - pad, "y": y - pad, "wx": wx, "wy": wy, "kind": kind,
                            "vis": vis, "support": support})
         I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
-        I_tkd[0] = cv2.integral(cv2.dilate(taken, k_gap), sdepth=cv2.CV_32F)
+        gm = 0
+        if phase_vis[0] <= min_vis:
+            I_tkd[0] = cv2.integral(cv2.dilate(taken, k_gap), sdepth=cv2.CV_32F)
+            gm = 2
         runs[0] = run_maps(taken, (y, y + wy, x, x + wx))
         # only positions whose rectangle or band touches the new box (or its seam-gap margin) change
         for oj, m in enumerate(maps):
@@ -708,8 +712,8 @@ def _tile(R: _Raster, options, opts, face_areas):
                 continue
             wxj, wyj, *_ = options[oj]
             ya, yb, xa, xb = ranges[oj]
-            y0, y1 = max(ya, y - wyj - bw - 2), min(yb, y + wy + bw + 3)
-            x0, x1 = max(xa, x - wxj - bw - 2), min(xb, x + wx + bw + 3)
+            y0, y1 = max(ya, y - wyj - bw - gm), min(yb, y + wy + bw + 1 + gm)
+            x0, x1 = max(xa, x - wxj - bw - gm), min(xb, x + wx + bw + 1 + gm)
             if y1 <= y0 or x1 <= x0:
                 continue
             # positions whose rectangle overlaps the new box by >= 20 % along both axes are
