@@ -6,6 +6,7 @@ Public API (stable):
 - ``overlap(model, scene, T_scene_model, distance) -> float``
 - ``confidence(fitness, overlap, *, model_is_complete, rmse=0, distance=0) -> float`` in [0, 1]
 - ``ambiguous(best, alternatives, *, ratio=0.97, min_angle_deg=5, min_distance=...) -> (bool, n)``
+- ``slide_ratio(model, scene, T_scene_model, distance, shift) -> float``
 - ``assess(model, scene, T_scene_model, distance, *, candidates=(), model_is_complete=True) -> dict``
 
 Distances in metres.
@@ -94,16 +95,61 @@ def ambiguous(best, alternatives, *, ratio: float = 0.97, min_angle_deg: float =
     return n > 0, n
 
 
+def slide_ratio(model, scene, T_scene_model, distance: float, shift: float) -> float:
+    """How well the pose stays supported when slid: the largest fitness ratio f(T shifted) / f(T)
+    over shifts of ``shift`` metres, both ways, along the three principal axes of the model points
+    that found a scene point. Near 1 when the evidence does not pin the position down (only a
+    plane of the model matched a larger plane of the scene); well below 1 for a located part,
+    whose surfaces end where the scene's do. Rotations are not tried: a symmetric part may turn
+    freely and still be located. 1.0 when nothing matched."""
+    from scipy.spatial import cKDTree
+
+    m = points_of(model)
+    s = points_of(scene)
+    if len(m) == 0 or len(s) < 3:
+        return 1.0
+    T = np.asarray(T_scene_model, dtype=float)
+    q = m @ T[:3, :3].T + T[:3, 3]
+    tree = cKDTree(s)
+    d, _ = tree.query(q, distance_upper_bound=distance)
+    ok = np.isfinite(d)
+    if ok.sum() < 3:
+        return 1.0
+    inl = q[ok]
+    _, _, axes = np.linalg.svd(inl - inl.mean(0), full_matrices=False)
+    worst = 0.0
+    for a in axes:
+        for sign in (1.0, -1.0):
+            ds, _ = tree.query(q + sign * shift * a, distance_upper_bound=distance)
+            worst = max(worst, float(np.isfinite(ds).sum()) / float(ok.sum()))
+    return worst
+
+
+# a pose whose fitness survives a slide of 10 % of the model diameter this well is not located
+SLIDE_SHIFT_REL = 0.1
+SLIDE_MAX_RATIO = 0.9
+
+
 def assess(model, scene, T_scene_model, distance: float, *, candidates=(),
-           model_is_complete: bool = True, min_distance: float | None = None) -> dict:
+           model_is_complete: bool = True, min_distance: float | None = None,
+           slide_scene=None, diameter: float | None = None) -> dict:
     """All quality figures of a pose as a plain dict: fitness, rmse (metres), overlap, confidence,
     ambiguous (bool), equivalent_poses (count of other poses fitting as well).
 
     ``candidates`` = [(T, score), ...] — the poses tried (the chosen one among them), all scored
-    the same way; the ambiguity test runs on them (see ``ambiguous``)."""
+    the same way; the ambiguity test runs on them (see ``ambiguous``). With ``diameter`` (metres)
+    the slide test runs on ``slide_scene`` (default ``scene``): a pose whose support survives a
+    slide of ``SLIDE_SHIFT_REL`` x diameter (``slide`` >= ``SLIDE_MAX_RATIO``) gets confidence 0
+    and ``unconstrained`` True."""
     fit, rmse = fitness_rmse(model, scene, T_scene_model, distance)
     ov = overlap(model, scene, T_scene_model, distance)
     conf = confidence(fit, ov, model_is_complete=model_is_complete, rmse=rmse, distance=distance)
+    slide = None
+    if diameter:
+        slide = slide_ratio(model, scene if slide_scene is None else slide_scene, T_scene_model, distance,
+                            SLIDE_SHIFT_REL * diameter)
+        if slide >= SLIDE_MAX_RATIO:
+            conf = 0.0
     md = min_distance if min_distance is not None else 10 * distance
     amb, n = False, 0
     cands = [(np.asarray(T), float(f)) for T, f in candidates]
@@ -111,4 +157,4 @@ def assess(model, scene, T_scene_model, distance: float, *, candidates=(),
         j = int(np.argmax([f for _, f in cands]))
         amb, n = ambiguous(cands[j], cands[:j] + cands[j + 1:], min_distance=md)
     return {"fitness": fit, "rmse": rmse, "overlap": ov, "confidence": conf, "ambiguous": amb,
-            "equivalent_poses": n}
+            "equivalent_poses": n, "slide": slide, "unconstrained": bool(slide is not None and slide >= SLIDE_MAX_RATIO)}
