@@ -4,7 +4,8 @@ Public API (stable):
 
 - ``fitness_rmse(model, scene, T_scene_model, distance) -> (fitness, rmse)``
 - ``overlap(model, scene, T_scene_model, distance) -> float``
-- ``confidence(fitness, overlap, *, model_is_complete, rmse=0, distance=0) -> float`` in [0, 1]
+- ``confidence(fitness, overlap, *, model_is_complete, rmse=0, distance=0, full=None) -> float`` in [0, 1]
+- ``max_view_fraction(points, *, views=26) -> float``
 - ``ambiguous(best, alternatives, *, ratio=0.97, min_angle_deg=5, min_distance=...) -> (bool, n)``
 - ``slide_ratio(model, scene, T_scene_model, distance, shift) -> float``
 - ``assess(model, scene, T_scene_model, distance, *, candidates=(), model_is_complete=True) -> dict``
@@ -57,13 +58,44 @@ def overlap(model, scene, T_scene_model, distance: float) -> float:
     return float(np.isfinite(d).mean())
 
 
+def max_view_fraction(points, *, views: int = 26) -> float:
+    """The largest fraction of a model's points one camera sees, over ``views`` directions around
+    it (Open3D hidden-point removal from 3 diameters away): about 1 for a single-view scan, about
+    0.5 for a model sampled all around."""
+    import open3d as o3d
+
+    P = points_of(points)
+    if len(P) < 20:
+        return 1.0
+    if len(P) > 2000:  # the fraction hardly changes on an evenly thinned copy
+        P = P[:: int(np.ceil(len(P) / 2000))]
+    c = P.mean(0)
+    D = float(np.linalg.norm(P.max(0) - P.min(0))) or 1.0
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    # directions spread evenly on the sphere (Fibonacci lattice), deterministic
+    k = np.arange(views) + 0.5
+    phi = np.arccos(1 - 2 * k / views)
+    th = np.pi * (1 + 5 ** 0.5) * k
+    dirs = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
+    best = 0.0
+    for d in dirs:
+        try:
+            _, idx = pcd.hidden_point_removal(c + 3.0 * D * d, 100.0 * D)
+        except RuntimeError:
+            continue
+        best = max(best, len(idx) / len(P))
+    return best or 1.0
+
+
 def confidence(fitness: float, overlap_: float, *, model_is_complete: bool, rmse: float = 0.0,
-               distance: float = 0.0) -> float:
+               distance: float = 0.0, full: float | None = None) -> float:
     """Score in [0, 1]: the geometric mean of the fitness normalised by what one view can show
     (a complete model shows at most about half its surface to one camera, so 0.45 counts as full;
     a scan used as model 0.8) and the overlap, times 1 - (rmse / distance)^2 when ``distance`` > 0
-    (inliers spread evenly up to the threshold — a chance alignment — score low)."""
-    full = 0.45 if model_is_complete else 0.8
+    (inliers spread evenly up to the threshold — a chance alignment — score low). ``full``
+    overrides that normalisation (e.g. from ``max_view_fraction`` for a cloud model)."""
+    if full is None:
+        full = 0.45 if model_is_complete else 0.8
     f = max(0.0, min(1.0, fitness / full))
     o = max(0.0, min(1.0, overlap_))
     tight = 1.0
@@ -132,7 +164,7 @@ SLIDE_MAX_RATIO = 0.9
 
 def assess(model, scene, T_scene_model, distance: float, *, candidates=(),
            model_is_complete: bool = True, min_distance: float | None = None,
-           slide_scene=None, diameter: float | None = None) -> dict:
+           slide_scene=None, diameter: float | None = None, full: float | None = None) -> dict:
     """All quality figures of a pose as a plain dict: fitness, rmse (metres), overlap, confidence,
     ambiguous (bool), equivalent_poses (count of other poses fitting as well).
 
@@ -143,7 +175,7 @@ def assess(model, scene, T_scene_model, distance: float, *, candidates=(),
     and ``unconstrained`` True."""
     fit, rmse = fitness_rmse(model, scene, T_scene_model, distance)
     ov = overlap(model, scene, T_scene_model, distance)
-    conf = confidence(fit, ov, model_is_complete=model_is_complete, rmse=rmse, distance=distance)
+    conf = confidence(fit, ov, model_is_complete=model_is_complete, rmse=rmse, distance=distance, full=full)
     slide = None
     if diameter:
         slide = slide_ratio(model, scene if slide_scene is None else slide_scene, T_scene_model, distance,

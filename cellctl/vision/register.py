@@ -1106,7 +1106,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     crop = crop_f
     alts = [{"T": d[2].T, "fitness": d[0], "rmse": -d[1], "method": d[3]} for d in distinct[:5]]
     qual = Q.assess(Mf, crop if len(near) else S, T, d_in, candidates=candidates,
-                    model_is_complete=keep_normals, min_distance=0.05 * D, slide_scene=S, diameter=D)
+                    model_is_complete=keep_normals, min_distance=0.05 * D, slide_scene=S, diameter=D,
+                    full=None if keep_normals else float(np.clip(0.9 * Q.max_view_fraction(M), 0.45, 0.8)))
     tm["total"] = time.perf_counter() - t0
     info = {"voxel": v, "fine_voxel": vf, "diameter": D, "planes_removed": planes_removed,
             "scene_coarse_points": len(sf.pcd.points), "model_coarse_points": len(mf.pcd.points),

@@ -43,3 +43,15 @@ def test_bracket_seen_on_a_table_is_pinned_down():
     assert ratio < Q.SLIDE_MAX_RATIO
     q = Q.assess(model, scene, np.eye(4), 0.0005, diameter=0.13)
     assert not q["unconstrained"]
+
+
+def test_one_view_sees_all_of_a_scan_but_half_of_a_whole_model():
+    model = _bracket()
+    rng = np.random.default_rng(2)
+    sphere = rng.normal(size=(3000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    whole = Q.max_view_fraction(sphere)
+    cap = Q.max_view_fraction(sphere[sphere[:, 2] > 0.3])    # one camera's view of it
+    assert 0.4 < whole < 0.65
+    assert cap > 0.9
+    assert Q.max_view_fraction(model) > 0.9                   # an open bracket: all of it seen at once
