@@ -1483,12 +1483,17 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     depth = np.full((h, w), np.inf, np.float32)
     np.minimum.at(depth, (v, u), Q[:, 2].astype(np.float32))
     depth[~np.isfinite(depth)] = 0
-    # fill pixels no point fell into from their valid neighbours (at least 5 of 8)
-    ok = (depth > 0).astype(np.float32)
-    num = cv2.boxFilter(depth, -1, (3, 3), normalize=False)
-    den = cv2.boxFilter(ok, -1, (3, 3), normalize=False)
-    hole = (ok == 0) & (den >= 5)
-    depth[hole] = num[hole] / den[hole]
+    # fill pixels no point fell into from their valid neighbours (at least 5 of 8); repeated, so
+    # holes a few pixels wide in a sparse or dropout-ridden cloud close while straight outer
+    # edges (3 valid neighbours) do not grow
+    for _ in range(3):
+        ok = (depth > 0).astype(np.float32)
+        num = cv2.boxFilter(depth, -1, (3, 3), normalize=False)
+        den = cv2.boxFilter(ok, -1, (3, 3), normalize=False)
+        hole = (ok == 0) & (den >= 5)
+        if not hole.any():
+            break
+        depth[hole] = num[hole] / den[hole]
     opts = dict(opts)
     opts.setdefault("max_width", 100000)
     opts.setdefault("_unknown_free", True)     # a rendered cloud has holes where nothing was seen
