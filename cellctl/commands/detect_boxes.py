@@ -44,7 +44,8 @@ def add_arguments(p):
     p.add_argument("--color", metavar="COLOR.png", help="optional color/intensity image of the same size")
     p.add_argument("--cam-to-base", metavar="EXTR.json",
                    help='{"T_base_camera": 4x4 row-major} (also {"cam2root": 4x4}); poses then in the base frame')
-    p.add_argument("--view", choices=("auto", "top", "front"), default="auto", help="which faces to look for")
+    p.add_argument("--view", choices=("auto", "top", "front"), default="auto",
+                   help="which faces to look for (front without --cam-to-base: up is taken from the floor and box tops seen)")
     p.add_argument("--no-support-check", action="store_true",
                    help="report boxes without checking that their height fits what they stand on (diagnostics)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")

@@ -1097,6 +1097,40 @@ def _up_in_camera(T_base_camera):
     return np.asarray(T_base_camera, float)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
+def _gravity_frame(depth_m, intr: Intrinsics, o) -> np.ndarray:
+    """Rotation camera -> a z-up frame for a camera of unknown pose looking at a wall of boxes:
+    up is the mean normal of the surfaces facing within 40 deg of the image's up (or down)
+    direction (floor, pallet, box tops) when there are enough of them, else the image's up
+    direction; then made perpendicular to the box fronts."""
+    view = _View(np.asarray(depth_m), intr, o)
+    # upward surfaces are seen whenever the camera is above them, downward ones hardly ever: of
+    # the image's up and down directions, the one more surface faces is up (a camera mounted
+    # upside down sees the floor and the tops towards the image's bottom)
+    cos40 = math.cos(math.radians(40.0))
+    img_up = np.array([0.0, -1.0, 0.0])
+    cand = view.nvalid & ((view.n @ img_up.astype(np.float32)) > cos40)
+    cand_dn = view.nvalid & ((view.n @ (-img_up).astype(np.float32)) > cos40)
+    if cand_dn.sum() > cand.sum():
+        img_up, cand = -img_up, cand_dn
+    up = img_up
+    if cand.sum() > 0.02 * view.nvalid.sum() and cand.sum() > 200:
+        up = _dominant_dir(view.n, cand, img_up, 25.0)
+        up = _dominant_dir(view.n, cand, up, 12.0)
+        up /= np.linalg.norm(up)
+    # the box fronts are vertical: up is made perpendicular to the dominant camera-facing normal
+    facing = view.nvalid & ((view.n @ np.array([0.0, 0.0, -1.0], np.float32)) > math.cos(math.radians(45.0)))
+    if facing.sum() > 200:
+        f = _dominant_dir(view.n, facing, np.array([0.0, 0.0, -1.0]), 20.0)
+        f = _dominant_dir(view.n, facing, f, 8.0)
+        f /= np.linalg.norm(f)
+        if abs(f @ up) < math.sin(math.radians(30.0)):
+            up = up - (up @ f) * f
+            up /= np.linalg.norm(up)
+    ex = np.array([1.0, 0.0, 0.0]) - up[0] * up
+    ex /= np.linalg.norm(ex)
+    return np.stack([ex, np.cross(up, ex), up])
+
+
 def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, color=None,
                  intensity=None, **opts) -> list[BoxDetection]:
     """Detect every visible box of size ``box_size`` = (L, W, H) metres (L >= W) in a depth image.
@@ -1104,7 +1138,8 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     ``depth_m``: organized H x W depth in metres along z (0 or NaN invalid); ``intr``: its pinhole
     intrinsics (must match the image size); ``T_base_camera``: optional 4x4 camera pose in the
     robot base frame (z up) -> poses in the base frame, "up" = base +z; without it poses are in
-    the camera frame and "up" is the normal of the seen top faces (towards the camera).
+    the camera frame and "up" is the normal of the seen top faces (towards the camera), or, with
+    ``view="front"``, the normal of the floor / top faces seen near the image's up direction.
     ``color`` (H x W x 3 BGR) or ``intensity`` (H x W): optional, their edges help split touching
     boxes. ``opts``: see DEFAULTS. Returns detections sorted by descending height, then score.
     """
@@ -1113,6 +1148,16 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     if unknown:
         raise ValueError(f"unknown detect_boxes options: {', '.join(sorted(unknown))}")
     o.update(opts)
+    if T_base_camera is None and o["view"] == "front":
+        # front faces asked for without a camera pose: "up" from the floor / top faces seen
+        # (``_gravity_frame``); detect in that frame and hand the poses back in the camera frame
+        T_level = np.eye(4)
+        T_level[:3, :3] = _gravity_frame(depth_m, intr, o)
+        dets = detect_boxes(depth_m, intr, box_size, T_base_camera=T_level, color=color, intensity=intensity, **opts)
+        for d in dets:
+            d.T = np.linalg.inv(T_level) @ d.T
+            d.frame = "camera"
+        return dets
     L, W, H = check_box_size(box_size)
     depth = np.asarray(depth_m)
     if depth.ndim != 2:

@@ -1,0 +1,22 @@
+"""Front views without a camera pose (--view front): "up" is found from the scene itself."""
+import numpy as np
+import pytest
+
+from cellctl.vision.boxes import detect_boxes
+from test_boxes_synthetic import match
+
+
+@pytest.mark.parametrize("seed", [1, 3, 9])
+def test_front_view_without_camera_pose(synth, seed):
+    rng = np.random.default_rng(seed)
+    sc = synth.make_scene(rng, kind="stack", view="front")
+    required = [b for b in sc.boxes if b.visible >= 0.6]
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, view="front")     # camera frame
+    for d in dets:
+        d.T = sc.T_base_camera @ d.T
+    pairs, free = match(dets, sc)
+    assert not free
+    assert len(pairs) >= len(required)
+    for d, g in pairs:
+        assert np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.01
+        assert d.T[:3, 2] @ g.T[:3, 2] > np.cos(np.radians(2.0))      # z up, as the box's own z
