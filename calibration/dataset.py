@@ -175,6 +175,21 @@ def _load_franka(root: Path) -> Dataset:
 
 
 # ---------------------------------------------------------------- writing (cellctl layout)
+def read_images(dataset: Dataset) -> tuple[Dataset, list, list[str]]:
+    """Read every sample's image: (the dataset with only the readable samples, their images in
+    the same order, the names of the samples whose image could not be read)."""
+    from dataclasses import replace
+
+    samples, images, unreadable = [], [], []
+    for s in dataset.samples:
+        try:
+            images.append(s.image())
+            samples.append(s)
+        except DatasetError:
+            unreadable.append(s.name)
+    return replace(dataset, samples=samples), images, unreadable
+
+
 def write_board(root: str | Path, spec: BoardSpec) -> None:
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)

@@ -6,7 +6,7 @@ Eye-to-hand (camera fixed, board on the tool): solves T_base_camera and T_tool_t
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from cellctl.frame import Intrinsics
 from cellctl.geometry import T_to_json, inv_T, rotation_angle
 
-from .dataset import Dataset, DatasetError
+from .dataset import Dataset, DatasetError, read_images
 from .intrinsics import calibrate_intrinsics
 from .refine import RefineResult, refine_handeye
 from .targets import BoardObservation, Detector, QualityLimits, observe, resolve_dictionary
@@ -233,16 +233,10 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     limits = limits or QualityLimits()
     rejected: list[dict] = [dict(r) for r in dataset.rejected]
-    samples, images = [], []
-    for s in dataset.samples:
-        try:
-            images.append(s.image())
-            samples.append(s)
-        except DatasetError:
-            rejected.append({"sample": s.name, "reasons": ["cannot read image.png"]})
-    dataset = replace(dataset, samples=samples)
-    if len(samples) < min_samples:
-        raise CalibrationFailed(_too_few(len(samples), min_samples, rejected, "readable samples"))
+    dataset, images, unreadable = read_images(dataset)
+    rejected += [{"sample": name, "reasons": ["cannot read image.png"]} for name in unreadable]
+    if len(dataset.samples) < min_samples:
+        raise CalibrationFailed(_too_few(len(dataset.samples), min_samples, rejected, "readable samples"))
     check_image_sizes(dataset, images)
     spec = resolve_dictionary(dataset.board, images)
     detector = Detector(spec)

@@ -11,7 +11,7 @@ import numpy as np
 from cellctl.frame import Intrinsics, depth_to_points
 from cellctl.geometry import inv_T, rotation_angle
 
-from .dataset import Dataset, DatasetError
+from .dataset import Dataset, read_images
 from .handeye import check_image_sizes, motion
 from .store import CalibrationResult
 from .targets import Detector, QualityLimits, observe, resolve_dictionary
@@ -64,18 +64,13 @@ def verify_dataset(cal: CalibrationResult, dataset: Dataset, *, intr: Intrinsics
     if intr is None:
         raise ValueError("verification needs intrinsics (dataset intrinsics.json or the calibration file)")
     skipped = [{"sample": r["sample"], "reason": ", ".join(r["reasons"])} for r in dataset.rejected]
-    samples, images = [], []
-    for s in dataset.samples:
-        try:
-            images.append(s.image())
-            samples.append(s)
-        except DatasetError:
-            skipped.append({"sample": s.name, "reason": "cannot read image.png"})
-    check_image_sizes(replace(dataset, samples=samples, intrinsics=intr), images)
+    dataset, images, unreadable = read_images(dataset)
+    skipped += [{"sample": name, "reason": "cannot read image.png"} for name in unreadable]
+    check_image_sizes(replace(dataset, intrinsics=intr), images)
     spec = resolve_dictionary(dataset.board, images)
     det = Detector(spec)
     rows = []
-    for s, im in zip(samples, images):
+    for s, im in zip(dataset.samples, images):
         o = observe(im, det.detect(im), intr, spec, QualityLimits(4, 1e9, 1e9, 89))
         if o is None or not np.isfinite(o.reprojection_rms_px):
             skipped.append({"sample": s.name, "reason": "board not found"})
