@@ -1,5 +1,7 @@
 """Shared helpers for the box-detection tests: the synthetic pallet generator and the real data."""
+import contextlib
 import importlib.util
+import io
 import sys
 from pathlib import Path
 
@@ -30,3 +32,16 @@ def data_dir(name):
     if not p.is_dir():
         pytest.skip(f"real data {p} not present (tests read ../shared/data relative to the repo root)")
     return p
+
+
+def cli(*args):
+    """`cellctl detect-boxes ARGS` through cellctl.cli.main in this process -> (rc, stdout, stderr); the same command line through cellctl.cli.main in this process (faster)."""
+    from cellctl.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(["detect-boxes", *map(str, args)])
+        except SystemExit as e:
+            rc = e.code
+    return rc, out.getvalue(), err.getvalue()

@@ -1,6 +1,4 @@
 """`cellctl detect-boxes` end to end: files in, exactly one JSON object out, exit codes."""
-import contextlib
-import io
 import json
 import subprocess
 import sys
@@ -9,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, cli
 
 
 def cli_process(*args):
@@ -17,19 +15,6 @@ def cli_process(*args):
     p = subprocess.run([sys.executable, "-m", "cellctl", "detect-boxes", *map(str, args)],
                        capture_output=True, text=True, cwd=REPO, timeout=120)
     return p.returncode, p.stdout, p.stderr
-
-
-def cli(*args):
-    """The same command line through cellctl.cli.main in this process (faster)."""
-    from cellctl.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            rc = main(["detect-boxes", *map(str, args)])
-        except SystemExit as e:
-            rc = e.code
-    return rc, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,5 @@
 """Support/height plausibility of detected boxes (cellctl.vision.boxsupport) on ray-cast scenes:
 a solid pallet top, taller cartons and true stacks, through the API and `cellctl detect-boxes`."""
-import contextlib
-import io
 import json
 
 import cv2
@@ -11,6 +9,7 @@ import pytest
 from cellctl.frame import Intrinsics
 from cellctl.vision.boxes import detect_boxes
 from cellctl.vision.boxsupport import verify_support
+from conftest import cli
 
 SIZE = (0.40, 0.30, 0.25)
 INTR = Intrinsics(640, 480, 570.0, 570.0, 319.5, 239.5)
@@ -32,18 +31,6 @@ def render_scene(synth, parts, *, eye=(0.12, -0.08, 2.1), target=(0.0, 0.0, 0.0)
     T_bc = synth.look_at(eye, target, up=(0.3, 1.0, 0.0))
     depth, *_ = synth.render(meshes, T_bc, INTR)
     return synth.tof_noise(depth, np.random.default_rng(seed)), T_bc
-
-
-def cli(*args):
-    from cellctl.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            rc = main(["detect-boxes", *map(str, args)])
-        except SystemExit as e:
-            rc = e.code
-    return rc, out.getvalue(), err.getvalue()
 
 
 def write_scene(d, depth, T_bc):
