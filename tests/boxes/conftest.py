@@ -35,7 +35,8 @@ def data_dir(name):
 
 
 def cli(*args):
-    """`cellctl detect-boxes ARGS` through cellctl.cli.main in this process -> (rc, stdout, stderr); the same command line through cellctl.cli.main in this process (faster)."""
+    """`cellctl detect-boxes ARGS` through cellctl.cli.main in this process (faster than a fresh
+    process) -> (exit code, stdout, stderr)."""
     from cellctl.cli import main
 
     out, err = io.StringIO(), io.StringIO()
