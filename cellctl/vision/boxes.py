@@ -768,8 +768,12 @@ def _tile(R: _Raster, options, opts, face_areas):
                 if len(labs) and int(labs[np.argmax(cnts)]) in bad_labels:
                     continue
             else:
-                ring = badd[max(0, y - bw):y + wy + bw, max(0, x - bw):x + wx + bw].sum()
-                if ring > 0.1 * 2 * (wx + wy) * bw:
+                # a front wall's rows stand on each other: unexplained area belongs to the row it
+                # lies in, so only the bands beside a face (left / right, within its rows) count;
+                # a box below or above a wrong-size face is not refused for it
+                m_row = max(bw + 1, wy // 4)
+                ring = badd[max(0, y + m_row):y + wy - m_row, max(0, x - bw):x + wx + bw].sum()
+                if ring > 0.1 * 2 * (wy - 2 * m_row) * bw:
                     continue
             keep.append(p)
         # kept on the raster for diagnostics (what was placed before the refusal)
@@ -936,6 +940,11 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     if nb @ n < 0:
         nb, cb = -nb, -cb
     fp = float(np.median(Pin[:, 2])) / view.fx
+    # edge points: on the refitted face plane within the depth noise (the on-plane tolerance of
+    # the raster also admits a surface set back a little behind an edge, which shifts the edge)
+    tight = np.abs(Pin @ nb - cb) <= np.maximum(0.5 * tol_fn(Pin[:, 2]), 3.0 * _sigma(Pin[:, 2]))
+    if tight.sum() >= 30:
+        s, t = s[tight], t[tight]
     edges = {}
     phis, wts = [], []
     # sides: along s (edge lines parallel to e2) and along t (parallel to e1)
@@ -1031,6 +1040,12 @@ def _solve_centres(placements, meas, faces, R, front=False):
             row = np.zeros(n + 1)
             row[j], row[i], row[n] = 1, -1, -1
             rows.append(row); rhs.append((ai + aj) / 2); wts.append(0.5)
+        if front and axis == 1:
+            # boxes side by side in a wall's row stand on the same surface: same height
+            for i, j in chains[0][0]:
+                row = np.zeros(n + 1)
+                row[j], row[i] = 1, -1
+                rows.append(row); rhs.append(0.0); wts.append(0.5)
         row = np.zeros(n + 1)
         row[n] = 1
         rows.append(row); rhs.append(0.0 if front and axis == 1 else gap0)
