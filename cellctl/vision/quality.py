@@ -58,15 +58,24 @@ def overlap(model, scene, T_scene_model, distance: float) -> float:
     return float(np.isfinite(d).mean())
 
 
+_VIEW_FRACTION_CACHE: dict = {}
+
+
 def max_view_fraction(points, *, views: int = 26) -> float:
     """The largest fraction of a model's points one camera sees, over ``views`` directions around
     it (Open3D hidden-point removal from 3 diameters away): about 1 for a single-view scan, about
-    0.5 for a model sampled all around."""
+    0.5 for a model sampled all around. Kept in memory per point set (a daemon locating the same
+    model again does not repeat the 26 hidden-point removals)."""
+    import hashlib
+
     import open3d as o3d
 
     P = points_of(points)
     if len(P) < 20:
         return 1.0
+    key = (hashlib.sha1(np.ascontiguousarray(P, dtype=np.float64).tobytes()).hexdigest(), int(views))
+    if key in _VIEW_FRACTION_CACHE:
+        return _VIEW_FRACTION_CACHE[key]
     if len(P) > 2000:  # the fraction hardly changes on an evenly thinned copy
         P = P[:: int(np.ceil(len(P) / 2000))]
     c = P.mean(0)
@@ -84,6 +93,9 @@ def max_view_fraction(points, *, views: int = 26) -> float:
         except RuntimeError:
             continue
         best = max(best, len(idx) / len(P))
+    if len(_VIEW_FRACTION_CACHE) >= 32:
+        _VIEW_FRACTION_CACHE.pop(next(iter(_VIEW_FRACTION_CACHE)))
+    _VIEW_FRACTION_CACHE[key] = best or 1.0
     return best or 1.0
 
 
@@ -142,19 +154,23 @@ def slide_ratio(model, scene, T_scene_model, distance: float, shift: float) -> f
         return 1.0
     T = np.asarray(T_scene_model, dtype=float)
     q = m @ T[:3, :3].T + T[:3, 3]
+    # only scene points inside the model's box grown by shift + distance can be within reach
+    lo, hi = q.min(0) - (shift + distance), q.max(0) + (shift + distance)
+    s = s[np.all((s >= lo) & (s <= hi), axis=1)]
+    if len(s) < 3:
+        return 1.0
     tree = cKDTree(s)
-    d, _ = tree.query(q, distance_upper_bound=distance)
+    d, _ = tree.query(q, distance_upper_bound=distance, workers=2)
     ok = np.isfinite(d)
     if ok.sum() < 3:
         return 1.0
     inl = q[ok]
     _, _, axes = np.linalg.svd(inl - inl.mean(0), full_matrices=False)
-    worst = 0.0
-    for a in axes:
-        for sign in (1.0, -1.0):
-            ds, _ = tree.query(q + sign * shift * a, distance_upper_bound=distance)
-            worst = max(worst, float(np.isfinite(ds).sum()) / float(ok.sum()))
-    return worst
+    # the six shifted copies in one query (two worker threads; the counts do not depend on them)
+    shifts = np.concatenate([sign * shift * axes for sign in (1.0, -1.0)])
+    ds, _ = tree.query((q[None] + shifts[:, None]).reshape(-1, 3), distance_upper_bound=distance, workers=2)
+    counts = np.isfinite(ds).reshape(len(shifts), len(q)).sum(1)
+    return float(counts.max()) / float(ok.sum())
 
 
 # a pose whose fitness survives a slide of 10 % of the model diameter this well is not located

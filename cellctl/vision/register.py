@@ -631,7 +631,9 @@ class LocateOptions:
     view_features: int = 16
     surface_verify: bool = True
     final_spacing: float = 1.5
+    final_normals: str = "fine_model"
     clusters: int = 8
+    confirm_fitness: float = 0.5
     retry_below: float = 0.35
     retry_divisor: float | None = 40.0
     icp_method: str = "point_to_plane"
@@ -662,6 +664,27 @@ def _pose_close(Ta, Tb, ang_deg, dist):
 
     return (rotation_angle(Ta[:3, :3], Tb[:3, :3]) <= math.radians(ang_deg)
             and np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) <= dist)
+
+
+def _mean_displacement(points, Ta, Tb) -> float:
+    """Mean distance (metres) between the model ``points`` placed by Ta and by Tb."""
+    P = np.asarray(points, dtype=float)
+    D = P @ (Ta[:3, :3] - Tb[:3, :3]).T + (Ta[:3, 3] - Tb[:3, 3])
+    return float(np.mean(np.linalg.norm(D, axis=1))) if len(P) else math.inf
+
+
+def _near_surface(cloud, model_pts, T_model_cloud, distance: float):
+    """The points of ``cloud`` lying within ``distance`` (metres) of a model point once mapped by
+    T_model_cloud (the whole cloud when fewer than 10 are)."""
+    from scipy.spatial import cKDTree
+
+    P = points_of(cloud)
+    if len(P) == 0:
+        return cloud
+    q = P @ T_model_cloud[:3, :3].T + T_model_cloud[:3, 3]
+    d, _ = cKDTree(model_pts).query(q, distance_upper_bound=distance, workers=2)
+    idx = np.flatnonzero(np.isfinite(d))
+    return cloud.select_by_index(idx.tolist()) if len(idx) >= 10 else cloud
 
 
 def prepare_fine_model(model, fine_voxel: float, *, has_normals: bool):
@@ -801,10 +824,19 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         n_runs = opt.hypotheses_with_ppf if use_ppf else opt.hypotheses
         n_clusters = opt.clusters_with_ppf if use_ppf else opt.clusters
         n_iter = opt.ransac_iterations_with_ppf if use_ppf else opt.ransac_iterations
+        # a scan used as model: two whole-scene runs with different seeds that land on the same
+        # pose with most of the model matched confirm it; the other hypothesis sources are skipped
+        confirmed = False
         for k in range(n_runs if use_ppf else max(1, n_runs)):
             hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=n_iter,
                                       confidence=opt.ransac_confidence, seed=opt.seed + k))
-        if sf_alt is not None:
+            if (not use_ppf and k == 1 and opt.confirm_fitness > 0
+                    and min(hyps[0].fitness, hyps[1].fitness) >= opt.confirm_fitness
+                    and _mean_displacement(points_of(mf.pcd), hyps[0].T, hyps[1].T) <= 1.5 * v):
+                confirmed = True
+                break
+        tm["confirmed"] = float(confirmed)
+        if sf_alt is not None and not confirmed:
             for k in range(n_runs if use_ppf else max(1, n_runs)):
                 h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=n_iter,
                                   confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
@@ -812,7 +844,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                 hyps.append(h)
         # segmentation-first: each object-sized Euclidean cluster of the plane-free scene is
         # matched on its own (far fewer wrong correspondences than the whole cluttered scene)
-        if n_clusters > 0:
+        if n_clusters > 0 and not confirmed:
             from cellctl.vision.segment import euclidean_clusters
 
             sp = points_of(sf.pcd)
@@ -1010,9 +1042,14 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     # thinning keeps real scan points (no voxel centroids, so no smoothing bias); the first two
     # ICP levels use a sparser subset
     crop_f = crop.select_by_index(uniform_keypoints(crop, vf).tolist()) if len(near) else crop
-    crop_c = crop_f.select_by_index(uniform_keypoints(crop_f, 2.5 * vf).tolist()) if len(near) else crop
     T_ms = np.linalg.inv(best.T)
-    for src, dist, its in ((crop_c, 1.5 * v, 20), (crop_c, 0.5 * v, 20), (crop_f, max(2.0 * vf, 3 * d_in / 2), 30)):
+    # the ICP sources: the scene points within twice the first level's pairing distance of the
+    # model surface at the coarse pose (farther ones cannot pair; clutter in the crop is left out)
+    src_f = _near_surface(crop_f, mf_pts, T_ms, 3.0 * v) if len(near) else crop_f
+    crop_c = src_f.select_by_index(uniform_keypoints(src_f, 2.5 * vf).tolist()) if len(near) else crop
+    tm["fine_setup"] = time.perf_counter() - t3
+    t_lv = time.perf_counter()
+    for src, dist, its in ((crop_c, 1.5 * v, 20), (crop_c, 0.5 * v, 20), (src_f, max(2.0 * vf, 3 * d_in / 2), 30)):
         if len(src.points) < 3:
             break
         T_sm = np.linalg.inv(T_ms)
@@ -1024,6 +1061,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         r = refine_icp(src, target, T_ms, dist, method=opt.icp_method, kernel=opt.kernel,
                        max_iterations=its, relative_rmse=1e-6)
         T_ms = r.T
+    tm["fine_levels"] = time.perf_counter() - t_lv
     # near-revolution parts (two equal principal extents: flanges, pins, wheels): the coarse
     # voxel cannot see holes or notches, so the rotation about that axis is searched again at
     # the fine scale in 15 deg steps, scored by the fraction of scene points the model explains
@@ -1031,6 +1069,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     ratios = [(ev[1] / ev[0], 0), (ev[2] / ev[1], 2)]
     sym_axes = [evec[:, 2 if k == 0 else 0] for q, k in ratios if q < 1.15]
     fine_sym = None
+    t_rev = time.perf_counter()
     if sym_axes and len(crop_f.points) >= 10:
         ax = sym_axes[0]
         c_m = mf_pts.mean(0)
@@ -1074,40 +1113,58 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                            kernel=opt.kernel, max_iterations=10, relative_rmse=1e-6)
             tries.append((round(inlier_frac(r.T), 4), -r.rmse, k, r.T))
         tries.sort(key=lambda t: (-t[0], -t[1], t[2]))
-        T_ms = refine_icp(crop_f, target, tries[0][3], dist, method=opt.icp_method, kernel=opt.kernel,
+        T_ms = refine_icp(src_f, target, tries[0][3], dist, method=opt.icp_method, kernel=opt.kernel,
                           max_iterations=20, relative_rmse=1e-6).T
         fine_sym = {"axis": ax.tolist(), "best_step_deg": 5 * tries[0][2],
                     "equal_steps": sum(1 for t in tries if t[0] >= 0.99 * tries[0][0])}
         if fine_sym["equal_steps"] > 1:
             candidates = candidates + [(np.linalg.inv(t[3]), distinct[0][0]) for t in tries[1:]
                                        if t[0] >= 0.99 * tries[0][0]]
-    if not keep_normals and len(crop.points) >= 10:
+    tm["fine_revolution"] = time.perf_counter() - t_rev
+    if not keep_normals and len(crop.points) >= 10 and opt.final_spacing > 0:
         # a scan used as model: one last point-to-plane pass at full resolution on both sides
         # (a model cut out of the scene then lands on the very same points)
         # (both sides thinned to ``final_spacing`` scan spacings: point-to-plane keeps the
         # accuracy at a fraction of the cost)
         from cellctl.vision.features import uniform_keypoints as _uk
 
+        t_fp = time.perf_counter()
         res_m = resolution(M)
-        src_full, Mfull = crop, M
+        d_final = max(2.0 * max(res_s, res_m), 0.5 * d_in)
+        # only scene points near the model surface can pair in this last pass (clutter and the
+        # part of the scan the model does not cover are left out before thinning)
+        src_full = _near_surface(crop, mf_pts, T_ms, 3.0 * d_final + vf)
+        Mfull = M
         if opt.final_spacing > 1.0 and len(crop.points) > 8000:
-            src_full = crop.select_by_index(_uk(crop, opt.final_spacing * res_s).tolist())
+            src_full = src_full.select_by_index(_uk(src_full, opt.final_spacing * res_s).tolist())
             Mfull = M.select_by_index(_uk(M, opt.final_spacing * res_m).tolist())
-        Mfull = estimate_normals(Mfull, max(3.0 * res_m * max(1.0, opt.final_spacing), 1e-6), max_nn=20,
-                                 orient="none")
-        r = refine_icp(src_full, Mfull, T_ms, max(2.0 * max(res_s, res_m), 0.5 * d_in), method="point_to_plane",
+        if opt.final_normals == "fine_model":
+            # normals of the nearest fine-model point (estimated there already, over a wider
+            # neighbourhood): no second normal estimation on the dense model
+            from scipy.spatial import cKDTree
+
+            _, jn = cKDTree(mf_pts).query(points_of(Mfull), workers=2)
+            Mfull = _o3d().geometry.PointCloud(Mfull)
+            Mfull.normals = _o3d().utility.Vector3dVector(mf_nrm[jn])
+        else:
+            Mfull = estimate_normals(Mfull, max(3.0 * res_m * max(1.0, opt.final_spacing), 1e-6), max_nn=20,
+                                     orient="none")
+        tm["final_prep"] = time.perf_counter() - t_fp
+        r = refine_icp(src_full, Mfull, T_ms, d_final, method="point_to_plane",
                        kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6)
         if r.fitness > 0:
             T_ms = r.T
     T = np.linalg.inv(T_ms)
     tm["fine"] = time.perf_counter() - t3
     # quality
+    t4 = time.perf_counter()
     _, rmse = evaluate(crop_f, Mf, T_ms, d_in) if len(crop_f.points) else (0.0, math.inf)
     crop = crop_f
     alts = [{"T": d[2].T, "fitness": d[0], "rmse": -d[1], "method": d[3]} for d in distinct[:5]]
     qual = Q.assess(Mf, crop if len(near) else S, T, d_in, candidates=candidates,
                     model_is_complete=keep_normals, min_distance=0.05 * D, slide_scene=S, diameter=D,
                     full=None if keep_normals else float(np.clip(0.9 * Q.max_view_fraction(M), 0.45, 0.8)))
+    tm["quality"] = time.perf_counter() - t4
     tm["total"] = time.perf_counter() - t0
     info = {"voxel": v, "fine_voxel": vf, "diameter": D, "planes_removed": planes_removed,
             "scene_coarse_points": len(sf.pcd.points), "model_coarse_points": len(mf.pcd.points),
