@@ -13,7 +13,8 @@ log = logging.getLogger("cellctl.merge_views")
 
 def add_arguments(p) -> None:
     p.add_argument("views", nargs="+", help="view clouds (.pcd/.ply), the first one defines the model frame")
-    p.add_argument("--out", required=True, help="merged model cloud to write (.ply/.pcd)")
+    p.add_argument("--out", required=True,
+                   help="merged model cloud to write (.ply/.pcd), in the units of the first view's file")
     p.add_argument("--units", choices=("m", "mm", "auto"), default="auto", help="units of the view files")
     p.add_argument("--voxel", type=float, default=None,
                    help="registration voxel, metres (default: first view's diameter / 40)")
@@ -50,19 +51,33 @@ def run(args) -> int:
         except ValueError as e:
             print(f"cellctl merge-views: {e}", file=sys.stderr)
             return 3
+    # the merged model is written in the units of the first view's file (millimetre views give a
+    # millimetre model that overlays them); the transforms stay in metres
+    unit, scale = views[0].unit, views[0].scale
+    if any(v.unit != unit for v in views[1:]):
+        print(f"cellctl merge-views: views in different units; the model is written in {unit} like "
+              f"{views[0].path}", file=sys.stderr)
+    cloud = res["cloud"]
+    if scale != 1.0:
+        from cellctl.vision.io import _o3d
+
+        o3d = _o3d()
+        scaled = o3d.geometry.PointCloud(cloud)
+        scaled.points = o3d.utility.Vector3dVector(np.asarray(cloud.points) / scale)
+        cloud = scaled
     try:
-        write_cloud(args.out, res["cloud"])
+        write_cloud(args.out, cloud)
     except CloudIOError as e:
         print(f"cellctl merge-views: {e}", file=sys.stderr)
         return 2
     ms = (time.perf_counter() - t0) * 1000
-    out = {"out": str(args.out), "views": len(views), "points": int(len(res["cloud"].points)),
+    out = {"out": str(args.out), "unit": unit, "views": len(views), "points": int(len(res["cloud"].points)),
            "T_model_view": [[[float(x) for x in r] for r in T] for T in res["poses"]],
            "edges": res["edges"], "time_ms": round(ms, 1)}
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"wrote {out['points']} points from {len(views)} views to {args.out} ({ms:.0f} ms)")
+        print(f"wrote {out['points']} points ({unit}) from {len(views)} views to {args.out} ({ms:.0f} ms)")
         for e in res["edges"]:
             print(f"  view {e['source']} -> {e['target']}: fitness {e['fitness']:.2f} rmse {e['rmse'] * 1000:.2f} mm"
                   f"{'' if e['used'] else ' (not used)'}")

@@ -46,3 +46,24 @@ def test_bad_input_exits_2(tmp_path, capsys):
     assert _run(capsys, DATA / "bun0.pcd", tmp_path / "missing.pcd", "--out", tmp_path / "m.ply")[0] == 2
     assert _run(capsys, DATA / "bun0.pcd", DATA / "bun4.pcd", "--out", tmp_path / "m.txt")[0] == 2
     assert not (tmp_path / "m.ply").exists()
+
+
+def test_millimetre_views_give_a_millimetre_model(tmp_path, capsys):
+    # the same two bunny views written in millimetres: the merged model comes back in millimetres
+    # and lies on the first view (read with --units mm it matches the metre result)
+    for name in ("bun0", "bun4"):
+        io.write_cloud(tmp_path / f"{name}_mm.pcd", io.read_cloud(DATA / f"{name}.pcd").points * 1000.0)
+    rc, out, err = _run(capsys, tmp_path / "bun0_mm.pcd", tmp_path / "bun4_mm.pcd", "--out", tmp_path / "m.ply",
+                        "--units", "mm", "--json")
+    assert rc == 0, err
+    res = json.loads(out)
+    assert res["unit"] == "mm"
+    ang, dist = pose_error(np.array(res["T_model_view"][1]), T_BUN0_BUN4)   # transforms in metres
+    assert ang < 2.0 and dist < 0.0025
+    from scipy.spatial import cKDTree
+
+    merged_mm = io.read_cloud(tmp_path / "m.ply", units="m").points           # raw file numbers
+    view0_mm = io.read_cloud(tmp_path / "bun0_mm.pcd", units="m").points
+    assert np.linalg.norm(merged_mm.max(0) - merged_mm.min(0)) > 100.0       # a ~150 mm bunny, not 0.15
+    d, _ = cKDTree(view0_mm).query(merged_mm)
+    assert np.median(d) < 2.0                                                 # mm: on the first view
