@@ -673,6 +673,29 @@ def _mean_displacement(points, Ta, Tb) -> float:
     return float(np.mean(np.linalg.norm(D, axis=1))) if len(P) else math.inf
 
 
+_FINE_MODELS: dict = {}
+_RESOLUTIONS: dict = {}
+
+
+def _points_key(pcd) -> str:
+    """SHA-1 of a cloud's points (the in-memory caches' key)."""
+    import hashlib
+
+    return hashlib.sha1(np.ascontiguousarray(points_of(pcd)).tobytes()).hexdigest()
+
+
+def _model_resolution(pcd) -> float:
+    """``preprocess.resolution`` of a model cloud, kept in memory per point set."""
+    from cellctl.vision.preprocess import resolution
+
+    key = _points_key(pcd)
+    if key not in _RESOLUTIONS:
+        if len(_RESOLUTIONS) >= 32:
+            _RESOLUTIONS.pop(next(iter(_RESOLUTIONS)))
+        _RESOLUTIONS[key] = resolution(pcd)
+    return _RESOLUTIONS[key]
+
+
 def _near_surface(cloud, model_pts, T_model_cloud, distance: float):
     """The points of ``cloud`` lying within ``distance`` (metres) of a model point once mapped by
     T_model_cloud (the whole cloud when fewer than 10 are)."""
@@ -805,8 +828,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         except RuntimeError:
             hidden_frac = 0.0
         if hidden_frac > 0.2:
-            sf_alt = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="visible",
-                                      viewpoint=vp, downsample=False)
+            # normals now (the scoring and the voting use them), descriptors only when needed
+            sf_alt = Features(pcd=estimate_normals(Sd, nr, orient="visible", viewpoint=vp), fpfh=None, voxel=float(v))
     # a complete model is matched with the descriptors a camera would see (one side of a thin
     # wall per view), not those of both faces at once
     rf = mf
@@ -819,6 +842,11 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     # hypotheses
     t1 = time.perf_counter()
     hyps: list[Registration] = []
+    ppf_hyps: list[Registration] = []
+    if opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation":
+        t_ppf = time.perf_counter()
+        ppf_hyps = coarse_ppf(M, sf_alt or sf, v, D, top_k=opt.ppf_hypotheses, ref_step=opt.ppf_ref_step)
+        tm["ppf"] = time.perf_counter() - t_ppf
     if opt.coarse in ("ransac", "ransac+fgr"):
         use_ppf = opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation"
         n_runs = opt.hypotheses_with_ppf if use_ppf else opt.hypotheses
@@ -827,16 +855,23 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         # a scan used as model: two whole-scene runs with different seeds that land on the same
         # pose with most of the model matched confirm it; the other hypothesis sources are skipped
         confirmed = False
+        m_sample = points_of(mf.pcd)
         for k in range(n_runs if use_ppf else max(1, n_runs)):
             hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=n_iter,
                                       confidence=opt.ransac_confidence, seed=opt.seed + k))
             if (not use_ppf and k == 1 and opt.confirm_fitness > 0
                     and min(hyps[0].fitness, hyps[1].fitness) >= opt.confirm_fitness
-                    and _mean_displacement(points_of(mf.pcd), hyps[0].T, hyps[1].T) <= 1.5 * v):
+                    and _mean_displacement(m_sample, hyps[0].T, hyps[1].T) <= 1.5 * v):
                 confirmed = True
                 break
+            # a complete model: the whole-scene run landing on the strongest voting pose (two
+            # independent methods agree) makes the per-cluster runs unnecessary
+            if (use_ppf and k == 0 and opt.confirm_fitness > 0 and ppf_hyps
+                    and _mean_displacement(m_sample, ppf_hyps[0].T, hyps[0].T) <= 1.5 * v):
+                confirmed = True
         tm["confirmed"] = float(confirmed)
         if sf_alt is not None and not confirmed:
+            sf_alt.fpfh = fpfh(sf_alt.pcd, fr, max_nn=100)
             for k in range(n_runs if use_ppf else max(1, n_runs)):
                 h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=n_iter,
                                   confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
@@ -858,10 +893,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                                       confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
                     h.method = "ransac-cluster"
                     hyps.append(h)
-    if opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation":
-        t_ppf = time.perf_counter()
-        hyps.extend(coarse_ppf(M, sf_alt or sf, v, D, top_k=opt.ppf_hypotheses, ref_step=opt.ppf_ref_step))
-        tm["ppf"] = time.perf_counter() - t_ppf
+    hyps.extend(ppf_hyps)
     if opt.coarse in ("fgr", "ransac+fgr"):
         hyps.append(coarse_fgr(mf, sf, 1.5 * v, seed=opt.seed))
     if opt.coarse == "constellation":
@@ -1014,6 +1046,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             if score(Tp) < opt.probe_gate * distinct[0][0]:
                 continue
             probes.append((*refined(Tp, 20), "probe"))
+    tm["probes"] = float(len(probes))
     pool = sorted(distinct + probes, key=lambda s: (-round(s[0], 4), -s[1]))
     distinct = []
     for item in pool:
@@ -1034,7 +1067,13 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     vf = opt.fine_voxel or max(D / 120.0, 0.7 * res_s)
     d_in = opt.inlier_distance or 1.5 * vf
     if fine_model is None:
-        fine_model = prepare_fine_model(M, vf, has_normals=keep_normals)
+        # kept in memory per model and fine voxel (the same model located again, or the retry)
+        fkey = (_points_key(M), round(float(vf), 9), bool(keep_normals))
+        if fkey not in _FINE_MODELS:
+            if len(_FINE_MODELS) >= 8:
+                _FINE_MODELS.pop(next(iter(_FINE_MODELS)))
+            _FINE_MODELS[fkey] = prepare_fine_model(M, vf, has_normals=keep_normals)
+        fine_model = _FINE_MODELS[fkey]
     Mf = fine_model
     mf_pts, mf_nrm = points_of(Mf), np.asarray(Mf.normals)
     from cellctl.vision.features import uniform_keypoints
@@ -1129,7 +1168,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         from cellctl.vision.features import uniform_keypoints as _uk
 
         t_fp = time.perf_counter()
-        res_m = resolution(M)
+        res_m = _model_resolution(M)
         d_final = max(2.0 * max(res_s, res_m), 0.5 * d_in)
         # only scene points near the model surface can pair in this last pass (clutter and the
         # part of the scan the model does not cover are left out before thinning)
