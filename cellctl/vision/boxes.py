@@ -1331,6 +1331,70 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
     return None
 
 
+def _view_heights(view, up):
+    """Valid points of the median-filtered depth (camera frame; no flying pixels) and their
+    heights along ``up`` (cached per view)."""
+    key = tuple(np.round(up, 12))
+    cache = getattr(view, "_heights_m", None)
+    if cache is None or cache[0] != key:
+        zm = view.zm.ravel()
+        ok = zm > 0
+        P = np.stack([view.rx.ravel()[ok] * zm[ok], view.ry.ravel()[ok] * zm[ok], zm[ok]], axis=1)
+        cache = view._heights_m = (key, P, P @ up)
+    return cache[1], cache[2]
+
+
+def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
+    """How far (m) the top surface seen behind one front face's upper edge (camera above it),
+    from the face back to its first gap or drop, is from a whole number of box depths ``depth``
+    (m): (error, tolerance), or None when the top is not seen well enough to tell. ``face_c``: face centre,
+    ``n_out``: outward face normal, ``lat``: horizontal in-plane axis, ``half_w``: half the face
+    width, ``up``: up (all camera frame, metres). A carton of the requested face but another depth
+    (or a face of the other orientation) shows a top of the wrong depth."""
+    h_top = float(face_c @ up) + face_h / 2
+    if h_top >= -0.05:
+        return None                           # camera not above the face's upper edge
+    P, ph = _view_heights(view, up)
+    tol = max(0.012, 3 * _sigma(float(face_c[2])))
+    near = np.abs(ph - h_top) < tol
+    if near.sum() < 30:
+        return None
+    Q = P[near]
+    behind = (face_c - Q) @ n_out
+    side = np.abs((Q - face_c) @ lat)
+    keep = (behind > -0.01) & (behind < 2.5) & (side < 0.6 * half_w)
+    if keep.sum() < 30:
+        return None
+    Qk, bk = Q[keep], behind[keep]
+    order = np.argsort(bk)
+    bh, Qk = bk[order], Qk[order]
+    if bh[0] > 0.03:
+        return None                           # nothing attached to the upper edge
+    # image rows sample the top every r^2 / (f dh) metres at range r: the run's end lies up to
+    # one sample beyond its last point
+    sp = np.einsum("ij,ij->i", Qk, Qk) / (view.fy * -h_top)
+    gaps = np.flatnonzero(np.diff(bh) > np.maximum(0.03, 1.5 * sp[1:]))
+    i_end = int(gaps[0]) if len(gaps) else len(bh) - 1
+    spacing = float(sp[i_end])
+    if spacing > 0.04:
+        return None
+    D = float(bh[i_end]) + 0.5 * spacing
+    if D < 0.05:
+        return None                           # the top is hidden (a box stands on it)
+    # the run must end at a gap or a drop: a surface rising right behind its end (a box of the
+    # layer above, an occluder) may hide the rest of the top
+    hi = ph > h_top + tol
+    if hi.sum():
+        Qh = P[hi]
+        bhh = (face_c - Qh) @ n_out
+        sh = np.abs((Qh - face_c) @ lat)
+        if np.count_nonzero((bhh > D - 0.03) & (bhh < D + 0.1) & (sh < 0.6 * half_w)) >= 20:
+            return None
+    k = max(1, round(D / depth))
+    err = abs(D - k * depth - (k - 1) * 0.004)
+    return err, max(0.03, spacing)
+
+
 def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas):
     n = ly.n
     Pf = view.P.reshape(-1, 3)
@@ -1342,7 +1406,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     o_pt = o_pt - (n @ o_pt - ly.c) * n
     zc = float(np.median(pts[:, 2]))
     fp = zc / view.fx
-    side_min = min(min(f[0], f[1]) for f in faces)
+    side_min = min(min(f[0], f[1]) for _, f in _enum_faces(faces))
     g = o["cell"] or float(np.clip(max(1.3 * fp, side_min / 60), 0.003, 0.012))
     # in-plane basis
     if kind == "front":
@@ -1359,10 +1423,13 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         e2 = np.cross(n, e1)
     rel = pts - o_pt
     s, t = rel @ e1, rel @ e2
-    if kind == "front" and len(faces) == 2:
+    both = kind == "front" and len(_enum_faces(faces)) == 2
+    flip = {}
+    if both:
         tag = _front_orientation(view, pts, n, ly.c, up, e1, s, depth_off)
         if tag is not None:
             faces = [f if f[2] == tag else None for f in faces]
+            both = False
     if kind == "top":
         # dominant edge direction from a coarse raster of the seed points
         gc = max(g, 0.005)
@@ -1452,12 +1519,32 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
                 y_ax = r["f1"]
                 x_ax = np.cross(y_ax, z_ax)
             center = r["center"] - zb * depth_off[tag] / 2
+            fit = _front_depth_error(view, r["center"], zb, r["f1"], a / 2, up, depth_off[tag], b)
+            if fit is not None and fit[0] > fit[1]:
+                # the top seen behind the face is not a whole number of box depths; when it is
+                # clearly one of the other orientation's depth, that face is tried there
+                other = "W" if tag == "L" else "L"
+                alt = _front_depth_error(view, r["center"], zb, r["f1"], a / 2, up, depth_off[other], b) if both else None
+                if alt is not None and alt[0] <= 0.75 * alt[1] and fit[0] > 2 * fit[1]:
+                    flip.setdefault(other, []).append((r["center"], r["f1"], 0.5 * max(depth_off.values())))
+                continue
         T = np.eye(4)
         T[:3, 0], T[:3, 1], T[:3, 2] = x_ax, y_ax, z_ax
         T[:3, 3] = center
         score = float(np.clip(0.45 * p["vis"] + 0.35 * min(1.0, p["support"]) + 0.2 * r["fit"], 0, 1))
         out.append(BoxDetection(T=T, size=np.zeros(3), score=score, visible_fraction=float(min(1.0, p["vis"])),
-                                face=kind, info={"edges": r["n_edges"], "support": p["support"]}))
+                                face=kind, info={"edges": r["n_edges"], "support": p["support"],
+                                                 "face_centre": r["center"]}))
+    if len(flip) == 1:
+        # the wall tiled with the other face only; its boxes are taken where a refused face was
+        tag, spots = flip.popitem()
+        forced = [f if f is not None and f[2] == tag else None for f in faces]
+        sep = 0.5 * min(min(f[0], f[1]) for _, f in _enum_faces(faces))
+        for dd in _detect_on_layer(view, ly, forced, depth_off, d_face, up, kind, o, tol_fn, face_areas):
+            fc = dd.info["face_centre"]
+            at_spot = any(abs((fc - c) @ lat) < hw and abs((fc - c) @ up) < 0.5 * faces[0][1] for c, lat, hw in spots)
+            if at_spot and all(np.linalg.norm(dd.T[:3, 3] - k.T[:3, 3]) > sep for k in out):
+                out.append(dd)
     return out
 
 
