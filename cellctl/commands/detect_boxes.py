@@ -100,9 +100,13 @@ def read_intrinsics(path):
     if not isinstance(d, dict):
         raise BadInput(f"intrinsics {path}: expected a JSON object")
     try:
-        return Intrinsics.from_json(d)
+        intr = Intrinsics.from_json(d)
     except (ValueError, TypeError) as e:
         raise BadInput(f"intrinsics {path}: {e}") from None
+    vals = (intr.fx, intr.fy, intr.cx, intr.cy)
+    if not all(np.isfinite(v) for v in vals) or intr.fx <= 0 or intr.fy <= 0:
+        raise BadInput(f"intrinsics {path}: fx, fy, cx, cy must be finite numbers with fx, fy > 0, got {vals}")
+    return intr
 
 
 def run(args) -> int:

@@ -1180,6 +1180,9 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     if depth.shape != (intr.height, intr.width):
         raise ValueError(f"depth image is {depth.shape[1]}x{depth.shape[0]} but intrinsics say "
                          f"{intr.width}x{intr.height}")
+    if not all(math.isfinite(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy)) or intr.fx <= 0 or intr.fy <= 0:
+        raise ValueError(f"intrinsics need finite fx, fy, cx, cy with fx, fy > 0, got "
+                         f"{(intr.fx, intr.fy, intr.cx, intr.cy)}")
     gray = color if color is not None else intensity
     if gray is not None and np.asarray(gray).shape[:2] != depth.shape:
         raise ValueError("color/intensity image size does not match the depth image")

@@ -78,7 +78,7 @@ def test_cloud_input(scene_files):
         assert min(np.linalg.norm(T[:3, 3] - g.T[:3, 3]) for g in sc.boxes) < 0.01
 
 
-@pytest.mark.parametrize("case", ["missing", "not_png", "size_order", "size_zero", "intr_mismatch", "intr_bad", "extr_bad"])
+@pytest.mark.parametrize("case", ["missing", "not_png", "size_order", "size_zero", "intr_mismatch", "intr_bad", "intr_nan", "extr_bad"])
 def test_bad_input_exit_2(scene_files, case, tmp_path):
     d, _ = scene_files
     depth, intr, size = d / "depth.png", d / "intr.json", ["0.35", "0.25", "0.18"]
@@ -98,6 +98,10 @@ def test_bad_input_exit_2(scene_files, case, tmp_path):
     elif case == "intr_bad":
         intr = tmp_path / "i.json"
         intr.write_text('{"width": 640')
+    elif case == "intr_nan":
+        # json.dumps writes NaN, as the outside audit's file had it: refused, not "no boxes"
+        intr = tmp_path / "i.json"
+        intr.write_text(json.dumps({**json.loads((d / "intr.json").read_text()), "fx": float("nan")}))
     elif case == "extr_bad":
         e = tmp_path / "e.json"
         e.write_text(json.dumps({"T_base_camera": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}))
