@@ -182,6 +182,9 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="ours,ransac,cv-ppf", help="comma list: ours, ours+fpfh, ransac, cv-ppf")
     ap.add_argument("--sets", default="milk,cad,duck,driller,bunny", help="comma list of scene sets")
     ap.add_argument("--out", default=None, help="write the markdown table here too")
+    ap.add_argument("--heldout", action="store_true",
+                    help="held-out scenes (not used for tuning): bins of 4/7/10/12 parts from seeds 1000-1033, "
+                         "milk under other random transforms")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     o3d = _o3d()
@@ -189,21 +192,25 @@ def main(argv=None) -> int:
     from cellctl.vision.io import read_mesh
     from cellctl.vision.recognize_synth import cad_part
 
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(1 if args.heldout else 0)
     methods = args.methods.split(",")
     nmilk = 3 if args.quick else 6
     nb = 2 if args.quick else 4
-    counts = [3, 6, 9, 12][:nb]
+    counts = ([4, 7, 10, 12] if args.heldout else [3, 6, 9, 12])[:nb]
+    # seeds per family: the default set, or the held-out one (cad 1000-, duck 1010-, driller 1020-, bunny 1030-)
+    seed0 = {"cad": 1000, "duck": 1010, "driller": 1020, "bunny": 1030} if args.heldout else \
+        {"cad": 100, "duck": 209, "driller": 208, "bunny": 300}
     sets = [("milk (real)", lambda: milk_cases(nmilk, rng)),
-            ("cad part", lambda: bin_cases("cad part", cad_part(), counts, range(100, 100 + nb)))]
+            ("cad part", lambda: bin_cases("cad part", cad_part(), counts, range(seed0["cad"], seed0["cad"] + nb)))]
     lmo = SHARED / "bop-lmo-sample/models_eval"
-    for oid, nm in ((9, "lmo duck"), (8, "lmo driller")):
+    for oid, nm, fam in ((9, "lmo duck", "duck"), (8, "lmo driller", "driller")):
         if (lmo / f"obj_{oid:06d}.ply").exists():
-            sets.append((nm, lambda oid=oid, nm=nm: bin_cases(nm, read_mesh(lmo / f"obj_{oid:06d}.ply", "mm"),
-                                                             counts, range(200 + oid, 200 + oid + nb))))
+            sets.append((nm, lambda oid=oid, nm=nm, fam=fam: bin_cases(
+                nm, read_mesh(lmo / f"obj_{oid:06d}.ply", "mm"), counts, range(seed0[fam], seed0[fam] + nb))))
     bunny = SHARED / "stanford-bunny/bun_zipper_res2.ply"
     if bunny.exists():
-        sets.append(("bunny", lambda: bin_cases("bunny", read_mesh(bunny, "m"), counts, range(300, 300 + nb))))
+        sets.append(("bunny", lambda: bin_cases("bunny", read_mesh(bunny, "m"), counts,
+                                                range(seed0["bunny"], seed0["bunny"] + nb))))
     wanted = args.sets.split(",")
     sets = [(n, g) for n, g in sets if any(w in n for w in wanted)]
     rows = []

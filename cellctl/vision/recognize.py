@@ -258,6 +258,43 @@ class PreparedScene:
     all_tree: cKDTree = None
 
 
+def _support_planes(A: np.ndarray, model: PreparedModel, params: RecognitionParams):
+    """Support planes of the scene sample ``A`` (N x 3, metres): RANSAC planes (fitted on a
+    subsample, inliers over all points) whose connected patches are wider than 1.5 model
+    diameters. Returns (keep mask, [(unit normal, indices of the removed patch points)])."""
+    from cellctl.vision.segment import euclidean_clusters
+
+    o3d = _o3d()
+    step = model.step
+    keep = np.ones(len(A), dtype=bool)
+    removed_planes = []
+    o3d.utility.random.seed(params.seed)
+    for _ in range(max(0, params.remove_planes)):
+        idx = np.flatnonzero(keep)
+        if len(idx) < 100:
+            break
+        sub = idx[:: max(1, len(idx) // 4000)]
+        plane, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A[sub])).segment_plane(
+            distance_threshold=0.6 * step, ransac_n=3, num_iterations=300)
+        n, d = np.asarray(plane[:3], dtype=np.float64), float(plane[3])
+        nn = np.linalg.norm(n)
+        if nn < 1e-12:
+            break
+        inl = idx[np.abs(A[idx] @ (n / nn) + d / nn) <= 0.6 * step]
+        if len(inl) < max(0.03 * len(A), 0.5 * len(model.points)):
+            break
+        removed = 0
+        for comp in euclidean_clusters(A[inl], 2.0 * step, min_points=10):
+            q = A[inl[comp]]
+            if np.linalg.norm(q.max(0) - q.min(0)) > 1.5 * model.diameter:
+                keep[inl[comp]] = False
+                removed_planes.append((n / nn, inl[comp]))
+                removed += len(comp)
+        if removed == 0:
+            break
+    return keep, removed_planes
+
+
 def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: RecognitionParams | None = None,
                   viewpoint=None) -> PreparedScene:
     """Sample a scene (N x 3 metres) for ``model``; ``viewpoint`` the camera centre (None: origin,
@@ -273,36 +310,16 @@ def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recogniti
     vp = np.asarray(viewpoint if vp_given else (0.0, 0.0, 0.0), dtype=np.float64)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     fine = voxel_down(pcd, step / 2)
-    coarse = estimate_normals(voxel_down(pcd, step), radius=2 * step, max_nn=40, orient="viewpoint",
-                              viewpoint=vp)
     fine_pts = np.asarray(fine.points)
+    A = np.asarray(voxel_down(fine, step).points)
+    AN = _unit(np.asarray(estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A)), radius=2 * step,
+                                           max_nn=40, orient="viewpoint", viewpoint=vp).normals))
     # remove support planes (floor, table, bin walls) from the search set: connected planar
     # patches wider than the model cannot be one of its faces
-    from cellctl.vision.segment import euclidean_clusters
-
-    keep = np.ones(len(coarse.points), dtype=bool)
-    o3d.utility.random.seed(params.seed)
-    for _ in range(max(0, params.remove_planes)):
-        idx = np.flatnonzero(keep)
-        if len(idx) < 100:
-            break
-        work = coarse.select_by_index(idx)
-        _, inl = work.segment_plane(distance_threshold=0.6 * step, ransac_n=3, num_iterations=300)
-        inl = np.asarray(inl)
-        if len(inl) < max(0.03 * len(coarse.points), 0.5 * len(model.points)):
-            break
-        removed = 0
-        q = np.asarray(coarse.points)[idx[inl]]
-        for comp in euclidean_clusters(q, 2.0 * step, min_points=10):
-            if np.linalg.norm(q[comp].max(0) - q[comp].min(0)) > 1.5 * model.diameter:
-                keep[idx[inl[comp]]] = False
-                removed += len(comp)
-        if removed == 0:
-            break
-    S = np.asarray(coarse.points)[keep]
-    N = _unit(np.asarray(coarse.normals)[keep])
+    keep, _ = _support_planes(A, model, params)
+    S, N = A[keep], AN[keep]
     if len(S) < 10:
-        S, N = np.asarray(coarse.points), _unit(np.asarray(coarse.normals))
+        S, N = A, AN
     # visibility buffer from the viewpoint, if the scene looks like one view from it
     zbuf = None
     axis = fine_pts.mean(0) - vp
@@ -319,7 +336,6 @@ def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recogniti
                             "free-space test disabled", vp.round(3).tolist(), 100 * hidden)
         except ValueError as e:
             log.warning("visibility buffer not built: %s", e)
-    A, AN = np.asarray(coarse.points), _unit(np.asarray(coarse.normals))
     return PreparedScene(points=S, normals=N, tree=cKDTree(S), fine=fine_pts, fine_tree=cKDTree(fine_pts),
                          viewpoint=vp if zbuf is not None else None, zbuf=zbuf,
                          all_points=A, all_normals=AN, all_tree=cKDTree(A))
@@ -500,21 +516,42 @@ def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float)
     return explained, loose, parallel & in_plane
 
 
+def _dense_target(model: PreparedModel):
+    """The dense model subsampled to at most ~2000 points, with its normals (the target of the
+    fine ICP; built once per model)."""
+    tgt = model._cache.get("dense_tgt")
+    if tgt is None:
+        k = max(1, len(model.dense) // 2000)
+        tgt = model._cache["dense_tgt"] = (model.dense[::k].copy(), model.dense_normals[::k].copy())
+    return tgt
+
+
 def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
-    """Final point-to-plane ICP of the dense model against the fine scene around the instance."""
+    """Final point-to-plane ICP of the fine scene around the instance onto the dense model's
+    surface facing the camera (the model's normals are known, so no scene normals are estimated);
+    returns T_scene_model."""
     o3d = _o3d()
     c = T[:3, :3] @ model.centre + T[:3, 3]
     near = scene.fine_tree.query_ball_point(c, r=0.6 * model.diameter + 2 * model.step)
     if len(near) < 20:
         return T
-    tgt = estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.fine[near])),
-                           radius=1.5 * model.step, max_nn=30, orient="none")
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.dense[:: max(1, len(model.dense) // 2000)]))
+    near = np.sort(np.asarray(near, dtype=np.int64))
+    near = near[:: max(1, len(near) // 3000)]
+    mp, mn = _dense_target(model)
+    if scene.viewpoint is not None:
+        # back faces cannot be seen: scene points must not be pulled onto them
+        eye = T[:3, :3].T @ (scene.viewpoint - T[:3, 3])
+        front = np.einsum("ij,ij->i", mn, eye - mp) > 0
+        if front.sum() >= 20:
+            mp, mn = mp[front], mn[front]
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mp))
+    tgt.normals = o3d.utility.Vector3dVector(mn)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.fine[near]))
     reg = o3d.pipelines.registration
-    res = reg.registration_icp(src, tgt, 0.5 * model.step, T,
+    res = reg.registration_icp(src, tgt, 0.5 * model.step, np.linalg.inv(T),
                                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.3 * model.step)),
                                reg.ICPConvergenceCriteria(max_iteration=20))
-    Tn = np.asarray(res.transformation)
+    Tn = np.linalg.inv(np.asarray(res.transformation))
     # keep the refinement only when it stays close (no jump to a neighbour)
     if np.linalg.norm(Tn[:3, :3] @ model.centre + Tn[:3, 3] - c) > 0.1 * model.diameter:
         return T
@@ -716,6 +753,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     limit = max_instances if max_instances is not None else params.max_instances
     sel = _Selection(model, scene, params, limit)
     _icp_source(model)
+    _dense_target(model)
     pool: list[_Candidate] = []
     refined: set[int] = set()      # ids of accepted candidates already given the fine ICP
     seen: list[np.ndarray] = []    # every pose refined so far

@@ -264,32 +264,32 @@ def cluster_poses(R: np.ndarray, t: np.ndarray, votes: np.ndarray, centre: np.nd
     averaging the members' centres and quaternion-free rotation averaging (SVD of the sum)."""
     if len(votes) == 0:
         return []
-    order = np.argsort(-votes, kind="stable")
+    order = np.argsort(-votes, kind="stable")[: 20 * max_clusters + 2000]
     c_all = np.einsum("nij,j->ni", R, centre) + t
     cos_thr = np.cos(angle_thresh)
-    reps_R: list[np.ndarray] = []
-    reps_c: list[np.ndarray] = []
+    # representatives in preallocated arrays (the first n_rep rows are filled)
+    rep_R = np.empty((len(order), 3, 3))
+    rep_c = np.empty((len(order), 3))
     members: list[list[int]] = []
     score: list[float] = []
-    rep_R_arr = np.zeros((0, 3, 3))
-    rep_c_arr = np.zeros((0, 3))
-    for k in order[: 20 * max_clusters + 2000]:
-        if len(reps_R):
-            dc = np.linalg.norm(rep_c_arr - c_all[k], axis=1)
-            # trace(Ra^T Rb) = 1 + 2 cos(angle)
-            tr = np.einsum("nij,ij->n", rep_R_arr, R[k])
-            ok = (dc < dist_thresh) & ((tr - 1) / 2 > cos_thr)
-            if ok.any():
-                j = int(np.flatnonzero(ok)[np.argmin(dc[ok])])
-                members[j].append(k)
-                score[j] += float(votes[k])
-                continue
-        reps_R.append(R[k])
-        reps_c.append(c_all[k])
+    n_rep = 0
+    for k in order:
+        if n_rep:
+            dc = np.linalg.norm(rep_c[:n_rep] - c_all[k], axis=1)
+            near = np.flatnonzero(dc < dist_thresh)
+            if len(near):
+                # trace(Ra^T Rb) = 1 + 2 cos(angle)
+                tr = np.einsum("nij,ij->n", rep_R[near], R[k])
+                ok = near[(tr - 1) / 2 > cos_thr]
+                if len(ok):
+                    j = int(ok[np.argmin(dc[ok])])
+                    members[j].append(k)
+                    score[j] += float(votes[k])
+                    continue
+        rep_R[n_rep], rep_c[n_rep] = R[k], c_all[k]
+        n_rep += 1
         members.append([k])
         score.append(float(votes[k]))
-        rep_R_arr = np.asarray(reps_R)
-        rep_c_arr = np.asarray(reps_c)
     out = []
     for j in np.argsort(-np.asarray(score))[:max_clusters]:
         mem = np.asarray(members[j])
