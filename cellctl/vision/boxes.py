@@ -334,6 +334,7 @@ class _Raster:
             st[ok & (zmeas <= 0)] = self.FREE
         st[~ok] = self.OUT
         self.status = st.reshape(ny, nx)
+        self.dz = np.where(st == self.ON, dz, np.nan).reshape(ny, nx).astype(np.float32)
         self.seam = None
         if view.seam is not None:
             self.seam = (view.seam[v, u] & ok).reshape(ny, nx)
@@ -341,6 +342,32 @@ class _Raster:
 
     def cell_to_plane(self, x, y):
         return self.s0 + x * self.g, self.t0 + y * self.g
+
+
+def _seam_fit_cost(prof, cuts):
+    """Cost of explaining a wall row's depth-residual profile (per column, NaN = unseen) by one
+    straight line per face between the seam columns ``cuts``: chi-square of the fits (noise from
+    the profile's column-to-column differences) plus a BIC penalty of 2 ln(n) per face. Touching
+    cartons are never exactly coplanar, so the true seams fit better than seams a face off."""
+    x = np.flatnonzero(np.isfinite(prof))
+    if len(x) < 20:
+        return None
+    y = prof[x].astype(np.float64)
+    dif = np.diff(y)[np.diff(x) == 1]
+    if len(dif) < 10:
+        return None
+    sig2 = max(float(np.median(dif * dif)) / (2 * 0.455), 1e-10)     # median of chi2(1) = 0.455
+    edges = [x[0] - 1] + sorted(cuts) + [x[-1] + 1]
+    chi = 0.0
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (x > lo + 1) & (x < hi - 1)
+        if sel.sum() < 4:
+            continue
+        xs, ys = x[sel].astype(np.float64), y[sel]
+        A = np.stack([xs, np.ones_like(xs)], axis=1)
+        coef, *_ = np.linalg.lstsq(A, ys, rcond=None)
+        chi += float(((A @ coef - ys) ** 2).sum()) / sig2
+    return chi + 2 * (len(edges) - 1) * math.log(len(x))
 
 
 def _rs(I, ya, yb, xa, xb, dy0, dx0, dy1, dx1):
@@ -1398,6 +1425,63 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     return err, max(0.03, spacing)
 
 
+def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
+    """Front walls whose face orientation is open: a seamless row of faces of one kind whose
+    extent is also a whole number of the other kind's faces is tested against that tiling by
+    the depth profile along the row (``_seam_fit_cost``); when the other seams fit clearly
+    better, the row's faces are dropped and the other face is tried there (``flip``)."""
+    g = R.g
+    tol_c = max(3, int(round(0.03 / g)))
+    width = {o[2]: o[0] for o in options if not o[4]}
+    if len(width) < 2:
+        return placements
+    drop = set()
+    used = set()
+    order = sorted(range(len(placements)), key=lambda i: (placements[i]["y"], placements[i]["x"]))
+    for i in order:
+        if i in used:
+            continue
+        chain = [i]
+        used.add(i)
+        while True:
+            p = placements[chain[-1]]
+            nxt = [j for j in range(len(placements)) if j not in used
+                   and abs(placements[j]["y"] - p["y"]) <= tol_c and abs(placements[j]["x"] - (p["x"] + p["wx"])) <= tol_c]
+            if not nxt:
+                break
+            chain.append(nxt[0])
+            used.add(nxt[0])
+        tags = {placements[j]["kind"] for j in chain}
+        if len(tags) != 1:
+            continue
+        tag = tags.pop()
+        other = "W" if tag == "L" else "L"
+        x0 = placements[chain[0]]["x"]
+        x1 = placements[chain[-1]]["x"] + placements[chain[-1]]["wx"]
+        ext = x1 - x0
+        m = int(round(ext / width[other]))
+        if m < 1 or abs(ext - m * width[other]) > tol_c or (m == 1 and len(chain) == 1):
+            continue
+        p0 = placements[chain[0]]
+        r0, r1 = p0["y"] + int(0.15 * p0["wy"]), p0["y"] + int(0.85 * p0["wy"])
+        blk = R.dz[max(0, r0):max(0, r1), max(0, x0):max(0, x1)]
+        cnt = np.isfinite(blk).sum(axis=0)
+        with np.errstate(invalid="ignore"):
+            prof = np.where(cnt >= 0.5 * blk.shape[0], np.nansum(blk, axis=0) / np.maximum(cnt, 1), np.nan)
+        cur = [placements[j]["x"] - x0 for j in chain[1:]]
+        alt = [int(round(k * ext / m)) for k in range(1, m)]
+        c_cur, c_alt = _seam_fit_cost(prof, cur), _seam_fit_cost(prof, alt)
+        if c_cur is None or c_alt is None or c_alt > min(c_cur - 10.0, 0.5 * c_cur):
+            continue
+        for j in chain:
+            p = placements[j]
+            s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
+            c = R.o + (s_lo + p["wx"] * g / 2) * R.e1 + (t_lo + p["wy"] * g / 2) * R.e2
+            flip.setdefault(other, []).append((c, R.e1, 0.5 * max(depth_off.values())))
+            drop.add(j)
+    return [p for j, p in enumerate(placements) if j not in drop]
+
+
 def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas):
     n = ly.n
     Pf = view.P.reshape(-1, 3)
@@ -1463,6 +1547,8 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             da, db = max(2 * shrink, 0.08 * a), max(2 * shrink, 0.08 * b)
             options.append((max(3, int(round((a - da) / g))), max(3, int(round((b - db) / g))), tag, fi, True))
     placements = _tile(R, options, dict(o, _front=(kind == "front")), face_areas)
+    if both and placements:
+        placements = _check_row_seams(R, placements, options, faces, flip, up, depth_off)
     out = []
     rects = []
     for p in placements:
@@ -1477,9 +1563,9 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         if r is not None:
             meas.append(r)
             kept.append(p)
-    if not kept:
+    if not kept and not flip:
         return []
-    centres, chains = _solve_centres(kept, meas, faces, R, front=(kind == "front"))
+    centres, chains = _solve_centres(kept, meas, faces, R, front=(kind == "front")) if kept else ([], [])
     size_tol = o["size_tol"]
     bad = _bad_chains(kept, meas, faces, chains, size_tol)
     for i, (p, r, (s_c, t_c)) in enumerate(zip(kept, meas, centres)):
