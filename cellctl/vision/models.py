@@ -323,6 +323,29 @@ def flange(outer_radius: float = 0.06, inner_radius: float = 0.02, thickness: fl
     return _merge([plate, hub, notch])
 
 
+def gear(root_radius: float = 0.04, tooth_height: float = 0.01, tooth_width: float = 0.012,
+         thickness: float = 0.02, teeth: int = 12, missing: int = 4, hub_radius: float = 0.018,
+         hub_height: float = 0.012):
+    """A spur-gear-like part: a disc with ``teeth`` box teeth of which tooth ``missing`` is left
+    out, a hub on top and a key on the hub, so the pose is unique although a turn by one tooth
+    pitch fits almost as well. Axis z, origin at the bottom face centre (metres)."""
+    o3d = _o3d()
+    disc = o3d.geometry.TriangleMesh.create_cylinder(root_radius, thickness, resolution=72, split=1)
+    disc.translate((0, 0, thickness / 2))
+    parts = [disc]
+    for k in range(teeth):
+        if k == missing:
+            continue
+        a = 2 * np.pi * k / teeth
+        t = _box(tooth_height + 0.002, tooth_width, thickness, (root_radius - 0.002, -tooth_width / 2, 0.0))
+        t.rotate(o3d.geometry.get_rotation_matrix_from_axis_angle((0, 0, a)), center=(0, 0, 0))
+        parts.append(t)
+    hub = o3d.geometry.TriangleMesh.create_cylinder(hub_radius, hub_height, resolution=48, split=1)
+    hub.translate((0, 0, thickness + hub_height / 2))
+    key = _box(0.006, 0.004, 0.006, (hub_radius - 0.002, -0.002, thickness + hub_height))
+    return _merge(parts + [hub, key])
+
+
 def pin_shaft(shaft_radius: float = 0.02, shaft_length: float = 0.16, head_radius: float = 0.032,
               head_height: float = 0.02, flat_depth: float = 0.006):
     """A derrick pin shaft: a cylinder with a larger head. Model frame (the pin seed's convention):

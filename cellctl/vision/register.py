@@ -673,6 +673,30 @@ def _mean_displacement(points, Ta, Tb) -> float:
     return float(np.mean(np.linalg.norm(D, axis=1))) if len(P) else math.inf
 
 
+def _revolution_centre(points, axis) -> np.ndarray:
+    """A point on the axis of a near-revolution model (metres): the centre of the circle fitted
+    (algebraic least squares) to its outermost tenth of points around ``axis`` — a missing tooth,
+    a key or a notch moves the centroid off the axis, hardly the rim."""
+    P = np.asarray(points, dtype=float)
+    c0 = P.mean(0)
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    u = np.cross(a, [1.0, 0.0, 0.0])
+    if np.linalg.norm(u) < 0.1:
+        u = np.cross(a, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(a, u)
+    X, Y = (P - c0) @ u, (P - c0) @ w
+    r = np.hypot(X, Y)
+    sel = r >= np.quantile(r, 0.9)
+    if sel.sum() < 3:
+        return c0
+    A = np.c_[X[sel], Y[sel], np.ones(int(sel.sum()))]
+    sol = np.linalg.lstsq(A, -(X[sel] ** 2 + Y[sel] ** 2), rcond=None)[0]
+    if not np.all(np.isfinite(sol)):
+        return c0
+    return c0 - 0.5 * sol[0] * u - 0.5 * sol[1] * w
+
+
 _FINE_MODELS: dict = {}
 _RESOLUTIONS: dict = {}
 
@@ -1111,7 +1135,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     t_rev = time.perf_counter()
     if sym_axes and len(crop_f.points) >= 10:
         ax = sym_axes[0]
-        c_m = mf_pts.mean(0)
+        c_m = _revolution_centre(mf_pts, ax)
         T_sm = np.linalg.inv(T_ms)
         q = mf_pts @ T_sm[:3, :3].T + T_sm[:3, 3]
         d, j = s_tree.query(q, distance_upper_bound=2.0 * v)
@@ -1123,13 +1147,66 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         # distinct steps refined by ICP and scored again
         from scipy.spatial import cKDTree
 
-        t_pts = points_of(target)
-        t_tree = cKDTree(t_pts)
-        c_pts = points_of(crop_c)
+        # the steps are screened against the whole model (a side selected at the current pose
+        # would favour it); the refined candidates are ranked both ways: the share of scene
+        # points the model explains plus the share of the model's camera-facing points the
+        # scene supports (a tooth or notch turned onto a gap loses the second)
+        full_tree = cKDTree(mf_pts)
+        c_pts, f_pts = points_of(crop_c), points_of(src_f)
+        f_tree = cKDTree(f_pts)
 
-        def inlier_frac(T_):
-            dd, _ = t_tree.query(c_pts @ T_[:3, :3].T + T_[:3, 3], distance_upper_bound=d_in)
+        def inlier_frac(T_, pts):
+            dd, _ = full_tree.query(pts @ T_[:3, :3].T + T_[:3, 3], distance_upper_bound=d_in)
             return float(np.mean(np.isfinite(dd)))
+
+        def facing_mask(T_ms_):
+            if not camera_view:
+                return np.ones(len(mf_pts), dtype=bool)
+            T_sm_ = np.linalg.inv(T_ms_)
+            q_ = mf_pts @ T_sm_[:3, :3].T + T_sm_[:3, 3]
+            return np.sum((mf_nrm @ T_sm_[:3, :3].T) * (vp_arr - q_), axis=1) > 0.0
+
+        def facing_target(T_ms_):
+            f_ = facing_mask(T_ms_)
+            return Mf.select_by_index(np.flatnonzero(f_).tolist()) if f_.sum() >= 10 else Mf
+
+        def model_support(T_ms_):
+            f_ = facing_mask(T_ms_)
+            if not f_.any():
+                return 0.0
+            T_sm_ = np.linalg.inv(T_ms_)
+            dd, _ = f_tree.query(mf_pts[f_] @ T_sm_[:3, :3].T + T_sm_[:3, 3], distance_upper_bound=d_in)
+            return float(np.mean(np.isfinite(dd)))
+
+        # fine free-space check (camera views): the nearest scene depth per pixel of about one
+        # fine voxel; a camera-facing model point clearly in front of it (the camera saw past
+        # it) counts against the candidate, e.g. a key or tooth turned onto a surface seen bare
+        fine_depth = None
+        if camera_view and len(crop.points) > 50:
+            a_ = points_of(crop) - vp_arr
+            a_ = a_[a_[:, 2] > 1e-6]
+            if len(a_) > 50:
+                pix_ = vf / float(np.median(a_[:, 2]))
+                k_ = np.floor(a_[:, :2] / a_[:, 2:3] / pix_).astype(np.int64)
+                lin_ = k_[:, 0] * 1_000_003 + k_[:, 1]
+                o_ = np.lexsort((a_[:, 2], lin_))
+                u_, first_ = np.unique(lin_[o_], return_index=True)
+                fine_depth = (pix_, u_, a_[o_][first_, 2])
+
+        def violation_frac(T_ms_):
+            if fine_depth is None:
+                return 0.0
+            pix_, u_, zmin_ = fine_depth
+            f_ = facing_mask(T_ms_)
+            T_sm_ = np.linalg.inv(T_ms_)
+            q_ = mf_pts[f_] @ T_sm_[:3, :3].T + T_sm_[:3, 3] - vp_arr
+            q_ = q_[q_[:, 2] > 1e-6]
+            if len(q_) == 0:
+                return 0.0
+            k_ = np.floor(q_[:, :2] / q_[:, 2:3] / pix_).astype(np.int64)
+            lin_ = k_[:, 0] * 1_000_003 + k_[:, 1]
+            j_ = np.clip(np.searchsorted(u_, lin_), 0, len(u_) - 1)
+            return float(np.sum((u_[j_] == lin_) & (q_[:, 2] < zmin_[j_] - 2.0 * d_in))) / len(q_)
 
         def step_T(deg):
             Rp = Rotation.from_rotvec(ax * math.radians(deg)).as_matrix()
@@ -1138,22 +1215,24 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             P[:3, 3] = c_m - Rp @ c_m
             return np.linalg.inv(P) @ T_ms
 
-        steps = [(inlier_frac(step_T(5.0 * k)), k) for k in range(72)]
+        steps = [(inlier_frac(step_T(5.0 * k), c_pts), k) for k in range(72)]
         steps.sort(key=lambda t: (-round(t[0], 4), t[1]))
         picked: list = []
         for f0, k in steps:
             if all(min(abs(k - j), 72 - abs(k - j)) > 2 for _, j in picked):
                 picked.append((f0, k))
-            if len(picked) >= 6:
+            if len(picked) >= 12:
                 break
         tries = []
         for _, k in picked:
-            r = refine_icp(crop_c, target, step_T(5.0 * k), dist, method=opt.icp_method,
+            T0_ = step_T(5.0 * k)
+            r = refine_icp(crop_c, facing_target(T0_), T0_, dist, method=opt.icp_method,
                            kernel=opt.kernel, max_iterations=10, relative_rmse=1e-6)
-            tries.append((round(inlier_frac(r.T), 4), -r.rmse, k, r.T))
+            tries.append((round(inlier_frac(r.T, f_pts) + model_support(r.T) - violation_frac(r.T), 4),
+                          -r.rmse, k, r.T))
         tries.sort(key=lambda t: (-t[0], -t[1], t[2]))
-        T_ms = refine_icp(src_f, target, tries[0][3], dist, method=opt.icp_method, kernel=opt.kernel,
-                          max_iterations=20, relative_rmse=1e-6).T
+        T_ms = refine_icp(src_f, facing_target(tries[0][3]), tries[0][3], dist, method=opt.icp_method,
+                          kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
         fine_sym = {"axis": ax.tolist(), "best_step_deg": 5 * tries[0][2],
                     "equal_steps": sum(1 for t in tries if t[0] >= 0.99 * tries[0][0])}
         if fine_sym["equal_steps"] > 1:

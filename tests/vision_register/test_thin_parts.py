@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import open3d as o3d
+import pytest
 from cellctl.tasks.locate import locate_in_points
 from conftest import pose_error
 
@@ -66,3 +67,20 @@ def test_point_pair_voting_finds_a_partial_noisy_view_of_a_plate_part():
     R._PPF_TABLES.clear()
     again = coarse_ppf(to_o3d(tpl.points, tpl.normals), scene, v, D, top_k=3)
     assert [h.T.tolist() for h in again] == [h.T.tolist() for h in hyps]
+
+
+@pytest.mark.parametrize("seed", [2, 4])
+def test_gear_turned_by_a_tooth_pitch_is_told_apart_by_its_missing_tooth_and_key(tmp_path, seed):
+    # 12 teeth, one left out, a key on the hub, 31-33 % visible, noise 1 mm: a turn by a whole
+    # number of pitches fits almost as well; the revolution search screened against the model
+    # side selected at the current pose and kept it (these views came out 120 and 150 deg off)
+    mesh = Mo.gear()
+    mesh.compute_vertex_normals()
+    path = tmp_path / "gear.ply"
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    lib = Mo.ModelLibrary(tmp_path / "cache")
+    tpl = lib.template(path, units="m")
+    sc = Mo.synthetic_scene(mesh, seed=seed, template=tpl, noise_sigma=0.001, outlier_fraction=0.01)
+    res, _ = locate_in_points(sc.points, str(path), units="m", cache_dir=lib.cache_dir)
+    ang, dist = pose_error(res.T_scene_model, sc.T_camera_model)
+    assert ang < 2.0 and dist < 0.01 * tpl.diameter, (ang, dist)
