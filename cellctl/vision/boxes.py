@@ -391,6 +391,17 @@ def _tile(R: _Raster, options, opts, face_areas):
     onP, freeP, neutP = P(on), P(free), P(neutral, 1)
     occoutP = P((st == R.OCC) | (st == R.OUT), 1)
     I_unk = _integral(P(st == R.UNK))
+    # top views of square cartons: the foot of a box standing on the layer, on a side of it the
+    # camera sees, is a straight occlusion edge, and square cartons on a square grid (turned
+    # or not) have their seams under it. Not for oblong cartons: an interlocked layer above
+    # (turned 90 deg) has its feet across the seams below.
+    square = len({(o[0], o[1]) for o in options if not o[4]}) == 1
+    foot = (not opts.get("_front", False)) and square
+    if foot:
+        I_occ = _integral(P(st == R.OCC))
+        I_on1 = _integral(P(on))
+        xc = (-(R.o @ R.e1) - R.s0) / R.g + pad
+        yc = (-(R.o @ R.e2) - R.t0) / R.g + pad
     # free cells that are part of a line or an area (not isolated noise) block runs
     nfree = cv2.boxFilter(freeP.astype(np.float32), -1, (3, 3), normalize=False)
     hardfree = (freeP > 0) & (nfree >= 3)
@@ -560,6 +571,17 @@ def _tile(R: _Raster, options, opts, face_areas):
             bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1).astype(np.float32)
             if I_seam is not None:
                 bd = bd + np.float32(0.5) * _rs(I_seam, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+            if foot:
+                occ = _rs(I_occ, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+                inner = ((0, 0, 1, wx), (wy - 1, 0, wy, wx), (0, 0, wy, 1), (0, wx - 1, wy, wx))[si]
+                n_line = wx if si < 2 else wy
+                on_in = _rs(I_on1, ya, yb, xa, xb, *inner)
+                Y = np.arange(ya, yb)[:, None]
+                X = np.arange(xa, xb)[None, :]
+                seen = (yc > Y, yc < Y + wy, xc > X, xc < X + wx)[si]
+                at_foot = (occ >= 0.8 * tot) & (on_in >= 0.8 * n_line) & seen
+                bd = bd + np.where(at_foot, np.float32(0.5 * tot), np.float32(0))
+                ne = np.where(at_foot, 0, ne)
             if front:
                 # front views: no return (nothing behind the stack) bounds a face on any side;
                 # below a face is what it stands on (the pallet sticks out in front)
