@@ -87,6 +87,21 @@ def _pose_from(d: dict, where: Path) -> np.ndarray:
     raise DatasetError(f"{where}: no robot pose (T_base_tool)")
 
 
+MAX_REACH_M = 100.0         # a robot position farther from the base is a unit error (mm given for m)
+UNIT_HINT = "not in metres (T_base_tool translations are metres)"
+
+
+def _checked_units(T: np.ndarray, where: Path) -> np.ndarray:
+    d = float(np.linalg.norm(T[:3, 3]))
+    if d > MAX_REACH_M:
+        raise DatasetError(f"{where}: robot position {d:g} from the base: {UNIT_HINT}")
+    return T
+
+
+def _all_unit_errors(samples: list, rejected: list[dict]) -> bool:
+    return not samples and bool(rejected) and all(any(UNIT_HINT in r for r in rj["reasons"]) for rj in rejected)
+
+
 def load_intrinsics(p: Path) -> Intrinsics:
     try:
         return Intrinsics.from_json(_read_json(p))
@@ -124,6 +139,8 @@ def _load_cellctl(root: Path) -> Dataset:
     for d in dirs:
         s = _load_sample(d, d / "image.png", d / "pose.json")
         (samples if isinstance(s, Sample) else rejected).append(s)
+    if _all_unit_errors(samples, rejected):
+        raise DatasetError(f"{sdir}: every robot pose is {UNIT_HINT}: " + rejected[0]["reasons"][0])
     return Dataset(root, board, samples, intr, "cellctl", rejected=rejected)
 
 
@@ -132,7 +149,7 @@ def _load_sample(d: Path, img: Path, pose: Path) -> Sample | dict:
     reasons = [f"{f.name} missing" for f in (img, pose) if not f.is_file()]
     if not reasons:
         try:
-            return Sample(d.name, img, _pose_from(_read_json(pose), pose))
+            return Sample(d.name, img, _checked_units(_pose_from(_read_json(pose), pose), pose))
         except DatasetError as e:
             reasons.append(str(e).replace(f"{pose}: ", f"{pose.name}: "))
     log.warning("sample %s left out: %s", d.name, ", ".join(reasons))
@@ -169,6 +186,8 @@ def _load_franka(root: Path) -> Dataset:
                               tuple(float(v) for v in np.ravel(dist)) if dist is not None else None)
     if not samples and not rejected:
         raise DatasetError(f"{root / 'captured-data'}: no samples (pose_XX/image.png + data.json)")
+    if _all_unit_errors(samples, rejected):
+        raise DatasetError(f"{root / 'captured-data'}: every robot pose is {UNIT_HINT}: " + rejected[0]["reasons"][0])
     ref = root / "calibration_result_by_author.json"
     meta = {"author_result": str(ref)} if ref.exists() else {}
     return Dataset(root, board, samples, intr, "franka", meta, rejected)

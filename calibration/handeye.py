@@ -18,7 +18,7 @@ from cellctl.geometry import T_to_json, inv_T, rotation_angle
 from .dataset import Dataset, DatasetError, read_images
 from .intrinsics import calibrate_intrinsics
 from .refine import RefineResult, refine_handeye
-from .targets import BoardObservation, Detector, QualityLimits, observe, resolve_dictionary
+from .targets import BoardObservation, Detector, QualityLimits, drop_outlier_corners, observe, resolve_dictionary
 
 log = logging.getLogger(__name__)
 
@@ -242,15 +242,23 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
     detector = Detector(spec)
     dets = [detector.detect(im) for im in images]
     intr, intr_src = dataset.intrinsics, "given"
-    if intr is None:
+    calibrated = intr is None
+    if calibrated:
         h, w = images[0].shape[:2]
         try:
             intr, rms = calibrate_intrinsics(dets, (w, h))
         except ValueError as e:
             raise CalibrationFailed(f"intrinsics: {e}") from None
-        intr_src = f"calibrated from the images (rms {rms:.3f} px)"
         if refine_intrinsics is None:
             refine_intrinsics = True
+    dets, dropped = drop_outlier_corners(dets, intr)
+    if calibrated:
+        if any(dropped):               # calibrate again without the corners no board pose explains
+            try:
+                intr, rms = calibrate_intrinsics(dets, (w, h))
+            except ValueError as e:
+                raise CalibrationFailed(f"intrinsics: {e}") from None
+        intr_src = f"calibrated from the images (rms {rms:.3f} px)"
     refine_intrinsics = bool(refine_intrinsics)
 
     good: list[tuple[int, BoardObservation]] = []
@@ -327,7 +335,7 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
             "max_residual_deg": credibility.max_residual_deg, "max_residual_mm": credibility.max_residual_mm}
     per_method["refined"] = {names_for(mode)[0]: T_to_json(ref.X), names_for(mode)[1]: T_to_json(ref.Y),
                              "residuals": residuals, "initial": best}
-    per_sample = [{"sample": dataset.samples[i].name, "corners": o.detection.count,
+    per_sample = [{"sample": dataset.samples[i].name, "corners": o.detection.count, "corners_dropped": dropped[i],
                    "reprojection_px_rms": float(e), "rotation_deg": float(a), "translation_mm": float(b),
                    "view_angle_deg": float(o.view_angle_deg),
                    "edge_width_px": None if o.edge_width_px is None else float(o.edge_width_px)}

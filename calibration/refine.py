@@ -43,6 +43,85 @@ def _apply(T0: np.ndarray, p: np.ndarray) -> np.ndarray:
     return T
 
 
+class ChainModel:
+    """The joint model of refine_handeye: corner reprojections of the chain X^-1 M_i Y and the
+    robot-pose prior, as functions of the parameter vector p = [X (6), Y (6), intrinsics (9 when
+    refined, scaled), robot corrections (6 per sample, in units of their sigma)].
+
+    Rotations are left perturbations (rotation vector, rad) and translations additive (m), of X, Y
+    and of every reported robot pose in the base frame, the way repeatability noise acts on the
+    reported T_base_tool. ``reproj(p)`` gives the pixel residuals (px), ``jac(p, sig)`` the Jacobian
+    of [reproj / sig, prior] by grouped central differences."""
+
+    def __init__(self, object_points, image_points, T_base_tool, mode: str, X0: np.ndarray, Y0: np.ndarray,
+                 intr: Intrinsics, *, refine_intrinsics: bool = False, robot_sigma_mm: float = 0.1,
+                 robot_sigma_deg: float = 0.01):
+        n = self.n = len(T_base_tool)
+        self.P = np.concatenate([np.asarray(o, float) for o in object_points])
+        self.uv = np.concatenate([np.asarray(u, float) for u in image_points])
+        self.idx = np.concatenate([np.full(len(o), i) for i, o in enumerate(object_points)])
+        self.TR = np.stack([np.asarray(T, float)[:3, :3] for T in T_base_tool])
+        self.Tt = np.stack([np.asarray(T, float)[:3, 3] for T in T_base_tool])
+        self.eye_in_hand = mode == "eye-in-hand"
+        self.X0, self.Y0 = np.asarray(X0, float), np.asarray(Y0, float)
+        self.k0 = intr_vector(intr)
+        k0 = self.k0
+        self.k_scale = np.array([k0[0], k0[1], k0[0], k0[1], 1, 1, 1, 1, 1], dtype=float) * np.array([1e-3] * 4 + [1] * 5)
+        self.nk = 9 if refine_intrinsics else 0
+        self.o_rob = 12 + self.nk
+        sr, st = np.radians(robot_sigma_deg), robot_sigma_mm / 1000.0
+        self.prior_scale = np.tile(np.r_[[sr] * 3, [st] * 3], n)
+        self.rows = np.repeat(self.idx, 2)
+        self.m_r = 2 * len(self.P)
+        self.size = self.o_rob + 6 * n
+
+    def unpack(self, p):
+        """(X, Y, intrinsics vector, robot corrections n x 6 [rad, m]) of a parameter vector."""
+        X = _apply(self.X0, p[0:6])
+        Y = _apply(self.Y0, p[6:12])
+        k = self.k0 + (p[12:12 + self.nk] * self.k_scale if self.nk else 0.0)
+        d = p[self.o_rob:].reshape(self.n, 6) * self.prior_scale.reshape(self.n, 6)
+        return X, Y, k, d
+
+    def reproj(self, p):
+        """Predicted minus observed corner pixels (px), flattened."""
+        X, Y, k, d = self.unpack(p)
+        Xi = np.linalg.inv(X)
+        R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ self.TR        # corrected robot poses
+        t = self.Tt + d[:, 3:]
+        if self.eye_in_hand:                                             # M = T_base_tool^-1
+            MR = np.transpose(R, (0, 2, 1))
+            Mt = -np.einsum("nij,nj->ni", MR, t)
+        else:
+            MR, Mt = R, t
+        idx = self.idx
+        pY = self.P @ Y[:3, :3].T + Y[:3, 3]
+        pB = np.einsum("nij,nj->ni", MR[idx], pY) + Mt[idx]
+        pC = pB @ Xi[:3, :3].T + Xi[:3, 3]
+        return (project(pC, k) - self.uv).ravel()
+
+    def residuals(self, p, sig):
+        """[pixel residuals / sig, robot prior residuals]."""
+        return np.concatenate([self.reproj(p) / sig, p[self.o_rob:]])
+
+    def jac(self, p, sig):
+        """Jacobian of residuals(p, sig). The robot corrections of different samples touch
+        disjoint corners, so column j of every sample is perturbed at once; prior rows are the identity."""
+        n, o_rob, m_r, h = self.n, self.o_rob, self.m_r, 1e-6
+        J = np.zeros((m_r + 6 * n, len(p)))
+        for j in range(o_rob):
+            dp = np.zeros_like(p)
+            dp[j] = h
+            J[:m_r, j] = (self.reproj(p + dp) - self.reproj(p - dp)) / (2 * h * sig)
+        for j in range(6):
+            dp = np.zeros_like(p)
+            dp[o_rob + j::6] = h
+            diff = (self.reproj(p + dp) - self.reproj(p - dp)) / (2 * h * sig)
+            J[np.arange(m_r), o_rob + 6 * self.rows + j] = diff
+        J[m_r:, o_rob:] = np.eye(6 * n)
+        return J
+
+
 @dataclass
 class RefineResult:
     X: np.ndarray
@@ -76,64 +155,11 @@ def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarra
     forced into X and Y. pixel_sigma: corner noise in px (estimated from the data when None).
     huber: Huber threshold in sigmas.
     """
-    n = len(T_base_tool)
-    P = np.concatenate([np.asarray(o, float) for o in object_points])
-    uv = np.concatenate([np.asarray(u, float) for u in image_points])
-    idx = np.concatenate([np.full(len(o), i) for i, o in enumerate(object_points)])
-    TR = np.stack([np.asarray(T, float)[:3, :3] for T in T_base_tool])
-    Tt = np.stack([np.asarray(T, float)[:3, 3] for T in T_base_tool])
-    eye_in_hand = mode == "eye-in-hand"
-    k0 = intr_vector(intr)
-    k_scale = np.array([k0[0], k0[1], k0[0], k0[1], 1, 1, 1, 1, 1], dtype=float) * np.array([1e-3] * 4 + [1] * 5)
-    nk = 9 if refine_intrinsics else 0
-    o_rob = 12 + nk
-    sr, st = np.radians(robot_sigma_deg), robot_sigma_mm / 1000.0
-    prior_scale = np.tile(np.r_[[sr] * 3, [st] * 3], n)
-
-    def unpack(p):
-        X = _apply(X0, p[0:6])
-        Y = _apply(Y0, p[6:12])
-        k = k0 + (p[12:12 + nk] * k_scale if nk else 0.0)
-        d = p[o_rob:].reshape(n, 6) * prior_scale.reshape(n, 6)
-        return X, Y, k, d
-
-    def reproj(p):
-        X, Y, k, d = unpack(p)
-        Xi = np.linalg.inv(X)
-        R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ TR            # corrected robot poses
-        t = Tt + d[:, 3:]
-        if eye_in_hand:                                                # M = T_base_tool^-1
-            MR = np.transpose(R, (0, 2, 1))
-            Mt = -np.einsum("nij,nj->ni", MR, t)
-        else:
-            MR, Mt = R, t
-        pY = P @ Y[:3, :3].T + Y[:3, 3]
-        pB = np.einsum("nij,nj->ni", MR[idx], pY) + Mt[idx]
-        pC = pB @ Xi[:3, :3].T + Xi[:3, 3]
-        return (project(pC, k) - uv).ravel()
-
-    def residuals(p, sig):
-        return np.concatenate([reproj(p) / sig, p[o_rob:]])
-
-    # Jacobian by central differences, grouped: the robot corrections of different samples touch
-    # disjoint corners, so column j of every sample is perturbed at once; prior rows are the identity
-    rows = np.repeat(idx, 2)
-    m_r = 2 * len(P)
-    h = 1e-6
-
-    def jac(p, sig):
-        J = np.zeros((m_r + 6 * n, len(p)))
-        for j in range(o_rob):
-            dp = np.zeros_like(p)
-            dp[j] = h
-            J[:m_r, j] = (reproj(p + dp) - reproj(p - dp)) / (2 * h * sig)
-        for j in range(6):
-            dp = np.zeros_like(p)
-            dp[o_rob + j::6] = h
-            diff = (reproj(p + dp) - reproj(p - dp)) / (2 * h * sig)
-            J[np.arange(m_r), o_rob + 6 * rows + j] = diff
-        J[m_r:, o_rob:] = np.eye(6 * n)
-        return J
+    mdl = ChainModel(object_points, image_points, T_base_tool, mode, X0, Y0, intr,
+                     refine_intrinsics=refine_intrinsics, robot_sigma_mm=robot_sigma_mm,
+                     robot_sigma_deg=robot_sigma_deg)
+    n, o_rob, idx, rows = mdl.n, mdl.o_rob, mdl.idx, mdl.rows
+    reproj, residuals, jac, unpack = mdl.reproj, mdl.residuals, mdl.jac, mdl.unpack
 
     p = np.zeros(o_rob + 6 * n)
     sig = pixel_sigma or 0.3

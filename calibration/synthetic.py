@@ -84,12 +84,17 @@ def truth_transforms(mode: str, rng) -> tuple[np.ndarray, np.ndarray]:
 def projected_observations(mode: str, *, n: int = 15, seed: int = 0, board: BoardSpec = DEFAULT_BOARD,
                            intr: Intrinsics = DEFAULT_INTRINSICS, pixel_noise: float = 0.03,
                            robot_noise_mm: float = 0.1, robot_noise_deg: float = 0.01, distance=(0.45, 0.75),
-                           max_tilt_deg: float = 35.0, partial_views: float = 0.3) -> tuple[SyntheticTruth, list]:
+                           max_tilt_deg: float = 35.0, partial_views: float = 0.3,
+                           noise_seed: int | None = None) -> tuple[SyntheticTruth, list]:
     """The geometry of make_synthetic_dataset without images: corners by exact projection plus
     Gaussian noise (pixel_noise px per coordinate), those outside the image dropped.
+    noise_seed: when given, the pixel and robot noise come from their own stream seeded by it
+    (same set-up and poses as ``seed``, a new noise draw: for Monte Carlo runs).
     Returns (truth, [(object_points N x 3, image_points N x 2, reported T_base_tool)] per sample)."""
     rng = np.random.default_rng(seed)
     X, Y = truth_transforms(mode, rng)
+    if noise_seed is not None:
+        rng = np.random.default_rng([seed, 2, noise_seed])
     k = intr_vector(intr)
     P = board.corner_points()
     prng = np.random.default_rng([seed, 1])

@@ -64,6 +64,9 @@ def dictionary_name(d) -> str:
     raise TargetError(f"ArUco dictionary must be a DICT_* name or an OpenCV dictionary id, got {d!r}")
 
 
+MAX_SQUARE_M = 1.0          # a board square longer than this is a unit error (mm given for m)
+
+
 @dataclass(frozen=True)
 class BoardSpec:
     """A calibration board. Lengths in metres. ``dictionary`` None = find it from the images."""
@@ -83,6 +86,9 @@ class BoardSpec:
             raise TargetError("board needs at least 2 x 2 squares (chessboard: 3 x 3)")
         if not self.square_length > 0:
             raise TargetError("square_length must be > 0 (metres)")
+        if self.square_length > MAX_SQUARE_M:
+            raise TargetError(f"square_length {self.square_length:g} is not in metres (a square longer than "
+                              f"{MAX_SQUARE_M:g} m); board lengths are in metres, e.g. 0.04")
         if self.type == "charuco":
             if not 0 < self.marker_length < self.square_length:
                 raise TargetError("marker_length must be > 0 and smaller than square_length")
@@ -300,6 +306,48 @@ def board_pose(det: Detection, intr: Intrinsics) -> tuple[np.ndarray, float]:
     T[:3, :3] = cv2.Rodrigues(rv)[0]
     T[:3, 3] = tv.ravel()
     return T, rms
+
+
+def drop_outlier_corners(detections: list[Detection | None], intr: Intrinsics, *, k: float = 5.0,
+                         floor_px: float = 0.1, min_keep: int = 6) -> tuple[list[Detection | None], list[int]]:
+    """Drop corners that their own view's board pose does not explain.
+
+    Every view's pose by PnP on its corners; the corner noise sigma is pooled over all views
+    (1.4826 x the median absolute residual per coordinate), and a corner whose residual is above
+    max(k x sigma, floor_px) px is dropped, the pose refitted on the rest and the test repeated
+    once. (The sub-pixel refinement of a small, foreshortened square can lock onto a marker edge:
+    up to 1 px off while the other corners are good to 0.03 px.) A view keeps at least
+    ``min_keep`` corners (else it is left as it is for the sample checks to judge).
+    Returns (detections, corners dropped per view)."""
+    out = list(detections)
+    dropped = [0] * len(out)
+    keep = [None if d is None or d.count < 4 else np.ones(d.count, bool) for d in out]
+    for _pass in range(2):
+        res = {}
+        for i, d in enumerate(detections):
+            if keep[i] is None or keep[i].sum() < 4:
+                continue
+            sub = Detection(d.ids[keep[i]], d.image_points[keep[i]], d.object_points[keep[i]], d.markers)
+            try:
+                T, _rms = board_pose(sub, intr)
+            except (ValueError, cv2.error):
+                continue
+            K, D = _K_D(intr)
+            pr, _ = cv2.projectPoints(d.object_points.astype(np.float64), cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, D)
+            res[i] = pr.reshape(-1, 2) - d.image_points
+        if not res:
+            break
+        inl = np.concatenate([np.abs(r[keep[i]]).ravel() for i, r in res.items()])
+        sigma = 1.4826 * float(np.median(inl))
+        thr = max(k * sigma, floor_px)
+        for i, r in res.items():
+            ok = np.linalg.norm(r, axis=1) <= thr
+            keep[i] = ok if ok.sum() >= min_keep else np.ones(len(ok), bool)
+    for i, d in enumerate(detections):
+        if keep[i] is not None and not keep[i].all():
+            out[i] = Detection(d.ids[keep[i]], d.image_points[keep[i]], d.object_points[keep[i]], d.markers)
+            dropped[i] = int((~keep[i]).sum())
+    return out, dropped
 
 
 def edge_width_px(gray: np.ndarray, det: Detection) -> float | None:

@@ -104,3 +104,21 @@ def test_verify_checks_image_size_and_skips_broken_samples(eih_dataset, tmp_path
     (ds / "intrinsics.json").write_text(json.dumps({**intr, "width": 2 * intr["width"], "height": 2 * intr["height"]}))
     rc, stdout, err = _cli("verify", "--calibration", str(cal), "--dataset", str(ds), "--json")
     assert rc == 2 and stdout == "" and "intrinsics are for" in err
+
+
+def test_lengths_in_millimetres_are_bad_input_naming_the_units(eih_dataset, tmp_path):
+    d, _ = eih_dataset
+    board = yaml.safe_load((d / "board.yaml").read_text())
+    mm = _copy(d, tmp_path / "board_mm")
+    (mm / "board.yaml").write_text(yaml.safe_dump({**board, "square_length": 1000 * board["square_length"],
+                                                   "marker_length": 1000 * board["marker_length"]}))
+    rc, stdout, err = _cli("handeye", "--dataset", str(mm), "--mode", "eye-in-hand", "--json")
+    assert rc == 2 and stdout == "" and "not in metres" in err, err
+    poses = _copy(d, tmp_path / "poses_mm")
+    for p in (poses / "samples").glob("*/pose.json"):
+        T = json.loads(p.read_text())["T_base_tool"]
+        for r in range(3):
+            T[r][3] *= 1000
+        p.write_text(json.dumps({"T_base_tool": T}))
+    rc, stdout, err = _cli("handeye", "--dataset", str(poses), "--mode", "eye-in-hand", "--json")
+    assert rc == 2 and stdout == "" and "not in metres" in err, err
