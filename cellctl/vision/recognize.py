@@ -490,17 +490,27 @@ class _Check:
 _EMPTY = np.zeros(0, np.int64)
 
 
-def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float):
-    """Scene points (all_points indices) the placed model explains, the unexplained ring around
-    it, and which ring points continue the explained surface smoothly (a model slid along a wall
-    or a table, or the surface of a neighbouring instance)."""
-    mt = cKDTree(P)
+def _dense_tree(model: PreparedModel) -> cKDTree:
+    """KD-tree of the dense model in the model frame (built once per model)."""
+    t = model._cache.get("dense_tree")
+    if t is None:
+        t = model._cache["dense_tree"] = cKDTree(model.dense)
+    return t
+
+
+def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float, T: np.ndarray):
+    """Scene points (all_points indices) the placed model (``P`` = dense model at pose ``T``)
+    explains, the unexplained ring around it, and which ring points continue the explained
+    surface smoothly (a model slid along a wall or a table, or the surface of a neighbouring
+    instance)."""
     c = P.mean(0)
     r = float(np.sqrt(((P - c) ** 2).sum(1).max())) + 2.0 * model.step
     cand = np.asarray(scene.all_tree.query_ball_point(c, r=r), dtype=np.int64)
     if len(cand) == 0:
         return _EMPTY, _EMPTY, np.zeros(0, bool)
-    dm, _ = mt.query(scene.all_points[cand], k=1, distance_upper_bound=2.0 * model.step)
+    # distances to the placed model, computed in the model frame (one tree per model)
+    q = (scene.all_points[cand] - T[:3, 3]) @ T[:3, :3]
+    dm, _ = _dense_tree(model).query(q, k=1, distance_upper_bound=2.0 * model.step)
     near = dm < np.inf
     cand, dm = cand[near], dm[near]
     explained = cand[dm < thr]
@@ -595,8 +605,10 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> _Check
     # a pose that shows only a sliver of the model is weak evidence however well it fits
     evidence = min(1.0, nvis / (0.5 * model.view_fraction * len(P)))
     rmse = float(np.sqrt(np.mean(d[sup] ** 2))) if sup.any() else 0.0
-    explained, loose, smooth = _ring(model, scene, P, thr)
-    chk = _Check(float(sup.mean()), float(viol.mean()), evidence, rmse, np.unique(nn[sup]),
+    explained, loose, smooth = _ring(model, scene, P, thr, T)
+    hit = np.zeros(len(scene.fine), dtype=bool)
+    hit[nn[sup]] = True
+    chk = _Check(float(sup.mean()), float(viol.mean()), evidence, rmse, np.flatnonzero(hit),
                  explained, loose, smooth)
     log.debug("verify: fitness %.3f violations %.3f clutter %.3f evidence %.3f -> %.3f",
               chk.fitness, chk.vfrac, chk.clutter(), evidence, chk.score())
@@ -754,6 +766,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     sel = _Selection(model, scene, params, limit)
     _icp_source(model)
     _dense_target(model)
+    _dense_tree(model)
     pool: list[_Candidate] = []
     refined: set[int] = set()      # ids of accepted candidates already given the fine ICP
     seen: list[np.ndarray] = []    # every pose refined so far

@@ -136,15 +136,31 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     R_s_all = align_to_x(Ns[ref_idx])
     # all (reference, neighbour) pairs within the model diameter in one call, grouped by reference
     pairs = cKDTree(S[ref_idx]).sparse_distance_matrix(tree, model.diameter, output_type="ndarray")
-    order = np.argsort(pairs["i"], kind="stable")
-    nb_all = pairs["j"][order].astype(np.int64)
+    # stable order by reference (a radix sort on 16-bit indices)
+    order = np.argsort(pairs["i"].astype(np.int16 if len(ref_idx) < 32768 else np.int64), kind="stable")
     counts = np.bincount(pairs["i"], minlength=len(ref_idx)).astype(np.int64)
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    out_R, out_t, out_v = [], [], []
+    # per-pair features of every pair at once, in float32 (bins of millimetres and degrees)
+    pi_all = pairs["i"][order].astype(np.int64)
+    nb_all = pairs["j"][order].astype(np.int64)
+    r_all = ref_idx[pi_all]
+    S32, N32 = S.astype(np.float32), Ns.astype(np.float32)
+    keep = nb_all != r_all
+    pi_all, nb_all, r_all = pi_all[keep], nb_all[keep], r_all[keep]
+    d_all = S32[nb_all] - S32[r_all]
+    key_all = _keys(d_all, N32[r_all], N32[nb_all], model.dist_step, model.angle_bins, model.signed)
     lut = _lookup(model)
     ucount = lut["count"]
-    cstart, ccount, cweight, ref_a, alpha32 = _capped(model, max_bucket)
     n_keys = len(ucount)
+    hit = key_all < n_keys
+    hit[hit] = ucount[key_all[hit]] > 0
+    pi_all, d_all, key_all = pi_all[hit], d_all[hit], key_all[hit]
+    rows12 = R_s_all[:, 1:3, :].astype(np.float32)
+    a_all = _alpha(rows12[pi_all], d_all)
+    del d_all
+    # the kept pairs of each reference: [kept_off[r], kept_off[r + 1])
+    kept_off = np.concatenate([[0], np.cumsum(np.bincount(pi_all, minlength=len(ref_idx)))])
+    out_R, out_t, out_v = [], [], []
+    cstart, ccount, cweight, ref_a, alpha32 = _capped(model, max_bucket)
     a_scale = np.float32(A / (2 * np.pi))
     stats_total = [0]
     start = 0
@@ -155,20 +171,8 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
         while stop < len(ref_idx) and tot + counts[stop] < max_pairs // 8 and (stop - start) < max_chunk:
             tot += counts[stop]
             stop += 1
-        loc = np.repeat(np.arange(stop - start), counts[start:stop])
-        nb = nb_all[offsets[start]:offsets[stop]]
-        r_glob = ref_idx[start:stop][loc]
-        keep = nb != r_glob
-        loc, nb, r_glob = loc[keep], nb[keep], r_glob[keep]
-        d = S[nb] - S[r_glob]
-        key = _keys(d, Ns[r_glob], Ns[nb], model.dist_step, model.angle_bins, model.signed)
-        # dense key table: direct lookup of the model bucket (no search)
-        inside = key < n_keys
-        loc, d, key = loc[inside], d[inside], key[inside]
-        c_all = ucount[key]
-        hit = c_all > 0
-        loc, d, pos = loc[hit], d[hit], key[hit]
-        a_s = _alpha(R_s_all[start:stop][:, 1:3, :][loc], d).astype(np.float32)
+        sl = slice(kept_off[start], kept_off[stop])
+        loc, pos, a_s = pi_all[sl] - start, key_all[sl], a_all[sl]
         cnt = ccount[pos]
         total = int(cnt.sum())
         stats_total[0] += total
