@@ -3,10 +3,11 @@
 Usage: .venv/bin/python bench/boxes.py [--scenes N] [--sxga M] [--seed S]
 
 Scenes come from bench/synth_pallet.py (exact ray casting, ToF-like noise). Both methods get the
-same depth image, intrinsics, T_base_camera and requested size. A detection is correct when its
-centre is within half the smallest face dimension of a ground-truth box of the requested size;
-recall counts required boxes (looked-at face >= 60 % visible); boxes of another size must not be
-reported. Yaw is compared modulo 180 deg (90 deg for square footprints).
+same depth image, intrinsics, T_base_camera and requested size. The project side is what
+`cellctl detect-boxes` runs: detect_boxes, then the support / height check (boxsupport). A
+detection is correct when its centre is within half the smallest face dimension of a
+ground-truth box of the requested size; recall counts required boxes (looked-at face >= 60 %
+visible); boxes of another size must not be reported. Yaw is compared modulo 180 deg (90 deg for square footprints).
 """
 from __future__ import annotations
 
@@ -25,6 +26,13 @@ import open3d as o3d  # noqa: E402
 import synth_pallet as sp  # noqa: E402
 from cellctl.frame import depth_to_points  # noqa: E402
 from cellctl.vision.boxes import BoxDetection, detect_boxes  # noqa: E402
+from cellctl.vision.boxsupport import verify_support  # noqa: E402
+
+
+def project_detect(depth, intr, box_size, *, T_base_camera):
+    """What `cellctl detect-boxes` runs: the detector, then the support / height check."""
+    dets = detect_boxes(depth, intr, box_size, T_base_camera=T_base_camera)
+    return verify_support(dets, depth, intr, T_base_camera=T_base_camera, box_size=box_size).kept
 
 
 def baseline_detect(depth, intr, box_size, *, T_base_camera):
@@ -135,10 +143,10 @@ def main(argv=None):
     load0 = os.getloadavg()
     # warm-up (imports, first-call costs) outside the timings
     warm = sp.make_scene(np.random.default_rng(999), kind="stack")
-    detect_boxes(warm.depth, warm.intr, warm.box_size, T_base_camera=warm.T_base_camera)
+    project_detect(warm.depth, warm.intr, warm.box_size, T_base_camera=warm.T_base_camera)
     for k, (kind, view, cam) in enumerate(plan):
         sc = sp.make_scene(rng, kind=kind, view=view, camera=cam)
-        for name, fn in (("project", detect_boxes), ("baseline", baseline_detect)):
+        for name, fn in (("project", project_detect), ("baseline", baseline_detect)):
             t0, c0 = time.perf_counter(), time.process_time()
             dets = fn(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
             times[name][cam].append((time.perf_counter() - t0) * 1e3)

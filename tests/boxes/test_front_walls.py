@@ -1,0 +1,68 @@
+"""Front (mobile-manipulator) views of pallet stacks: which face a wall shows, wrong-size cartons on top."""
+import math
+
+import numpy as np
+import pytest
+
+from cellctl.vision.boxes import detect_boxes
+
+
+def _match(dets, scene):
+    """Required boxes found (centre within half the smallest face side), detections on no
+    requested box, and the yaw error (deg, modulo 180) of each match."""
+    L, W, H = scene.box_size
+    thr = 0.5 * min(W, H)
+    required = [g for g in scene.boxes if g.requested and g.visible >= 0.6]
+    found, yaw, false = 0, [], 0
+    for d in dets:
+        near = [g for g in scene.boxes if np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < thr]
+        if not near or not any(g.requested for g in near):
+            false += 1
+            continue
+        g = min(near, key=lambda g: np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
+        if not g.requested:
+            false += 1
+            continue
+        a = math.degrees(math.atan2(d.T[1, 0], d.T[0, 0]) - math.atan2(g.T[1, 0], g.T[0, 0]))
+        yaw.append(abs((a + 90) % 180 - 90))
+    for g in required:
+        if any(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < thr for d in dets):
+            found += 1
+    return len(required), found, false, yaw
+
+
+@pytest.fixture(scope="module")
+def wrong_top(synth):
+    # a front view of a stack whose top layer holds cartons of other sizes (same face height)
+    return synth.make_scene(np.random.default_rng(200), kind="wrong", view="front")
+
+
+def test_boxes_below_wrong_size_cartons_are_found_and_the_wrong_ones_refused(wrong_top):
+    sc = wrong_top
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    req, found, false, yaw = _match(dets, sc)
+    assert req >= 3
+    # the row below a wrong-size face is not refused with it; the wrong-size cartons (their top,
+    # seen behind the face, is no whole number of box depths) are not reported
+    assert found == req
+    assert false == 0
+    assert max(yaw) < 2.0
+
+
+@pytest.fixture(scope="module")
+def interlocked_wall(synth):
+    # a front view of an interlocked stack: the upper row shows width faces, 4 x 0.4 m = 3 x 0.6 m
+    return synth.make_scene(np.random.default_rng(201), kind="stray", view="front")
+
+
+def test_wall_row_orientation_from_the_depth_profile(interlocked_wall):
+    sc = interlocked_wall
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    req, found, false, yaw = _match(dets, sc)
+    assert req >= 6
+    assert found == req and false == 0
+    # every face in its true orientation (a row of the other face kind gives 90 deg errors)
+    assert max(yaw) < 2.0
+    for d in dets:
+        g = min(sc.boxes, key=lambda g: np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
+        assert np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.01
