@@ -1,0 +1,21 @@
+"""Overhead views of partial top layers: lower-layer tops seen only between the boxes standing on them."""
+import numpy as np
+
+from cellctl.vision.boxes import detect_boxes
+
+
+def test_square_cartons_between_upper_boxes_bounded_by_their_feet(synth):
+    # square cartons; the top layer is partial, and some lower tops are fixed only by the feet of
+    # the upper boxes on the sides the camera sees
+    sc = synth.make_scene(np.random.default_rng(207), kind="partial", view="top", size=(0.3, 0.3, 0.2))
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    required = [g for g in sc.boxes if g.requested and g.visible >= 0.6]
+    assert len(required) >= 8
+    errs = []
+    for g in required:
+        e = min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for d in dets)
+        errs.append(e)
+    assert max(errs) < 0.02, np.round(errs, 4)
+    # nothing else reported: every detection is on a box
+    for d in dets:
+        assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for g in sc.boxes) < 0.02
