@@ -16,7 +16,7 @@ from cellctl.frame import Intrinsics
 from cellctl.geometry import T_to_json, inv_T, rotation_angle
 
 from .dataset import Dataset, DatasetError, read_images
-from .intrinsics import calibrate_intrinsics
+from .intrinsics import MIN_VIEWS_K3, calibrate_intrinsics
 from .refine import RefineResult, refine_handeye
 from .targets import BoardObservation, Detector, QualityLimits, drop_outlier_corners, observe, resolve_dictionary
 
@@ -293,7 +293,7 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
         ref = refine_handeye([o.detection.object_points for o in obs], [o.detection.image_points for o in obs],
                              [dataset.samples[i].T_base_tool for i in idx], mode, X0, Y0, intr,
                              refine_intrinsics=refine_intrinsics, robot_sigma_mm=robot_sigma_mm,
-                             robot_sigma_deg=robot_sigma_deg)
+                             robot_sigma_deg=robot_sigma_deg, fixed_intrinsics=_fixed_intrinsics(len(obs)))
         med = float(np.median(ref.per_sample_rms_px))
         bad = [k for k, e in enumerate(ref.per_sample_rms_px) if e > max(4 * med, 2 * limits.max_reprojection_px)]
         if _round == 0 and bad and len(good) - len(bad) >= min_samples:
@@ -348,6 +348,12 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
                          residuals, per_sample, unc, len(good), rejected, spec.to_dict(), cred)
 
 
+def _fixed_intrinsics(n_views: int) -> tuple[int, ...]:
+    """Intrinsics held in the joint refinement: k3 with fewer views than the intrinsic calibration
+    needs to fit it (the same model order as calibrate_intrinsics)."""
+    return (8,) if n_views < MIN_VIEWS_K3 else ()
+
+
 def _uncertainty(ref: RefineResult) -> dict:
     rx, tx = ref.sigma_X()
     ry, ty = ref.sigma_Y()
@@ -369,7 +375,7 @@ def _bootstrap(ref: RefineResult, good, T_bt, mode, intr, refine_intrinsics, n: 
         obs = [good[k][1] for k in pick]
         r = refine_handeye([o.detection.object_points for o in obs], [o.detection.image_points for o in obs],
                            [T_bt[k] for k in pick], mode, ref.X, ref.Y, intr, refine_intrinsics=refine_intrinsics,
-                           robot_sigma_mm=sig_mm, robot_sigma_deg=sig_deg)
+                           robot_sigma_mm=sig_mm, robot_sigma_deg=sig_deg, fixed_intrinsics=_fixed_intrinsics(m))
         dr.append(Rotation.from_matrix(r.X[:3, :3] @ ref.X[:3, :3].T).as_rotvec())
         dt.append(r.X[:3, 3] - ref.X[:3, 3])
     dr, dt = np.degrees(np.array(dr)), 1000 * np.array(dt)

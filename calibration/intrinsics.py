@@ -8,6 +8,8 @@ from cellctl.frame import Intrinsics
 
 from .targets import Detection
 
+MIN_VIEWS_K3 = 15          # fewer views: k3 held at 0 (too little of the image's edge seen to fit it)
+
 
 def calibrate_intrinsics(detections: list[Detection], image_size: tuple[int, int], *,
                          min_corners: int = 8) -> tuple[Intrinsics, float]:
@@ -25,7 +27,7 @@ def calibrate_intrinsics(detections: list[Detection], image_size: tuple[int, int
     w, h = int(image_size[0]), int(image_size[1])
     K0 = cv2.initCameraMatrix2D(obj, img, (w, h), 1.0)
     flags = cv2.CALIB_USE_INTRINSIC_GUESS
-    if len(views) < 15:
+    if len(views) < MIN_VIEWS_K3:
         flags |= cv2.CALIB_FIX_K3
     rms, K, D, _r, _t = cv2.calibrateCamera(obj, img, (w, h), K0, np.zeros(5), flags=flags,
                                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))

@@ -55,7 +55,7 @@ class ChainModel:
 
     def __init__(self, object_points, image_points, T_base_tool, mode: str, X0: np.ndarray, Y0: np.ndarray,
                  intr: Intrinsics, *, refine_intrinsics: bool = False, robot_sigma_mm: float = 0.1,
-                 robot_sigma_deg: float = 0.01):
+                 robot_sigma_deg: float = 0.01, fixed_intrinsics: tuple[int, ...] = ()):
         n = self.n = len(T_base_tool)
         self.P = np.concatenate([np.asarray(o, float) for o in object_points])
         self.uv = np.concatenate([np.asarray(u, float) for u in image_points])
@@ -67,7 +67,8 @@ class ChainModel:
         self.k0 = intr_vector(intr)
         k0 = self.k0
         self.k_scale = np.array([k0[0], k0[1], k0[0], k0[1], 1, 1, 1, 1, 1], dtype=float) * np.array([1e-3] * 4 + [1] * 5)
-        self.nk = 9 if refine_intrinsics else 0
+        self.k_free = np.array([j for j in range(9) if j not in fixed_intrinsics] if refine_intrinsics else [], int)
+        self.nk = len(self.k_free)
         self.o_rob = 12 + self.nk
         sr, st = np.radians(robot_sigma_deg), robot_sigma_mm / 1000.0
         self.prior_scale = np.tile(np.r_[[sr] * 3, [st] * 3], n)
@@ -79,7 +80,8 @@ class ChainModel:
         """(X, Y, intrinsics vector, robot corrections n x 6 [rad, m]) of a parameter vector."""
         X = _apply(self.X0, p[0:6])
         Y = _apply(self.Y0, p[6:12])
-        k = self.k0 + (p[12:12 + self.nk] * self.k_scale if self.nk else 0.0)
+        k = self.k0.copy()
+        k[self.k_free] += p[12:12 + self.nk] * self.k_scale[self.k_free]
         d = p[self.o_rob:].reshape(self.n, 6) * self.prior_scale.reshape(self.n, 6)
         return X, Y, k, d
 
@@ -145,7 +147,8 @@ class RefineResult:
 def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarray], T_base_tool: list[np.ndarray],
                    mode: str, X0: np.ndarray, Y0: np.ndarray, intr: Intrinsics, *, refine_intrinsics: bool = False,
                    robot_sigma_mm: float = 0.1, robot_sigma_deg: float = 0.01,
-                   pixel_sigma: float | None = None, huber: float = 2.5) -> RefineResult:
+                   pixel_sigma: float | None = None, huber: float = 2.5,
+                   fixed_intrinsics: tuple[int, ...] = ()) -> RefineResult:
     """Refine X and Y (and optionally the intrinsics) by minimising all corner reprojection errors.
 
     object_points[i]: N_i x 3 board corners (m); image_points[i]: N_i x 2 observed pixels;
@@ -153,11 +156,12 @@ def refine_handeye(object_points: list[np.ndarray], image_points: list[np.ndarra
     X0, Y0: initial guesses. Each sample also gets a small correction of its robot pose, held to
     robot_sigma_mm / robot_sigma_deg (1 sigma per axis) by a prior, so robot pose errors are not
     forced into X and Y. pixel_sigma: corner noise in px (estimated from the data when None).
-    huber: Huber threshold in sigmas.
+    huber: Huber threshold in sigmas. fixed_intrinsics: indices into [fx, fy, cx, cy, k1, k2, p1,
+    p2, k3] held at their given values when the intrinsics are refined (e.g. (8,): k3).
     """
     mdl = ChainModel(object_points, image_points, T_base_tool, mode, X0, Y0, intr,
                      refine_intrinsics=refine_intrinsics, robot_sigma_mm=robot_sigma_mm,
-                     robot_sigma_deg=robot_sigma_deg)
+                     robot_sigma_deg=robot_sigma_deg, fixed_intrinsics=fixed_intrinsics)
     n, o_rob, idx, rows = mdl.n, mdl.o_rob, mdl.idx, mdl.rows
     reproj, residuals, jac, unpack = mdl.reproj, mdl.residuals, mdl.jac, mdl.unpack
 

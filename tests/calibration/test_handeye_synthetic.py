@@ -34,6 +34,9 @@ def test_eye_to_hand_with_intrinsics_from_images(eth_dataset):
     rot, tr = transform_error(he.X, truth.X)
     assert rot < 0.1 and tr < 0.8, (rot, tr)
     assert abs(he.intrinsics.fx - SMALL_INTR.fx) / SMALL_INTR.fx < 0.005
+    # 14 views: k3 held at 0 by the intrinsic calibration and by the joint refinement alike (a
+    # free k3 from few views ran to -2.7 on an 8-view set and went into the stored intrinsics)
+    assert he.samples_used < 15 and he.intrinsics.dist[4] == 0.0
 
 
 def _projected_trials(mode, trials, pixel_noise, robot_mm):
