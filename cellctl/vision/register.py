@@ -1217,8 +1217,11 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
 
         steps = [(inlier_frac(step_T(5.0 * k), c_pts), k) for k in range(72)]
         steps.sort(key=lambda t: (-round(t[0], 4), t[1]))
+        # at least the 6 best distinct steps, up to 12 while they score within 85 % of the best
         picked: list = []
         for f0, k in steps:
+            if len(picked) >= 6 and f0 < 0.85 * steps[0][0]:
+                break
             if all(min(abs(k - j), 72 - abs(k - j)) > 2 for _, j in picked):
                 picked.append((f0, k))
             if len(picked) >= 12:
