@@ -9,7 +9,10 @@ CAD-like part, LM-O models and the Stanford bunny. Methods, run in the same proc
   cv-ppf     OpenCV ppf_match_3d detector + ICP, its top-K poses with K = true instance count (an oracle)
 An instance is correct when its pose is within the strict (2 deg, 1% of diameter) or loose
 (5 deg, 5% of diameter) tolerance of an unmatched ground-truth instance; recall counts instances
-at least 50% visible. Run: .venv/bin/python bench/recognize.py [--quick] [--out docs/recognition_bench.md]
+at least 50% visible. Timed (wall and CPU): one ``recognize`` call per scene, i.e. scene sampling,
+normals, support planes, voting, refinement and verification; the model's preparation
+(``prepare_model(...).warm()``) is done once per model, as for a user running many scenes, and not
+timed. ``--heldout``: scenes never used for tuning. Run: .venv/bin/python bench/recognize.py [--quick] [--out docs/recognition_bench.md]
 """
 from __future__ import annotations
 
@@ -154,7 +157,7 @@ def milk_cases(n, rng):
 
     m = read_cloud(SHARED / "pcl/milk.pcd")
     s = read_cloud(SHARED / "pcl/milk_cartoon_all_small_clorox.pcd")
-    model = rec.prepare_model(m.points)
+    model = rec.prepare_model(m.points).warm()   # per-model work, once, not timed
     for i in range(n):
         T = np.eye(4)
         if i:
@@ -169,7 +172,7 @@ def bin_cases(name, mesh, counts, seeds, shape=(480, 640), fx=572.4):
     from cellctl.vision import recognize as rec
     from cellctl.vision.recognize_synth import random_bin
 
-    model = rec.prepare_model(mesh=mesh)
+    model = rec.prepare_model(mesh=mesh).warm()   # per-model work, once, not timed
     for n, seed in zip(counts, seeds):
         sc = random_bin(mesh, n, seed=seed, spread=0.65, noise=0.0008, shape=shape, fx=fx)
         vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)

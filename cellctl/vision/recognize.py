@@ -93,6 +93,21 @@ class PreparedModel:
             self._cache[key] = ppf.build_model(self.points, self.normals, dist_step=self.step, signed=signed)
         return self._cache[key]
 
+    def warm(self, signed: bool | None = None) -> PreparedModel:
+        """Build every per-model structure ``recognize`` uses (the PPF table with its bucket
+        index, the ICP and verification clouds and trees, the model axes and minimal box) now,
+        so that each ``recognize`` call does scene work only. ``signed``: the table variant
+        (None: signed for a mesh model, i.e. a scene with a known camera centre)."""
+        signed = self.oriented if signed is None else bool(signed)
+        ppf.prepare_votes(self.ppf_table(signed=signed))
+        _icp_source(self)
+        _dense_target(self)
+        _dense_tree(self)
+        _model_axes(self)
+        if self.oriented:
+            _model_box(self)
+        return self
+
 
 def _o3d():
     import open3d as o3d
@@ -546,7 +561,13 @@ def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> n
     if len(near) < 20:
         return T
     near = np.sort(np.asarray(near, dtype=np.int64))
-    near = near[:: max(1, len(near) // 3000)]
+    # only scene points that can become correspondences (within two ICP distances of the model)
+    dm, _ = _dense_tree(model).query((scene.fine[near] - T[:3, 3]) @ T[:3, :3], k=1,
+                                     distance_upper_bound=1.0 * model.step)
+    near = near[dm < np.inf]
+    if len(near) < 20:
+        return T
+    near = near[:: max(1, len(near) // 2000)]
     mp, mn = _dense_target(model)
     if scene.viewpoint is not None:
         # back faces cannot be seen: scene points must not be pulled onto them

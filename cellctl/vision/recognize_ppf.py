@@ -223,6 +223,12 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     return np.concatenate(out_R), np.concatenate(out_t), np.concatenate(out_v)
 
 
+def prepare_votes(model: PPFModel, max_bucket: int = 30) -> PPFModel:
+    """Build the bucket index ``vote`` uses for ``model`` (done on the first vote otherwise)."""
+    _capped(model, max_bucket)
+    return model
+
+
 def _lookup(model: PPFModel) -> dict:
     """Dense bucket table of a PPF model (start and count per key) and per-entry vote codes,
     built once per model."""
