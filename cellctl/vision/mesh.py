@@ -67,7 +67,9 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None, *, method
             if np.mean(np.sum((P - P.mean(0)) * n, axis=1) < 0) > 0.5:
                 pcd.normals = o3d.utility.Vector3dVector(-n)
     if method == "poisson":
-        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(depth))
+        # one solver thread: the multi-threaded solver sums in a varying order, so the same
+        # cloud gave slightly different meshes from run to run
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(depth), n_threads=1)
         dens = np.asarray(dens)
         if len(dens) and density_quantile > 0:
             mesh.remove_vertices_by_mask(dens < np.quantile(dens, density_quantile))

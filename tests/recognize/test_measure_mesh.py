@@ -99,3 +99,14 @@ def test_mesh_cli_real_bunny(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["triangles"] > 500 and out.stat().st_size > 10000
     assert main(["mesh", str(src), "--out", str(tmp_path / "x.step")]) == 2
+
+
+def test_poisson_is_deterministic():
+    """The same cloud gives the same mesh in every run (audit: triangle counts varied run to run)."""
+    P, N = _sphere(8000, seed=3)
+    P = P + np.random.default_rng(4).normal(0, 0.0005, P.shape)
+    a = reconstruct(P, N, method="poisson", depth=7)
+    b = reconstruct(P, N, method="poisson", depth=7)
+    assert len(a.triangles) == len(b.triangles)
+    assert np.array_equal(np.asarray(a.vertices), np.asarray(b.vertices))
+    assert np.array_equal(np.asarray(a.triangles), np.asarray(b.triangles))
