@@ -36,6 +36,16 @@ from cellctl.calibration.targets import BoardObservation, Detection, board_pose
 from cellctl.frame import Intrinsics
 
 
+def _projected_board_poses(samples, intr: Intrinsics) -> list[BoardObservation]:
+    """Board pose by PnP of every (object points, image points, robot pose) sample."""
+    obs = []
+    for P, uv, _T in samples:
+        det = Detection(np.arange(len(P)), uv, P)
+        T, rms = board_pose(det, intr)
+        obs.append(BoardObservation(det, T, rms, 0.0))
+    return obs
+
+
 def solve_projected(mode: str, n: int, seed: int, intr: Intrinsics, args) -> tuple[dict, dict, int, int]:
     """The same solvers on projected corners (no rendering): (errors per method, uncertainty,
     samples, partial views). Initial guess for the refinement as in calibrate_handeye (the OpenCV
@@ -43,11 +53,7 @@ def solve_projected(mode: str, n: int, seed: int, intr: Intrinsics, args) -> tup
     truth, samples = projected_observations(mode, n=n, seed=seed, intr=intr, pixel_noise=args.projected,
                                             robot_noise_mm=args.robot_noise_mm, robot_noise_deg=args.robot_noise_deg,
                                             partial_views=args.partial_views)
-    obs = []
-    for P, uv, _T in samples:
-        det = Detection(np.arange(len(P)), uv, P)
-        T, rms = board_pose(det, intr)
-        obs.append(BoardObservation(det, T, rms, 0.0))
+    obs = _projected_board_poses(samples, intr)
     M = [motion(T, mode) for _P, _uv, T in samples]
     sols = solve_opencv(M, [o.T_cam_target for o in obs])
     init = min(sols, key=lambda m: float(np.sqrt(np.mean(reprojection_rms(*sols[m], M, obs, intr) ** 2))))
@@ -58,15 +64,6 @@ def solve_projected(mode: str, n: int, seed: int, intr: Intrinsics, args) -> tup
     errs["refined"] = transform_error(ref.X, truth.X)
     _r, t = ref.sigma_X()
     return errs, {"translation_mm_total": float(np.linalg.norm(t))}, len(samples), len(truth.partial)
-
-
-def _projected_board_poses(samples, intr):
-    obs = []
-    for P, uv, _T in samples:
-        det = Detection(np.arange(len(P)), uv, P)
-        T, rms = board_pose(det, intr)
-        obs.append(BoardObservation(det, T, rms, 0.0))
-    return obs
 
 
 def monte_carlo(args, intr: Intrinsics) -> int:
