@@ -7,6 +7,7 @@ CAD-like part, LM-O models and the Stanford bunny. Methods, run in the same proc
   ours+fpfh  the same with FPFH/geometric-consistency hypotheses added
   ransac     Open3D FPFH + RANSAC + ICP, repeated with removal of the found instance's points
   cv-ppf     OpenCV ppf_match_3d detector + ICP, its top-K poses with K = true instance count (an oracle)
+  base       a previous revision of recognize.py given by --baseline FILE (same scenes, same process)
 An instance is correct when its pose is within the strict (2 deg, 1% of diameter) or loose
 (5 deg, 5% of diameter) tolerance of an unmatched ground-truth instance; recall counts instances
 at least 50% visible. Timed (wall and CPU): one ``recognize`` call per scene, i.e. scene sampling,
@@ -75,8 +76,9 @@ def match(found, truth, centre, diam, visible):
 
 
 # ---------------------------------------------------------------- methods
-def run_ours(model, pts, vp, methods=("ppf",), max_instances=15):
-    from cellctl.vision import recognize as rec
+def run_ours(model, pts, vp, methods=("ppf",), max_instances=15, rec=None):
+    if rec is None:
+        from cellctl.vision import recognize as rec
 
     params = rec.RecognitionParams(methods=methods, max_instances=max_instances)
     t = time.perf_counter()
@@ -185,11 +187,22 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="ours,ransac,cv-ppf", help="comma list: ours, ours+fpfh, ransac, cv-ppf")
     ap.add_argument("--sets", default="milk,cad,duck,driller,bunny", help="comma list of scene sets")
     ap.add_argument("--out", default=None, help="write the markdown table here too")
+    ap.add_argument("--baseline", default=None, metavar="FILE",
+                    help="a previous revision of cellctl/vision/recognize.py (e.g. from `git show REV:...`), "
+                         "run as method 'base' on the same scenes in this process")
     ap.add_argument("--heldout", action="store_true",
                     help="held-out scenes (not used for tuning): bins of 4/7/10/12 parts from seeds 1000-1033, "
                          "milk under other random transforms")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    base_rec = None
+    if args.baseline:
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("recognize_baseline", args.baseline)
+        base_rec = importlib.util.module_from_spec(spec)
+        sys.modules["recognize_baseline"] = base_rec
+        spec.loader.exec_module(base_rec)
     o3d = _o3d()
     o3d.utility.set_max_threads(2)
     from cellctl.vision.io import read_mesh
@@ -225,6 +238,10 @@ def main(argv=None) -> int:
                 c0 = time.process_time()
                 if m == "ours":
                     found, dt = run_ours(model, pts, vp)
+                elif m == "base":
+                    if base_rec is None:
+                        raise SystemExit("method 'base' needs --baseline FILE")
+                    found, dt = run_ours(model, pts, vp, rec=base_rec)
                 elif m == "ours+fpfh":
                     found, dt = run_ours(model, pts, vp, methods=("ppf", "fpfh"))
                 elif m == "ransac":
@@ -268,8 +285,11 @@ def main(argv=None) -> int:
         if m != "ours" and "ours" in methods:
             t_o = [r[9] for r in rows if r[1] == "ours"]
             t_m = [r[9] for r in rows if r[1] == m]
+            c_o = [r[10] for r in rows if r[1] == "ours"]
+            c_m = [r[10] for r in rows if r[1] == m]
             lines.append(f"\nmedian time ours / {m} per set: "
-                         + ", ".join(f"{a / b:.2f}" for a, b in zip(t_o, t_m)))
+                         + ", ".join(f"{a / b:.2f}" for a, b in zip(t_o, t_m))
+                         + "; median CPU ours / " + m + ": " + ", ".join(f"{a / b:.2f}" for a, b in zip(c_o, c_m)))
     la = os.getloadavg()
     lines.append(f"\nload average at the end: {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (2 cores shared)")
     table = "\n".join(lines)
