@@ -105,6 +105,9 @@ class _View:
         zm = cv2.medianBlur(z, 3)
         zm[~self.valid] = 0
         self.zm = zm
+        # thin seams: a gap of a few mm between touching cartons is a line of single pixels
+        # that see deep into it; the median removes it, the raw depth keeps it
+        self.thin = self.valid & (zm > 0) & ((z - zm) > np.maximum(0.015, 4 * _sigma(zm)))
         self.P = cv2.merge([self.rx * z, self.ry * z, z])
         # smoothed depth by normalised box filter, then normals from central differences
         k = 5 if self.w <= 800 else 7
@@ -310,7 +313,7 @@ class _Raster:
 
     ON, FREE, OCC, UNK, OUT = 1, 2, 3, 0, 4
 
-    def __init__(self, view: _View, o, e1, e2, n, s_rng, t_rng, g, tol_fn, unknown_free=False):
+    def __init__(self, view: _View, o, e1, e2, n, s_rng, t_rng, g, tol_fn, unknown_free=False, thin=False):
         self.o, self.e1, self.e2, self.n, self.g = o, e1, e2, n, g
         self.s0, self.t0 = s_rng[0], t_rng[0]
         nx = max(1, int(math.ceil((s_rng[1] - s_rng[0]) / g)))
@@ -321,7 +324,11 @@ class _Raster:
         S, Tt = np.meshgrid(s, t)
         X = o + S.reshape(-1, 1) * e1 + Tt.reshape(-1, 1) * e2
         u, v, ok = view.project(X)
-        zmeas = np.where(ok, view.zm[v, u], 0)
+        zm = view.zm[v, u]
+        if thin:
+            # thin seams (single pixels seeing into a gap of a few mm) count as seen gaps
+            zm = np.where(view.thin[v, u], view.z[v, u], zm)
+        zmeas = np.where(ok, zm, 0)
         Z = X[:, 2]
         tol = tol_fn(Z)
         good = ok & (zmeas > 0)
@@ -1558,7 +1565,8 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     ncell = (s_rng[1] - s_rng[0]) * (t_rng[1] - t_rng[0]) / (g * g)
     if ncell > 300000:
         g = g * math.sqrt(ncell / 300000)
-    R = _Raster(view, o_pt, e1, e2, n, s_rng, t_rng, g, tol_fn, o.get("_unknown_free", False))
+    R = _Raster(view, o_pt, e1, e2, n, s_rng, t_rng, g, tol_fn, o.get("_unknown_free", False),
+                thin=(kind == "top"))
     # nominal faces, and faces a little smaller (real cartons: rounded edges, blurred depth edges)
     options = []
     for fi, (a, b, tag) in _enum_faces(faces):

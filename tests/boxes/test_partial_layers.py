@@ -19,3 +19,17 @@ def test_square_cartons_between_upper_boxes_bounded_by_their_feet(synth):
     # nothing else reported: every detection is on a box
     for d in dets:
         assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for g in sc.boxes) < 0.02
+
+
+def test_thin_seams_split_two_to_one_cartons(synth):
+    # 0.4 x 0.2 cartons, interlocked: two of them side by side have the outline of two turned
+    # ones; only the 0-8 mm seams (single pixels seeing into the gap) tell the tilings apart
+    sc = synth.make_scene(np.random.default_rng(307), kind="interlock", view="top", size=(0.4, 0.2, 0.2))
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    required = [g for g in sc.boxes if g.requested and g.visible >= 0.6]
+    assert len(required) >= 8
+    for g in required:
+        assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for d in dets) < 0.01
+    # no face laid across two cartons (those lie 0.1 m off any box centre)
+    for d in dets:
+        assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for g in sc.boxes) < 0.01
