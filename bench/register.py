@@ -224,17 +224,21 @@ def main(argv=None) -> int:
     import os
 
     print(f"\nload average {' / '.join(f'{x:.1f}' for x in os.getloadavg())}")
-    for label, grp in (("real", "real"), ("synthetic", "synth")):
-        sel = [r for r in rows if r["group"] == grp]
+    for label, grp in (("real", "real"), ("synthetic", "synth"), ("all", None)):
+        sel = [r for r in rows if grp is None or r["group"] == grp]
         if sel:
             co, cb = pct([r["cpu"] for r in sel], 50), pct([r["cpu_base"] for r in sel], 50)
             print(f"CPU time (all threads) p50, {label}: ours {co:.2f} s, tutorial {cb:.2f} s, ratio {co / cb:.2f}")
     print("\nsuccess: rotation < 2 deg and translation < 1% of the diameter, up to the part's symmetry "
           "(pin: axis; flange: 90 deg); 'strict' ignores the symmetry")
+    print("\ntime ratio = median of our times / median of the tutorial's times on the same cases; "
+          "per-case = median over the cases of (our time / the tutorial's time)")
     print("\n| set | cases | ours success (strict) | tutorial success (strict) | ours rot p50/p95 deg | ours trans p50/p95 mm |"
-          " tutorial rot p50/p95 | tutorial trans p50/p95 | ours time p50 s | tutorial time p50 s | time ratio |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    groups = [("real", lambda r: r["group"] == "real"), ("synthetic", lambda r: r["group"] == "synth")]
+          " tutorial rot p50/p95 | tutorial trans p50/p95 | ours time p50 s | tutorial time p50 s | time ratio |"
+          " per-case ratio p50 |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    groups = [("real", lambda r: r["group"] == "real"), ("synthetic", lambda r: r["group"] == "synth"),
+              ("all", lambda r: True)]
     for sg in sorted({r["sigma"] for r in rows if r["sigma"] is not None}):
         groups.append((f"synthetic sigma {sg:g} mm", lambda r, sg=sg: r["sigma"] == sg))
     for label, f in groups:
@@ -247,7 +251,8 @@ def main(argv=None) -> int:
               f" {b[:, 2].mean() * 100:.0f}% ({b[:, 4].mean() * 100:.0f}%) |"
               f" {pct(o[:, 0], 50):.3f} / {pct(o[:, 0], 95):.3f} | {pct(o[:, 1], 50) * 1000:.3f} / {pct(o[:, 1], 95) * 1000:.3f} |"
               f" {pct(b[:, 0], 50):.3f} / {pct(b[:, 0], 95):.3f} | {pct(b[:, 1], 50) * 1000:.3f} / {pct(b[:, 1], 95) * 1000:.3f} |"
-              f" {pct(o[:, 3], 50):.2f} | {pct(b[:, 3], 50):.2f} | {pct(o[:, 3], 50) / pct(b[:, 3], 50):.2f} |")
+              f" {pct(o[:, 3], 50):.2f} | {pct(b[:, 3], 50):.2f} | {pct(o[:, 3], 50) / pct(b[:, 3], 50):.2f} |"
+              f" {pct(o[:, 3] / b[:, 3], 50):.2f} |")
     return 0
 
 

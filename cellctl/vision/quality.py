@@ -8,6 +8,7 @@ Public API (stable):
 - ``max_view_fraction(points, *, views=26) -> float``
 - ``ambiguous(best, alternatives, *, ratio=0.97, min_angle_deg=5, min_distance=...) -> (bool, n)``
 - ``slide_ratio(model, scene, T_scene_model, distance, shift) -> float``
+- ``free_space_violation(model_points, model_normals, scene, T_scene_model, margin, *, pixel, viewpoint) -> float``
 - ``assess(model, scene, T_scene_model, distance, *, candidates=(), model_is_complete=True) -> dict``
 
 Distances in metres.
@@ -171,6 +172,49 @@ def slide_ratio(model, scene, T_scene_model, distance: float, shift: float) -> f
     ds, _ = tree.query((q[None] + shifts[:, None]).reshape(-1, 3), distance_upper_bound=distance, workers=2)
     counts = np.isfinite(ds).reshape(len(shifts), len(q)).sum(1)
     return float(counts.max()) / float(ok.sum())
+
+
+def free_space_violation(model_points, model_normals, scene, T_scene_model, margin: float, *,
+                         pixel: float, viewpoint=(0.0, 0.0, 0.0)) -> float:
+    """For a scene seen by one camera at ``viewpoint`` (metres, scene frame): of the model points
+    facing the camera at the pose, the fraction lying more than ``margin`` metres in front of the
+    nearest surface the camera saw in their direction (depth map of the scene, ``pixel`` metres
+    per pixel at the scene's median depth). A located part has almost none; a pose on clutter
+    that lets the model stick out over the table or background has many (the camera saw through
+    it). Directions without scene points do not count. 0 when no model point faces the camera."""
+    P = points_of(model_points)
+    N = np.asarray(model_normals, dtype=float)
+    S = points_of(scene)
+    vp = np.asarray(viewpoint, dtype=float)
+    T = np.asarray(T_scene_model, dtype=float)
+    q = P @ T[:3, :3].T + T[:3, 3]
+    facing = np.sum((N @ T[:3, :3].T) * (vp - q), axis=1) > 0.0
+    q = q[facing] - vp
+    q = q[q[:, 2] > 1e-6]
+    a = S - vp
+    a = a[a[:, 2] > 1e-6]
+    if len(q) == 0 or len(a) < 10:
+        return 0.0
+    pix = float(pixel) / float(np.median(a[:, 2]))
+    # only the scene directions the model covers matter (all depths: occluders included)
+    uq = q[:, :2] / q[:, 2:3]
+    ua = a[:, :2] / a[:, 2:3]
+    lo, hi = uq.min(0) - 2 * pix, uq.max(0) + 2 * pix
+    a = a[np.all((ua >= lo) & (ua <= hi), axis=1)]
+    if len(a) == 0:
+        return 0.0
+    k = np.floor(a[:, :2] / a[:, 2:3] / pix).astype(np.int64)
+    lin = k[:, 0] * 1_000_003 + k[:, 1]
+    order = np.lexsort((a[:, 2], lin))
+    u, first = np.unique(lin[order], return_index=True)
+    zmin = a[order][first, 2]
+    k = np.floor(q[:, :2] / q[:, 2:3] / pix).astype(np.int64)
+    lin = k[:, 0] * 1_000_003 + k[:, 1]
+    j = np.clip(np.searchsorted(u, lin), 0, len(u) - 1)
+    seen = u[j] == lin
+    if not seen.any():
+        return 0.0
+    return float(np.sum(seen & (q[:, 2] < zmin[j] - margin))) / float(seen.sum())
 
 
 # a pose whose fitness survives a slide of 10 % of the model diameter this well is not located

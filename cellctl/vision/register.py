@@ -606,7 +606,10 @@ class LocateOptions:
     (1 = full resolution; only crops of more than 8000 points are thinned); ppf_hypotheses: for a
     complete model, that many point-pair-feature voting poses (``coarse_ppf``, every
     ``ppf_ref_step``-th scene point votes) join the hypotheses, and then only
-    ``hypotheses_with_ppf`` whole-scene RANSAC runs and ``clusters_with_ppf`` cluster runs are made."""
+    ``hypotheses_with_ppf`` whole-scene RANSAC runs and ``clusters_with_ppf`` cluster runs are made;
+    confirm_fitness: early confirmation of a pose by two agreeing hypothesis sources (see the
+    pipeline notes; 0 = off); free_space_scale: free-space violation share that brings the
+    confidence of a complete model in a camera view to 0 (0 = no free-space factor)."""
 
     voxel: float | None = None
     voxel_divisor: float = 25.0
@@ -634,6 +637,7 @@ class LocateOptions:
     final_normals: str = "fine_model"
     clusters: int = 8
     confirm_fitness: float = 0.5
+    free_space_scale: float = 0.25
     retry_below: float = 0.35
     retry_divisor: float | None = 40.0
     icp_method: str = "point_to_plane"
@@ -757,12 +761,42 @@ def locate(model, scene, *, model_has_normals: bool | None = None, model_feature
     vision.models or a scan) in ``scene`` (PointCloud / N x 3, metres); see ``locate_once``.
     When the confidence stays below ``options.retry_below``, the search is repeated once with the
     finer coarse voxel D / ``options.retry_divisor`` (small overlaps need more detail) and the
-    more confident result is kept (``info["retried"]``). ``model_view_features``: precomputed
-    ``multiview_features`` of a complete model at the coarse voxel (e.g. from the model library's
-    cache); computed here when None."""
+    more confident result is kept (``info["retried"]``). For a complete model (outward normals)
+    in a camera view the final confidence is then multiplied by 1 - v / ``free_space_scale``
+    (at least 0), v = ``quality["free_space_violation"]`` (see ``quality.free_space_violation``).
+    ``model_view_features``: precomputed ``multiview_features`` of a complete model at the coarse
+    voxel (e.g. from the model library's cache); computed here when None."""
+    import time
+
+    t0 = time.perf_counter()
+    opt = options or LocateOptions()
+    res = _locate_with_retry(model, scene, model_has_normals=model_has_normals, model_features=model_features,
+                             fine_model=fine_model, options=opt, model_view_features=model_view_features)
+    # a complete model in a camera view: the share of its camera-facing points lying clearly in
+    # front of the surface the camera saw (it would have hidden it) lowers the confidence; a pose
+    # on clutter that lets the model stick out over the table reaches 0.1-0.3, a located part 0.01
+    from cellctl.vision import quality as Q
+    from cellctl.vision.preprocess import points_of as _pts
+
+    M = as_pcd(model)
+    keep = M.has_normals() if model_has_normals is None else model_has_normals
+    S = as_pcd(scene)
+    if keep and opt.free_space_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
+        vf = res.info["fine_voxel"]
+        viol = Q.free_space_violation(_pts(M), np.asarray(M.normals), S, res.T_scene_model, 2.0 * res.inlier_distance,
+                                      pixel=2.0 * vf, viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0))
+        res.quality["free_space_violation"] = viol
+        res.quality["confidence"] = float(res.quality["confidence"] * max(0.0, 1.0 - viol / opt.free_space_scale))
+        res.timings["free_space"] = time.perf_counter() - t0 - res.timings["total"]
+    return res
+
+
+def _locate_with_retry(model, scene, *, model_has_normals, model_features, fine_model, options,
+                       model_view_features) -> LocateResult:
+    """``locate_once``, repeated at the finer voxel when the confidence stays low (see ``locate``)."""
     from dataclasses import replace
 
-    opt = options or LocateOptions()
+    opt = options
     first = locate_once(model, scene, model_has_normals=model_has_normals, model_features=model_features,
                         fine_model=fine_model, options=opt, model_view_features=model_view_features)
     first.info["retried"] = False

@@ -114,3 +114,21 @@ def test_bop_mesh_in_mm_sampled_all_round_into_a_cluttered_scene(tmp_path, capsy
     assert rc == 0, err
     ang, dist = pose_error(np.array(json.loads(out)["T_scene_model"]), T)
     assert ang < 1.0 and dist < 0.002
+
+
+def test_part_absent_from_the_scene_exits_3_although_it_fits_the_clutter(tmp_path, capsys):
+    # the L-bracket sought in a view of the gear on a table with clutter: the best pose lays the
+    # bracket over a clutter object with plates sticking out where the camera saw the table behind
+    # (free-space violations 0.22); its fitness and overlap alone gave confidence 0.40 and exit 0
+    bracket = Mo.l_bracket()
+    bracket.compute_vertex_normals()
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "bracket.ply"), bracket)
+    gear = Mo.gear()
+    gear.compute_vertex_normals()
+    sc = Mo.synthetic_scene(gear, seed=6, noise_sigma=0.001, outlier_fraction=0.01)
+    io.write_cloud(tmp_path / "scene.ply", sc.points)
+    rc, out, err = _run(capsys, "--model", tmp_path / "bracket.ply", "--scene", tmp_path / "scene.ply", "--json",
+                        "--units", "m")
+    assert rc == 3, err
+    assert out == ""
+    assert "no credible pose" in err or "confidence" in err
