@@ -76,11 +76,11 @@ def match(found, truth, centre, diam, visible):
 
 
 # ---------------------------------------------------------------- methods
-def run_ours(model, pts, vp, methods=("ppf",), max_instances=15, rec=None):
+def run_ours(model, pts, vp, methods=("ppf",), max_instances=15, rec=None, workers=2):
     if rec is None:
         from cellctl.vision import recognize as rec
 
-    params = rec.RecognitionParams(methods=methods, max_instances=max_instances)
+    params = rec.RecognitionParams(methods=methods, max_instances=max_instances, workers=workers)
     t = time.perf_counter()
     found = rec.recognize(model, pts, params=params, viewpoint=vp)
     return [i.T_scene_model for i in found], time.perf_counter() - t
@@ -190,6 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", default=None, metavar="FILE",
                     help="a previous revision of cellctl/vision/recognize.py (e.g. from `git show REV:...`), "
                          "run as method 'base' on the same scenes in this process")
+    ap.add_argument("--workers", type=int, default=2, help="recognize's worker threads (default 2)")
+    ap.add_argument("--o3d-threads", type=int, default=2, help="Open3D's threads (default 2)")
     ap.add_argument("--heldout", action="store_true",
                     help="held-out scenes (not used for tuning): bins of 4/7/10/12 parts from seeds 1000-1033, "
                          "milk under other random transforms")
@@ -204,7 +206,7 @@ def main(argv=None) -> int:
         sys.modules["recognize_baseline"] = base_rec
         spec.loader.exec_module(base_rec)
     o3d = _o3d()
-    o3d.utility.set_max_threads(2)
+    o3d.utility.set_max_threads(max(1, args.o3d_threads))
     from cellctl.vision.io import read_mesh
     from cellctl.vision.recognize_synth import cad_part
 
@@ -237,11 +239,11 @@ def main(argv=None) -> int:
             for m in methods:
                 c0 = time.process_time()
                 if m == "ours":
-                    found, dt = run_ours(model, pts, vp)
+                    found, dt = run_ours(model, pts, vp, workers=args.workers)
                 elif m == "base":
                     if base_rec is None:
                         raise SystemExit("method 'base' needs --baseline FILE")
-                    found, dt = run_ours(model, pts, vp, rec=base_rec)
+                    found, dt = run_ours(model, pts, vp, rec=base_rec, workers=args.workers)
                 elif m == "ours+fpfh":
                     found, dt = run_ours(model, pts, vp, methods=("ppf", "fpfh"))
                 elif m == "ransac":
