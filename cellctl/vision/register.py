@@ -703,6 +703,7 @@ def _revolution_centre(points, axis) -> np.ndarray:
 
 _FINE_MODELS: dict = {}
 _RESOLUTIONS: dict = {}
+_MODEL_FEATURES: dict = {}
 
 
 def _points_key(pcd) -> str:
@@ -870,8 +871,16 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     tm["scene_prep"] = time.perf_counter() - t0
     vp = opt.viewpoint if opt.viewpoint is not None else (0.0, 0.0, 0.0)
     fr, nr = opt.feature_radius_voxels * v, opt.normal_radius_voxels * v
-    mf = model_features if model_features is not None else prepare_features(
-        M, v, normal_radius=nr, feature_radius=fr, orient="keep" if keep_normals else "auto")
+    mf = model_features
+    if mf is None:
+        # kept in memory per model and voxel (the same model located again)
+        mkey = (_points_key(M), round(float(v), 9), round(float(nr), 9), round(float(fr), 9), bool(keep_normals))
+        if mkey not in _MODEL_FEATURES:
+            if len(_MODEL_FEATURES) >= 8:
+                _MODEL_FEATURES.pop(next(iter(_MODEL_FEATURES)))
+            _MODEL_FEATURES[mkey] = prepare_features(M, v, normal_radius=nr, feature_radius=fr,
+                                                     orient="keep" if keep_normals else "auto")
+        mf = _MODEL_FEATURES[mkey]
     sf = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="auto", viewpoint=vp,
                           downsample=False)
     # a scene sampled all round (many points hidden from the viewpoint) gets a second set of
@@ -1313,7 +1322,15 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     tm["fine"] = time.perf_counter() - t3
     # quality
     t4 = time.perf_counter()
-    _, rmse = evaluate(crop_f, Mf, T_ms, d_in) if len(crop_f.points) else (0.0, math.inf)
+    # RMSE of the scene points near the model to the model (one KD-tree query: the same digits
+    # on every run, unlike a multi-threaded sum)
+    rmse = math.inf
+    if len(crop_f.points):
+        from scipy.spatial import cKDTree
+
+        dd, _ = cKDTree(mf_pts).query(points_of(crop_f) @ T_ms[:3, :3].T + T_ms[:3, 3], distance_upper_bound=d_in)
+        dd = dd[np.isfinite(dd)]
+        rmse = float(np.sqrt(np.mean(dd ** 2))) if len(dd) else math.inf
     crop = crop_f
     alts = [{"T": d[2].T, "fitness": d[0], "rmse": -d[1], "method": d[3]} for d in distinct[:5]]
     qual = Q.assess(Mf, crop if len(near) else S, T, d_in, candidates=candidates,
