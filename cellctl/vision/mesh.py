@@ -102,7 +102,7 @@ def fill_holes(mesh, hole_size: float):
         filled = t.fill_holes(hole_size=float(hole_size)).to_legacy()
         if len(filled.triangles) >= len(mesh.triangles):
             return filled
-    except Exception as e:  # fill_holes needs a manifold mesh; keep the original otherwise
+    except (RuntimeError, ValueError) as e:  # fill_holes needs a manifold mesh; keep the original otherwise
         log.info("hole filling skipped: %s", e)
     return mesh
 

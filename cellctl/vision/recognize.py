@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import minimum_filter
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cellctl.vision import recognize_ppf as ppf
 from cellctl.vision import recognize_shot as shot
@@ -123,7 +123,7 @@ def hull_diameter(points: np.ndarray) -> float:
         return 0.0
     try:
         V = P[ConvexHull(P).vertices]
-    except Exception:
+    except (QhullError, ValueError):   # flat or degenerate point set
         V = P[np.random.default_rng(0).choice(len(P), min(len(P), 2000), replace=False)]
     if len(V) > 3000:
         V = V[np.random.default_rng(0).choice(len(V), 3000, replace=False)]

@@ -45,7 +45,6 @@ def test_measure_rejects_degenerate():
 
 def test_measure_cli(tmp_path, capsys):
     from cellctl.cli import main
-
     from cellctl.vision.io import write_cloud
 
     rng = np.random.default_rng(2)
@@ -81,7 +80,7 @@ def test_poisson_sphere_area_and_dxf_roundtrip(tmp_path):
 
 def test_ball_pivoting_fills_small_holes(tmp_path):
     P, N = _sphere(6000)
-    keep = ~((P[:, 2] > 0.048))            # a small cap missing: a hole to close
+    keep = ~(P[:, 2] > 0.048)            # a small cap missing: a hole to close
     mesh_open = reconstruct(P[keep], N[keep], method="ball_pivoting", hole_size=0.0)
     mesh_filled = reconstruct(P[keep], N[keep], method="ball_pivoting", hole_size=0.1)
     assert boundary_edges(mesh_filled) < boundary_edges(mesh_open)

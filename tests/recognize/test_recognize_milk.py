@@ -52,7 +52,7 @@ def test_cli_contract_on_transformed_model(tmp_path, milk):
     write_cloud(mp, model.points @ T[:3, :3].T + T[:3, 3])
     r = subprocess.run([sys.executable, "-m", "cellctl", "recognize", "--model", str(mp), "--scene",
                         str(shared_file("pcl/milk_cartoon_all_small_clorox.pcd")), "--json", "--max-instances", "3"],
-                       capture_output=True, text=True, cwd=REPO, timeout=300)
+                       capture_output=True, text=True, cwd=REPO, timeout=300, check=False)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert set(out) == {"instances", "time_ms"} and out["time_ms"] > 0

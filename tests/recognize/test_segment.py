@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 from conftest import shared_file
 
-from cellctl.vision.regions import SegmentationParams, segment_scene, segment_scores, split_touching
+from cellctl.vision.regions import (
+    SegmentationParams,
+    segment_scene,
+    segment_scores,
+    split_touching,
+)
 
 
 def _mosd(name):
@@ -62,7 +67,7 @@ def test_split_two_touching_cubes():
     lab = split_touching(P, N, k=10)
     assert len(np.unique(lab[lab >= 0])) == 2
     for t in (0, 1):
-        vals, cnt = np.unique(lab[truth == t], return_counts=True)
+        _vals, cnt = np.unique(lab[truth == t], return_counts=True)
         assert cnt.max() / (truth == t).sum() > 0.95
 
 
@@ -167,7 +172,7 @@ def test_non_convex_objects_apart_not_split():
     T = _look_at(np.array([-0.3, -0.35, 0.45]))
     P, gid = _raycast(_table_meshes(), T)
     P = P + rng.normal(0, 0.0005, P.shape)
-    segs, labels, planes = segment_scene(P)
+    _segs, labels, planes = segment_scene(P)
     assert planes
     _assert_one_segment_per_object(labels, gid, (P @ T[:3, :3].T + T[:3, 3])[:, 2], 4)
 
@@ -185,7 +190,7 @@ def test_unknown_viewpoint_not_split():
         ids.append(g)
     P = np.concatenate(parts)
     P = P + rng.normal(0, 0.0005, P.shape)
-    segs, labels, planes = segment_scene(P + [0.35, -0.1, 0.3])
+    _segs, labels, planes = segment_scene(P + [0.35, -0.1, 0.3])
     assert planes
     _assert_one_segment_per_object(labels, np.concatenate(ids), P[:, 2], 4)
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
-
-from cellctl.config import Config, ReplayConfig
 from cellctl.drivers.camera.replay import ReplayCamera
 from cellctl.tasks.base import TaskContext, task_class
 from cellctl.tasks.pick import approach_blocked
+from scipy.spatial import cKDTree
+
+from cellctl.config import Config, ReplayConfig
 from cellctl.vision.recognize_synth import cad_part, random_bin
 
 T_BASE_CAMERA = np.array([[1.0, 0, 0, 0.4], [0, -1.0, 0, 0.0], [0, 0, -1.0, 0.9], [0, 0, 0, 1.0]])
@@ -125,11 +125,12 @@ def arm_and_gripper():
     socket://), both on dynamic loopback ports, through their real drivers."""
     from pathlib import Path
 
-    from cellctl.config import ModbusRobotConfig, RobotiqConfig, WorkspaceConfig
     from cellctl.drivers.gripper.robotiq_rtu import RobotiqGripper
     from cellctl.drivers.robot.modbus import ModbusRobot, load_register_map
     from cellctl.drivers.sim.modbus_robot import ModbusRobotServer, ModbusRobotSim
     from cellctl.drivers.sim.robotiq import RobotiqSim, TcpServer
+
+    from cellctl.config import ModbusRobotConfig, RobotiqConfig, WorkspaceConfig
 
     rmap = Path(__file__).resolve().parents[2] / "config" / "examples" / "hans_plc_map.yaml"
     sim = ModbusRobotSim(load_register_map(rmap))
