@@ -179,7 +179,7 @@ def free_space_violation(model_points, model_normals, scene, T_scene_model, marg
     """For a scene seen by one camera at ``viewpoint`` (metres, scene frame): of the model points
     facing the camera at the pose, the fraction lying more than ``margin`` metres in front of the
     nearest surface the camera saw in their direction (depth map of the scene, ``pixel`` metres
-    per pixel at the scene's median depth). A located part has almost none; a pose on clutter
+    per pixel at the scene's median depth, nearest depth over the 3 x 3 pixels around). A located part has almost none; a pose on clutter
     that lets the model stick out over the table or background has many (the camera saw through
     it). Directions without scene points do not count. 0 when no model point faces the camera."""
     P = points_of(model_points)
@@ -208,13 +208,19 @@ def free_space_violation(model_points, model_normals, scene, T_scene_model, marg
     order = np.lexsort((a[:, 2], lin))
     u, first = np.unique(lin[order], return_index=True)
     zmin = a[order][first, 2]
+    # the nearest depth over the 3 x 3 pixels around each model point, so a point on the part's
+    # silhouette is compared with the part's own depth seen next to it, not the table behind
     k = np.floor(q[:, :2] / q[:, 2:3] / pix).astype(np.int64)
-    lin = k[:, 0] * 1_000_003 + k[:, 1]
-    j = np.clip(np.searchsorted(u, lin), 0, len(u) - 1)
-    seen = u[j] == lin
+    near = np.full(len(q), np.inf)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            lin = (k[:, 0] + dx) * 1_000_003 + (k[:, 1] + dy)
+            j = np.clip(np.searchsorted(u, lin), 0, len(u) - 1)
+            near = np.where(u[j] == lin, np.minimum(near, zmin[j]), near)
+    seen = np.isfinite(near)
     if not seen.any():
         return 0.0
-    return float(np.sum(seen & (q[:, 2] < zmin[j] - margin))) / float(seen.sum())
+    return float(np.sum(seen & (q[:, 2] < near - margin))) / float(seen.sum())
 
 
 # a pose whose fitness survives a slide of 10 % of the model diameter this well is not located

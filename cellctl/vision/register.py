@@ -783,9 +783,9 @@ def locate(model, scene, *, model_has_normals: bool | None = None, model_feature
     keep = M.has_normals() if model_has_normals is None else model_has_normals
     S = as_pcd(scene)
     if keep and opt.free_space_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
-        vf = res.info["fine_voxel"]
+        pix = max(2.0 * res.info["fine_voxel"], 2.0 * res.info.get("scene_spacing", 0.0))
         viol = Q.free_space_violation(_pts(M), np.asarray(M.normals), S, res.T_scene_model, 2.0 * res.inlier_distance,
-                                      pixel=2.0 * vf, viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0))
+                                      pixel=pix, viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0))
         res.quality["free_space_violation"] = viol
         res.quality["confidence"] = float(res.quality["confidence"] * max(0.0, 1.0 - viol / opt.free_space_scale))
         res.timings["free_space"] = time.perf_counter() - t0 - res.timings["total"]
@@ -1338,7 +1338,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                     full=None if keep_normals else float(np.clip(0.9 * Q.max_view_fraction(M), 0.45, 0.8)))
     tm["quality"] = time.perf_counter() - t4
     tm["total"] = time.perf_counter() - t0
-    info = {"voxel": v, "fine_voxel": vf, "diameter": D, "planes_removed": planes_removed,
+    info = {"voxel": v, "fine_voxel": vf, "scene_spacing": res_s, "diameter": D, "planes_removed": planes_removed,
             "scene_coarse_points": len(sf.pcd.points), "model_coarse_points": len(mf.pcd.points),
             "hypotheses": len(hyps), "coarse_method": distinct[0][3], "revolution_search": fine_sym,
             "all_round_scene": sf_alt is not None}

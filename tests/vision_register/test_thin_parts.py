@@ -84,3 +84,21 @@ def test_gear_turned_by_a_tooth_pitch_is_told_apart_by_its_missing_tooth_and_key
     res, _ = locate_in_points(sc.points, str(path), units="m", cache_dir=lib.cache_dir)
     ang, dist = pose_error(res.T_scene_model, sc.T_camera_model)
     assert ang < 2.0 and dist < 0.01 * tpl.diameter, (ang, dist)
+
+
+def test_small_part_seen_close_is_not_marked_as_seen_through(tmp_path):
+    # a 42 mm bracket 0.4 m from the camera (scan spacing 0.9 mm, noise 0.3 mm): comparing each
+    # model point with the depth of its own pixel only counted silhouette points against the
+    # table behind (free-space violation 0.044), lowering the confidence of a correct pose
+    mesh = Mo.l_bracket(length=0.042, width=0.021, height=0.028, thickness=0.004)
+    mesh.compute_vertex_normals()
+    path = tmp_path / "small.ply"
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    lib = Mo.ModelLibrary(tmp_path / "cache")
+    tpl = lib.template(path, units="m")
+    sc = Mo.synthetic_scene(mesh, seed=2, template=tpl, noise_sigma=0.0003, outlier_fraction=0.01)
+    res, _ = locate_in_points(sc.points, str(path), units="m", cache_dir=lib.cache_dir)
+    ang, dist = pose_error(res.T_scene_model, sc.T_camera_model)
+    assert ang < 2.0 and dist < 0.01 * tpl.diameter, (ang, dist)
+    assert res.quality["free_space_violation"] < 0.01
+    assert res.quality["confidence"] >= 0.35
