@@ -24,7 +24,10 @@ def add_arguments(p) -> None:
                    help="hypothesis generators, comma-separated: ppf, fpfh, shot (default ppf)")
     p.add_argument("--min-score", type=float, default=None, help="confidence needed to report an instance (0..1)")
     p.add_argument("--sample", type=float, default=None,
-                   help="sampling step in metres (default 4%% of the model diameter)")
+                   help="sampling step in metres (default 5%% of the model diameter)")
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not read or write the prepared model in the model cache "
+                        "($CELLCTL_CACHE_DIR, else ~/.cache/cellctl/models; keyed by the model file's SHA-256)")
     p.add_argument("--viewpoint", default=None,
                    help="camera centre x,y,z in scene metres (default: from the pixel grid, else the origin)")
 
@@ -34,6 +37,28 @@ def _fail(args, msg: str, code: int = 2) -> int:
     if args.json:
         print(json.dumps({"error": msg}))
     return code
+
+
+def _n_tables(model) -> int:
+    """PPF tables built for ``model`` (the part of it worth caching)."""
+    return sum(1 for k in model._cache if isinstance(k, tuple) and k[0] == "ppf")
+
+
+def _cache_path(args, params):
+    """Cache file of the prepared model: keyed by the model file's bytes, its units and the
+    sampling parameters."""
+    import hashlib
+
+    from cellctl.vision import recognize as rec
+    from cellctl.vision.models import default_cache_dir, mesh_sha256
+
+    try:
+        digest = mesh_sha256(args.model)
+    except OSError:
+        return None
+    key = hashlib.sha256(f"{rec.MODEL_CACHE_VERSION}|{digest}|{args.model_units or args.units}|"
+                         f"{params.sample_rel}|{params.sample_step}|{params.seed}".encode()).hexdigest()[:40]
+    return default_cache_dir() / f"recognize-{key}.npz"
 
 
 def run(args) -> int:
@@ -75,16 +100,31 @@ def run(args) -> int:
         if vp is not None:
             viewpoint = vp.tolist()
             log.info("viewpoint from the pixel grid: %s", np.round(vp, 4).tolist())
+    cache = None if args.no_cache else _cache_path(args, params)
+    model = None
+    if cache is not None and cache.exists():
+        try:
+            model = rec.load_model(cache)
+            log.info("prepared model from the cache %s", cache)
+        except (OSError, ValueError, KeyError) as e:
+            log.warning("model cache entry %s unreadable (%s); preparing the model again", cache, e)
+    tables = _n_tables(model) if model is not None else -1
     try:
         with vio.quiet_stdout():
-            if mesh is not None:
+            if model is None and mesh is not None:
                 model = rec.prepare_model(mesh=mesh, params=params)
-            else:
+            elif model is None:
                 model = rec.prepare_model(cloud.points, cloud.normals, params=params)
             instances = rec.recognize(model, scene.points, params=params, viewpoint=viewpoint)
     except ValueError as e:
         return _fail(args, str(e))
     ms = 1000.0 * (time.perf_counter() - t0)
+    if cache is not None and _n_tables(model) != tables:
+        try:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            rec.save_model(model, cache)
+        except OSError as e:
+            log.warning("cannot write the model cache %s: %s", cache, e)
     out = {"instances": [{"T_scene_model": i.T_scene_model.round(9).tolist(), "score": round(i.score, 6),
                           "fitness": round(i.fitness, 6), "rmse": round(i.rmse, 9), "method": i.method}
                          for i in instances],

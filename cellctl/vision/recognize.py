@@ -109,6 +109,66 @@ class PreparedModel:
         return self
 
 
+MODEL_CACHE_VERSION = 1
+
+
+class _OneOpen3DThread:
+    """Open3D on one thread inside ``recognize`` / ``prepare_scene``: its multi-threaded RANSAC
+    plane fit and ICP reductions differ from run to run (and the differences grow into other
+    instances); the two cores are used by ``workers`` instead. Restores the previous setting."""
+
+    def __enter__(self):
+        o3d = _o3d()
+        self.prev = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)
+        return self
+
+    def __exit__(self, *exc):
+        _o3d().utility.set_max_threads(self.prev)
+        return False
+
+
+def save_model(model: PreparedModel, path) -> None:
+    """Write ``model`` and the PPF tables built for it so far to ``path`` (.npz, written to a
+    temporary file and renamed, so a reader never sees half a file)."""
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    arrays = {"points": model.points, "normals": model.normals, "dense": model.dense,
+              "dense_normals": model.dense_normals, "centre": model.centre,
+              "meta": np.array([model.diameter, model.step, model.view_fraction, float(model.oriented)])}
+    for signed in (False, True):
+        t = model._cache.get(("ppf", signed))
+        if t is not None:
+            p = f"ppf{int(signed)}_"
+            arrays.update({p + "points": t.points, p + "normals": t.normals, p + "keys": t.keys, p + "ref": t.ref,
+                           p + "alpha": t.alpha, p + "R_ref": t.R_ref,
+                           p + "meta": np.array([t.dist_step, t.angle_bins, t.alpha_bins, t.diameter])})
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def load_model(path) -> PreparedModel:
+    """A model written by ``save_model`` (with its PPF tables). Raises OSError / ValueError /
+    KeyError for a missing or damaged file."""
+    with np.load(path) as z:
+        diameter, step, view_fraction, oriented = (float(v) for v in z["meta"])
+        model = PreparedModel(points=z["points"], normals=z["normals"], dense=z["dense"],
+                              dense_normals=z["dense_normals"], diameter=diameter, step=step, centre=z["centre"],
+                              oriented=bool(oriented), view_fraction=view_fraction)
+        for signed in (False, True):
+            p = f"ppf{int(signed)}_"
+            if p + "keys" in z:
+                dist_step, angle_bins, alpha_bins, t_diam = (float(v) for v in z[p + "meta"])
+                model._cache[("ppf", signed)] = ppf.PPFModel(
+                    z[p + "points"], z[p + "normals"], dist_step, int(angle_bins), int(alpha_bins), t_diam,
+                    z[p + "keys"], z[p + "ref"], z[p + "alpha"], z[p + "R_ref"], signed)
+    return model
+
+
 def _o3d():
     import open3d as o3d
 
@@ -314,6 +374,12 @@ def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recogniti
                   viewpoint=None) -> PreparedScene:
     """Sample a scene (N x 3 metres) for ``model``; ``viewpoint`` the camera centre (None: origin,
     checked for single-view consistency; the free-space test is dropped when it fails)."""
+    with _OneOpen3DThread():
+        return _prepare_scene(points, model, params=params, viewpoint=viewpoint)
+
+
+def _prepare_scene(points: np.ndarray, model: PreparedModel, *, params: RecognitionParams | None = None,
+                   viewpoint=None) -> PreparedScene:
     o3d = _o3d()
     params = params or RecognitionParams()
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -773,7 +839,16 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     """Every instance of ``model`` in the scene (N x 3 metres in the scene frame), best first.
 
     Each instance carries ``T_scene_model`` (4 x 4), a confidence ``score`` in [0, 1], the
-    ``fitness`` and the ICP ``rmse`` (metres). An empty list means nothing credible was found."""
+    ``fitness`` and the ICP ``rmse`` (metres). An empty list means nothing credible was found.
+    Identical inputs give identical results (Open3D runs on one thread during the call)."""
+    with _OneOpen3DThread():
+        return _recognize(model, scene_points, params=params, viewpoint=viewpoint, scene=scene,
+                          max_instances=max_instances)
+
+
+def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
+               params: RecognitionParams | None = None, viewpoint=None,
+               scene: PreparedScene | None = None, max_instances: int | None = None) -> list[Instance]:
     params = params or RecognitionParams()
     t0 = time.perf_counter()
     if scene is None:

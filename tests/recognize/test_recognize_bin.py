@@ -51,3 +51,25 @@ def test_model_validation():
         rec.prepare_model(np.zeros((5, 3)))
     with pytest.raises(ValueError):
         rec.recognize(rec.prepare_model(np.random.default_rng(0).random((200, 3))), np.zeros((3, 3)))
+
+
+def test_identical_inputs_identical_instances(part):
+    """Open3D's multi-threaded plane fit and ICP reductions vary from run to run; recognize must
+    not (it runs Open3D on one thread and restores the caller's setting)."""
+    import open3d as o3d
+
+    mesh, model = part
+    sc = random_bin(mesh, 4, seed=21, spread=0.7, shape=(240, 320), fx=286.0, noise=0.0005)
+    vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
+    prev = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(2)
+    try:
+        runs = [rec.recognize(model, sc.points, viewpoint=vp) for _ in range(3)]
+        assert o3d.utility.get_max_threads() == 2
+    finally:
+        o3d.utility.set_max_threads(prev)
+    assert runs[0], "nothing found"
+    for other in runs[1:]:
+        assert len(other) == len(runs[0])
+        for a, b in zip(runs[0], other):
+            assert np.array_equal(a.T_scene_model, b.T_scene_model) and a.score == b.score

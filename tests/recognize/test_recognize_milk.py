@@ -3,6 +3,7 @@ randomly transformed copies of the scene, through the API and the `cellctl recog
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -52,7 +53,8 @@ def test_cli_contract_on_transformed_model(tmp_path, milk):
     write_cloud(mp, model.points @ T[:3, :3].T + T[:3, 3])
     r = subprocess.run([sys.executable, "-m", "cellctl", "recognize", "--model", str(mp), "--scene",
                         str(shared_file("pcl/milk_cartoon_all_small_clorox.pcd")), "--json", "--max-instances", "3"],
-                       capture_output=True, text=True, cwd=REPO, timeout=300, check=False)
+                       capture_output=True, text=True, cwd=REPO, timeout=300, check=False,
+                       env={**os.environ, "CELLCTL_CACHE_DIR": str(tmp_path / "cache")})
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert set(out) == {"instances", "time_ms"} and out["time_ms"] > 0
@@ -74,3 +76,26 @@ def test_cli_bad_input_exit_2(tmp_path, capsys):
     assert "error" in json.loads(capsys.readouterr().out)
     assert main(["recognize", "--model", str(bad), "--scene", str(bad), "--json", "--max-instances", "0"]) == 2
     assert main(["recognize", "--model", str(bad), "--scene", str(bad), "--method", "sift"]) == 2
+
+
+def test_cli_prepared_model_cache(tmp_path, monkeypatch, capsys, milk):
+    """The prepared model (with its PPF table) is cached by the model file's hash: the second run
+    reads it and reports the same instances; a damaged cache entry is prepared again."""
+    from cellctl.cli import main
+
+    monkeypatch.setenv("CELLCTL_CACHE_DIR", str(tmp_path / "cache"))
+    argv = ["recognize", "--model", str(shared_file("pcl/milk.pcd")),
+            "--scene", str(shared_file("pcl/milk_cartoon_all_small_clorox.pcd")), "--json"]
+    assert main(argv) == 0
+    first = json.loads(capsys.readouterr().out)["instances"]
+    files = list((tmp_path / "cache").glob("recognize-*.npz"))
+    assert len(files) == 1
+    stamp = files[0].stat().st_mtime_ns
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["instances"] == first
+    assert files[0].stat().st_mtime_ns == stamp, "cache hit must not rewrite the entry"
+    files[0].write_bytes(b"not a model")
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["instances"] == first
+    assert main(argv + ["--no-cache"]) == 0
+    assert json.loads(capsys.readouterr().out)["instances"] == first
