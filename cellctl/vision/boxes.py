@@ -1717,26 +1717,44 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
         Pb = P @ T_bc[:3, :3].T + T_bc[:3, 3]
         lo, hi = Pb.min(axis=0), Pb.max(axis=0)
         ctr = 0.5 * (lo + hi)
-        height = max(1.0, 1.2 * float(np.max(hi[:2] - lo[:2])))
+        # far enough above for a near-orthographic view, but the whole cloud within max_range
+        # (a horizontal plane is sampled at the same pitch from any height; only the noise model
+        # and the range limit see the height)
+        max_range = float(opts.get("max_range", DEFAULTS["max_range"]))
+        height = max(1.0, min(1.2 * float(np.max(hi[:2] - lo[:2])),
+                              0.9 * max_range - float(hi[2] - lo[2])))
         # virtual camera looking straight down: x along base x, y along base -y, z along -z
         T_base_virt = np.eye(4)
         T_base_virt[:3, :3] = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])
         T_base_virt[:3, 3] = [ctr[0], ctr[1], hi[2] + height]
+        floor_z = float(hi[2] + height - lo[2])     # the lowest surface's depth in the virtual view
         T_cloud_virt = np.linalg.inv(T_bc) @ T_base_virt
     Tv = np.linalg.inv(T_cloud_virt)
     Q = P @ Tv[:3, :3].T + Tv[:3, 3]
     Q = Q[Q[:, 2] > 0.05]
     if len(Q) < 100:
         return []
-    zmed = float(np.median(Q[:, 2]))
+    # the pitch is set on the points above the floor (the boxes) when there are enough: an
+    # oblique scan samples the far floor sparsely, and the tops lie nearer the virtual camera
+    above = np.zeros(len(Q), bool) if camera_like else Q[:, 2] < floor_z - 0.05
+    Qs = Q[above] if above.sum() >= 1000 else Q
+    zmed = float(np.median(Qs[:, 2]))
     if resolution is None:
         from scipy.spatial import cKDTree
-        sub = Q[:: max(1, len(Q) // 20000)]
+        sub = Qs[:: max(1, len(Qs) // 20000)]
         dd, _ = cKDTree(sub).query(sub, k=2)
         # spacing of the full cloud on a surface scales with 1/sqrt(density)
-        resolution = 2.0 * float(np.median(dd[:, 1])) * math.sqrt(len(sub) / len(Q))
+        resolution = 2.0 * float(np.median(dd[:, 1])) * math.sqrt(len(sub) / len(Qs))
     f = zmed / max(resolution, 1e-4)
     ax, ay = Q[:, 0] / Q[:, 2], Q[:, 1] / Q[:, 2]
+    if Qs is not Q:
+        # the image spans what stands on the floor and 0.5 m of floor around it (metres of
+        # floor in a wide scan would only coarsen the pitch under the pixel cap)
+        m = 0.5 / zmed
+        x0, x1 = float(ax[above].min()) - m, float(ax[above].max()) + m
+        y0, y1 = float(ay[above].min()) - m, float(ay[above].max()) + m
+        keep = (ax >= x0) & (ax <= x1) & (ay >= y0) & (ay <= y1)
+        Q, ax, ay = Q[keep], ax[keep], ay[keep]
     x0, x1 = float(ax.min()), float(ax.max())
     y0, y1 = float(ay.min()), float(ay.max())
     scale = min(1.0, math.sqrt(1280 * 1024 / max(1.0, (x1 - x0) * (y1 - y0) * f * f)))
@@ -1752,7 +1770,7 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     # fill pixels no point fell into from their valid neighbours (at least 5 of 8); repeated, so
     # holes a few pixels wide in a sparse or dropout-ridden cloud close while straight outer
     # edges (3 valid neighbours) do not grow
-    for _ in range(3):
+    for _ in range(6):
         ok = (depth > 0).astype(np.float32)
         num = cv2.boxFilter(depth, -1, (3, 3), normalize=False)
         den = cv2.boxFilter(ok, -1, (3, 3), normalize=False)

@@ -1,0 +1,45 @@
+"""Oblique overhead views (camera 40 deg off vertical, ToF noise): depth images and unorganized clouds."""
+import numpy as np
+import pytest
+
+from cellctl.frame import Intrinsics, depth_to_points
+from cellctl.vision.boxes import detect_boxes, detect_boxes_in_cloud
+
+SIZE = (0.45, 0.35, 0.30)
+
+
+@pytest.fixture(scope="module")
+def oblique(synth):
+    """Two layers of 2 x 2 cartons on a EUR pallet, camera 1.7 m off-axis at 2.2 m height (VGA)."""
+    rng = np.random.default_rng(5)
+    stack = synth.make_stack(rng, SIZE, layers=2, interlock=False, gap=0.004)
+    meshes = [synth._box_mesh((8.0, 8.0, 0.02), np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -0.01],
+                                                           [0, 0, 0, 1.0]]))]
+    meshes += synth._pallet_meshes(np.eye(4))
+    meshes += [synth._box_mesh(sz, T) for T, sz, _ in stack]
+    intr = Intrinsics(640, 480, 570.0, 570.0, 319.5, 239.5)
+    T_bc = synth.look_at((1.4, -1.0, 2.2), (0.0, 0.0, 0.3))
+    depth, *_ = synth.render(meshes, T_bc, intr)
+    depth = synth.tof_noise(depth, rng)
+    top = max(T[2, 3] for T, _, _ in stack)
+    tops = [T for T, _, _ in stack if T[2, 3] > top - 0.01]     # the upper layer, fully seen
+    return depth, intr, T_bc, tops
+
+
+def _errors(dets, tops):
+    errs = []
+    for T in tops:
+        e = [np.linalg.norm(d.T[:3, 3] - T[:3, 3]) for d in dets]
+        errs.append(min(e) if e else np.inf)
+    return np.array(errs)
+
+
+def test_oblique_cloud_in_camera_frame_with_pose(oblique):
+    """Audit B4: an unorganized camera-frame cloud from an oblique camera (metres of floor, far
+    beyond the pallet) gave no box; the virtual top-down camera must keep the cloud in range."""
+    depth, intr, T_bc, tops = oblique
+    P = depth_to_points(depth, intr).astype(np.float64)
+    dets = detect_boxes_in_cloud(P, SIZE, T_base_cloud=T_bc)
+    err = _errors(dets, tops)
+    assert np.all(err < 0.015), err
+    assert len(dets) <= len(tops) + 4          # the lower layer is hidden except its border
