@@ -131,6 +131,74 @@ def template_from_mesh(mesh, *, spacing: float | None = None, distinctive: float
     return Template(points=pts, normals=nrm, diameter=D, spacing=sp, key=key, name=name)
 
 
+# a model cloud of which no camera direction sees more than this share is sampled all round
+COMPLETE_VIEW_FRACTION = 0.75
+
+
+def _cloud_spacing(points: np.ndarray) -> float:
+    """Median nearest-neighbour distance of a cloud (metres; on at most 5000 of its points)."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, dtype=float)
+    sub = P[:: max(1, len(P) // 5000)]
+    d, _ = cKDTree(P).query(sub, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def complete_cloud_normals(points, normals=None, *, views: int = 26) -> np.ndarray | None:
+    """Outward unit normals (N x 3) of a model cloud sampled all round the part, or None for a
+    one-view scan (some direction sees more than ``COMPLETE_VIEW_FRACTION`` of it).
+
+    Visibility from each of ``views`` directions (Fibonacci lattice; first the origin's side) comes from an orthographic
+    depth buffer (pixel 2 point spacings): a point is seen when it lies within 3 spacings of the
+    nearest depth in its pixel. Given ``normals`` are kept (the whole set flipped when most
+    disagree with the visibility); otherwise they are estimated from neighbours within 3
+    spacings and each one's sign is set to the side from which the point is seen (points seen
+    from no direction point away from the centroid)."""
+    import open3d as o3d
+
+    P = np.asarray(points, dtype=float)
+    if len(P) < 50:
+        return None
+    c = P.mean(0)
+    k = np.arange(views) + 0.5
+    phi, th = np.arccos(1 - 2 * k / views), np.pi * (1 + 5 ** 0.5) * k
+    dirs = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
+    if np.linalg.norm(c) > 1e-9:
+        # a scan in its camera frame is seen whole from the origin's side: that direction first
+        dirs = np.vstack([-c / np.linalg.norm(c), dirs])
+    sp = _cloud_spacing(P)
+    pix, tol = 2.0 * sp, 3.0 * sp
+    Q = P - c
+    seen = np.zeros_like(P)
+    for d in dirs:
+        a = np.cross(d, (1.0, 0.0, 0.0) if abs(d[0]) < 0.9 else (0.0, 1.0, 0.0))
+        a /= np.linalg.norm(a)
+        b = np.cross(d, a)
+        uv = np.floor(np.c_[Q @ a, Q @ b] / pix).astype(np.int64)
+        uv -= uv.min(0)
+        cell = uv[:, 0] * (int(uv[:, 1].max()) + 1) + uv[:, 1]
+        depth = -(Q @ d)
+        nearest = np.full(int(cell.max()) + 1, np.inf)
+        np.minimum.at(nearest, cell, depth)
+        vis = depth <= nearest[cell] + tol
+        if vis.mean() > COMPLETE_VIEW_FRACTION:
+            return None
+        seen[vis] += d
+    if normals is not None and len(normals) == len(P):
+        N = np.asarray(normals, dtype=float)
+        N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+        agree = np.sum(N * seen, axis=1) >= 0
+        return N if agree.mean() >= 0.5 else -N
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * sp, max_nn=30))
+    N = np.asarray(pcd.normals).copy()
+    unseen = np.linalg.norm(seen, axis=1) < 1e-9
+    seen[unseen] = Q[unseen]
+    N[np.sum(N * seen, axis=1) < 0] *= -1
+    return N
+
+
 class ModelLibrary:
     """Templates and their FPFH features, cached on disk under ``cache_dir`` keyed by the SHA-256
     of the model file and the sampling / feature settings (a changed file gets a new entry)."""
@@ -174,9 +242,17 @@ class ModelLibrary:
         if key in self._mem:
             return self._mem[key]
         if cloud is not None:
-            t = Template(points=cloud.points, normals=cloud.normals if cloud.normals is not None else np.zeros((0, 3)),
-                         diameter=diameter(cloud.points), spacing=0.0, key=key, name=Path(path).name,
-                         is_complete=False)
+            # a cloud sampled all round the part (a CAD export) is used like a mesh template,
+            # with outward normals; a one-view scan keeps its own handling
+            done = complete_cloud_normals(cloud.points, cloud.normals)
+            if done is not None:
+                t = Template(points=cloud.points, normals=done, diameter=diameter(cloud.points),
+                             spacing=_cloud_spacing(cloud.points), key=key, name=Path(path).name)
+            else:
+                t = Template(points=cloud.points,
+                             normals=cloud.normals if cloud.normals is not None else np.zeros((0, 3)),
+                             diameter=diameter(cloud.points), spacing=0.0, key=key, name=Path(path).name,
+                             is_complete=False)
         else:
             z = self._load(key)
             if z is not None:
