@@ -674,11 +674,14 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> _Check
         Nw = model.dense_normals @ T[:3, :3].T
         facing = np.einsum("ij,ij->i", Nw, zb.c - P) / np.maximum(r, 1e-9)
         vis &= facing > 0.05
-        # the scene's range in the same bins (free-space test)
+        # the scene's nearest range in the same bin, unsplatted (free-space test): the splat
+        # would carry the near side of a depth edge over the bins next to it and hide a model
+        # that overhangs the object it was fitted to; only unsupported model points are tested,
+        # so a sampling gap on the true surface is not counted
         ju, jv = iu + (iu0 - zb.u0), iv + (iv0 - zb.v0)
         inside = (ju >= 0) & (jv >= 0) & (ju < zb.shape[0]) & (jv < zb.shape[1])
         zs = np.full(len(P), np.inf)
-        zs[inside] = zb.img[ju[inside], jv[inside]]
+        zs[inside] = zb.raw[ju[inside], jv[inside]]
         rr = r
     else:
         vis = np.ones(len(P), dtype=bool)
