@@ -87,8 +87,10 @@ def run(args) -> int:
 def merge_views(views, *, voxel: float | None = None, out_voxel: float | None = None, min_fitness: float = 0.3,
                 seed: int = 0) -> dict:
     """Register views (list of N x 3 arrays, metres) pairwise (FPFH + RANSAC + ICP, every pair),
-    optimise an Open3D pose graph (view 0 fixed; uncertain loop-closure edges pruned when they
-    disagree), and merge. Returns {"poses": [T_model_view], "cloud": PointCloud, "edges": [...]}.
+    drop pairs that fit below ``min_fitness`` or, for views in their camera frames, put one view's
+    surface in the other camera's free space (``MAX_PAIR_VIOLATION``), pose the views along a
+    maximum-fitness spanning tree, drop edges that disagree with it (loop closure,
+    ``LOOP_MAX_DEG`` / ``LOOP_MAX_VOXELS``), optimise an Open3D pose graph (view 0 fixed) and merge. Returns {"poses": [T_model_view], "cloud": PointCloud, "edges": [...]}.
     Raises ValueError when some view cannot be connected to the others."""
     from cellctl.vision.io import _o3d, to_o3d
     from cellctl.vision.preprocess import diameter, estimate_normals, voxel_down
@@ -114,24 +116,21 @@ def merge_views(views, *, voxel: float | None = None, out_voxel: float | None = 
             info = reg.get_information_matrix_from_point_clouds(clouds[j], clouds[i], 1.5 * v, T)
             edges.append({"source": j, "target": i, "T": T, "fitness": float(fit), "rmse": float(rmse),
                           "info": info, "used": fit >= min_fitness})
-    # spanning tree for the initial poses (best-fitting edges first)
-    poses: list = [None] * n
-    poses[0] = np.eye(4)
-    good = sorted([e for e in edges if e["used"]], key=lambda e: -e["fitness"])
-    changed = True
-    while changed:
-        changed = False
-        for e in good:
-            s, t = e["source"], e["target"]
-            if poses[t] is not None and poses[s] is None:
-                poses[s] = poses[t] @ e["T"]
-                changed = True
-            elif poses[s] is not None and poses[t] is None:
-                poses[t] = poses[s] @ np.linalg.inv(e["T"])
-                changed = True
+    # a pair whose registration lets one view's camera-facing surface stand clearly in front of
+    # what the other camera saw (it looked through it) is wrong however well it fits
+    for e in edges:
+        s_, t_ = e["source"], e["target"]
+        e["free_space_violation"] = _pair_violation(clouds[s_], clouds[t_], views[s_], views[t_], e["T"], v)
+        if e["free_space_violation"] > MAX_PAIR_VIOLATION:
+            e["used"] = False
+    good = [e for e in edges if e["used"]]
+    poses = _spanning_tree_poses(n, good)
     missing = [k for k in range(n) if poses[k] is None]
     if missing:
         raise ValueError(f"views {missing} could not be registered to the others (fitness < {min_fitness})")
+    # loop closure: every other edge must agree with the poses the tree gives; one that does not
+    # (a flipped match of a near-symmetric view) is left out of the pose graph
+    good = [e for e in good if not _loop_inconsistent(poses, e, views, v)]
     graph = reg.PoseGraph()
     for k in range(n):
         graph.nodes.append(reg.PoseGraphNode(poses[k]))
@@ -153,4 +152,80 @@ def merge_views(views, *, voxel: float | None = None, out_voxel: float | None = 
         merged = voxel_down(merged, ov)
     merged = estimate_normals(merged, max(2 * ov, v), orient="outward")
     return {"poses": out_poses, "cloud": merged,
-            "edges": [{k: e[k] for k in ("source", "target", "fitness", "rmse", "used")} for e in edges]}
+            "edges": [{**{k: e[k] for k in ("source", "target", "fitness", "rmse", "used")},
+                       "free_space_violation": float(e.get("free_space_violation", 0.0)),
+                       "inconsistent": bool(e.get("inconsistent", False))} for e in edges]}
+
+
+# loop closure tolerance: an edge off the spanning tree's poses by more than this is inconsistent
+LOOP_MAX_DEG = 5.0
+LOOP_MAX_VOXELS = 1.5
+# a pair with more than this share of one view's camera-facing points in the other's free space
+MAX_PAIR_VIOLATION = 0.1
+
+
+def _spanning_tree_poses(n: int, edges: list) -> list:
+    """T_0_k for every view reachable from view 0 (None otherwise) along a maximum-fitness
+    spanning tree (Prim: each step adds the best-fitting edge from a posed view to a new one);
+    the edges taken get ``tree`` = True. Edge "T" maps its source view into its target view."""
+    poses: list = [None] * n
+    poses[0] = np.eye(4)
+    while True:
+        cand = [e for e in edges if (poses[e["source"]] is None) != (poses[e["target"]] is None)]
+        if not cand:
+            return poses
+        e = max(cand, key=lambda e_: e_["fitness"])
+        s, t = e["source"], e["target"]
+        if poses[t] is not None:
+            poses[s] = poses[t] @ e["T"]
+        else:
+            poses[t] = poses[s] @ np.linalg.inv(e["T"])
+        e["tree"] = True
+
+
+def _loop_inconsistent(poses: list, e: dict, views, voxel: float) -> bool:
+    """True (and the edge marked unused and ``inconsistent``, with a warning) when an edge off the
+    spanning tree moves its source view by more than ``LOOP_MAX_DEG`` or ``LOOP_MAX_VOXELS``
+    voxels (mean point displacement) from where the tree's poses put it."""
+    if e.get("tree"):
+        return False
+    T_pred = np.linalg.inv(poses[e["target"]]) @ poses[e["source"]]
+    ang, dist = _pose_gap(T_pred, e["T"], views[e["source"]])
+    if ang <= LOOP_MAX_DEG and dist <= LOOP_MAX_VOXELS * voxel:
+        return False
+    e["used"] = False
+    e["inconsistent"] = True
+    log.warning("view %d -> %d disagrees with the other views by %.1f deg / %.1f mm: left out",
+                e["source"], e["target"], ang, dist * 1000.0)
+    return True
+
+
+def _pose_gap(Ta, Tb, points) -> tuple[float, float]:
+    """(rotation angle deg, mean displacement of ``points`` m) between two poses of one view."""
+    from cellctl.geometry import rotation_angle
+
+    E = np.linalg.inv(Ta) @ Tb
+    P = np.asarray(points, dtype=float)
+    P = P[:: max(1, len(P) // 2000)]
+    d = P @ E[:3, :3].T + E[:3, 3] - P
+    return float(np.degrees(rotation_angle(E[:3, :3]))), float(np.linalg.norm(d, axis=1).mean())
+
+
+def _pair_violation(cloud_s, cloud_t, pts_s, pts_t, T_t_s, voxel: float) -> float:
+    """Free-space violation of a registered pair of camera views (each in its own camera frame,
+    camera at the origin): the larger of both directions' shares of camera-facing points lying
+    more than 2 voxels in front of what the other camera saw (quality.free_space_violation);
+    0 when either view is not in a camera frame."""
+    from cellctl.vision import quality as Q
+    from cellctl.vision.preprocess import points_of
+    from cellctl.vision.register import orient_auto
+
+    if orient_auto(cloud_s) != "viewpoint" or orient_auto(cloud_t) != "viewpoint":
+        return 0.0
+    out = 0.0
+    for c, other, T in ((cloud_s, pts_t, T_t_s), (cloud_t, pts_s, np.linalg.inv(T_t_s))):
+        P = points_of(c)
+        N = np.asarray(c.normals)
+        N = np.where(np.sum(N * -P, axis=1, keepdims=True) < 0, -N, N)
+        out = max(out, Q.free_space_violation(P, N, other, T, 2.0 * voxel, pixel=voxel))
+    return out
