@@ -967,14 +967,16 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     t0, t1 = t_c - b / 2 - 1.5 * g, t_c + b / 2 + 1.5 * g
     def lim(d):
         return d * g + (1.5 if d >= 0 else 0.5) * g
+    # a side bounded by a free band ends at that band (the nominal extent beyond it would take
+    # in a neighbour across a wide seam, e.g. next to a smaller carton)
     if "s-" in offs:
-        s0 = s_lo - lim(offs["s-"]) if offs["s-"] < 0 else min(s0, s_lo - lim(offs["s-"]))
+        s0 = s_lo - lim(offs["s-"])
     if "s+" in offs:
-        s1 = s_lo + wx * g + lim(offs["s+"]) if offs["s+"] < 0 else max(s1, s_lo + wx * g + lim(offs["s+"]))
+        s1 = s_lo + wx * g + lim(offs["s+"])
     if "t-" in offs:
-        t0 = t_lo - lim(offs["t-"]) if offs["t-"] < 0 else min(t0, t_lo - lim(offs["t-"]))
+        t0 = t_lo - lim(offs["t-"])
     if "t+" in offs:
-        t1 = t_lo + wy * g + lim(offs["t+"]) if offs["t+"] < 0 else max(t1, t_lo + wy * g + lim(offs["t+"]))
+        t1 = t_lo + wy * g + lim(offs["t+"])
     rel = Pz - o
     s = rel @ e1
     t = rel @ e2
@@ -1043,7 +1045,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     return {"edges": edges, "phi": phi, "n": nb, "c": cb, "rms": rms, "fit": fit}
 
 
-def _solve_centres(placements, meas, faces, R, front=False):
+def _solve_centres(placements, meas, faces, R, front=False, size_tol=0.02):
     """Least-squares face centres (s, t) of the boxes of one layer from measured edges, touching
     neighbours (shared seams) and the raster positions -> (centres n x 2, per axis (touching pairs,
     seam gap)). ``front``: a wall of front faces, whose
@@ -1091,8 +1093,16 @@ def _solve_centres(placements, meas, faces, R, front=False):
         # ends constrain it); a weak prior keeps it at the seen median (or 0)
         gap0 = float(np.clip(np.median(gaps), 0.0, 0.01)) if gaps else 0.0
         rows = [np.r_[r, 0.0] for r in rows]
+        def extent(i):
+            # a face measured across (both edges) off the requested size by more than the size
+            # tolerance is a carton of another size: its neighbours sit at its measured extent
+            a = faces[placements[i]["opt"]][axis]
+            e = meas[i]["edges"]
+            if lo_key in e and hi_key in e and abs(e[hi_key] - e[lo_key] - a) > size_tol + 0.04 * a:
+                return e[hi_key] - e[lo_key]
+            return a
         for i, j in adj:
-            ai, aj = faces[placements[i]["opt"]][axis], faces[placements[j]["opt"]][axis]
+            ai, aj = extent(i), extent(j)
             row = np.zeros(n + 1)
             row[j], row[i], row[n] = 1, -1, -1
             rows.append(row); rhs.append((ai + aj) / 2); wts.append(0.5)
@@ -1134,7 +1144,11 @@ def _bad_chains(placements, meas, faces, chains, size_tol):
         for axis, (lo, hi) in enumerate((("s-", "s+"), ("t-", "t+"))):
             if lo in m["edges"] and hi in m["edges"]:
                 a = faces[placements[i]["opt"]][axis]
-                short.append(float(np.clip(a - (m["edges"][hi] - m["edges"][lo]), 0.0, 0.08 * a)))
+                d = a - (m["edges"][hi] - m["edges"][lo])
+                # a face refused by its own size (a carton of another size) tells nothing of
+                # the shortfall of the requested ones
+                if abs(d) <= size_tol + 0.04 * a:
+                    short.append(float(np.clip(d, 0.0, 0.08 * a)))
     shrink = _median(np.array(short)) if short else 0.0
     bad = set()
     for axis, (adj, gap) in enumerate(chains):
@@ -1155,9 +1169,18 @@ def _bad_chains(placements, meas, faces, chains, size_tol):
             if lo_key not in e0 or hi_key not in e1:
                 continue
             sizes = [faces[placements[i]["opt"]][axis] for i in row]
-            model = sum(sizes) + (len(row) - 1) * max(gap, 0.0) - len(row) * shrink
+            # a face of the row whose two edges are measured takes its measured length (a
+            # wrong-size carton there is refused by itself, not the row with it)
+            both = [lo_key in meas[i]["edges"] and hi_key in meas[i]["edges"] for i in row]
+            measured = sum(meas[i]["edges"][hi_key] - meas[i]["edges"][lo_key] for i, b in zip(row, both) if b)
+            rest = sum(a for a, b in zip(sizes, both) if not b)
+            n_rest = len(row) - sum(both)
             tol = (0.5 if short else 1.0) * size_tol + 0.04 * max(sizes)
-            if abs(e1[hi_key] - e0[lo_key] - model) > tol:
+            ext = e1[hi_key] - e0[lo_key] - measured - rest - (len(row) - 1) * max(gap, 0.0)
+            # the row fits when its extent is the sum of the sizes, either nominal (cartons
+            # true to size) or less the layer's shortfall (the shortfall itself may be
+            # misjudged from a few wrong-size cartons of the layer)
+            if min(abs(ext), abs(ext + n_rest * shrink)) > tol:
                 bad.update(row)
     return bad
 
@@ -1595,7 +1618,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             kept.append(p)
     if not kept and not flip:
         return []
-    centres, chains = _solve_centres(kept, meas, faces, R, front=(kind == "front")) if kept else ([], [])
+    centres, chains = _solve_centres(kept, meas, faces, R, front=(kind == "front"), size_tol=o["size_tol"]) if kept else ([], [])
     size_tol = o["size_tol"]
     bad = _bad_chains(kept, meas, faces, chains, size_tol)
     for i, (p, r, (s_c, t_c)) in enumerate(zip(kept, meas, centres)):
