@@ -71,7 +71,7 @@ def run(args) -> int:
         print(f"cellctl merge-views: {e}", file=sys.stderr)
         return 2
     ms = (time.perf_counter() - t0) * 1000
-    out = {"out": str(args.out), "unit": unit, "views": len(views), "points": int(len(res["cloud"].points)),
+    out = {"out": str(args.out), "unit": unit, "views": len(views), "points": len(res["cloud"].points),
            "T_model_view": [[[float(x) for x in r] for r in T] for T in res["poses"]],
            "edges": res["edges"], "time_ms": round(ms, 1)}
     if args.json:
