@@ -1762,6 +1762,7 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     above = np.zeros(len(Q), bool) if camera_like else Q[:, 2] < floor_z - 0.05
     Qs = Q[above] if above.sum() >= 1000 else Q
     zmed = float(np.median(Qs[:, 2]))
+    user_res = resolution
     if resolution is None:
         from scipy.spatial import cKDTree
         sub = Qs[:: max(1, len(Qs) // 20000)]
@@ -1770,6 +1771,14 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
         resolution = 2.0 * float(np.median(dd[:, 1])) * math.sqrt(len(sub) / len(Qs))
     f = zmed / max(resolution, 1e-4)
     ax, ay = Q[:, 0] / Q[:, 2], Q[:, 1] / Q[:, 2]
+    if camera_like and user_res is None:
+        # a camera-frame cloud is rendered from its own viewpoint: the pitch is its angular
+        # spacing (a back-projected depth image gets its own pixel grid back), not twice the
+        # metric spacing at the median range (which halves an oblique scan's resolution)
+        from scipy.spatial import cKDTree
+        A = np.stack([ax, ay], 1)
+        dd, _ = cKDTree(A).query(A[:: max(1, len(A) // 20000)], k=2)
+        f = 1.0 / max(1.2 * float(np.median(dd[:, 1])), 1e-6)
     if Qs is not Q:
         # the image spans what stands on the floor and 0.5 m of floor around it (metres of
         # floor in a wide scan would only coarsen the pitch under the pixel cap)

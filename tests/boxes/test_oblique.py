@@ -10,14 +10,14 @@ SIZE = (0.45, 0.35, 0.30)
 
 @pytest.fixture(scope="module")
 def oblique(synth):
-    """Two layers of 2 x 2 cartons on a EUR pallet, camera 1.7 m off-axis at 2.2 m height (VGA)."""
+    """Two layers of 2 x 2 cartons on a EUR pallet, camera 1.7 m off-axis at 2.2 m height (VGA, 70 deg)."""
     rng = np.random.default_rng(5)
     stack = synth.make_stack(rng, SIZE, layers=2, interlock=False, gap=0.004)
     meshes = [synth._box_mesh((8.0, 8.0, 0.02), np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -0.01],
                                                            [0, 0, 0, 1.0]]))]
     meshes += synth._pallet_meshes(np.eye(4))
     meshes += [synth._box_mesh(sz, T) for T, sz, _ in stack]
-    intr = Intrinsics(640, 480, 570.0, 570.0, 319.5, 239.5)
+    intr = Intrinsics(640, 480, 457.0, 457.0, 319.5, 239.5)          # 70 deg horizontal field
     T_bc = synth.look_at((1.4, -1.0, 2.2), (0.0, 0.0, 0.3))
     depth, *_ = synth.render(meshes, T_bc, intr)
     depth = synth.tof_noise(depth, rng)
@@ -26,10 +26,11 @@ def oblique(synth):
     return depth, intr, T_bc, tops
 
 
-def _errors(dets, tops):
+def _errors(centres, tops):
+    """Distance (m) from each upper-layer box centre to the nearest detected centre (base frame)."""
     errs = []
     for T in tops:
-        e = [np.linalg.norm(d.T[:3, 3] - T[:3, 3]) for d in dets]
+        e = [np.linalg.norm(c - T[:3, 3]) for c in centres]
         errs.append(min(e) if e else np.inf)
     return np.array(errs)
 
@@ -40,6 +41,17 @@ def test_oblique_cloud_in_camera_frame_with_pose(oblique):
     depth, intr, T_bc, tops = oblique
     P = depth_to_points(depth, intr).astype(np.float64)
     dets = detect_boxes_in_cloud(P, SIZE, T_base_cloud=T_bc)
-    err = _errors(dets, tops)
+    err = _errors([d.T[:3, 3] for d in dets], tops)
     assert np.all(err < 0.015), err
     assert len(dets) <= len(tops) + 4          # the lower layer is hidden except its border
+
+
+def test_oblique_cloud_in_camera_frame_without_pose(oblique):
+    """A camera-frame cloud without a pose is rendered from its own viewpoint at its own angular
+    pitch (it was rendered at half the resolution and gave no box from an oblique camera)."""
+    depth, intr, T_bc, tops = oblique
+    P = depth_to_points(depth, intr).astype(np.float64)
+    dets = detect_boxes_in_cloud(P, SIZE)
+    assert all(d.frame == "camera" for d in dets)
+    err = _errors([(T_bc @ d.T)[:3, 3] for d in dets], tops)
+    assert np.all(err < 0.015), err
