@@ -562,10 +562,10 @@ class _Check:
 
     def base(self) -> float:
         """The score without the clutter term (an upper bound of ``score``)."""
-        return max(0.0, self.fitness - 2.0 * self.vfrac) * self.evidence
+        return max(0.0, self.fitness - 4.0 * self.vfrac) * self.evidence
 
     def score(self, claimed: np.ndarray | None = None) -> float:
-        return max(0.0, self.fitness - 2.0 * self.vfrac - 1.5 * self.clutter(claimed)) * self.evidence
+        return max(0.0, self.fitness - 4.0 * self.vfrac - 1.5 * self.clutter(claimed)) * self.evidence
 
 
 _EMPTY = np.zeros(0, np.int64)
@@ -725,6 +725,7 @@ class _Selection:
         self.claimed_fine = np.zeros(len(scene.fine), dtype=bool)
         self.claimed = np.zeros(len(scene.all_points), dtype=bool)
         self.accepted: list[_Candidate] = []
+        self._overlaps: dict = {}      # pose pair -> (poses kept alive, interpenetrate)
 
     def conflicts(self, c: _Candidate, others) -> bool:
         """Same instance as one of ``others``: its explained points already 30% claimed, or its
@@ -738,8 +739,19 @@ class _Selection:
     def _pair_conflict(self, a: _Candidate, b: _Candidate) -> bool:
         if np.linalg.norm(a.centre - b.centre) < 0.15 * self.model.diameter:
             return True
+        if self._overlap(a, b):
+            return True
         shared = np.intersect1d(a.chk.support, b.chk.support, assume_unique=True)
         return len(shared) > 0.3 * min(len(a.chk.support), len(b.chk.support))
+
+    def _overlap(self, a: _Candidate, b: _Candidate) -> bool:
+        """``_interpenetrate`` either way, cached per pair of poses."""
+        key = (id(a.T), id(b.T))
+        hit = self._overlaps.get(key)
+        if hit is None:
+            r = _interpenetrate(self.model, a.T, b.T) or _interpenetrate(self.model, b.T, a.T)
+            hit = self._overlaps[key] = self._overlaps[(key[1], key[0])] = (a.T, b.T, r)
+        return hit[2]
 
     def accept(self, c: _Candidate):
         self.accepted.append(c)
@@ -828,6 +840,23 @@ class _Selection:
             if j != k:
                 m[c.chk.explained] = True
         return m
+
+
+def _interpenetrate(model: PreparedModel, T: np.ndarray, U: np.ndarray, frac: float = 0.05) -> bool:
+    """Two placed solids that cannot both exist: more than ``frac`` of the sampled model at pose
+    ``U`` lies deeper than one sampling step inside the model at pose ``T`` (inside: behind the
+    outward normal of the nearest model surface point; mesh models only). A part tiled from
+    several false instances of a smaller model overlaps itself this way; parts lying against
+    each other do not."""
+    if not model.oriented:
+        return False
+    if np.linalg.norm((T[:3, :3] - U[:3, :3]) @ model.centre + T[:3, 3] - U[:3, 3]) > model.diameter:
+        return False
+    R = T[:3, :3].T @ U[:3, :3]
+    q = model.points @ R.T + T[:3, :3].T @ (U[:3, 3] - T[:3, 3])   # points of U in T's model frame
+    d, j = _dense_tree(model).query(q, k=1)
+    deep = (d > model.step) & (np.einsum("ij,ij->i", q - model.dense[j], model.dense_normals[j]) < 0.0)
+    return bool(deep.mean() > frac)
 
 
 def _same_pose(model: PreparedModel, T: np.ndarray, U: np.ndarray, dist: float, angle_deg: float) -> bool:
