@@ -9,12 +9,12 @@ from conftest import pose_error
 from cellctl.vision import models as Mo
 
 
-def _locate_bracket_view(tmp_path, seed, noise_sigma):
-    """Locate the L-bracket mesh in its synthetic cluttered view ``seed``: (result, pose error
-    (deg, m), model diameter)."""
-    mesh = Mo.l_bracket()
+def _locate_part_view(tmp_path, seed, noise_sigma, mesh=None):
+    """Locate ``mesh`` (default the L-bracket) in its synthetic cluttered view ``seed``: (result,
+    pose error (deg, m), model diameter)."""
+    mesh = Mo.l_bracket() if mesh is None else mesh
     mesh.compute_vertex_normals()
-    path = tmp_path / "bracket.ply"
+    path = tmp_path / "part.ply"
     o3d.io.write_triangle_mesh(str(path), mesh)
     lib = Mo.ModelLibrary(tmp_path / "cache")
     tpl = lib.template(path, units="m")
@@ -26,7 +26,7 @@ def _locate_bracket_view(tmp_path, seed, noise_sigma):
 def test_l_bracket_plates_are_told_apart_in_a_cluttered_view(tmp_path):
     # seed 5001: 43 % visible, noise 0.5 mm, 1 % outliers, boxes and a table; FPFH of the whole
     # model (both faces of each plate at once) placed this view 156 deg off
-    res, (ang, dist), D = _locate_bracket_view(tmp_path, 5001, 0.0005)
+    res, (ang, dist), D = _locate_part_view(tmp_path, 5001, 0.0005)
     assert ang < 2.0 and dist < 0.01 * D, (ang, dist)
     assert res.quality["confidence"] >= 0.35
 
@@ -34,7 +34,7 @@ def test_l_bracket_plates_are_told_apart_in_a_cluttered_view(tmp_path):
 def test_l_bracket_whose_descriptors_match_clutter_is_found_by_point_pair_voting(tmp_path):
     # seed 10001: 45 % visible, noise 1 mm; FPFH + RANSAC hypotheses only ever landed 35-165 deg
     # off (0.5 % of the descriptor matches are right), the point-pair voting finds the plates
-    _, (ang, dist), D = _locate_bracket_view(tmp_path, 10001, 0.001)
+    _, (ang, dist), D = _locate_part_view(tmp_path, 10001, 0.001)
     assert ang < 2.0 and dist < 0.01 * D, (ang, dist)
 
 
@@ -74,16 +74,8 @@ def test_gear_turned_by_a_tooth_pitch_is_told_apart_by_its_missing_tooth_and_key
     # 12 teeth, one left out, a key on the hub, 31-33 % visible, noise 1 mm: a turn by a whole
     # number of pitches fits almost as well; the revolution search screened against the model
     # side selected at the current pose and kept it (these views came out 120 and 150 deg off)
-    mesh = Mo.gear()
-    mesh.compute_vertex_normals()
-    path = tmp_path / "gear.ply"
-    o3d.io.write_triangle_mesh(str(path), mesh)
-    lib = Mo.ModelLibrary(tmp_path / "cache")
-    tpl = lib.template(path, units="m")
-    sc = Mo.synthetic_scene(mesh, seed=seed, template=tpl, noise_sigma=0.001, outlier_fraction=0.01)
-    res, _ = locate_in_points(sc.points, str(path), units="m", cache_dir=lib.cache_dir)
-    ang, dist = pose_error(res.T_scene_model, sc.T_camera_model)
-    assert ang < 2.0 and dist < 0.01 * tpl.diameter, (ang, dist)
+    _, (ang, dist), D = _locate_part_view(tmp_path, seed, 0.001, mesh=Mo.gear())
+    assert ang < 2.0 and dist < 0.01 * D, (ang, dist)
 
 
 def test_small_part_seen_close_is_not_marked_as_seen_through(tmp_path):
