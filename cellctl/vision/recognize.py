@@ -655,9 +655,10 @@ def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> n
     return Tn
 
 
-def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> _Check:
+def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_base: float = -np.inf) -> _Check:
     """Explained visible surface, free-space violations, clutter ring and supporting scene points
-    of a pose."""
+    of a pose. A pose whose score without the clutter term is below ``min_base`` (the caller
+    drops it) gets no clutter ring (empty ``explained`` / ``loose``)."""
     P = model.dense @ T[:3, :3].T + T[:3, 3]
     thr = 0.75 * model.step
     if scene.zbuf is not None:
@@ -695,13 +696,16 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> _Check
     # a pose that shows only a sliver of the model is weak evidence however well it fits
     evidence = min(1.0, nvis / (0.5 * model.view_fraction * len(P)))
     rmse = float(np.sqrt(np.mean(d[sup] ** 2))) if sup.any() else 0.0
+    fitness, vfrac = float(sup.mean()), float(viol.mean())
+    if max(0.0, fitness - 4.0 * vfrac) * evidence < min_base:
+        return _Check(fitness, vfrac, evidence, rmse, _EMPTY, _EMPTY, _EMPTY, np.zeros(0, bool))
     explained, loose, smooth = _ring(model, scene, P, thr, T)
     hit = np.zeros(len(scene.fine), dtype=bool)
     hit[nn[sup]] = True
-    chk = _Check(float(sup.mean()), float(viol.mean()), evidence, rmse, np.flatnonzero(hit),
-                 explained, loose, smooth)
-    log.debug("verify: fitness %.3f violations %.3f clutter %.3f evidence %.3f -> %.3f",
-              chk.fitness, chk.vfrac, chk.clutter(), evidence, chk.score())
+    chk = _Check(fitness, vfrac, evidence, rmse, np.flatnonzero(hit), explained, loose, smooth)
+    if log.isEnabledFor(logging.DEBUG):
+        log.debug("verify: fitness %.3f violations %.3f clutter %.3f evidence %.3f -> %.3f",
+                  chk.fitness, chk.vfrac, chk.clutter(), evidence, chk.score())
     return chk
 
 
@@ -926,7 +930,7 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
 
         def refine_verify(h, target=target):
             T = _icp(model, target, h[0]) if params.icp else h[0]
-            return T, _verify(model, scene, T)
+            return T, _verify(model, scene, T, min_base=params.min_score)
 
         for (T, chk), (_, method) in zip(_map(refine_verify, todo, params.workers), todo):
             seen.append(T)
@@ -979,7 +983,7 @@ def _shifted(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> _Cand
             T = c.T.copy()
             T[:3, 3] += sgn * model.step * ax
             T = _icp(model, scene, T)
-            chk = _verify(model, scene, T)
+            chk = _verify(model, scene, T, min_base=best_s + 0.02)
             if chk.base() > best_s + 0.02:
                 best, best_s = _Candidate(T, c.method, chk, T[:3, :3] @ model.centre + T[:3, 3]), chk.base()
     return best
@@ -1012,10 +1016,10 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
         F[:3, :3] = 2.0 * np.outer(a, a) - np.eye(3)      # rotation by pi about a through mid
         F[:3, 3] = mid - F[:3, :3] @ mid
         T = c.T @ F
-        if _verify(model, scene, T).base() < c.chk.base() - 0.1:
+        if _verify(model, scene, T, min_base=np.inf).base() < c.chk.base() - 0.1:
             continue
         T = _icp(model, scene, T)
-        chk = _verify(model, scene, T)
+        chk = _verify(model, scene, T, min_base=c.chk.base() - 0.03)
         if chk.base() >= c.chk.base() - 0.03:    # near-equal: decided after the fine refinement
             out.append(_Candidate(T, c.method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
     return out
