@@ -162,6 +162,7 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     out_R, out_t, out_v = [], [], []
     cstart, ccount, cweight, ref_a, alpha32 = _capped(model, max_bucket)
     a_scale = np.float32(A / (2 * np.pi))
+    mod_a = (np.arange(-A, A + 1) % A).astype(np.int32)
     stats_total = [0]
     start = 0
     while start < len(ref_idx):
@@ -190,7 +191,9 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
             x -= alpha32[entry]
             x *= a_scale
             ab = np.floor(x, out=x).astype(np.int32)
-            ab %= A
+            # ab is in [-A, A] (both angles in [-pi, pi]): ab % A by a lookup, cheaper than the division
+            ab += A
+            ab = mod_a.take(ab)
             ab += ref_a[entry]
             ab += np.repeat((loc * cells).astype(np.int32), cnt)
             wm = cweight[pos]
