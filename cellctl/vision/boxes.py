@@ -225,7 +225,11 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
     flat_lab = lab.ravel()
     # pixels of the components of at least 30 pixels, grouped by label (raster order inside)
     big = np.flatnonzero((stats[:, cv2.CC_STAT_AREA] >= 30)[flat_lab] & (flat_lab > 0))
-    order = big[np.argsort(flat_lab[big], kind="stable")]
+    # stable sort by label; 16-bit keys take numpy's radix sort (several times faster)
+    keys = flat_lab[big]
+    if ncomp <= np.iinfo(np.uint16).max:
+        keys = keys.astype(np.uint16)
+    order = big[np.argsort(keys, kind="stable")]
     bounds = np.searchsorted(flat_lab[order], np.arange(ncomp + 1))
     for i in range(1, ncomp):
         area = stats[i, cv2.CC_STAT_AREA]
@@ -322,18 +326,25 @@ class _Raster:
         s = self.s0 + (np.arange(nx) + 0.5) * g
         t = self.t0 + (np.arange(ny) + 0.5) * g
         S, Tt = np.meshgrid(s, t)
-        X = o + S.reshape(-1, 1) * e1 + Tt.reshape(-1, 1) * e2
-        u, v, ok = view.project(X)
-        zm = view.zm[v, u]
+        S, Tt = S.ravel(), Tt.ravel()
+        # cell centres in the camera frame, one coordinate at a time (contiguous arrays)
+        X0, X1, Z = (o[k] + S * e1[k] + Tt * e2[k] for k in range(3))
+        okz = Z > 1e-6
+        Zs = np.where(okz, Z, 1.0)
+        u = np.rint(view.fx * X0 / Zs + view.cx).astype(np.int64)
+        v = np.rint(view.fy * X1 / Zs + view.cy).astype(np.int64)
+        ok = okz & (u >= 0) & (u < view.w) & (v >= 0) & (v < view.h)
+        u, v = np.where(ok, u, 0), np.where(ok, v, 0)
+        pix = v * view.w + u
+        zm = view.zm.ravel()[pix]
         if thin:
             # thin seams (single pixels seeing into a gap of a few mm) count as seen gaps
-            zm = np.where(view.thin[v, u], view.z[v, u], zm)
+            zm = np.where(view.thin.ravel()[pix], view.z.ravel()[pix], zm)
         zmeas = np.where(ok, zm, 0)
-        Z = X[:, 2]
         tol = tol_fn(Z)
         good = ok & (zmeas > 0)
         dz = zmeas - Z
-        st = np.zeros(len(X), np.uint8)
+        st = np.zeros(len(Z), np.uint8)
         st[good & (np.abs(dz) <= tol)] = self.ON
         st[good & (dz > tol)] = self.FREE
         st[good & (dz < -tol)] = self.OCC
@@ -344,7 +355,7 @@ class _Raster:
         self.dz = np.where(st == self.ON, dz, np.nan).reshape(ny, nx).astype(np.float32)
         self.seam = None
         if view.seam is not None:
-            self.seam = (view.seam[v, u] & ok).reshape(ny, nx)
+            self.seam = (view.seam.ravel()[pix] & ok).reshape(ny, nx)
         self.pix_u, self.pix_v = u.reshape(ny, nx), v.reshape(ny, nx)
 
     def cell_to_plane(self, x, y):
@@ -674,11 +685,11 @@ def _tile(R: _Raster, options, opts, face_areas):
         if yb <= ya or xb <= xa:
             crossed.append(None)
             continue
-        colsum = (Ivert[wy:, :] - Ivert[:-wy, :])[ya:yb]          # rows Y..Y+wy, every column
+        colsum = Ivert[ya + wy:yb + wy, :] - Ivert[ya:yb, :]      # rows Y..Y+wy, every column
         m = 4
         cm = maximum_filter1d(colsum, size=max(1, wx - 2 * m), axis=1, origin=-((max(1, wx - 2 * m)) // 2))
         cross_c = cm[:, xa + m:xb + m] > 0.5 * wy
-        rowsum = (Ihorz[:, wx:] - Ihorz[:, :-wx])[:, xa:xb]
+        rowsum = Ihorz[:, xa + wx:xb + wx] - Ihorz[:, xa:xb]
         rm = maximum_filter1d(rowsum, size=max(1, wy - 2 * m), axis=0, origin=-((max(1, wy - 2 * m)) // 2))
         cross_r = rm[ya + m:yb + m, :] > 0.5 * wx
         crossed.append(cross_c | cross_r)
