@@ -1008,7 +1008,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     nb, cb, rms, _ = _fit_plane(Pc)
     if nb @ n < 0:
         nb, cb = -nb, -cb
-    fp = float(np.median(Pin[:, 2])) / view.fx
+    z_med = float(np.median(Pin[:, 2]))
+    fp = z_med / view.fx
     # edge points: on the refitted face plane within the depth noise (the on-plane tolerance of
     # the raster also admits a surface set back a little behind an edge, which shifts the edge)
     tight = np.abs(Pin @ nb - cb) <= np.maximum(0.5 * tol_fn(Pin[:, 2]), 3.0 * _sigma(Pin[:, 2]))
@@ -1051,7 +1052,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
         phis.append(-math.atan(ib) if key[0] == "s" else math.atan(ib))
         wts.append(cnt)
     phi = float(np.average(phis, weights=wts)) if phis else 0.0
-    tol = tol_fn(np.array([float(np.median(Pin[:, 2]))]))[0]
+    tol = tol_fn(np.array([z_med]))[0]
     fit = max(0.0, 1.0 - rms / tol)
     return {"edges": edges, "phi": phi, "n": nb, "c": cb, "rms": rms, "fit": fit}
 
