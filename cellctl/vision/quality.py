@@ -16,6 +16,7 @@ Distances in metres.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -174,6 +175,39 @@ def slide_ratio(model, scene, T_scene_model, distance: float, shift: float) -> f
     return float(counts.max()) / float(ok.sum())
 
 
+class DirectionDepth(NamedTuple):
+    """The nearest depth the camera saw per viewing direction: directions binned into square cells
+    of ``pix`` (tangent units, i.e. metres per metre of depth), ``keys`` the sorted cell keys,
+    ``zmin`` the nearest depth (metres) in each. Points are relative to the camera, z forward."""
+    pix: float
+    keys: np.ndarray
+    zmin: np.ndarray
+
+    @classmethod
+    def build(cls, a, pix: float) -> "DirectionDepth":
+        """From points ``a`` (N x 3, camera-relative, z > 0) at cell size ``pix``."""
+        lin = _cell_key(cls.cells_of(a, pix))
+        order = np.lexsort((a[:, 2], lin))
+        u, first = np.unique(lin[order], return_index=True)
+        return cls(float(pix), u, a[order][first, 2])
+
+    @staticmethod
+    def cells_of(q, pix: float):
+        """Integer cell indices (N x 2) of camera-relative points ``q`` (z > 0)."""
+        return np.floor(q[:, :2] / q[:, 2:3] / pix).astype(np.int64)
+
+    def lookup(self, cells, dx: int = 0, dy: int = 0):
+        """(seen, zmin) for ``cells`` shifted by (dx, dy): whether the camera saw anything in that
+        direction, and the nearest depth there (meaningful where seen)."""
+        lin = _cell_key(cells, dx, dy)
+        j = np.clip(np.searchsorted(self.keys, lin), 0, len(self.keys) - 1)
+        return self.keys[j] == lin, self.zmin[j]
+
+
+def _cell_key(cells, dx: int = 0, dy: int = 0):
+    return (cells[:, 0] + dx) * 1_000_003 + (cells[:, 1] + dy)
+
+
 def free_space_violation(model_points, model_normals, scene, T_scene_model, margin: float, *,
                          pixel: float, viewpoint=(0.0, 0.0, 0.0)) -> float:
     """For a scene seen by one camera at ``viewpoint`` (metres, scene frame): of the model points
@@ -203,20 +237,15 @@ def free_space_violation(model_points, model_normals, scene, T_scene_model, marg
     a = a[np.all((ua >= lo) & (ua <= hi), axis=1)]
     if len(a) == 0:
         return 0.0
-    k = np.floor(a[:, :2] / a[:, 2:3] / pix).astype(np.int64)
-    lin = k[:, 0] * 1_000_003 + k[:, 1]
-    order = np.lexsort((a[:, 2], lin))
-    u, first = np.unique(lin[order], return_index=True)
-    zmin = a[order][first, 2]
+    depth = DirectionDepth.build(a, pix)
     # the nearest depth over the 3 x 3 pixels around each model point, so a point on the part's
     # silhouette is compared with the part's own depth seen next to it, not the table behind
-    k = np.floor(q[:, :2] / q[:, 2:3] / pix).astype(np.int64)
+    k = DirectionDepth.cells_of(q, pix)
     near = np.full(len(q), np.inf)
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
-            lin = (k[:, 0] + dx) * 1_000_003 + (k[:, 1] + dy)
-            j = np.clip(np.searchsorted(u, lin), 0, len(u) - 1)
-            near = np.where(u[j] == lin, np.minimum(near, zmin[j]), near)
+            hit, z = depth.lookup(k, dx, dy)
+            near = np.where(hit, np.minimum(near, z), near)
     seen = np.isfinite(near)
     if not seen.any():
         return 0.0

@@ -1000,24 +1000,15 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         ok_ = ap_[:, 2] > 1e-6
         if ok_.sum() > 50:
             ap_ = ap_[ok_]
-            pix = 1.5 * v / float(np.median(ap_[:, 2]))
-            keys = np.floor(ap_[:, :2] / ap_[:, 2:3] / pix).astype(np.int64)
-            lin = keys[:, 0] * 1_000_003 + keys[:, 1]
-            order = np.lexsort((ap_[:, 2], lin))
-            u, first = np.unique(lin[order], return_index=True)
-            depth_map = (pix, u, ap_[order][first, 2])
+            depth_map = Q.DirectionDepth.build(ap_, 1.5 * v / float(np.median(ap_[:, 2])))
 
     def violations(q, facing):
-        pix, u, zmin = depth_map
         a = q[facing] - vp_arr
         a = a[a[:, 2] > 1e-6]
         if len(a) == 0:
             return 0
-        keys = np.floor(a[:, :2] / a[:, 2:3] / pix).astype(np.int64)
-        lin = keys[:, 0] * 1_000_003 + keys[:, 1]
-        k = np.clip(np.searchsorted(u, lin), 0, len(u) - 1)
-        hit = u[k] == lin
-        return int(np.sum(hit & (a[:, 2] < zmin[k] - 2.0 * v)))
+        hit, zmin = depth_map.lookup(depth_map.cells_of(a, depth_map.pix))
+        return int(np.sum(hit & (a[:, 2] < zmin - 2.0 * v)))
 
     def score(T):
         # fraction of model points with a scene point within 1.5 voxels whose normal agrees,
@@ -1229,27 +1220,19 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             a_ = points_of(crop) - vp_arr
             a_ = a_[a_[:, 2] > 1e-6]
             if len(a_) > 50:
-                pix_ = vf / float(np.median(a_[:, 2]))
-                k_ = np.floor(a_[:, :2] / a_[:, 2:3] / pix_).astype(np.int64)
-                lin_ = k_[:, 0] * 1_000_003 + k_[:, 1]
-                o_ = np.lexsort((a_[:, 2], lin_))
-                u_, first_ = np.unique(lin_[o_], return_index=True)
-                fine_depth = (pix_, u_, a_[o_][first_, 2])
+                fine_depth = Q.DirectionDepth.build(a_, vf / float(np.median(a_[:, 2])))
 
         def violation_frac(T_ms_):
             if fine_depth is None:
                 return 0.0
-            pix_, u_, zmin_ = fine_depth
             f_ = facing_mask(T_ms_)
             T_sm_ = np.linalg.inv(T_ms_)
             q_ = mf_pts[f_] @ T_sm_[:3, :3].T + T_sm_[:3, 3] - vp_arr
             q_ = q_[q_[:, 2] > 1e-6]
             if len(q_) == 0:
                 return 0.0
-            k_ = np.floor(q_[:, :2] / q_[:, 2:3] / pix_).astype(np.int64)
-            lin_ = k_[:, 0] * 1_000_003 + k_[:, 1]
-            j_ = np.clip(np.searchsorted(u_, lin_), 0, len(u_) - 1)
-            return float(np.sum((u_[j_] == lin_) & (q_[:, 2] < zmin_[j_] - 2.0 * d_in))) / len(q_)
+            hit_, zmin_ = fine_depth.lookup(fine_depth.cells_of(q_, fine_depth.pix))
+            return float(np.sum(hit_ & (q_[:, 2] < zmin_ - 2.0 * d_in))) / len(q_)
 
         def step_T(deg):
             Rp = Rotation.from_rotvec(ax * math.radians(deg)).as_matrix()
