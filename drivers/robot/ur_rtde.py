@@ -761,11 +761,14 @@ class URRobot:
             T = self.tcp_pose()
             err_p = float(np.linalg.norm(T[:3, 3] - T_goal[:3, 3]))
             err_r = rotation_angle(T[:3, :3], T_goal[:3, :3])
-            if err_p < 1e-3 and err_r < 2e-3:
+            # at rest too: the controller's done flag can precede the last samples of the
+            # deceleration on the receive stream, so a pose read then is still short of the goal
+            qd = float(np.max(np.abs(self._rcv.getActualQd())))
+            if err_p < 1e-3 and err_r < 2e-3 and qd < 1e-3:
                 return
             if time.monotonic() > t_end:
                 raise DeviceFault(f"{self.name}: move ended {err_p * 1000:.1f} mm / {math.degrees(err_r):.2f} deg "
-                                  f"from its target")
+                                  f"from its target (joint speed {qd:.4f} rad/s)")
             time.sleep(self._period)
 
     def _send_stop(self, kind: str) -> None:
