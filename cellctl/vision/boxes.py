@@ -175,7 +175,7 @@ def _fit_plane(P, iters=2):
         # normal: eigenvector of the smallest eigenvalue of the 3 x 3 scatter matrix
         n = np.linalg.eigh(D.T @ D)[1][:, 0]
         r = (P - m) @ n
-        mad = np.median(np.abs(r[keep])) + 1e-6
+        mad = r.dtype.type(_median(np.abs(r[keep]))) + 1e-6
         new = np.abs(r) < max(3.0 * 1.4826 * mad, 0.002)
         if new.sum() < 10 or np.array_equal(new, keep):
             break
@@ -236,7 +236,7 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
         if area < 30:
             continue
         pix = order[bounds[i]:bounds[i + 1]]
-        zc = float(np.median(zmed.ravel()[pix[:: max(1, len(pix) // 200)]]))
+        zc = _median(zmed.ravel()[pix[:: max(1, len(pix) // 200)]])
         fp = zc / view.fx
         if area * fp * fp < 0.2 * face_min_area:
             continue
@@ -302,10 +302,11 @@ def _edge_angle(mask):
 
 
 def _median(a):
-    """Median of a small 1-D array (as np.median, without its overhead)."""
-    a = np.sort(a)
+    """Median of a 1-D array (the value np.median gives, without its overhead)."""
     n = len(a)
-    return float(a[(n - 1) // 2] + a[n // 2]) / 2
+    k0, k1 = (n - 1) // 2, n // 2
+    a = np.partition(a, (k0, k1)) if n > 2 else a
+    return float(a[k0] + a[k1]) / 2
 
 
 def _integral(a):
@@ -642,14 +643,30 @@ def _tile(R: _Raster, options, opts, face_areas):
         return counted
 
     def scores(oi, I_tk, ya, yb, xa, xb):
+        """Score, visibility and support maps of option ``oi`` over the positions [ya, yb) x
+        [xa, xb). Score -1 marks a refused position; the support is only filled where the
+        cheap tests (seen, no free cells inside, not crossed, not taken) pass."""
         wx, wy, *_ = options[oi]
         A = wx * wy
         vis0, cntm0, side0, base0, ok00, vis85, _ = static_terms(oi)
         r0, c0 = ranges[oi][0], ranges[oi][2]
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
         vis = vis0[win]
+        out_sc = np.full(vis.shape, -1.0, np.float32)
+        out_su = np.zeros(vis.shape, np.float32)
         ok = ok00[win] & (vis >= phase_vis[0])
+        ys, xs = np.flatnonzero(ok.any(axis=1)), np.flatnonzero(ok.any(axis=0))
+        if not len(ys):
+            return out_sc, vis, out_su
+        # the remaining terms only over the bounding box of the positions still possible
+        y0, y1, x0, x1 = int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+        sub = (slice(y0, y1), slice(x0, x1))
+        ok = ok[sub]
+        ya, yb, xa, xb = ya + y0, ya + y1, xa + x0, xa + x1
+        win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
         ok &= _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) <= 0.03 * A
+        if not ok.any():
+            return out_sc, vis, out_su
         sup = None
         bnd = []
         # second phase (partly seen faces): a placed neighbour bounds a side also across a seam
@@ -672,7 +689,9 @@ def _tile(R: _Raster, options, opts, face_areas):
         n_bound = bnd[0].astype(np.int8) + bnd[1] + bnd[2] + bnd[3]
         ok &= vis85[win] | (n_bound >= 3)
         ok &= support >= min_sup
-        return np.where(ok, support + base0[win], -1.0), vis, support
+        out_sc[sub] = np.where(ok, support + base0[win], -1.0)
+        out_su[sub] = support
+        return out_sc, vis, out_su
 
     # rectangles crossed by a line of free cells (a visible seam between two boxes) are refused
     from scipy.ndimage import maximum_filter1d
@@ -910,11 +929,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
         return None
     Pz = view.P[v0:v1, u0:u1].reshape(-1, 3)
     zc = Pz[:, 2]
-    ok = zc > 0
-    Pz = Pz[ok]
     dist = Pz @ n - (n @ o)
-    on = np.abs(dist) <= tol_fn(Pz[:, 2])
-    Pz = Pz[on]
+    Pz = Pz[(zc > 0) & (np.abs(dist) <= tol_fn(zc))]
     if len(Pz) < 30:
         return None
     # which sides are real edges (free band beyond them)? The band is searched up to 2 cm either
@@ -1008,7 +1024,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     nb, cb, rms, _ = _fit_plane(Pc)
     if nb @ n < 0:
         nb, cb = -nb, -cb
-    z_med = float(np.median(Pin[:, 2]))
+    z_med = _median(Pin[:, 2])
     fp = z_med / view.fx
     # edge points: on the refitted face plane within the depth noise (the on-plane tolerance of
     # the raster also admits a surface set back a little behind an edge, which shifts the edge)
@@ -1343,8 +1359,8 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
             hts, areas = [], []
             for ly in layers:
                 sub = Pf[ly.pix[:: max(1, len(ly.pix) // 500)]]
-                hts.append(float(np.median(sub @ ref_up)))
-                fpx = float(np.median(sub[:, 2])) / view.fx
+                hts.append(_median(sub @ ref_up))
+                fpx = _median(sub[:, 2]) / view.fx
                 areas.append(len(ly.pix) * fpx * fpx)
             hts, areas = np.array(hts), np.array(areas)
             k = int(np.argmin(hts))
@@ -1555,7 +1571,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         return []
     o_pt = pts.mean(axis=0)
     o_pt = o_pt - (n @ o_pt - ly.c) * n
-    zc = float(np.median(pts[:, 2]))
+    zc = _median(pts[:, 2])
     fp = zc / view.fx
     side_min = min(min(f[0], f[1]) for _, f in _enum_faces(faces))
     g = o["cell"] or float(np.clip(max(1.3 * fp, side_min / 60), 0.003, 0.012))
