@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import enum
+import logging
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -98,3 +99,20 @@ class ShutdownViaCleanup:
         except Exception:  # shutdown never raises
             pass
         self._state = "shutdown"
+
+
+class ShutdownStopsMotion:
+    """Lifecycle mixin for arm drivers: shutdown stops any motion while connected, then closes the
+    connections; runs once, never raises. The driver provides ``name``, ``_connected()``,
+    ``stop()`` and ``_drop()``, and sets ``_shut = False`` when built."""
+
+    def shutdown(self) -> None:
+        if self._shut:
+            return
+        self._shut = True
+        try:
+            if self._connected():
+                self.stop()
+        except Exception:  # noqa: BLE001 - shutdown never raises
+            logging.getLogger(type(self).__module__).exception("%s: stop during shutdown failed", self.name)
+        self._drop()

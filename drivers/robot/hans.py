@@ -22,7 +22,7 @@ from cellctl.config import HansConfig, WorkspaceConfig
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused
 from cellctl.geometry import T_from_json, T_to_hans_pose, hans_pose_to_T
 from cellctl.safety import check_target
-from cellctl.drivers.base import SafetyState
+from cellctl.drivers.base import SafetyState, ShutdownStopsMotion
 
 log = logging.getLogger(__name__)
 
@@ -164,7 +164,7 @@ class _Channel:
             pass
 
 
-class HansRobot:
+class HansRobot(ShutdownStopsMotion):
     """One Han's arm (``cfg.robot_id`` 0 or 1 on an S30 box) implementing the Robot protocol.
 
     Units: T_base_tool in metres, joints in radians, speed m/s (linear) or rad/s (joint),
@@ -291,17 +291,8 @@ class HansRobot:
     def cleanup(self) -> None:
         self._drop()
 
-    def shutdown(self) -> None:
-        """Stop any motion and close the connections; runs once, never raises."""
-        if self._shut:
-            return
-        self._shut = True
-        try:
-            if self._cmd is not None:
-                self.stop()
-        except Exception:  # noqa: BLE001 - shutdown never raises
-            log.exception("%s: stop during shutdown failed", self.name)
-        self._drop()
+    def _connected(self) -> bool:
+        return self._cmd is not None
 
     def status(self) -> dict:
         st = dict(self._last_state)

@@ -30,7 +30,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from cellctl.config import ConfigError, ModbusRobotConfig, WorkspaceConfig, _fmt_loc, _lines_of
-from cellctl.drivers.base import SafetyState
+from cellctl.drivers.base import SafetyState, ShutdownStopsMotion
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused
 from cellctl.geometry import R_to_rotvec, T_from_json, make_T, rotvec_to_R
 from cellctl.safety import check_target
@@ -376,7 +376,7 @@ class ModbusMotionFailed(DeviceFault):
         super().__init__(msg)
 
 
-class ModbusRobot:
+class ModbusRobot(ShutdownStopsMotion):
     """Robot protocol over Modbus TCP through a register map.
 
     Units: T_base_tool metres, joints radians, speed m/s or rad/s, accel m/s^2 or rad/s^2.
@@ -589,17 +589,8 @@ class ModbusRobot:
     def cleanup(self) -> None:
         self._drop()
 
-    def shutdown(self) -> None:
-        """Stop motion, stop the heartbeat, close; runs once, never raises."""
-        if self._shut:
-            return
-        self._shut = True
-        try:
-            if self._client is not None:
-                self.stop()
-        except Exception:  # noqa: BLE001 - shutdown never raises
-            log.exception("%s: stop during shutdown failed", self.name)
-        self._drop()
+    def _connected(self) -> bool:
+        return self._client is not None
 
     def status(self) -> dict:
         st = self._last
