@@ -518,21 +518,41 @@ def _icp_source(model: PreparedModel):
     return src
 
 
-def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
+_ICP_STAGES = ((2.0, 15), (0.8, 10))   # (max correspondence distance in sampling steps, iterations)
+
+
+def _icp_target(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
+    """The search points around the placed model as an Open3D cloud with normals (None when
+    fewer than 10)."""
     o3d = _o3d()
     c = T[:3, :3] @ model.centre + T[:3, 3]
     near = scene.tree.query_ball_point(c, r=0.75 * model.diameter + 2 * model.step)
     if len(near) < 10:
-        return T
+        return None
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points[near]))
     tgt.normals = o3d.utility.Vector3dVector(scene.normals[near])
-    src = _icp_source(model)
-    reg = o3d.pipelines.registration
+    return tgt
+
+
+def _icp_stage(model: PreparedModel, tgt, T: np.ndarray, stage: int):
+    """One stage of the hypothesis ICP (point-to-plane, Tukey kernel): (T, fitness), fitness the
+    share of the model points with a target point within the stage's distance."""
+    reg = _o3d().pipelines.registration
+    dist, it = _ICP_STAGES[stage]
     est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=model.step))
-    for dist, it in ((2.0 * model.step, 15), (0.8 * model.step, 10)):
-        res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(max_iteration=it))
-        T = res.transformation
-    return np.asarray(T)
+    res = reg.registration_icp(_icp_source(model), tgt, dist * model.step, T, est,
+                               reg.ICPConvergenceCriteria(max_iteration=it))
+    return np.asarray(res.transformation), float(res.fitness)
+
+
+def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
+    """Hypothesis ICP of the model's sampled points onto the search points near ``T`` (all stages)."""
+    tgt = _icp_target(model, scene, T)
+    if tgt is None:
+        return T
+    for stage in range(len(_ICP_STAGES)):
+        T, _ = _icp_stage(model, tgt, T, stage)
+    return T
 
 
 @dataclass(eq=False)
@@ -927,13 +947,7 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
                 continue
             todo.append((T, method))
         target = search if len(search.points) >= 10 else scene
-
-        def refine_verify(h, target=target):
-            T = _icp(model, target, h[0]) if params.icp else h[0]
-            return T, _verify(model, scene, T, min_base=params.min_score)
-
-        for (T, chk), (_, method) in zip(_map(refine_verify, todo, params.workers), todo):
-            seen.append(T)
+        for T, chk, method in _refine_hypotheses(model, scene, target, todo, params, seen):
             if chk.base() >= params.min_score:
                 pool.append(_Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
         log.info("round %d: verified %d hypotheses in %.0f ms", rnd, len(hyps), 1000 * (time.perf_counter() - tv))
@@ -970,6 +984,51 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
            for a, s in zip(acc, scores)]
     out.sort(key=lambda x: -x.score)
     log.info("recognize: %d instances in %.0f ms", len(out), 1000 * (time.perf_counter() - t0))
+    return out
+
+
+def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: PreparedScene, todo: list,
+                       params: RecognitionParams, seen: list) -> list:
+    """ICP and verification of the hypotheses ``todo`` ((T, method) each), on ``params.workers``
+    threads; returns (T, check, method) of those verified, in the order of ``todo``, and appends
+    every refined pose to ``seen``.
+
+    After the coarse ICP stage a hypothesis is dropped when it is hopeless or a repeat: fewer
+    than ``0.5 * min_score * view_fraction`` of the model points have a search point within the
+    stage's distance (a verified pose needs ``min_score`` of at least half a good view's surface
+    explained), or it converged to the pose of an earlier hypothesis of this round (within 2% of
+    the diameter and 2 deg), so the fine stage and the verification run once per pose."""
+    if not params.icp:
+        out = _map(lambda h: (h[0], _verify(model, scene, h[0], min_base=params.min_score), h[1]), todo,
+                   params.workers)
+        seen.extend(T for T, _, _ in out)
+        return out
+
+    def coarse(h):
+        tgt = _icp_target(model, target, h[0])
+        if tgt is None:
+            return h[0], None, None
+        T, fit = _icp_stage(model, tgt, h[0], 0)
+        return T, fit, tgt
+
+    min_fit = 0.5 * params.min_score * model.view_fraction
+    fine_todo, poses = [], []
+    for (T, fit, tgt), (_, method) in zip(_map(coarse, todo, params.workers), todo):
+        seen.append(T)
+        if fit is not None and (fit < min_fit or any(_same_pose(model, T, U, 0.02, 2.0) for U in poses)):
+            continue
+        poses.append(T)
+        fine_todo.append((T, tgt, method))
+
+    def fine(job):
+        T, tgt, method = job
+        if tgt is not None:
+            for stage in range(1, len(_ICP_STAGES)):
+                T, _ = _icp_stage(model, tgt, T, stage)
+        return T, _verify(model, scene, T, min_base=params.min_score), method
+
+    out = _map(fine, fine_todo, params.workers)
+    seen.extend(T for T, _, _ in out)
     return out
 
 

@@ -61,21 +61,28 @@ class PPFModel:
 
 def _keys(d: np.ndarray, n_r: np.ndarray, n_i: np.ndarray, dist_step: float, angle_bins: int,
           signed: bool = False):
-    dist = np.linalg.norm(d, axis=1)
-    du = d / np.maximum(dist, 1e-12)[:, None]
-    f2 = np.einsum("ij,ij->i", n_r, du)
-    f3 = np.einsum("ij,ij->i", n_i, du)
+    """Hash keys of point pairs: (distance bin, three angle bins), int64. ``d`` (N x 3) runs from
+    the reference point to the paired one (metres), ``n_r`` / ``n_i`` their unit normals."""
+    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    inv = 1.0 / np.maximum(dist, 1e-12)
+    f2 = np.einsum("ij,ij->i", n_r, d)
+    f2 *= inv
+    f3 = np.einsum("ij,ij->i", n_i, d)
+    f3 *= inv
     f4 = np.einsum("ij,ij->i", n_r, n_i)
     if signed:
         lo, q = -1.0, angle_bins / np.pi
     else:
         f2, f3, f4 = np.abs(f2), np.abs(f3), np.abs(f4)
         lo, q = 0.0, angle_bins / (np.pi / 2)
-    a2 = np.minimum((np.arccos(np.clip(f2, lo, 1)) * q).astype(np.int64), angle_bins - 1)
-    a3 = np.minimum((np.arccos(np.clip(f3, lo, 1)) * q).astype(np.int64), angle_bins - 1)
-    a4 = np.minimum((np.arccos(np.clip(f4, lo, 1)) * q).astype(np.int64), angle_bins - 1)
-    db = (dist / dist_step).astype(np.int64)
-    return ((db * angle_bins + a2) * angle_bins + a3) * angle_bins + a4
+    key = (dist / dist_step).astype(np.int64)
+    for f in (f2, f3, f4):
+        np.clip(f, lo, 1, out=f)
+        a = np.arccos(f, out=f)
+        a *= q
+        key *= angle_bins
+        key += np.minimum(a.astype(np.int64), angle_bins - 1)
+    return key
 
 
 def _alpha(R_ref: np.ndarray, d: np.ndarray) -> np.ndarray:
