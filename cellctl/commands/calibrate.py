@@ -53,6 +53,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--max-residual-px-ratio", type=float, default=20.0,
                    help="no credible result (exit 3) when the reprojection rms exceeds this many times the "
                         "median PnP reprojection error (at least 0.1 px) plus 3 sigma of the robot accuracy in px")
+    h.add_argument("--warn-uncertainty-deg", type=float, default=0.05,
+                   help="warn (stderr and \"warnings\" in the JSON) when the 1-sigma rotation uncertainty exceeds this, deg")
+    h.add_argument("--warn-uncertainty-mm", type=float, default=0.5,
+                   help="warn when the 1-sigma translation uncertainty exceeds this, mm")
 
     pl = sub.add_parser("plan", help="plan robot poses around the board")
     pl.add_argument("--mode", required=True, choices=["eye-in-hand", "eye-to-hand"])
@@ -123,6 +127,20 @@ def _reference(ds, he) -> dict | None:
             "note": "the author's cv2.calibrateHandEye (Daniilidis) result: a reference, not ground truth"}
 
 
+def _uncertainty_warnings(u: dict, max_deg: float, max_mm: float, *, intrinsics_given: bool) -> list[str]:
+    """Warnings for a solution whose own 1-sigma uncertainty is above what a pick needs: the data
+    (views, their spread, the intrinsics) do not pin the transform down, however small the residuals."""
+    out = []
+    rot, tr = u["rotation_deg_total"], u["translation_mm_total"]
+    if rot > max_deg or tr > max_mm:
+        advice = "add views that tilt the board more and cover the image corners"
+        if not intrinsics_given:
+            advice += ", or give intrinsics.json from a separate intrinsic calibration"
+        out.append(f"uncertainty {rot:.3f} deg / {tr:.2f} mm (1 sigma) exceeds {max_deg:g} deg / {max_mm:g} mm: "
+                   f"{advice}")
+    return out
+
+
 def _handeye(args) -> int:
     from cellctl.calibration.dataset import DatasetError, load_dataset
     from cellctl.calibration.handeye import CalibrationFailed, CredibilityLimits, calibrate_handeye
@@ -150,6 +168,11 @@ def _handeye(args) -> int:
         print(f"cellctl calibrate handeye: {e}", file=sys.stderr)
         return 2
     out = he.to_json()
+    warnings = _uncertainty_warnings(he.uncertainty, args.warn_uncertainty_deg, args.warn_uncertainty_mm,
+                                     intrinsics_given=ds.intrinsics is not None)
+    for w in warnings:
+        log.warning("%s", w)
+    out["warnings"] = warnings
     ref = _reference(ds, he)
     if ref:
         out["reference"] = ref

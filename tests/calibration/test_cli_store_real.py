@@ -41,12 +41,25 @@ def test_cli_handeye_contract(eih_dataset, tmp_path):
     assert transform_error(T, truth.X)[1] < 0.6
     assert {"rotation_deg_rms", "translation_mm_rms"} <= set(obj["residuals"]) and obj["samples_used"] == 12
     assert "tsai" in obj["per_method"] and obj["uncertainty"]["translation_mm"]
+    assert obj["warnings"] == []                   # 0.014 deg / 0.17 mm: well determined
     cal = load_calibration(out)
     assert cal.mode == "eye-in-hand" and np.allclose(cal.T, T) and cal.is_valid_for("CAM1")
     assert not cal.is_valid_for("OTHER")
     # offline verification of the stored calibration against the same poses
     rc, stdout, _ = _cli("verify", "--calibration", str(out), "--dataset", str(d), "--json")
     assert rc == 0 and json.loads(stdout)["translation_mm_rms"] < 2.0
+
+
+def test_cli_warns_when_the_result_is_not_pinned_down(eih_dataset):
+    """Robot poses good only to 2 mm / 0.2 deg: the 1-sigma uncertainty (about 0.2 deg / 2.6 mm)
+    exceeds what a pick needs; the result is still given, with a warning on stderr and in the JSON."""
+    d, _ = eih_dataset
+    rc, stdout, err = _cli("handeye", "--dataset", str(d), "--mode", "eye-in-hand", "--json",
+                           "--robot-sigma-mm", "2", "--robot-sigma-deg", "0.2")
+    assert rc == 0
+    obj = json.loads(stdout)
+    assert len(obj["warnings"]) == 1 and "exceeds 0.05 deg / 0.5 mm" in obj["warnings"][0]
+    assert "exceeds" in err and obj["uncertainty"]["translation_mm_total"] > 0.5
 
 
 def test_cli_exit_codes(tmp_path, eih_dataset):
