@@ -91,14 +91,16 @@ class _View:
 
     def __init__(self, depth, intr: Intrinsics, opts, gray=None):
         z = np.asarray(depth, dtype=np.float32).copy()
-        z[~np.isfinite(z)] = 0
-        z[(z < 0) | (z > opts["max_range"])] = 0
+        # NaN, infinite, negative and out-of-range depths are invalid (NaN fails both tests)
+        z[~((z >= 0) & (z <= opts["max_range"]))] = 0
         self.intr = intr
         self.h, self.w = z.shape
         self.fx, self.fy, self.cx, self.cy = intr.fx, intr.fy, intr.cx, intr.cy
         u = (np.arange(self.w, dtype=np.float32) - self.cx) / self.fx
         v = (np.arange(self.h, dtype=np.float32) - self.cy) / self.fy
-        self.rx, self.ry = np.meshgrid(u, v)
+        # ray directions per pixel (read-only broadcast views: rx varies along a row, ry down a column)
+        self.rx = np.broadcast_to(u[None, :], (self.h, self.w))
+        self.ry = np.broadcast_to(v[:, None], (self.h, self.w))
         self.z = z
         self.valid = z > 0
         # 3x3 median: removes most flying pixels and speckle, keeps steps
@@ -107,14 +109,17 @@ class _View:
         self.zm = zm
         # thin seams: a gap of a few mm between touching cartons is a line of single pixels
         # that see deep into it; the median removes it, the raw depth keeps it
-        self.thin = self.valid & (zm > 0) & ((z - zm) > np.maximum(0.015, 4 * _sigma(zm)))
+        sig4 = 4 * _sigma(zm)
+        self.thin = self.valid & (zm > 0) & ((z - zm) > np.maximum(0.015, sig4))
         self.P = cv2.merge([self.rx * z, self.ry * z, z])
         # smoothed depth by normalised box filter, then normals from central differences
         k = 5 if self.w <= 800 else 7
         wv = self.valid.astype(np.float32)
         num = cv2.boxFilter(z, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         den = cv2.boxFilter(wv, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        zs = np.where(den > 0.7 * k * k, num / np.maximum(den, 1e-6), 0).astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zs = num / den
+        zs[~(den > 0.7 * k * k)] = 0
         # central differences per component (filter2D: -p[u-2] + p[u+2]), normal = d/dy x d/dx
         s = 2
         kx = np.array([[-1, 0, 0, 0, 1]], np.float32)
@@ -124,10 +129,17 @@ class _View:
         dzy = cv2.filter2D(zs, -1, kx.T, borderType=cv2.BORDER_CONSTANT)
         dxs = [cv2.filter2D(self.rx * zs, -1, kx, borderType=cv2.BORDER_CONSTANT), self.ry * dzx, dzx]
         dys = [self.rx * dzy, cv2.filter2D(self.ry * zs, -1, kx.T, borderType=cv2.BORDER_CONSTANT), dzy]
-        nx = dys[1] * dxs[2] - dys[2] * dxs[1]
-        ny = dys[2] * dxs[0] - dys[0] * dxs[2]
-        nz = dys[0] * dxs[1] - dys[1] * dxs[0]
-        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        tmp = np.empty_like(zs)
+        nx = np.multiply(dys[1], dxs[2])
+        nx -= np.multiply(dys[2], dxs[1], out=tmp)
+        ny = np.multiply(dys[2], dxs[0])
+        ny -= np.multiply(dys[0], dxs[2], out=tmp)
+        nz = np.multiply(dys[0], dxs[1])
+        nz -= np.multiply(dys[1], dxs[0], out=tmp)
+        nn = np.multiply(nx, nx)
+        nn += np.multiply(ny, ny, out=tmp)
+        nn += np.multiply(nz, nz, out=tmp)
+        np.sqrt(nn, out=nn)
         zp = zs > 0
         ok = zp & (nn > 1e-12)
         ok[:, :s] = ok[:, -s:] = False
@@ -135,14 +147,14 @@ class _View:
         ok[:, s:-s] &= zp[:, 2 * s:] & zp[:, :-2 * s]
         ok[s:-s, :] &= zp[2 * s:, :] & zp[:-2 * s, :]
         inv = 1.0 / np.maximum(nn, 1e-12)
-        self.n = cv2.merge([nx * inv, ny * inv, nz * inv])
+        self.n = cv2.merge([np.multiply(nx, inv, out=nx), np.multiply(ny, inv, out=ny), np.multiply(nz, inv, out=nz)])
         self.nvalid = ok
         # depth steps: local 3x3 range of the median depth above a noise-dependent threshold
-        big = np.where(self.valid, zm, 1e3).astype(np.float32)
-        small = np.where(self.valid, zm, 0).astype(np.float32)
+        # (zm is 0 wherever the depth is invalid)
+        big = np.where(self.valid, zm, np.float32(1e3))
         kern = np.ones((3, 3), np.uint8)
-        rng = cv2.dilate(small, kern) - cv2.erode(big, kern)
-        self.step = rng > np.maximum(0.012, 4 * _sigma(zm))
+        rng = cv2.dilate(zm, kern) - cv2.erode(big, kern)
+        self.step = rng > np.maximum(0.012, sig4)
         self.seam = None
         if gray is not None and opts.get("seams", True):
             g = np.asarray(gray)
@@ -222,20 +234,14 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
     ncomp, lab, stats, _ = cv2.connectedComponentsWithStats(seed.astype(np.uint8), connectivity=4)
     zmed = view.zm
     comps = []
-    flat_lab = lab.ravel()
-    # pixels of the components of at least 30 pixels, grouped by label (raster order inside)
-    big = np.flatnonzero((stats[:, cv2.CC_STAT_AREA] >= 30)[flat_lab] & (flat_lab > 0))
-    # stable sort by label; 16-bit keys take numpy's radix sort (several times faster)
-    keys = flat_lab[big]
-    if ncomp <= np.iinfo(np.uint16).max:
-        keys = keys.astype(np.uint16)
-    order = big[np.argsort(keys, kind="stable")]
-    bounds = np.searchsorted(flat_lab[order], np.arange(ncomp + 1))
     for i in range(1, ncomp):
         area = stats[i, cv2.CC_STAT_AREA]
         if area < 30:
             continue
-        pix = order[bounds[i]:bounds[i + 1]]
+        # the component's flat pixel indices in raster order, found inside its bounding box
+        bx, by, bw, bh = (int(v) for v in stats[i, :4])
+        loc = np.flatnonzero(lab[by:by + bh, bx:bx + bw] == i)
+        pix = (loc // bw + by) * view.w + (loc % bw + bx)
         zc = _median(zmed.ravel()[pix[:: max(1, len(pix) // 200)]])
         fp = zc / view.fx
         if area * fp * fp < 0.2 * face_min_area:
