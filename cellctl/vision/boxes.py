@@ -311,7 +311,8 @@ def _median(a):
     """Median of a 1-D array (the value np.median gives, without its overhead)."""
     n = len(a)
     k0, k1 = (n - 1) // 2, n // 2
-    a = np.partition(a, (k0, k1)) if n > 2 else a
+    if n > 2:
+        a = np.sort(a)          # (vectorised sorts beat np.partition at every size here)
     return float(a[k0] + a[k1]) / 2
 
 
@@ -472,13 +473,25 @@ def _tile(R: _Raster, options, opts, face_areas):
         """Run lengths towards -y, +y, -x, +x of cells not blocked (by free space or boxes), and
         of cells not blocked by anything (also occluded / unknown): a shorter second run means
         the strip ends at an occluder or the image border (open-ended). With ``box`` (y0, y1,
-        x0, x1, the newly taken cells) only the columns and rows through it are updated."""
-        if box is None:
-            out = [[np.zeros((hh, ww), itype) for _ in range(4)] for _ in range(2)]
-            cols, rows = slice(0, ww), slice(0, hh)
-        else:
-            out = runs[0]
-            cols, rows = slice(box[2], box[3]), slice(box[0], box[1])
+        x0, x1, the newly taken cells) only the columns and rows through it are updated: a
+        run crossing the new box now ends at its near side."""
+        if box is not None:
+            y0, y1, x0, x1 = box
+            cols, rows = slice(x0, x1), slice(y0, y1)
+            below = np.arange(1, hh - y1 + 1, dtype=itype)[:, None]      # rows y1.. from row y1 - 1
+            above = np.arange(y0, 0, -1, dtype=itype)[:, None]           # rows ..y0 - 1 to row y0
+            right = np.arange(1, ww - x1 + 1, dtype=itype)[None, :]
+            left = np.arange(x0, 0, -1, dtype=itype)[None, :]
+            for m in runs[0]:
+                np.minimum(m[0][y1:, cols], below, out=m[0][y1:, cols])
+                np.minimum(m[1][:y0, cols], above, out=m[1][:y0, cols])
+                np.minimum(m[2][rows, x1:], right, out=m[2][rows, x1:])
+                np.minimum(m[3][rows, :x0], left, out=m[3][rows, :x0])
+                for k in range(4):
+                    m[k][rows, cols] = 0
+            return runs[0]
+        out = [[np.zeros((hh, ww), itype) for _ in range(4)] for _ in range(2)]
+        cols, rows = slice(0, ww), slice(0, hh)
         for m, blocked in zip(out, (hardfree | (taken > 0), hardfree | (taken > 0) | (occoutP > 0))):
             bc, yc = blocked[:, cols], yy[:, cols]
             last_up = np.maximum.accumulate(np.where(bc, yc, -1), axis=0)
@@ -582,11 +595,8 @@ def _tile(R: _Raster, options, opts, face_areas):
             by0 = by1 = bx0 = bx1 = 0
         ya, yb, xa, xb = ya + by0, ya + by1, xa + bx0, xa + bx1
         sub = (slice(by0, by1), slice(bx0, bx1))
-
-        def full(arr, fill=0):
-            out = np.full(shape, fill, arr.dtype)
-            out[sub] = arr
-            return out
+        # the terms below are kept over that bounding box only (``sub``; scores index them
+        # relative to its corner): outside it no position passes the visibility test
         fr = _rs(I_free, ya, yb, xa, xb, 1, 1, wy - 1, wx - 1) / max(1, (wx - 2) * (wy - 2))
         cnt = np.zeros(fr.shape, np.float32)
         side = []
@@ -616,13 +626,14 @@ def _tile(R: _Raster, options, opts, face_areas):
                 ne = ne - add
             cap = (tot - ne).astype(np.float32)
             cnt += cap
-            side.append((full(bd), full(cap), 0.5 * tot))
+            side.append((bd, cap, 0.5 * tot))
         # prefer length faces (front views) and nominal sizes over the shrunk ones
         bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
-        base = full((0.5 * vis[sub] + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32))
-        ok0 = full((fr <= max_free) & ~crossed[oi][sub], False)
-        static[oi] = (vis, full(np.maximum(cnt, 1), np.float32(1)), side, base, ok0, vis >= 0.85,
-                      (ya, yb, xa, xb, full))
+        base = (0.5 * vis[sub] + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32)
+        ok0 = np.zeros(shape, bool)
+        if by1 > by0 and bx1 > bx0:
+            ok0[sub] = (fr <= max_free) & ~crossed(oi, ya, yb, xa, xb)
+        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, (ya, yb, xa, xb), (by0, bx0))
         return static[oi]
 
     counted_cache = {}
@@ -637,14 +648,14 @@ def _tile(R: _Raster, options, opts, face_areas):
         if not I_count:
             I_count.append(count_maps())
         wx, wy, *_ = options[oi]
-        ya, yb, xa, xb, full = static_terms(oi)[6]
+        ya, yb, xa, xb = static_terms(oi)[6]
         counted = []
         if I_count[0] is not None:
             lines = ((-1, 0, 0, wx), (wy, 0, wy + 1, wx), (0, -1, wy, 0), (0, wx, wy, wx + 1))
             for (Im, Ic), off, n_line in zip(I_count[0], lines, (wx, wx, wy, wy)):
                 nm = _rs(Im, ya, yb, xa, xb, *off)
                 nc = _rs(Ic, ya, yb, xa, xb, *off)
-                counted.append(full((nm >= max(3, 0.1 * n_line)) & (nm >= 0.7 * nc), False))
+                counted.append((nm >= max(3, 0.1 * n_line)) & (nm >= 0.7 * nc))
         counted_cache[oi] = counted
         return counted
 
@@ -654,7 +665,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         cheap tests (seen, no free cells inside, not crossed, not taken) pass."""
         wx, wy, *_ = options[oi]
         A = wx * wy
-        vis0, cntm0, side0, base0, ok00, vis85, _ = static_terms(oi)
+        vis0, cntm0, side0, base0, ok00, vis85, _, (by0, bx0) = static_terms(oi)
         r0, c0 = ranges[oi][0], ranges[oi][2]
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
         vis = vis0[win]
@@ -670,6 +681,8 @@ def _tile(R: _Raster, options, opts, face_areas):
         ok = ok[sub]
         ya, yb, xa, xb = ya + y0, ya + y1, xa + x0, xa + x1
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
+        # the same window in the static terms kept over their bounding box (see static_terms)
+        swin = (slice(ya - r0 - by0, yb - r0 - by0), slice(xa - c0 - bx0, xb - c0 - bx0))
         ok &= _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) <= 0.03 * A
         if not ok.any():
             return out_sc, vis, out_su
@@ -680,22 +693,22 @@ def _tile(R: _Raster, options, opts, face_areas):
         # refinement solves them), and counted sides bound
         partly = phase_vis[0] <= min_vis
         for (dy0, dx0, dy1, dx1), (bd0, cap, half) in zip(sides_off(wx, wy), side0):
-            bd = np.minimum(bd0[win] + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
+            bd = np.minimum(bd0[swin] + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[swin])
             sup = bd if sup is None else sup + bd
             if partly:
-                bd = np.minimum(bd0[win] + _rs(I_tkd[0], ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[win])
+                bd = np.minimum(bd0[swin] + _rs(I_tkd[0], ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[swin])
             bnd.append(bd >= half)
         for k, c in enumerate(counted_terms(oi) if partly else ()):
-            bnd[k] = bnd[k] | c[win]
+            bnd[k] = bnd[k] | c[swin]
         # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
-        support = sup / cntm0[win]
+        support = sup / cntm0[swin]
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
         ok &= (bnd[0] | bnd[1]) & (bnd[2] | bnd[3])
         # a partly seen face needs bounds on three sides (else it may be a strip of pallet deck)
         n_bound = bnd[0].astype(np.int8) + bnd[1] + bnd[2] + bnd[3]
         ok &= vis85[win] | (n_bound >= 3)
         ok &= support >= min_sup
-        out_sc[sub] = np.where(ok, support + base0[win], -1.0)
+        out_sc[sub] = np.where(ok, support + base0[swin], -1.0)
         out_su[sub] = support
         return out_sc, vis, out_su
 
@@ -704,20 +717,18 @@ def _tile(R: _Raster, options, opts, face_areas):
     fr2 = np.maximum(freeP, np.maximum(np.roll(freeP, 1, 0), np.roll(freeP, 1, 1))).astype(np.int32)
     Ivert = np.concatenate([np.zeros((1, W), np.int32), np.cumsum(fr2, 0)], 0)
     Ihorz = np.concatenate([np.zeros((H, 1), np.int32), np.cumsum(fr2, 1)], 1)
-    crossed = []
-    for oi, (wx, wy, *_) in enumerate(options):
-        ya, yb, xa, xb = ranges[oi]
-        if yb <= ya or xb <= xa:
-            crossed.append(None)
-            continue
-        colsum = Ivert[ya + wy:yb + wy, :] - Ivert[ya:yb, :]      # rows Y..Y+wy, every column
+    def crossed(oi, ya, yb, xa, xb):
+        """Positions [ya, yb) x [xa, xb) of option ``oi`` whose rectangle a line of free cells
+        crosses (the filters run along full raster rows / columns)."""
+        wx, wy, *_ = options[oi]
         m = 4
+        colsum = Ivert[ya + wy:yb + wy, :] - Ivert[ya:yb, :]      # rows Y..Y+wy, every column
         cm = maximum_filter1d(colsum, size=max(1, wx - 2 * m), axis=1, origin=-((max(1, wx - 2 * m)) // 2))
         cross_c = cm[:, xa + m:xb + m] > 0.5 * wy
         rowsum = Ihorz[:, xa + wx:xb + wx] - Ihorz[:, xa:xb]
         rm = maximum_filter1d(rowsum, size=max(1, wy - 2 * m), axis=0, origin=-((max(1, wy - 2 * m)) // 2))
         cross_r = rm[ya + m:yb + m, :] > 0.5 * wx
-        crossed.append(cross_c | cross_r)
+        return cross_c | cross_r
 
     phase_vis = [max(min_vis, 0.95)]
 
