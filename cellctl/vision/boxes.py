@@ -181,18 +181,18 @@ def _fit_plane(P, iters=2):
     """Least-squares plane through N x 3 points with residual trimming -> (n, c, rms, inlier mask)."""
     keep = np.ones(len(P), bool)
     for _ in range(iters + 1):
-        Q = P[keep]
+        Q = np.compress(keep, P, axis=0)
         m = Q.mean(axis=0)
         D = Q - m
         # normal: eigenvector of the smallest eigenvalue of the 3 x 3 scatter matrix
         n = np.linalg.eigh(D.T @ D)[1][:, 0]
         r = (P - m) @ n
-        mad = r.dtype.type(_median(np.abs(r[keep]))) + 1e-6
+        mad = r.dtype.type(_median(np.abs(np.compress(keep, r)))) + 1e-6
         new = np.abs(r) < max(3.0 * 1.4826 * mad, 0.002)
         if new.sum() < 10 or np.array_equal(new, keep):
             break
         keep = new
-    r = (P[keep] - m) @ n
+    r = (np.compress(keep, P, axis=0) - m) @ n
     return n, float(n @ m), float(np.sqrt(np.mean(r ** 2))), keep
 
 
@@ -247,8 +247,8 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
         if area * fp * fp < 0.2 * face_min_area:
             continue
         sub = pix[:: max(1, len(pix) // 3000)]
-        P = view.P.reshape(-1, 3)[sub]
-        P = P[P[:, 2] > 0]
+        P = view.P.reshape(-1, 3).take(sub, axis=0)
+        P = np.compress(P[:, 2] > 0, P, axis=0)
         if len(P) < 20:
             continue
         nrm, c, rms, _ = _fit_plane(P)
@@ -273,7 +273,8 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
         pix = np.concatenate(pixs)
         if len(pixs) > 1:
             sub = pix[:: max(1, len(pix) // 4000)]
-            nrm2, c2, _, _ = _fit_plane(Pf[sub][Pf[sub][:, 2] > 0])
+            Ps = Pf.take(sub, axis=0)
+            nrm2, c2, _, _ = _fit_plane(np.compress(Ps[:, 2] > 0, Ps, axis=0))
             if nrm2 @ nrm < 0:
                 nrm2, c2 = -nrm2, -c2
             nrm, c = nrm2, c2
@@ -344,10 +345,10 @@ class _Raster:
         ok = okz & (u >= 0) & (u < view.w) & (v >= 0) & (v < view.h)
         u, v = np.where(ok, u, 0), np.where(ok, v, 0)
         pix = v * view.w + u
-        zm = view.zm.ravel()[pix]
+        zm = view.zm.ravel().take(pix)
         if thin:
             # thin seams (single pixels seeing into a gap of a few mm) count as seen gaps
-            zm = np.where(view.thin.ravel()[pix], view.z.ravel()[pix], zm)
+            zm = np.where(view.thin.ravel().take(pix), view.z.ravel().take(pix), zm)
         zmeas = np.where(ok, zm, 0)
         tol = tol_fn(Z)
         good = ok & (zmeas > 0)
@@ -363,7 +364,7 @@ class _Raster:
         self.dz = np.where(st == self.ON, dz, np.nan).reshape(ny, nx).astype(np.float32)
         self.seam = None
         if view.seam is not None:
-            self.seam = (view.seam.ravel()[pix] & ok).reshape(ny, nx)
+            self.seam = (view.seam.ravel().take(pix) & ok).reshape(ny, nx)
         self.pix_u, self.pix_v = u.reshape(ny, nx), v.reshape(ny, nx)
 
     def cell_to_plane(self, x, y):
@@ -894,9 +895,10 @@ def _edge_profile(s, t, side, fp):
     tb = np.floor(t / fp).astype(np.int64)
     tb -= tb.min()
     key = np.argsort(tb, kind="stable")
-    tb, ss, tt = tb[key], s[key], t[key]
-    uniq, start = np.unique(tb, return_index=True)
-    if len(uniq) < 5:
+    tb, ss, tt = tb.take(key), s.take(key), t.take(key)
+    # first index of each bin in the sorted order
+    start = np.r_[0, np.flatnonzero(tb[1:] != tb[:-1]) + 1]
+    if len(start) < 5:
         return None
     ext = np.maximum.reduceat(ss, start) if side > 0 else np.minimum.reduceat(ss, start)
     tm = np.add.reduceat(tt, start) / np.diff(np.r_[start, len(tt)])
@@ -913,13 +915,13 @@ def _robust_line(t, s):
         if keep.sum() < 4:
             break
         # closed-form least squares of the kept points
-        tk, sk = t[keep], s[keep]
+        tk, sk = np.compress(keep, t), np.compress(keep, s)
         tm, sm = tk.mean(), sk.mean()
         var = float(((tk - tm) ** 2).sum())
         b = float(((tk - tm) * (sk - sm)).sum() / var) if var > 1e-12 else 0.0
         a = float(sm - b * tm)
         r = s - (a + b * t)
-        mad = _median(np.abs(r[keep])) + 1e-5
+        mad = _median(np.abs(np.compress(keep, r))) + 1e-5
         keep = np.abs(r) < 3 * 1.4826 * mad + 1e-4
     return a, b, int(keep.sum())
 
@@ -947,7 +949,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     Pz = view.P[v0:v1, u0:u1].reshape(-1, 3)
     zc = Pz[:, 2]
     dist = Pz @ n - (n @ o)
-    Pz = Pz[(zc > 0) & (np.abs(dist) <= tol_fn(zc))]
+    Pz = np.compress((zc > 0) & (np.abs(dist) <= tol_fn(zc)), Pz, axis=0)
     if len(Pz) < 30:
         return None
     # which sides are real edges (free band beyond them)? The band is searched up to 2 cm either
@@ -1030,12 +1032,12 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
         if os_c + oa / 2 < s0 or os_c - oa / 2 > s1 or ot_c + ob / 2 < t0 or ot_c - ob / 2 > t1:
             continue      # no overlap with the window
         inside &= ~((np.abs(s - os_c) < oa / 2 - 0.5 * g) & (np.abs(t - ot_c) < ob / 2 - 0.5 * g))
-    s, t, Pin = s[inside], t[inside], Pz[inside]
+    s, t, Pin = np.compress(inside, s), np.compress(inside, t), np.compress(inside, Pz, axis=0)
     if len(s) < 30:
         return None
     # plane refit on the inner part (tilt)
     core = (np.abs(s - s_c) <= 0.4 * a) & (np.abs(t - t_c) <= 0.4 * b)
-    Pc = Pin[core] if core.sum() >= 30 else Pin
+    Pc = np.compress(core, Pin, axis=0) if core.sum() >= 30 else Pin
     if len(Pc) > 1500:
         Pc = Pc[:: len(Pc) // 1500 + 1]
     nb, cb, rms, _ = _fit_plane(Pc)
@@ -1047,7 +1049,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     # the raster also admits a surface set back a little behind an edge, which shifts the edge)
     tight = np.abs(Pin @ nb - cb) <= np.maximum(0.5 * tol_fn(Pin[:, 2]), 3.0 * _sigma(Pin[:, 2]))
     if tight.sum() >= 30:
-        s, t = s[tight], t[tight]
+        s, t = np.compress(tight, s), np.compress(tight, t)
     edges = {}
     phis, wts = [], []
     # sides: along s (edge lines parallel to e2) and along t (parallel to e1)
@@ -1065,7 +1067,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
             ok_t = row_ok[np.clip(idx, 0, len(row_ok) - 1)] if len(row_ok) else np.zeros(len(t), bool)
             sel = (np.abs(t - t_c) <= 0.4 * b) & ok_t
             near = (s - s_c) * side > 0
-            prof = _edge_profile(s[sel & near], t[sel & near], side, fp)
+            m_sn = sel & near
+            prof = _edge_profile(np.compress(m_sn, s), np.compress(m_sn, t), side, fp)
         else:
             yb0 = y - 3 - d if side < 0 else y + wy + d
             blk = masks[key][max(0, yb0):max(0, min(R.ny, yb0 + 3)), max(0, x):min(R.nx, x + wx)]
@@ -1074,7 +1077,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
             ok_s = col_ok[np.clip(idx, 0, len(col_ok) - 1)] if len(col_ok) else np.zeros(len(s), bool)
             sel = (np.abs(s - s_c) <= 0.4 * a) & ok_s
             near = (t - t_c) * side > 0
-            prof = _edge_profile(t[sel & near], s[sel & near], side, fp)
+            m_sn = sel & near
+            prof = _edge_profile(np.compress(m_sn, t), np.compress(m_sn, s), side, fp)
         if prof is None:
             continue
         along, ext = prof
@@ -1375,7 +1379,7 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
             Pf = view.P.reshape(-1, 3)
             hts, areas = [], []
             for ly in layers:
-                sub = Pf[ly.pix[:: max(1, len(ly.pix) // 500)]]
+                sub = Pf.take(ly.pix[:: max(1, len(ly.pix) // 500)], axis=0)
                 hts.append(_median(sub @ ref_up))
                 fpx = _median(sub[:, 2]) / view.fx
                 areas.append(len(ly.pix) * fpx * fpx)
@@ -1582,8 +1586,8 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
 def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas):
     n = ly.n
     Pf = view.P.reshape(-1, 3)
-    pts = Pf[ly.pix[:: max(1, len(ly.pix) // 20000)]]
-    pts = pts[pts[:, 2] > 0]
+    pts = Pf.take(ly.pix[:: max(1, len(ly.pix) // 20000)], axis=0)
+    pts = np.compress(pts[:, 2] > 0, pts, axis=0)
     if len(pts) < 20:
         return []
     o_pt = pts.mean(axis=0)
