@@ -392,16 +392,48 @@ def _prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recognit
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     fine = voxel_down(pcd, step / 2)
     fine_pts = np.asarray(fine.points)
-    A = np.asarray(voxel_down(fine, step).points)
-    AN = _unit(np.asarray(estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A)), radius=2 * step,
-                                           max_nn=40, orient="viewpoint", viewpoint=vp).normals))
-    # remove support planes (floor, table, bin walls) from the search set: connected planar
-    # patches wider than the model cannot be one of its faces
-    keep, _ = _support_planes(A, model, params)
+    # the verification structures (visibility buffer, tree of the fine scene) on a second thread
+    # while Open3D samples, estimates normals and fits planes (numpy and scipy release the GIL)
+    if params.workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=1) as ex:
+            job = ex.submit(_verification_set, fine_pts, vp, step)
+            A, AN, keep = _search_set(fine, model, params, vp)
+            zbuf, fine_tree = job.result()
+    else:
+        A, AN, keep = _search_set(fine, model, params, vp)
+        zbuf, fine_tree = _verification_set(fine_pts, vp, step)
     S, N = A[keep], AN[keep]
     if len(S) < 10:
         S, N = A, AN
-    # visibility buffer from the viewpoint, if the scene looks like one view from it
+    return PreparedScene(points=S, normals=N, tree=cKDTree(S), fine=fine_pts, fine_tree=fine_tree,
+                         viewpoint=vp if zbuf is not None else None, zbuf=zbuf,
+                         all_points=A, all_normals=AN, all_tree=cKDTree(A))
+
+
+def _search_set(fine, model: PreparedModel, params: RecognitionParams, vp: np.ndarray):
+    """The scene sampled at the model step (A, N x 3 metres), its normals towards ``vp`` and the
+    mask of the points off the support planes."""
+    o3d = _o3d()
+    step = model.step
+    A = np.asarray(voxel_down(fine, step).points)
+    # Open3D's normals do not depend on its thread count (checked): they may use the workers
+    o3d.utility.set_max_threads(max(1, params.workers))
+    try:
+        AN = _unit(np.asarray(estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A)),
+                                               radius=2 * step, max_nn=40, orient="viewpoint", viewpoint=vp).normals))
+    finally:
+        o3d.utility.set_max_threads(1)
+    # remove support planes (floor, table, bin walls) from the search set: connected planar
+    # patches wider than the model cannot be one of its faces
+    keep, _ = _support_planes(A, model, params)
+    return A, AN, keep
+
+
+def _verification_set(fine_pts: np.ndarray, vp: np.ndarray, step: float):
+    """Visibility buffer of the fine scene seen from ``vp`` (None when the scene is not one view
+    from it) and the KD-tree of the fine scene."""
     zbuf = None
     axis = fine_pts.mean(0) - vp
     if np.linalg.norm(axis) > 1e-6:
@@ -417,9 +449,7 @@ def _prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recognit
                             "free-space test disabled", vp.round(3).tolist(), 100 * hidden)
         except ValueError as e:
             log.warning("visibility buffer not built: %s", e)
-    return PreparedScene(points=S, normals=N, tree=cKDTree(S), fine=fine_pts, fine_tree=cKDTree(fine_pts),
-                         viewpoint=vp if zbuf is not None else None, zbuf=zbuf,
-                         all_points=A, all_normals=AN, all_tree=cKDTree(A))
+    return zbuf, cKDTree(fine_pts)
 
 
 def _hypotheses_ppf(model: PreparedModel, scene: PreparedScene, params: RecognitionParams):
@@ -889,6 +919,17 @@ def _same_pose(model: PreparedModel, T: np.ndarray, U: np.ndarray, dist: float, 
     return bool(c < dist * model.diameter and cos > np.cos(np.radians(angle_deg)))
 
 
+def _near_any(model: PreparedModel, T: np.ndarray, poses: list, dist: float, angle_deg: float) -> bool:
+    """``_same_pose`` of ``T`` and any of ``poses`` (4 x 4 each), at once."""
+    if not poses:
+        return False
+    U = np.asarray(poses)
+    # the same arithmetic, in the same order, as _same_pose
+    c = np.linalg.norm(T[:3, :3] @ model.centre + T[:3, 3] - U[:, :3, :3] @ model.centre - U[:, :3, 3], axis=1)
+    cos = (np.trace(T[:3, :3].T @ U[:, :3, :3], axis1=1, axis2=2) - 1) / 2
+    return bool(((c < dist * model.diameter) & (cos > np.cos(np.radians(angle_deg)))).any())
+
+
 def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
               params: RecognitionParams | None = None, viewpoint=None,
               scene: PreparedScene | None = None, max_instances: int | None = None) -> list[Instance]:
@@ -939,7 +980,7 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
             c = R @ model.centre + t
             if rnd and any(np.linalg.norm(c - a.centre) < 0.1 * model.diameter for a in sel.accepted):
                 continue   # an instance accepted in an earlier round
-            if rnd and any(_same_pose(model, T, U, 0.05, 5.0) for U in seen):
+            if rnd and _near_any(model, T, seen, 0.05, 5.0):
                 continue   # refined and verified in an earlier round already
             # cheap pre-check before ICP: some model points must land on the scene
             d, _ = scene.all_tree.query(model.points @ R.T + t, k=1, distance_upper_bound=1.5 * model.step)
@@ -1015,7 +1056,7 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
     fine_todo, poses = [], []
     for (T, fit, tgt), (_, method) in zip(_map(coarse, todo, params.workers), todo):
         seen.append(T)
-        if fit is not None and (fit < min_fit or any(_same_pose(model, T, U, 0.02, 2.0) for U in poses)):
+        if fit is not None and (fit < min_fit or _near_any(model, T, poses, 0.02, 2.0)):
             continue
         poses.append(T)
         fine_todo.append((T, tgt, method))
