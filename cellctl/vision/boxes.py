@@ -334,10 +334,9 @@ class _Raster:
         self.nx, self.ny = nx, ny
         s = self.s0 + (np.arange(nx) + 0.5) * g
         t = self.t0 + (np.arange(ny) + 0.5) * g
-        S, Tt = np.meshgrid(s, t)
-        S, Tt = S.ravel(), Tt.ravel()
-        # cell centres in the camera frame, one coordinate at a time (contiguous arrays)
-        X0, X1, Z = (o[k] + S * e1[k] + Tt * e2[k] for k in range(3))
+        # cell centres in the camera frame, one coordinate at a time: (o + s e1) + t e2 as an
+        # outer sum of the row and column terms (flattened in raster order)
+        X0, X1, Z = (((o[k] + s * e1[k])[None, :] + (t * e2[k])[:, None]).ravel() for k in range(3))
         okz = Z > 1e-6
         Zs = np.where(okz, Z, 1.0)
         u = np.rint(view.fx * X0 / Zs + view.cx).astype(np.int64)
@@ -353,13 +352,12 @@ class _Raster:
         tol = tol_fn(Z)
         good = ok & (zmeas > 0)
         dz = zmeas - Z
-        st = np.zeros(len(Z), np.uint8)
-        st[good & (np.abs(dz) <= tol)] = self.ON
-        st[good & (dz > tol)] = self.FREE
-        st[good & (dz < -tol)] = self.OCC
+        u8 = np.uint8
+        st = np.where(dz > tol, u8(self.FREE), np.where(dz < -tol, u8(self.OCC), u8(self.ON)))
+        st = np.where(good, st, u8(self.UNK))
         if unknown_free:
-            st[ok & (zmeas <= 0)] = self.FREE
-        st[~ok] = self.OUT
+            st = np.where(ok & (zmeas <= 0), u8(self.FREE), st)
+        st = np.where(ok, st, u8(self.OUT))
         self.status = st.reshape(ny, nx)
         self.dz = np.where(st == self.ON, dz, np.nan).reshape(ny, nx).astype(np.float32)
         self.seam = None
@@ -894,14 +892,15 @@ def _edge_profile(s, t, side, fp):
         return None
     tb = np.floor(t / fp).astype(np.int64)
     tb -= tb.min()
-    key = np.argsort(tb, kind="stable")
+    # stable sort by bin (16-bit keys take numpy's radix sort; the same order)
+    key = np.argsort(tb.astype(np.int16) if tb.max() < 32767 else tb, kind="stable")
     tb, ss, tt = tb.take(key), s.take(key), t.take(key)
     # first index of each bin in the sorted order
-    start = np.r_[0, np.flatnonzero(tb[1:] != tb[:-1]) + 1]
+    start = np.concatenate(([0], np.flatnonzero(tb[1:] != tb[:-1]) + 1))
     if len(start) < 5:
         return None
     ext = np.maximum.reduceat(ss, start) if side > 0 else np.minimum.reduceat(ss, start)
-    tm = np.add.reduceat(tt, start) / np.diff(np.r_[start, len(tt)])
+    tm = np.add.reduceat(tt, start) / np.diff(np.concatenate((start, [len(tt)])))
     return tm, ext
 
 

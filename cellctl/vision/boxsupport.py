@@ -79,7 +79,9 @@ def _points_from_depth(depth, intr, max_points):
     v, u = np.mgrid[0:z.shape[0]:step, 0:z.shape[1]:step]
     zz = z[::step, ::step]
     ok = np.isfinite(zz) & (zz > 0)
-    zz, u, v = zz[ok].astype(np.float64), u[ok], v[ok]
+    ok = ok.ravel()
+    zz, u, v = (np.compress(ok, a.ravel()) for a in (zz, u, v))
+    zz = zz.astype(np.float64)
     return np.stack([(u - intr.cx) / intr.fx * zz, (v - intr.cy) / intr.fy * zz, zz], 1)
 
 
@@ -129,7 +131,7 @@ def _side_verdicts(Ploc, Hw, size, opts, tol, ground, supports_at_bottom):
             if n < opts["min_band_points"]:
                 out.append((name, "unseen", None))
                 continue
-            z, zw, tt = Ploc[sel, 2], Hw[sel], t[sel]
+            z, zw, tt = np.compress(sel, Ploc[:, 2]), np.compress(sel, Hw), np.compress(sel, t)
             nbins = max(1, math.ceil(2 * tmax / 0.02))
             occ = np.unique(np.clip(((tt + tmax) / 0.02).astype(int), 0, nbins - 1))
             if len(occ) < opts["min_band_coverage"] * nbins:
@@ -139,7 +141,7 @@ def _side_verdicts(Ploc, Hw, size, opts, tol, ground, supports_at_bottom):
                 out.append((name, "hidden", None))
                 continue
             low = z < zt - tol_n
-            zl = z[low]
+            zl = np.compress(low, z)
             if len(zl) < opts["level_frac"] * n:
                 out.append((name, "unclear", None))
                 continue
@@ -155,8 +157,8 @@ def _side_verdicts(Ploc, Hw, size, opts, tol, ground, supports_at_bottom):
                 i -= 1
             centre = 0.5 * (edges[i] + edges[i + 1])
             lv = np.abs(zl - centre) <= 0.015
-            z_s = float(np.median(zl[lv]))
-            zw_s = float(np.median(zw[low][lv]))
+            z_s = float(np.median(np.compress(lv, zl)))
+            zw_s = float(np.median(np.compress(lv, np.compress(low, zw))))
             d = zt - z_s
             on_ground = ground is not None and abs(zw_s - ground) <= tol
             if abs(d - h) <= tol:
@@ -244,12 +246,12 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         r = 0.5 * math.hypot(sz[0], sz[1]) + o["band"][1] + 0.01
         ch = c @ E
         near = np.flatnonzero((np.abs(Ph[:, 0] - ch[0]) <= r) & (np.abs(Ph[:, 1] - ch[1]) <= r))
-        Ploc = _mul(P[near] - c, Td[:3, :3])
+        Ploc = _mul(P.take(near, axis=0) - c, Td[:3, :3])
         e0, e1 = o["band"]
         ax, ay = np.abs(Ploc[:, 0]), np.abs(Ploc[:, 1])
         ring = ((ax <= sz[0] / 2 + e1) & (ay <= sz[1] / 2 + e1)
                 & ((ax >= sz[0] / 2 + e0) | (ay >= sz[1] / 2 + e0)) & (Ploc[:, 2] <= sz[2] + 0.5))
-        near, Ploc = near[ring], Ploc[ring]
+        near, Ploc = np.compress(ring, near), np.compress(ring, Ploc, axis=0)
         rng = float(np.linalg.norm(c - cam))
         tol = max(o["tol"], 3.0 * _sigma(rng))
         # a detected box below this one whose top is at this box's bottom (interlocked layers)
@@ -257,7 +259,7 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
                     and np.linalg.norm((centres[j] - c) - ((centres[j] - c) @ up) * up)
                     < 0.5 * (math.hypot(*sz[:2]) + math.hypot(*sizes[j][:2]))
                     for j in range(len(dets)))
-        v = _side_verdicts(Ploc, Hw[near], sz, o, tol, ground, below)
+        v = _side_verdicts(Ploc, Hw.take(near), sz, o, tol, ground, below)
         verdicts.append(v)
         # bottom height above the floor: a whole number of box heights, on the floor or on a pallet
         lift = None if ground is None else bottoms[i] - ground
