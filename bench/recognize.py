@@ -13,7 +13,9 @@ An instance is correct when its pose is within the strict (2 deg, 1% of diameter
 at least 50% visible. Timed (wall and CPU): one ``recognize`` call per scene, i.e. scene sampling,
 normals, support planes, voting, refinement and verification; the model's preparation
 (``prepare_model(...).warm()``) is done once per model, as for a user running many scenes, and not
-timed. ``--heldout``: scenes never used for tuning. Run: .venv/bin/python bench/recognize.py [--quick] [--out docs/recognition_bench.md]
+timed. ``--heldout``: scenes never used for tuning. ``--critical-path``: the critical-path estimate on
+``--workers`` threads (CPU of the serial part plus the 2-thread schedule of the parallel work).
+Run: .venv/bin/python bench/recognize.py [--quick] [--out docs/recognition_bench.md]
 """
 from __future__ import annotations
 
@@ -84,6 +86,44 @@ def run_ours(model, pts, vp, methods=("ppf",), max_instances=15, rec=None, worke
     t = time.perf_counter()
     found = rec.recognize(model, pts, params=params, viewpoint=vp)
     return [i.T_scene_model for i in found], time.perf_counter() - t
+
+
+def critical_path(model, pts, vp, rec=None, workers=2):
+    """(CPU of the calling thread, critical-path estimate) in seconds of one ``recognize`` call:
+    the work handed to ``rec._map`` is run item by item on the calling thread and timed
+    (``time.thread_time``), then replaced by its greedy ``workers``-thread schedule (the order
+    ``ThreadPoolExecutor.map`` hands items out). Work a module runs on other threads by itself
+    (the scene preparation's verification set) is assumed hidden behind the calling thread."""
+    import heapq
+
+    if rec is None:
+        from cellctl.vision import recognize as rec
+    orig, spans = rec._map, []
+
+    def timed_map(fn, items, _workers):
+        times = []
+
+        def one(x):
+            t0 = time.thread_time()
+            r = fn(x)
+            times.append(time.thread_time() - t0)
+            return r
+
+        out = orig(one, items, 1)
+        free = [0.0] * max(1, workers)
+        for t in times:
+            heapq.heappush(free, heapq.heappop(free) + t)
+        spans.append((sum(times), max(free)))
+        return out
+
+    rec._map = timed_map
+    try:
+        t0 = time.thread_time()
+        run_ours(model, pts, vp, rec=rec, workers=workers)
+        cpu = time.thread_time() - t0
+    finally:
+        rec._map = orig
+    return cpu, cpu - sum(a for a, _ in spans) + sum(b for _, b in spans)
 
 
 def run_ransac(model, pts, vp, max_instances=15, min_fitness=0.3):
@@ -192,6 +232,9 @@ def main(argv=None) -> int:
                          "run as method 'base' on the same scenes in this process")
     ap.add_argument("--workers", type=int, default=2, help="recognize's worker threads (default 2)")
     ap.add_argument("--o3d-threads", type=int, default=2, help="Open3D's threads (default 2)")
+    ap.add_argument("--critical-path", action="store_true",
+                    help="also estimate each 'ours'/'base' scene's critical path on --workers threads (an extra "
+                         "untimed run per scene, see critical_path) and print its median")
     ap.add_argument("--heldout", action="store_true",
                     help="held-out scenes (not used for tuning): bins of 4/7/10/12 parts from seeds 1000-1033, "
                          "milk under other random transforms")
@@ -231,10 +274,10 @@ def main(argv=None) -> int:
                                                 range(seed0["bunny"], seed0["bunny"] + nb))))
     wanted = args.sets.split(",")
     sets = [(n, g) for n, g in sets if any(w in n for w in wanted)]
-    rows = []
+    rows, crit_rows = [], []
     for set_name, gen in sets:
         agg = {m: {"tp_s": 0, "tp_l": 0, "want": 0, "found": 0, "correct": 0, "t": [], "cpu": [], "rot": [],
-                   "dist": []} for m in methods}
+                   "dist": [], "crit": []} for m in methods}
         for case_name, model, pts, vp, truth, vis in gen():
             for m in methods:
                 c0 = time.process_time()
@@ -255,6 +298,11 @@ def main(argv=None) -> int:
                 cpu = time.process_time() - c0
                 r = match(found, truth, model.centre, model.diameter, vis)
                 a = agg[m]
+                crit = ""
+                if args.critical_path and m in ("ours", "base"):
+                    a["crit"].append(critical_path(model, pts, vp, rec=base_rec if m == "base" else None,
+                                                   workers=args.workers)[1])
+                    crit = f" critical path {a['crit'][-1] * 1000:.0f} ms"
                 a["cpu"].append(cpu)
                 a["tp_s"] += r["tp_strict"]
                 a["tp_l"] += r["tp_loose"]
@@ -266,10 +314,12 @@ def main(argv=None) -> int:
                 a["dist"] += r["dist"]
                 print(f"{case_name:14s} {m:9s} n={len(truth):2d} found={r['n_found']:2d} "
                       f"strict={r['tp_strict']}/{r['n_want']} loose={r['tp_loose']}/{r['n_want']} fp={r['fp']} "
-                      f"{dt * 1000:.0f} ms (cpu {cpu * 1000:.0f} ms) load {os.getloadavg()[0]:.1f}",
+                      f"{dt * 1000:.0f} ms (cpu {cpu * 1000:.0f} ms){crit} load {os.getloadavg()[0]:.1f}",
                       file=sys.stderr, flush=True)
         for m in methods:
             a = agg[m]
+            if a["crit"]:
+                crit_rows.append((set_name, m, a["crit"]))
             rows.append((set_name, m, len(a["t"]), a["want"],
                          a["tp_s"] / max(a["want"], 1), a["tp_l"] / max(a["want"], 1),
                          a["correct"] / max(a["found"], 1) if a["found"] else float("nan"),
@@ -292,6 +342,9 @@ def main(argv=None) -> int:
             lines.append(f"\nmedian time ours / {m} per set: "
                          + ", ".join(f"{a / b:.2f}" for a, b in zip(t_o, t_m))
                          + "; median CPU ours / " + m + ": " + ", ".join(f"{a / b:.2f}" for a, b in zip(c_o, c_m)))
+    if args.critical_path:
+        lines.append("\nmedian critical-path estimate (ms) on " + str(args.workers) + " threads: " + "; ".join(
+            f"{set_name} {m} {float(np.median(c)) * 1000:.0f}" for set_name, m, c in crit_rows))
     la = os.getloadavg()
     lines.append(f"\nload average at the end: {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (2 cores shared)")
     table = "\n".join(lines)
