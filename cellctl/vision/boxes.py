@@ -107,10 +107,7 @@ class _View:
         zm = cv2.medianBlur(z, 3)
         zm[~self.valid] = 0
         self.zm = zm
-        # thin seams: a gap of a few mm between touching cartons is a line of single pixels
-        # that see deep into it; the median removes it, the raw depth keeps it
         sig4 = 4 * _sigma(zm)
-        self.thin = self.valid & (zm > 0) & ((z - zm) > np.maximum(0.015, sig4))
         self.P = cv2.merge([self.rx * z, self.ry * z, z])
         # smoothed depth by normalised box filter, then normals from central differences
         k = 5 if self.w <= 800 else 7
@@ -166,6 +163,13 @@ class _View:
             med = float(np.median(g))
             self.seam = cv2.Canny(g, max(10, 0.4 * med), max(30, 0.9 * med)) > 0
 
+    def thin_at(self, pix):
+        """Thin seams at the flat pixel indices ``pix``: a gap of a few mm between touching
+        cartons is a line of single pixels that see deep into it; the median removes it, the
+        raw depth keeps it (raw depth more than max(15 mm, 4 sigma) behind the median)."""
+        z, zm = self.z.ravel().take(pix), self.zm.ravel().take(pix)
+        return (z > 0) & (zm > 0) & ((z - zm) > np.maximum(0.015, 4 * _sigma(zm)))
+
     def project(self, X):
         """N x 3 camera points -> integer pixel (u, v) and an in-image mask."""
         Z = X[:, 2]
@@ -199,14 +203,14 @@ def _fit_plane(P, iters=2):
 def _dominant_dir(n, cand, init, thr_deg=20.0):
     """Mean direction of the normals in ``cand`` near ``init`` (mode seeking)."""
     d = np.asarray(init, float)
-    N = n[cand]
+    N = np.compress(np.ravel(cand), n.reshape(-1, 3), axis=0)
     if len(N) > 40000:
         N = N[:: len(N) // 40000 + 1]
     for _ in range(6):
         sel = N @ d > math.cos(math.radians(thr_deg))
         if sel.sum() < 20:
             break
-        m = N[sel].mean(axis=0)
+        m = np.compress(sel, N, axis=0).mean(axis=0)
         d = m / np.linalg.norm(m)
     return d
 
@@ -291,8 +295,9 @@ def _edge_angle(mask):
     gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3)
     mag = np.hypot(gx, gy)
     sel = mag > 0.1 * mag.max() if mag.max() > 0 else mag > 0
-    ang = np.arctan2(gy[sel], gx[sel])
-    w = mag[sel]
+    sel = sel.ravel()
+    ang = np.arctan2(np.compress(sel, gy.ravel()), np.compress(sel, gx.ravel()))
+    w = np.compress(sel, mag.ravel())
     nb = 180
     a4 = np.mod(ang, np.pi / 2)
     hist = np.bincount((a4 / (np.pi / 2) * nb).astype(int) % nb, weights=w, minlength=nb)
@@ -304,7 +309,7 @@ def _edge_angle(mask):
         near = np.abs(d) < win
         if near.sum() < 10:
             break
-        th0 = th0 + float(np.average(d[near], weights=w[near]))
+        th0 = th0 + float(np.average(np.compress(near, d), weights=np.compress(near, w)))
     return float(np.mod(th0, np.pi / 2))
 
 
@@ -347,7 +352,7 @@ class _Raster:
         zm = view.zm.ravel().take(pix)
         if thin:
             # thin seams (single pixels seeing into a gap of a few mm) count as seen gaps
-            zm = np.where(view.thin.ravel().take(pix), view.z.ravel().take(pix), zm)
+            zm = np.where(view.thin_at(pix), view.z.ravel().take(pix), zm)
         zmeas = np.where(ok, zm, 0)
         tol = tol_fn(Z)
         good = ok & (zmeas > 0)
@@ -767,7 +772,7 @@ def _tile(R: _Raster, options, opts, face_areas):
             idx = np.flatnonzero(flat > 0)
             if len(idx) > 3000:
                 idx = np.sort(idx[np.argpartition(-flat[idx], 2999)[:3000]])
-            c_sc.append(flat[idx])
+            c_sc.append(flat.take(idx))
             c_oi.append(np.full(len(idx), oi))
             c_j.append(idx)
         best = None
@@ -1423,7 +1428,7 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
     cache = getattr(view, "_heights", None)
     if cache is None or cache[0] != key:
         P = view.P.reshape(-1, 3)
-        P = P[P[:, 2] > 0]
+        P = np.compress(P[:, 2] > 0, P, axis=0)
         cache = view._heights = (key, P, P @ up)
     _, P, ph = cache
     zr = float(np.median(pts[:, 2]))
@@ -1431,18 +1436,18 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
     near = np.abs(ph - h_top) < tol
     if near.sum() < 30:
         return None
-    Q = P[near]
+    Q = np.compress(near, P, axis=0)
     behind = c - Q @ n                       # distance behind the wall plane (m)
     lat = Q @ e1 - float(np.mean(pts @ e1)) + float(np.mean(s))
     keep = (behind > -0.01) & (behind < 2.5) & (lat >= s.min()) & (lat <= s.max())
-    bh = np.sort(behind[keep])
+    bh = np.sort(np.compress(keep, behind))
     if len(bh) < 30:
         return None
     # heights are relative to the camera: h_top < 0 when the camera is above the top; at a
     # grazing view the image rows sample the top surface every r^2 / (f dh) metres
     if h_top >= 0:
         return None
-    r_far = float(np.max(Q[keep][:, 2])) + 0.5
+    r_far = float(np.max(np.compress(keep, Q[:, 2]))) + 0.5
     spacing = r_far * r_far / (view.fy * -h_top)
     if spacing > 0.1:
         return None
@@ -1469,7 +1474,8 @@ def _view_heights(view, up):
     if cache is None or cache[0] != key:
         zm = view.zm.ravel()
         ok = zm > 0
-        P = np.stack([view.rx.ravel()[ok] * zm[ok], view.ry.ravel()[ok] * zm[ok], zm[ok]], axis=1)
+        zk = np.compress(ok, zm)
+        P = np.stack([np.compress(ok, view.rx.ravel()) * zk, np.compress(ok, view.ry.ravel()) * zk, zk], axis=1)
         cache = view._heights_m = (key, P, P @ up)
     return cache[1], cache[2]
 
@@ -1489,13 +1495,13 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     near = np.abs(ph - h_top) < tol
     if near.sum() < 30:
         return None
-    Q = P[near]
+    Q = np.compress(near, P, axis=0)
     behind = (face_c - Q) @ n_out
     side = np.abs((Q - face_c) @ lat)
     keep = (behind > -0.01) & (behind < 2.5) & (side < 0.6 * half_w)
     if keep.sum() < 30:
         return None
-    Qk, bk = Q[keep], behind[keep]
+    Qk, bk = np.compress(keep, Q, axis=0), np.compress(keep, behind)
     order = np.argsort(bk)
     bh, Qk = bk[order], Qk[order]
     if bh[0] > 0.03:
@@ -1515,7 +1521,7 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     # layer above, an occluder) may hide the rest of the top
     hi = ph > h_top + tol
     if hi.sum():
-        Qh = P[hi]
+        Qh = np.compress(hi, P, axis=0)
         bhh = (face_c - Qh) @ n_out
         sh = np.abs((Qh - face_c) @ lat)
         if np.count_nonzero((bhh > D - 0.03) & (bhh < D + 0.1) & (sh < 0.6 * half_w)) >= 20:
