@@ -113,6 +113,10 @@ def main(argv=None) -> int:
     ap.add_argument("--parts", default="bunny,bracket,flange,pin,lmo_ape,lmo_driller")
     ap.add_argument("--sigmas", default="0.5,1,2", help="noise sigma list, mm")
     ap.add_argument("--milk", type=int, default=3, help="random transforms of the milk scene")
+    ap.add_argument("--trial-offset", type=int, default=0,
+                    help="first trial index: synthetic trial t uses seed 1000 x (10 x sigma in mm) + t and milk "
+                         "transform s uses random state 100 + s, so an offset of 4 with --trials 4 gives a "
+                         "held-out set disjoint from the default one")
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
@@ -178,7 +182,7 @@ def main(argv=None) -> int:
             scene = io.read_cloud(sp / "milk_cartoon_all_small_clorox.pcd").points
             from scipy.spatial.transform import Rotation
 
-            for s in range(a.milk):
+            for s in range(a.trial_offset, a.trial_offset + a.milk):
                 T = np.eye(4)
                 T[:3, :3] = Rotation.random(random_state=100 + s).as_matrix()
                 T[:3, 3] = np.random.default_rng(100 + s).uniform(-0.5, 0.5, 3)
@@ -213,7 +217,7 @@ def main(argv=None) -> int:
                 sym = ("discrete", [np.r_[np.c_[Rotation.from_euler("z", k * 90, degrees=True).as_matrix(),
                                                 np.zeros(3)], [[0, 0, 0, 1]]] for k in (1, 2, 3)])
             for sg in (float(x) for x in a.sigmas.split(",")):
-                for t in range(a.trials):
+                for t in range(a.trial_offset, a.trial_offset + a.trials):
                     seed = 1000 * int(sg * 10) + t
                     sc = Mo.synthetic_scene(mesh, seed=seed, template=tpl, noise_sigma=sg / 1000.0,
                                             outlier_fraction=0.01)

@@ -295,6 +295,7 @@ def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, m
     R_s = _to_x(Ns[ref_idx])
     R_sy, R_sz = np.ascontiguousarray(R_s[:, 1]), np.ascontiguousarray(R_s[:, 2])
     R_m = _to_x(table.normals)
+    ref_a = table.ref.astype(np.int64) * A
     tree = cKDTree(S)
     nbrs = tree.query_ball_point(S[ref_idx], radius)
     outR, outt, outv = [], [], []
@@ -314,14 +315,19 @@ def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, m
         loc, d, key, full = loc[hit], d[hit], key[hit], full[hit]
         if len(key) == 0:
             continue
-        start_e = table.lut_start[key]
         a_s = np.arctan2(np.einsum("nj,nj->n", R_sz[c0 + loc], d), np.einsum("nj,nj->n", R_sy[c0 + loc], d))
         cnt = np.minimum(full, max_bucket)
-        rep = np.repeat(np.arange(len(key)), cnt)
-        k_in = np.arange(len(rep)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        entry = start_e[rep] + (k_in * (full[rep] // cnt[rep]))
-        ab = np.floor((a_s[rep] - table.alpha[entry]) % (2 * np.pi) * (A / (2 * np.pi))).astype(np.int64) % A
-        cell = (loc[rep] * M + table.ref[entry]) * A + ab
+        # entry k of a pair's bucket: start + k * (full // cnt), written as one offset per pair
+        # plus a running index times the step (integer arithmetic, the same entries)
+        step = full // cnt
+        first = np.cumsum(cnt) - cnt
+        step_r = np.repeat(step, cnt)
+        entry = np.repeat(table.lut_start[key] - first * step, cnt) + np.arange(int(first[-1] + cnt[-1])) * step_r
+        # the difference is >= 0 after the modulo, so truncation is the floor; the value A (a
+        # difference rounded up to 2 pi) wraps to 0
+        ab = ((np.repeat(a_s, cnt) - table.alpha[entry]) % (2 * np.pi) * (A / (2 * np.pi))).astype(np.int64)
+        ab[ab >= A] -= A
+        cell = np.repeat(loc * (M * A), cnt) + ref_a[entry] + ab
         n_rows = len(rows)
         acc = np.bincount(cell, minlength=n_rows * M * A).reshape(n_rows, M * A)
         best = acc.argmax(1)
@@ -606,10 +612,15 @@ class LocateOptions:
     (1 = full resolution; only crops of more than 8000 points are thinned); ppf_hypotheses: for a
     complete model, that many point-pair-feature voting poses (``coarse_ppf``, every
     ``ppf_ref_step``-th scene point votes) join the hypotheses, and then only
-    ``hypotheses_with_ppf`` whole-scene RANSAC runs and ``clusters_with_ppf`` cluster runs are made;
+    ``hypotheses_with_ppf`` whole-scene RANSAC runs and ``clusters_with_ppf`` cluster runs (of
+    ``cluster_iterations_with_ppf`` iterations each) are made;
     confirm_fitness: early confirmation of a pose by two agreeing hypothesis sources (see the
-    pipeline notes; 0 = off); free_space_scale: free-space violation share that brings the
-    confidence of a complete model in a camera view to 0 (0 = no free-space factor)."""
+    pipeline notes; 0 = off; for a complete model the whole-scene RANSAC pose confirms when it
+    lands on one of the ``confirm_ppf_top`` strongest voting poses); free_space_scale: free-space violation share that brings the
+    confidence of a complete model in a camera view to 0 (0 = no free-space factor); threads:
+    worker threads for independent work (the PPF voting beside the whole-scene RANSAC run, the
+    hypotheses' refinement and scoring, symmetry probes, revolution steps, quality figures);
+    1 = all in the calling thread. The result does not depend on it."""
 
     voxel: float | None = None
     voxel_divisor: float = 25.0
@@ -624,6 +635,7 @@ class LocateOptions:
     ppf_ref_step: int = 5
     hypotheses_with_ppf: int = 1
     clusters_with_ppf: int = 4
+    cluster_iterations_with_ppf: int = 10000
     verify_icp_spacing: float = 0.5
     rerank_ratio: float = 0.85
     probe_gate: float = 0.3
@@ -637,7 +649,9 @@ class LocateOptions:
     final_normals: str = "fine_model"
     clusters: int = 8
     confirm_fitness: float = 0.5
+    confirm_ppf_top: int = 1
     free_space_scale: float = 0.25
+    threads: int = 2
     retry_below: float = 0.35
     retry_divisor: float | None = 40.0
     icp_method: str = "point_to_plane"
@@ -661,6 +675,46 @@ class LocateResult:
     alternatives: list
     timings: dict
     info: dict
+    pending: dict = field(default_factory=dict, repr=False)
+
+
+_POOL = None
+
+
+def _pool():
+    """The module's two worker threads (created on first use). Work handed to them is pure
+    (KD-tree queries, ICP and RANSAC in Open3D, numpy), each item computed exactly as it would be
+    in the calling thread, so results do not depend on the scheduling."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="cellctl-locate")
+    return _POOL
+
+
+class _Now:
+    """A finished computation with the interface of a future (``result()``)."""
+
+    def __init__(self, fn, *args):
+        self.value = fn(*args)
+
+    def result(self):
+        return self.value
+
+
+def _submit(threads: int, fn, *args):
+    """``fn(*args)`` on a worker thread when ``threads`` > 1, else now; ``.result()`` gives the value."""
+    return _pool().submit(fn, *args) if threads > 1 else _Now(fn, *args)
+
+
+def _map(threads: int, fn, items) -> list:
+    """``[fn(x) for x in items]``, the items spread over the worker threads when ``threads`` > 1
+    (same values, same order)."""
+    items = list(items)
+    if threads <= 1 or len(items) < 2:
+        return [fn(x) for x in items]
+    return list(_pool().map(fn, items))
 
 
 def _pose_close(Ta, Tb, ang_deg, dist):
@@ -739,6 +793,30 @@ def _near_surface(cloud, model_pts, T_model_cloud, distance: float):
     return cloud.select_by_index(idx.tolist()) if len(idx) >= 10 else cloud
 
 
+def _final_model(M, mf_pts, mf_nrm, thin: bool, opt) -> tuple:
+    """(model spacing in metres, the dense model of a scan's last ICP pass with normals): the
+    model thinned to ``opt.final_spacing`` spacings when ``thin``; normals of the nearest
+    fine-model point (``final_normals="fine_model"``) or estimated on it."""
+    from scipy.spatial import cKDTree
+
+    from cellctl.vision.features import uniform_keypoints as _uk
+
+    res_m = _model_resolution(M)
+    Mfull = M
+    if opt.final_spacing > 1.0 and thin:
+        Mfull = M.select_by_index(_uk(M, opt.final_spacing * res_m).tolist())
+    if opt.final_normals == "fine_model":
+        # normals of the nearest fine-model point (estimated there already, over a wider
+        # neighbourhood): no second normal estimation on the dense model
+        _, jn = cKDTree(mf_pts).query(points_of(Mfull), workers=2)
+        Mfull = _o3d().geometry.PointCloud(Mfull)
+        Mfull.normals = _o3d().utility.Vector3dVector(mf_nrm[jn])
+    else:
+        Mfull = estimate_normals(Mfull, max(3.0 * res_m * max(1.0, opt.final_spacing), 1e-6), max_nn=20,
+                                 orient="none")
+    return res_m, Mfull
+
+
 def prepare_fine_model(model, fine_voxel: float, *, has_normals: bool):
     """The dense model used by the final ICP: thinned to ``fine_voxel`` (metres) with normals
     (the model's own when ``has_normals``, else estimated, unoriented)."""
@@ -782,10 +860,12 @@ def locate(model, scene, *, model_has_normals: bool | None = None, model_feature
     M = as_pcd(model)
     keep = M.has_normals() if model_has_normals is None else model_has_normals
     S = as_pcd(scene)
+    pending = res.pending.pop("free_space", None)
     if keep and opt.free_space_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
         pix = max(2.0 * res.info["fine_voxel"], 2.0 * res.info.get("scene_spacing", 0.0))
-        viol = Q.free_space_violation(_pts(M), np.asarray(M.normals), S, res.T_scene_model, 2.0 * res.inlier_distance,
-                                      pixel=pix, viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0))
+        viol = pending.result() if pending is not None else Q.free_space_violation(
+            _pts(M), np.asarray(M.normals), S, res.T_scene_model, 2.0 * res.inlier_distance, pixel=pix,
+            viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0))
         res.quality["free_space_violation"] = viol
         res.quality["confidence"] = float(res.quality["confidence"] * max(0.0, 1.0 - viol / opt.free_space_scale))
         res.timings["free_space"] = time.perf_counter() - t0 - res.timings["total"]
@@ -906,77 +986,11 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         rf = multiview_features(points_of(M), np.asarray(M.normals), v, n_views=opt.view_features,
                                 feature_radius=fr)
     tm["features"] = time.perf_counter() - t0 - tm["scene_prep"]
-    # hypotheses
-    t1 = time.perf_counter()
-    hyps: list[Registration] = []
-    ppf_hyps: list[Registration] = []
-    if opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation":
-        t_ppf = time.perf_counter()
-        ppf_hyps = coarse_ppf(M, sf_alt or sf, v, D, top_k=opt.ppf_hypotheses, ref_step=opt.ppf_ref_step)
-        tm["ppf"] = time.perf_counter() - t_ppf
-    if opt.coarse in ("ransac", "ransac+fgr"):
-        use_ppf = opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation"
-        n_runs = opt.hypotheses_with_ppf if use_ppf else opt.hypotheses
-        n_clusters = opt.clusters_with_ppf if use_ppf else opt.clusters
-        n_iter = opt.ransac_iterations_with_ppf if use_ppf else opt.ransac_iterations
-        # a scan used as model: two whole-scene runs with different seeds that land on the same
-        # pose with most of the model matched confirm it; the other hypothesis sources are skipped
-        confirmed = False
-        m_sample = points_of(mf.pcd)
-        for k in range(n_runs if use_ppf else max(1, n_runs)):
-            hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=n_iter,
-                                      confidence=opt.ransac_confidence, seed=opt.seed + k))
-            if (not use_ppf and k == 1 and opt.confirm_fitness > 0
-                    and min(hyps[0].fitness, hyps[1].fitness) >= opt.confirm_fitness
-                    and _mean_displacement(m_sample, hyps[0].T, hyps[1].T) <= 1.5 * v):
-                confirmed = True
-                break
-            # a complete model: the whole-scene run landing on the strongest voting pose (two
-            # independent methods agree) makes the per-cluster runs unnecessary
-            if (use_ppf and k == 0 and opt.confirm_fitness > 0 and ppf_hyps
-                    and _mean_displacement(m_sample, ppf_hyps[0].T, hyps[0].T) <= 1.5 * v):
-                confirmed = True
-        tm["confirmed"] = float(confirmed)
-        if sf_alt is not None and not confirmed:
-            sf_alt.fpfh = fpfh(sf_alt.pcd, fr, max_nn=100)
-            for k in range(n_runs if use_ppf else max(1, n_runs)):
-                h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=n_iter,
-                                  confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
-                h.method = "ransac-visible"
-                hyps.append(h)
-        # segmentation-first: each object-sized Euclidean cluster of the plane-free scene is
-        # matched on its own (far fewer wrong correspondences than the whole cluttered scene)
-        if n_clusters > 0 and not confirmed:
-            from cellctl.vision.segment import euclidean_clusters
-
-            sp = points_of(sf.pcd)
-            n_min = max(10, int(0.05 * len(mf.pcd.points)))
-            cands = [c for c in euclidean_clusters(sp, 2.0 * v, min_points=n_min)
-                     if 0.25 * D <= np.linalg.norm(sp[c].max(0) - sp[c].min(0)) <= 3.0 * D]
-            if len(cands) > 1 or (cands and len(cands[0]) < 0.9 * len(sp)):
-                for j, c in enumerate(cands[:n_clusters]):
-                    sub = Features(pcd=sf.pcd.select_by_index(c.tolist()), fpfh=sf.fpfh[c], voxel=v)
-                    h = coarse_ransac(rf, sub, 1.5 * v, mutual=True, max_iterations=n_iter // 2,
-                                      confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
-                    h.method = "ransac-cluster"
-                    hyps.append(h)
-    hyps.extend(ppf_hyps)
-    if opt.coarse in ("fgr", "ransac+fgr"):
-        hyps.append(coarse_fgr(mf, sf, 1.5 * v, seed=opt.seed))
-    if opt.coarse == "constellation":
-        from cellctl.vision.features import harris3d_keypoints
-
-        kp_m = harris3d_keypoints(mf.pcd, 2.5 * v, rel_threshold=0.3, cluster_radius=2 * v, max_keypoints=20)
-        kp_s = harris3d_keypoints(sf.pcd, 2.5 * v, rel_threshold=0.3, cluster_radius=2 * v, max_keypoints=12)
-        hyps.extend(coarse_constellation(kp_m, kp_s, tolerance=1.5 * v, top_k=15, src_verify=mf.pcd,
-                                         dst_verify=sf.pcd, verify_distance=1.5 * v, seed=opt.seed))
-    if opt.coarse not in ("ransac", "fgr", "ransac+fgr", "constellation"):
-        raise ValueError(f"unknown coarse method {opt.coarse!r}")
-    tm["coarse"] = time.perf_counter() - t1
-    # refine every hypothesis at the coarse scale; score by normal-consistent fitness, then RMSE
-    t2 = time.perf_counter()
+    # verification set-up: hypotheses are refined and scored as soon as they exist (on the worker
+    # threads while the next hypothesis sources run)
     from scipy.spatial import cKDTree
 
+    nth = max(1, int(opt.threads))
     s_pts, s_nrm = points_of(sf.pcd), np.asarray((sf_alt or sf).pcd.normals)
     s_tree = cKDTree(s_pts)
     # hypotheses are refined and scored on real surface samples of the model with their own
@@ -1050,10 +1064,104 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                            max_iterations=its)
         return (score(r.T), -r.rmse, r)
 
-    scored = []
+    checks: dict = {}
+
+    def check(h):
+        # refinement and score of a hypothesis, started on a worker thread
+        if id(h) not in checks and np.all(np.isfinite(h.T)):
+            checks[id(h)] = _submit(nth, refined, h.T, 30)
+
+    # hypotheses
+    t1 = time.perf_counter()
+    hyps: list[Registration] = []
+    ppf_hyps: list[Registration] = []
+    use_ppf = opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation"
+    whole = None
+    if opt.coarse in ("ransac", "ransac+fgr") and use_ppf:
+        # the whole-scene RANSAC runs (Open3D, no Python lock held) beside the voting
+        whole = _submit(nth, lambda: [coarse_ransac(rf, sf, 1.5 * v, mutual=True,
+                                                    max_iterations=opt.ransac_iterations_with_ppf,
+                                                    confidence=opt.ransac_confidence, seed=opt.seed + k)
+                                      for k in range(opt.hypotheses_with_ppf)])
+    if use_ppf:
+        t_ppf = time.perf_counter()
+        ppf_hyps = coarse_ppf(M, sf_alt or sf, v, D, top_k=opt.ppf_hypotheses, ref_step=opt.ppf_ref_step)
+        tm["ppf"] = time.perf_counter() - t_ppf
+    if opt.coarse in ("ransac", "ransac+fgr"):
+        n_runs = opt.hypotheses_with_ppf if use_ppf else opt.hypotheses
+        n_clusters = opt.clusters_with_ppf if use_ppf else opt.clusters
+        n_iter = opt.ransac_iterations_with_ppf if use_ppf else opt.ransac_iterations
+        # a scan used as model: two whole-scene runs with different seeds that land on the same
+        # pose with most of the model matched confirm it; the other hypothesis sources are skipped
+        confirmed = False
+        m_sample = points_of(mf.pcd)
+        if whole is not None:
+            hyps.extend(whole.result())
+            # a complete model: the whole-scene run landing on the strongest voting pose (two
+            # independent methods agree) makes the per-cluster runs unnecessary
+            if (n_runs > 0 and opt.confirm_fitness > 0
+                    and any(_mean_displacement(m_sample, h.T, hyps[0].T) <= 1.5 * v
+                            for h in ppf_hyps[: max(1, opt.confirm_ppf_top)])):
+                confirmed = True
+            for h in hyps + ppf_hyps:
+                check(h)
+        else:
+            for k in range(max(1, n_runs)):
+                hyps.append(coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=n_iter,
+                                          confidence=opt.ransac_confidence, seed=opt.seed + k))
+                if (k == 1 and opt.confirm_fitness > 0
+                        and min(hyps[0].fitness, hyps[1].fitness) >= opt.confirm_fitness
+                        and _mean_displacement(m_sample, hyps[0].T, hyps[1].T) <= 1.5 * v):
+                    confirmed = True
+                    break
+            if not confirmed:
+                for h in hyps:
+                    check(h)
+        tm["confirmed"] = float(confirmed)
+        if sf_alt is not None and not confirmed:
+            sf_alt.fpfh = fpfh(sf_alt.pcd, fr, max_nn=100)
+            for k in range(n_runs if use_ppf else max(1, n_runs)):
+                h = coarse_ransac(rf, sf_alt, 1.5 * v, mutual=True, max_iterations=n_iter,
+                                  confidence=opt.ransac_confidence, seed=opt.seed + 50 + k)
+                h.method = "ransac-visible"
+                hyps.append(h)
+                check(h)
+        # segmentation-first: each object-sized Euclidean cluster of the plane-free scene is
+        # matched on its own (far fewer wrong correspondences than the whole cluttered scene)
+        if n_clusters > 0 and not confirmed:
+            from cellctl.vision.segment import euclidean_clusters
+
+            sp = points_of(sf.pcd)
+            n_min = max(10, int(0.05 * len(mf.pcd.points)))
+            cands = [c for c in euclidean_clusters(sp, 2.0 * v, min_points=n_min)
+                     if 0.25 * D <= np.linalg.norm(sp[c].max(0) - sp[c].min(0)) <= 3.0 * D]
+            if len(cands) > 1 or (cands and len(cands[0]) < 0.9 * len(sp)):
+                for j, c in enumerate(cands[:n_clusters]):
+                    sub = Features(pcd=sf.pcd.select_by_index(c.tolist()), fpfh=sf.fpfh[c], voxel=v)
+                    h = coarse_ransac(rf, sub, 1.5 * v, mutual=True,
+                                      max_iterations=opt.cluster_iterations_with_ppf if use_ppf else n_iter // 2,
+                                      confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
+                    h.method = "ransac-cluster"
+                    hyps.append(h)
+                    check(h)
+    hyps.extend(ppf_hyps)
+    if opt.coarse in ("fgr", "ransac+fgr"):
+        hyps.append(coarse_fgr(mf, sf, 1.5 * v, seed=opt.seed))
+    if opt.coarse == "constellation":
+        from cellctl.vision.features import harris3d_keypoints
+
+        kp_m = harris3d_keypoints(mf.pcd, 2.5 * v, rel_threshold=0.3, cluster_radius=2 * v, max_keypoints=20)
+        kp_s = harris3d_keypoints(sf.pcd, 2.5 * v, rel_threshold=0.3, cluster_radius=2 * v, max_keypoints=12)
+        hyps.extend(coarse_constellation(kp_m, kp_s, tolerance=1.5 * v, top_k=15, src_verify=mf.pcd,
+                                         dst_verify=sf.pcd, verify_distance=1.5 * v, seed=opt.seed))
+    if opt.coarse not in ("ransac", "fgr", "ransac+fgr", "constellation"):
+        raise ValueError(f"unknown coarse method {opt.coarse!r}")
+    tm["coarse"] = time.perf_counter() - t1
+    # refine every hypothesis at the coarse scale; score by normal-consistent fitness, then RMSE
+    t2 = time.perf_counter()
     for h in hyps:
-        if np.all(np.isfinite(h.T)):
-            scored.append((*refined(h.T, 30), h.method))
+        check(h)
+    scored = [(*checks[id(h)].result(), h.method) for h in hyps if id(h) in checks]
     scored.sort(key=lambda s: (-round(s[0], 4), -s[1]))
     distinct: list = []
     for item in scored:
@@ -1083,7 +1191,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         top = items[0][0]
         close = [it for it in items if it[0] >= opt.rerank_ratio * top and top > 0]
         rest = items[len(close):]
-        keyed = [(round(it[0] * math.sqrt(explained(it[2].T)), 4), k, it) for k, it in enumerate(close)]
+        ex = _map(nth, explained, [it[2].T for it in close])
+        keyed = [(round(it[0] * math.sqrt(e), 4), k, it) for k, (it, e) in enumerate(zip(close, ex))]
         keyed.sort(key=lambda t: (-t[0], t[1]))
         return [it for _, _, it in keyed] + rest
 
@@ -1092,18 +1201,18 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     # a probe that fits better replaces the best, one that fits as well marks ambiguity
     c = m_pts.mean(0)
     _, axes = np.linalg.eigh(np.cov((m_pts - c).T))
-    probes = []
+    turns = []
     for ax in axes.T:
         for ang in (math.pi, math.pi / 2, -math.pi / 2):
             Rp = Rotation.from_rotvec(ax * ang).as_matrix()
             P = np.eye(4)
             P[:3, :3] = Rp
             P[:3, 3] = c - Rp @ c
-            Tp = distinct[0][2].T @ P
-            # a turn that explains far less than the best before any refinement is no duplicate
-            if score(Tp) < opt.probe_gate * distinct[0][0]:
-                continue
-            probes.append((*refined(Tp, 20), "probe"))
+            turns.append(distinct[0][2].T @ P)
+    # a turn that explains far less than the best before any refinement is no duplicate
+    gate = _map(nth, score, turns)
+    kept = [Tp for Tp, g in zip(turns, gate) if g >= opt.probe_gate * distinct[0][0]]
+    probes = [(*r, "probe") for r in _map(nth, lambda Tp: refined(Tp, 20), kept)]
     tm["probes"] = float(len(probes))
     pool = sorted(distinct + probes, key=lambda s: (-round(s[0], 4), -s[1]))
     distinct = []
@@ -1135,6 +1244,14 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     Mf = fine_model
     mf_pts, mf_nrm = points_of(Mf), np.asarray(Mf.normals)
     from cellctl.vision.features import uniform_keypoints
+
+    # a scan used as model: the dense model of the last ICP pass and the share of it one camera
+    # sees (for the confidence) do not depend on the pose; prepared on a worker thread meanwhile
+    final_model = view_full = None
+    if not keep_normals and len(crop.points) >= 10 and opt.final_spacing > 0:
+        final_model = _submit(nth, _final_model, M, mf_pts, mf_nrm, len(crop.points) > 8000, opt)
+    if not keep_normals:
+        view_full = _submit(nth, Q.max_view_fraction, M)
 
     # thinning keeps real scan points (no voxel centroids, so no smoothing bias); the first two
     # ICP levels use a sparser subset
@@ -1241,7 +1358,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             P[:3, 3] = c_m - Rp @ c_m
             return np.linalg.inv(P) @ T_ms
 
-        steps = [(inlier_frac(step_T(5.0 * k), c_pts), k) for k in range(72)]
+        fr72 = _map(nth, lambda k: inlier_frac(step_T(5.0 * k), c_pts), range(72))
+        steps = [(f72, k) for k, f72 in enumerate(fr72)]
         steps.sort(key=lambda t: (-round(t[0], 4), t[1]))
         # at least the 6 best distinct steps, up to 12 while they score within 85 % of the best
         picked: list = []
@@ -1252,13 +1370,14 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                 picked.append((f0, k))
             if len(picked) >= 12:
                 break
-        tries = []
-        for _, k in picked:
+        def try_step(k):
             T0_ = step_T(5.0 * k)
             r = refine_icp(crop_c, facing_target(T0_), T0_, dist, method=opt.icp_method,
                            kernel=opt.kernel, max_iterations=10, relative_rmse=1e-6)
-            tries.append((round(inlier_frac(r.T, f_pts) + model_support(r.T) - violation_frac(r.T), 4),
-                          -r.rmse, k, r.T))
+            return (round(inlier_frac(r.T, f_pts) + model_support(r.T) - violation_frac(r.T), 4),
+                    -r.rmse, k, r.T)
+
+        tries = _map(nth, try_step, [k for _, k in picked])
         tries.sort(key=lambda t: (-t[0], -t[1], t[2]))
         T_ms = refine_icp(src_f, facing_target(tries[0][3]), tries[0][3], dist, method=opt.icp_method,
                           kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
@@ -1276,26 +1395,13 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         from cellctl.vision.features import uniform_keypoints as _uk
 
         t_fp = time.perf_counter()
-        res_m = _model_resolution(M)
+        res_m, Mfull = final_model.result()
         d_final = max(2.0 * max(res_s, res_m), 0.5 * d_in)
         # only scene points near the model surface can pair in this last pass (clutter and the
         # part of the scan the model does not cover are left out before thinning)
         src_full = _near_surface(crop, mf_pts, T_ms, 3.0 * d_final + vf)
-        Mfull = M
         if opt.final_spacing > 1.0 and len(crop.points) > 8000:
             src_full = src_full.select_by_index(_uk(src_full, opt.final_spacing * res_s).tolist())
-            Mfull = M.select_by_index(_uk(M, opt.final_spacing * res_m).tolist())
-        if opt.final_normals == "fine_model":
-            # normals of the nearest fine-model point (estimated there already, over a wider
-            # neighbourhood): no second normal estimation on the dense model
-            from scipy.spatial import cKDTree
-
-            _, jn = cKDTree(mf_pts).query(points_of(Mfull), workers=2)
-            Mfull = _o3d().geometry.PointCloud(Mfull)
-            Mfull.normals = _o3d().utility.Vector3dVector(mf_nrm[jn])
-        else:
-            Mfull = estimate_normals(Mfull, max(3.0 * res_m * max(1.0, opt.final_spacing), 1e-6), max_nn=20,
-                                     orient="none")
         tm["final_prep"] = time.perf_counter() - t_fp
         r = refine_icp(src_full, Mfull, T_ms, d_final, method="point_to_plane",
                        kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6)
@@ -1305,6 +1411,13 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     tm["fine"] = time.perf_counter() - t3
     # quality
     t4 = time.perf_counter()
+    # the free-space share ``locate`` applies to a complete model in a camera view, started now
+    # on a worker thread (it needs only the final pose)
+    pending = {}
+    if keep_normals and opt.free_space_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
+        pending["free_space"] = _submit(nth, lambda: Q.free_space_violation(
+            points_of(M), np.asarray(M.normals), S, T, 2.0 * d_in, pixel=max(2.0 * vf, 2.0 * res_s),
+            viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0)))
     # RMSE of the scene points near the model to the model (one KD-tree query: the same digits
     # on every run, unlike a multi-threaded sum)
     rmse = math.inf
@@ -1318,7 +1431,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     alts = [{"T": d[2].T, "fitness": d[0], "rmse": -d[1], "method": d[3]} for d in distinct[:5]]
     qual = Q.assess(Mf, crop if len(near) else S, T, d_in, candidates=candidates,
                     model_is_complete=keep_normals, min_distance=0.05 * D, slide_scene=S, diameter=D,
-                    full=None if keep_normals else float(np.clip(0.9 * Q.max_view_fraction(M), 0.45, 0.8)))
+                    full=None if keep_normals else float(np.clip(0.9 * view_full.result(), 0.45, 0.8)))
     tm["quality"] = time.perf_counter() - t4
     tm["total"] = time.perf_counter() - t0
     info = {"voxel": v, "fine_voxel": vf, "scene_spacing": res_s, "diameter": D, "planes_removed": planes_removed,
@@ -1326,4 +1439,4 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             "hypotheses": len(hyps), "coarse_method": distinct[0][3], "revolution_search": fine_sym,
             "all_round_scene": sf_alt is not None}
     return LocateResult(T_scene_model=T, fitness=qual["fitness"], rmse=rmse, inlier_distance=d_in, quality=qual,
-                        alternatives=alts, timings=tm, info=info)
+                        alternatives=alts, timings=tm, info=info, pending=pending)
