@@ -244,9 +244,9 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
             continue
         # the component's flat pixel indices in raster order, found inside its bounding box
         bx, by, bw, bh = (int(v) for v in stats[i, :4])
-        loc = np.flatnonzero(lab[by:by + bh, bx:bx + bw] == i)
-        pix = (loc // bw + by) * view.w + (loc % bw + bx)
-        zc = _median(zmed.ravel()[pix[:: max(1, len(pix) // 200)]])
+        rr, cc = np.nonzero(lab[by:by + bh, bx:bx + bw] == i)
+        pix = (rr + by) * view.w + (cc + bx)
+        zc = _median(zmed.ravel().take(pix[:: max(1, len(pix) // 200)]))
         fp = zc / view.fx
         if area * fp * fp < 0.2 * face_min_area:
             continue
@@ -717,21 +717,26 @@ def _tile(R: _Raster, options, opts, face_areas):
         return out_sc, vis, out_su
 
     # rectangles crossed by a line of free cells (a visible seam between two boxes) are refused
-    from scipy.ndimage import maximum_filter1d
     fr2 = np.maximum(freeP, np.maximum(np.roll(freeP, 1, 0), np.roll(freeP, 1, 1))).astype(np.int32)
     Ivert = np.concatenate([np.zeros((1, W), np.int32), np.cumsum(fr2, 0)], 0)
     Ihorz = np.concatenate([np.zeros((H, 1), np.int32), np.cumsum(fr2, 1)], 1)
     def crossed(oi, ya, yb, xa, xb):
         """Positions [ya, yb) x [xa, xb) of option ``oi`` whose rectangle a line of free cells
-        crosses (the filters run along full raster rows / columns)."""
+        crosses: a column (row) of the rectangle, 4 cells or more inside its sides, with free
+        cells over more than half its height (width); windowed counts by cumulative sums."""
         wx, wy, *_ = options[oi]
         m = 4
-        colsum = Ivert[ya + wy:yb + wy, :] - Ivert[ya:yb, :]      # rows Y..Y+wy, every column
-        cm = maximum_filter1d(colsum, size=max(1, wx - 2 * m), axis=1, origin=-((max(1, wx - 2 * m)) // 2))
-        cross_c = cm[:, xa + m:xb + m] > 0.5 * wy
-        rowsum = Ihorz[:, xa + wx:xb + wx] - Ihorz[:, xa:xb]
-        rm = maximum_filter1d(rowsum, size=max(1, wy - 2 * m), axis=0, origin=-((max(1, wy - 2 * m)) // 2))
-        cross_r = rm[ya + m:yb + m, :] > 0.5 * wx
+        nyy, nxx = yb - ya, xb - xa
+        L = max(1, wx - 2 * m)
+        colsum = Ivert[ya + wy:yb + wy, xa + m:xb + m + L - 1] - Ivert[ya:yb, xa + m:xb + m + L - 1]
+        cs = np.zeros((nyy, nxx + L), np.int32)
+        np.cumsum(colsum > 0.5 * wy, axis=1, out=cs[:, 1:])
+        cross_c = (cs[:, L:] - cs[:, :nxx]) > 0
+        L = max(1, wy - 2 * m)
+        rowsum = Ihorz[ya + m:yb + m + L - 1, xa + wx:xb + wx] - Ihorz[ya + m:yb + m + L - 1, xa:xb]
+        cs = np.zeros((nyy + L, nxx), np.int32)
+        np.cumsum(rowsum > 0.5 * wx, axis=0, out=cs[1:])
+        cross_r = (cs[L:] - cs[:nyy]) > 0
         return cross_c | cross_r
 
     phase_vis = [max(min_vis, 0.95)]
