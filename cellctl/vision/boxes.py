@@ -402,8 +402,10 @@ def _seam_fit_cost(prof, cuts):
 
 def _rs(I, ya, yb, xa, xb, dy0, dx0, dy1, dx1):
     """Sums over [Y+dy0:Y+dy1, X+dx0:X+dx1] for all Y in [ya, yb), X in [xa, xb) (integral image I)."""
-    return (I[ya + dy1:yb + dy1, xa + dx1:xb + dx1] - I[ya + dy0:yb + dy0, xa + dx1:xb + dx1]
-            - I[ya + dy1:yb + dy1, xa + dx0:xb + dx0] + I[ya + dy0:yb + dy0, xa + dx0:xb + dx0])
+    out = I[ya + dy1:yb + dy1, xa + dx1:xb + dx1] - I[ya + dy0:yb + dy0, xa + dx1:xb + dx1]
+    out -= I[ya + dy1:yb + dy1, xa + dx0:xb + dx0]
+    out += I[ya + dy0:yb + dy0, xa + dx0:xb + dx0]
+    return out
 
 
 def _tile(R: _Raster, options, opts, face_areas):
@@ -417,7 +419,7 @@ def _tile(R: _Raster, options, opts, face_areas):
     bw = 2
     pad = bw + 1          # the raster already has a margin of half a face around the plane region
     def P(a, val=0):
-        return np.pad(a.astype(np.uint8), pad, constant_values=val)
+        return cv2.copyMakeBorder(a.astype(np.uint8), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=val)
     onP, freeP, neutP = P(on), P(free), P(neutral, 1)
     occoutP = P((st == R.OCC) | (st == R.OUT), 1)
     I_unk = _integral(P(st == R.UNK))
@@ -446,6 +448,16 @@ def _tile(R: _Raster, options, opts, face_areas):
     ranges = []
     for wx, wy, *_ in options:
         ranges.append((max(bw, pad - wy), min(H - wy - bw, H - pad) + 1, max(bw, pad - wx), min(W - wx - bw, W - pad) + 1))
+
+    # seen fraction of every position per option; a layer where no face can be seen enough
+    # anywhere holds no box (every placement needs it, in both phases)
+    vis_all = {}
+    for oi, (wx, wy, *_) in enumerate(options):
+        ya, yb, xa, xb = ranges[oi]
+        if yb > ya and xb > xa:
+            vis_all[oi] = _rs(I_on, ya, yb, xa, xb, 0, 0, wy, wx) / (wx * wy)
+    if not any((v >= min_vis).any() for v in vis_all.values()):
+        return []
 
     m_min = min(min(o[0], o[1]) for o in options if not o[4])
     # lengths (cells) a row or column of boxes can take along x and along y
@@ -589,7 +601,7 @@ def _tile(R: _Raster, options, opts, face_areas):
             return static[oi]
         wx, wy, *_ = options[oi]
         ya, yb, xa, xb = ranges[oi]
-        vis = _rs(I_on, ya, yb, xa, xb, 0, 0, wy, wx) / (wx * wy)
+        vis = vis_all[oi]
         shape = vis.shape
         seen = vis >= min_vis
         ys, xs = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))

@@ -76,12 +76,12 @@ def _points_from_depth(depth, intr, max_points):
     if z.shape != (intr.height, intr.width):
         raise ValueError(f"depth image is {z.shape[1]}x{z.shape[0]} but intrinsics say {intr.width}x{intr.height}")
     step = max(1, math.ceil(math.sqrt(z.size / max_points)))
-    v, u = np.mgrid[0:z.shape[0]:step, 0:z.shape[1]:step]
     zz = z[::step, ::step]
     ok = np.isfinite(zz) & (zz > 0)
-    ok = ok.ravel()
-    zz, u, v = (np.compress(ok, a.ravel()) for a in (zz, u, v))
-    zz = zz.astype(np.float64)
+    # pixel coordinates of the valid samples, in raster order
+    v, u = np.nonzero(ok)
+    v, u = v * step, u * step
+    zz = np.compress(ok.ravel(), zz.ravel()).astype(np.float64)
     return np.stack([(u - intr.cx) / intr.fx * zz, (v - intr.cy) / intr.fy * zz, zz], 1)
 
 
@@ -133,8 +133,8 @@ def _side_verdicts(Ploc, Hw, size, opts, tol, ground, supports_at_bottom):
                 continue
             z, zw, tt = np.compress(sel, Ploc[:, 2]), np.compress(sel, Hw), np.compress(sel, t)
             nbins = max(1, math.ceil(2 * tmax / 0.02))
-            occ = np.unique(np.clip(((tt + tmax) / 0.02).astype(int), 0, nbins - 1))
-            if len(occ) < opts["min_band_coverage"] * nbins:
+            n_occ = np.count_nonzero(np.bincount(np.clip(((tt + tmax) / 0.02).astype(int), 0, nbins - 1), minlength=nbins))
+            if n_occ < opts["min_band_coverage"] * nbins:
                 out.append((name, "unseen", None))
                 continue
             if np.mean(z >= zt - tol_n) >= opts["high_frac"]:
