@@ -982,10 +982,6 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
                 continue   # an instance accepted in an earlier round
             if rnd and _near_any(model, T, seen, 0.05, 5.0):
                 continue   # refined and verified in an earlier round already
-            # cheap pre-check before ICP: some model points must land on the scene
-            d, _ = scene.all_tree.query(model.points @ R.T + t, k=1, distance_upper_bound=1.5 * model.step)
-            if np.mean(d < np.inf) < 0.15:
-                continue
             todo.append((T, method))
         target = search if len(search.points) >= 10 else scene
         for T, chk, method in _refine_hypotheses(model, scene, target, todo, params, seen):
@@ -1032,20 +1028,29 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
                        params: RecognitionParams, seen: list) -> list:
     """ICP and verification of the hypotheses ``todo`` ((T, method) each), on ``params.workers``
     threads; returns (T, check, method) of those verified, in the order of ``todo``, and appends
-    every refined pose to ``seen``.
+    every refined pose to ``seen``. A hypothesis that puts fewer than 15% of the model points
+    within 1.5 sampling steps of the scene is not refined.
 
     After the coarse ICP stage a hypothesis is dropped when it is hopeless or a repeat: fewer
     than ``0.5 * min_score * view_fraction`` of the model points have a search point within the
     stage's distance (a verified pose needs ``min_score`` of at least half a good view's surface
     explained), or it converged to the pose of an earlier hypothesis of this round (within 2% of
     the diameter and 2 deg), so the fine stage and the verification run once per pose."""
+    def on_scene(T):
+        # cheap pre-check before ICP: some model points must land on the scene
+        d, _ = scene.all_tree.query(model.points @ T[:3, :3].T + T[:3, 3], k=1, distance_upper_bound=1.5 * model.step)
+        return np.mean(d < np.inf) >= 0.15
+
     if not params.icp:
-        out = _map(lambda h: (h[0], _verify(model, scene, h[0], min_base=params.min_score), h[1]), todo,
-                   params.workers)
+        out = _map(lambda h: (h[0], _verify(model, scene, h[0], min_base=params.min_score), h[1])
+                   if on_scene(h[0]) else None, todo, params.workers)
+        out = [x for x in out if x is not None]
         seen.extend(T for T, _, _ in out)
         return out
 
     def coarse(h):
+        if not on_scene(h[0]):
+            return None
         tgt = _icp_target(model, target, h[0])
         if tgt is None:
             return h[0], None, None
@@ -1054,7 +1059,10 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
 
     min_fit = 0.5 * params.min_score * model.view_fraction
     fine_todo, poses = [], []
-    for (T, fit, tgt), (_, method) in zip(_map(coarse, todo, params.workers), todo):
+    for res, (_, method) in zip(_map(coarse, todo, params.workers), todo):
+        if res is None:
+            continue
+        T, fit, tgt = res
         seen.append(T)
         if fit is not None and (fit < min_fit or _near_any(model, T, poses, 0.02, 2.0)):
             continue
