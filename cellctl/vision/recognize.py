@@ -17,6 +17,7 @@ Conventions: metres inside; a pose ``T_scene_model`` maps model coordinates to t
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -374,7 +375,8 @@ def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recogniti
                   viewpoint=None) -> PreparedScene:
     """Sample a scene (N x 3 metres) for ``model``; ``viewpoint`` the camera centre (None: origin,
     checked for single-view consistency; the free-space test is dropped when it fails)."""
-    with _OneOpen3DThread():
+    params = params or RecognitionParams()
+    with _OneOpen3DThread(), _WorkerPool(params.workers):
         return _prepare_scene(points, model, params=params, viewpoint=viewpoint)
 
 
@@ -394,13 +396,11 @@ def _prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recognit
     fine_pts = np.asarray(fine.points)
     # the verification structures (visibility buffer, tree of the fine scene) on a second thread
     # while Open3D samples, estimates normals and fits planes (numpy and scipy release the GIL)
-    if params.workers > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(max_workers=1) as ex:
-            job = ex.submit(_verification_set, fine_pts, vp, step)
-            A, AN, keep = _search_set(fine, model, params, vp)
-            zbuf, fine_tree = job.result()
+    ex = getattr(_POOL, "ex", None)
+    if params.workers > 1 and ex is not None:
+        job = ex.submit(_verification_set, fine_pts, vp, step)
+        A, AN, keep = _search_set(fine, model, params, vp)
+        zbuf, fine_tree = job.result()
     else:
         A, AN, keep = _search_set(fine, model, params, vp)
         zbuf, fine_tree = _verification_set(fine_pts, vp, step)
@@ -467,11 +467,40 @@ def _hypotheses_ppf(model: PreparedModel, scene: PreparedScene, params: Recognit
     return [(Ri, ti, s, "ppf") for Ri, ti, s in _diverse(cl, model, params.max_hypotheses)]
 
 
+_POOL = threading.local()   # the worker threads of the recognize call running on this thread
+
+
+class _WorkerPool:
+    """``workers`` threads kept for one ``recognize`` / ``prepare_scene`` call (every ``_map`` of
+    the call uses them instead of starting threads of its own); an enclosing call's pool is
+    reused. Jobs never wait for other jobs, so nesting cannot deadlock."""
+
+    def __init__(self, workers: int):
+        self.workers = max(1, int(workers))
+
+    def __enter__(self):
+        self.own = None
+        if self.workers > 1 and getattr(_POOL, "ex", None) is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.own = _POOL.ex = ThreadPoolExecutor(max_workers=self.workers)
+        return self
+
+    def __exit__(self, *exc):
+        if self.own is not None:
+            _POOL.ex = None
+            self.own.shutdown(wait=True)
+        return False
+
+
 def _map(fn, items: list, workers: int) -> list:
     """``[fn(x) for x in items]``, on ``workers`` threads (numpy, scipy and Open3D release the GIL
     in their heavy loops); the order, and so the result, does not depend on ``workers``."""
     if workers <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
+    ex = getattr(_POOL, "ex", None)
+    if ex is not None:
+        return list(ex.map(fn, items))
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max_workers=workers) as ex:
@@ -938,7 +967,8 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     Each instance carries ``T_scene_model`` (4 x 4), a confidence ``score`` in [0, 1], the
     ``fitness`` and the ICP ``rmse`` (metres). An empty list means nothing credible was found.
     Identical inputs give identical results (Open3D runs on one thread during the call)."""
-    with _OneOpen3DThread():
+    params = params or RecognitionParams()
+    with _OneOpen3DThread(), _WorkerPool(params.workers):
         return _recognize(model, scene_points, params=params, viewpoint=viewpoint, scene=scene,
                           max_instances=max_instances)
 
