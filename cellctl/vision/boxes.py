@@ -681,13 +681,16 @@ def _tile(R: _Raster, options, opts, face_areas):
         cheap tests (seen, no free cells inside, not crossed, not taken) pass."""
         wx, wy, *_ = options[oi]
         A = wx * wy
-        vis0, cntm0, side0, base0, ok00, vis85, _, (by0, bx0) = static_terms(oi)
         r0, c0 = ranges[oi][0], ranges[oi][2]
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
-        vis = vis0[win]
+        vis = vis_all[oi][win]
         out_sc = np.full(vis.shape, -1.0, np.float32)
         out_su = np.zeros(vis.shape, np.float32)
-        ok = ok00[win] & (vis >= phase_vis[0])
+        ok = vis >= phase_vis[0]
+        if not ok.any():
+            return out_sc, vis, out_su
+        vis0, cntm0, side0, base0, ok00, vis85, _, (by0, bx0) = static_terms(oi)
+        ok &= ok00[win]
         ys, xs = np.flatnonzero(ok.any(axis=1)), np.flatnonzero(ok.any(axis=0))
         if not len(ys):
             return out_sc, vis, out_su
@@ -756,7 +759,7 @@ def _tile(R: _Raster, options, opts, face_areas):
     def full_map(oi):
         """Score maps of one option over its whole range; positions seen less than the phase's
         visibility (outside the bounding box of the others) score -1 without being evaluated."""
-        vis0 = static_terms(oi)[0]
+        vis0 = vis_all[oi]
         seen = vis0 >= phase_vis[0]
         ys, xs = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
         out = [np.full(vis0.shape, -1.0, np.float32), np.zeros(vis0.shape), np.zeros(vis0.shape, np.float32)]
