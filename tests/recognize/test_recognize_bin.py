@@ -73,3 +73,17 @@ def test_identical_inputs_identical_instances(part):
         assert len(other) == len(runs[0])
         for a, b in zip(runs[0], other):
             assert np.array_equal(a.T_scene_model, b.T_scene_model) and a.score == b.score
+
+
+def test_same_instances_for_any_number_of_workers(part):
+    """The worker threads (voting, hypothesis ICP, rivals, scene preparation) change the time,
+    never the instances: 1 and 2 workers give identical poses and scores."""
+    mesh, model = part
+    sc = random_bin(mesh, 5, seed=4, spread=0.7, shape=(240, 320), fx=286.0, noise=0.0005)
+    vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
+    one = rec.recognize(model, sc.points, viewpoint=vp, params=rec.RecognitionParams(workers=1))
+    two = rec.recognize(model, sc.points, viewpoint=vp, params=rec.RecognitionParams(workers=2))
+    assert one, "nothing found"
+    assert len(one) == len(two)
+    for a, b in zip(one, two):
+        assert np.array_equal(a.T_scene_model, b.T_scene_model) and a.score == b.score
