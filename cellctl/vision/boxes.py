@@ -90,9 +90,11 @@ class _View:
     """Depth image with rays, points, smoothed normals and edge maps (camera frame)."""
 
     def __init__(self, depth, intr: Intrinsics, opts, gray=None):
-        z = np.asarray(depth, dtype=np.float32).copy()
+        z = np.asarray(depth, dtype=np.float32)
         # NaN, infinite, negative and out-of-range depths are invalid (NaN fails both tests)
-        z[~((z >= 0) & (z <= opts["max_range"]))] = 0
+        ok = z >= 0
+        ok &= z <= opts["max_range"]
+        z = np.where(ok, z, np.float32(0))
         self.intr = intr
         self.h, self.w = z.shape
         self.fx, self.fy, self.cx, self.cy = intr.fx, intr.fy, intr.cx, intr.cy
@@ -105,9 +107,8 @@ class _View:
         self.valid = z > 0
         # 3x3 median: removes most flying pixels and speckle, keeps steps
         zm = cv2.medianBlur(z, 3)
-        zm[~self.valid] = 0
+        np.multiply(zm, self.valid, out=zm)
         self.zm = zm
-        sig4 = 4 * _sigma(zm)
         self.P = cv2.merge([self.rx * z, self.ry * z, z])
         # smoothed depth by normalised box filter, then normals from central differences
         k = 5 if self.w <= 800 else 7
@@ -116,7 +117,7 @@ class _View:
         den = cv2.boxFilter(wv, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         with np.errstate(divide="ignore", invalid="ignore"):
             zs = num / den
-        zs[~(den > 0.7 * k * k)] = 0
+        zs[den <= 0.7 * k * k] = 0
         # central differences per component (filter2D: -p[u-2] + p[u+2]), normal = d/dy x d/dx
         s = 2
         kx = np.array([[-1, 0, 0, 0, 1]], np.float32)
@@ -150,8 +151,12 @@ class _View:
         # (zm is 0 wherever the depth is invalid)
         big = np.where(self.valid, zm, np.float32(1e3))
         kern = np.ones((3, 3), np.uint8)
-        rng = cv2.dilate(zm, kern) - cv2.erode(big, kern)
-        self.step = rng > np.maximum(0.012, sig4)
+        rng = cv2.dilate(zm, kern)
+        rng -= cv2.erode(big, kern)
+        # above max(12 mm, 4 sigma): the noise term only where the range exceeds 12 mm
+        self.step = rng > 0.012
+        at = np.flatnonzero(self.step)
+        self.step.ravel()[at] = rng.ravel().take(at) > 4 * _sigma(zm.ravel().take(at))
         self.seam = None
         if gray is not None and opts.get("seams", True):
             g = np.asarray(gray)
@@ -184,15 +189,18 @@ class _View:
 def _fit_plane(P, iters=2):
     """Least-squares plane through N x 3 points with residual trimming -> (n, c, rms, inlier mask)."""
     keep = np.ones(len(P), bool)
-    for _ in range(iters + 1):
-        Q = np.compress(keep, P, axis=0)
+    # the first pass uses every point: P itself when it is C-ordered (a compressed copy is)
+    every = P.flags.c_contiguous
+    for it in range(iters + 1):
+        Q = P if it == 0 and every else np.compress(keep, P, axis=0)
         m = Q.mean(axis=0)
         D = Q - m
         # normal: eigenvector of the smallest eigenvalue of the 3 x 3 scatter matrix
         n = np.linalg.eigh(D.T @ D)[1][:, 0]
         r = (P - m) @ n
-        mad = r.dtype.type(_median(np.abs(np.compress(keep, r)))) + 1e-6
-        new = np.abs(r) < max(3.0 * 1.4826 * mad, 0.002)
+        ar = np.abs(r)
+        mad = r.dtype.type(_median(ar if it == 0 else np.compress(keep, ar))) + 1e-6
+        new = ar < max(3.0 * 1.4826 * mad, 0.002)
         if new.sum() < 10 or np.array_equal(new, keep):
             break
         keep = new
@@ -242,8 +250,13 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
         area = stats[i, cv2.CC_STAT_AREA]
         if area < 30:
             continue
-        # the component's flat pixel indices in raster order, found inside its bounding box
         bx, by, bw, bh = (int(v) for v in stats[i, :4])
+        # the median depth below is at most the largest depth in the bounding box: a component
+        # too small even at that depth is dropped before its pixels are gathered
+        fp = float(zmed[by:by + bh, bx:bx + bw].max()) / view.fx
+        if area * fp * fp < 0.2 * face_min_area:
+            continue
+        # the component's flat pixel indices in raster order, found inside its bounding box
         rr, cc = np.nonzero(lab[by:by + bh, bx:bx + bw] == i)
         pix = (rr + by) * view.w + (cc + bx)
         zc = _median(zmed.ravel().take(pix[:: max(1, len(pix) // 200)]))
