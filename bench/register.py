@@ -132,6 +132,7 @@ def main(argv=None) -> int:
     def run_case(group, name, model, scene_pts, G, D, sym=None, model_path=None, sigma=None):
         t0 = time.perf_counter()
         c0 = time.process_time()
+        m0 = time.thread_time()
         r = None
         try:
             r = ours(model_path if model_path is not None else model, scene_pts, lib)
@@ -140,6 +141,7 @@ def main(argv=None) -> int:
             T1 = np.eye(4)
         t1 = time.perf_counter() - t0
         cpu1 = time.process_time() - c0
+        main1 = time.thread_time() - m0
         t0 = time.perf_counter()
         c0 = time.process_time()
         T2 = tutorial_pipeline(model if not hasattr(model, "points") else np.asarray(model.points), scene_pts)
@@ -148,12 +150,12 @@ def main(argv=None) -> int:
         a1, d1, ok1, st1 = scores(T1, G, D, sym)
         a2, d2, ok2, st2 = scores(T2, G, D, sym)
         rows.append(dict(group=group, name=name, sigma=sigma, ours=(a1, d1, ok1, t1, st1), base=(a2, d2, ok2, t2, st2),
-                         cpu=cpu1, cpu_base=cpu2))
+                         cpu=cpu1, cpu_base=cpu2, cpu_main=main1))
         print(f"{group:5s} {name:28s} ours {'OK ' if ok1 else 'BAD'} {a1:7.3f} deg {d1 * 1000:8.3f} mm {t1:6.2f} s"
               f" | tutorial {'OK ' if ok2 else 'BAD'} {a2:7.3f} deg {d2 * 1000:8.3f} mm {t2:6.2f} s", flush=True)
         if a.detail and r is not None:
             tm = " ".join(f"{k} {v:.2f}" for k, v in r.timings.items() if k != "total")
-            line = f"      stages: {tm} | cpu {cpu1:.2f} s (tutorial {cpu2:.2f} s) | retried {r.info.get('retried')} | {r.info.get('coarse_method')}"
+            line = f"      stages: {tm} | cpu {cpu1:.2f} s (main thread {main1:.2f} s; tutorial {cpu2:.2f} s) | retried {r.info.get('retried')} | {r.info.get('coarse_method')}"
             if not ok1:
                 errs = [scores(alt["T"], G, D, sym) for alt in r.alternatives]
                 hit = [k for k, e in enumerate(errs) if e[2]]
@@ -232,7 +234,10 @@ def main(argv=None) -> int:
         sel = [r for r in rows if grp is None or r["group"] == grp]
         if sel:
             co, cb = pct([r["cpu"] for r in sel], 50), pct([r["cpu_base"] for r in sel], 50)
-            print(f"CPU time (all threads) p50, {label}: ours {co:.2f} s, tutorial {cb:.2f} s, ratio {co / cb:.2f}")
+            cm = pct([r["cpu_main"] for r in sel], 50)
+            print(f"CPU time (all threads) p50, {label}: ours {co:.2f} s, tutorial {cb:.2f} s, ratio {co / cb:.2f};"
+                  f" ours in its calling thread p50 {cm:.2f} s (the critical path is at least that; the rest"
+                  f" ran on the worker threads)")
     print("\nsuccess: rotation < 2 deg and translation < 1% of the diameter, up to the part's symmetry "
           "(pin: axis; flange: 90 deg); 'strict' ignores the symmetry")
     print("\ntime ratio = median of our times / median of the tutorial's times on the same cases; "

@@ -597,7 +597,9 @@ def refine_multiscale(src, dst, T_init, voxels, *, method: str = "point_to_plane
 class LocateOptions:
     """Settings of ``locate`` (metres; None = derived from the model diameter D).
 
-    voxel: coarse voxel (default D / voxel_divisor); fine_voxel: voxel of the final ICP (default
+    voxel: coarse voxel (default D / voxel_divisor); plane_iterations: RANSAC samples of each
+    scene plane search (tables and walls hold most of the points, a few hundred samples find
+    them); fine_voxel: voxel of the final ICP (default
     D / 120, never below the scene spacing); inlier_distance: distance for the reported fitness and
     RMSE (default 1.5 fine voxels); hypotheses: RANSAC runs with seeds seed..seed+n-1, each refined
     and scored, the best kept; clusters: up to that many object-sized scene clusters matched on
@@ -630,6 +632,7 @@ class LocateOptions:
     normal_radius_voxels: float = 2.0
     remove_planes: bool = True
     max_planes: int = 2
+    plane_iterations: int = 200
     coarse: str = "ransac"
     ppf_hypotheses: int = 8
     ppf_ref_step: int = 5
@@ -649,7 +652,7 @@ class LocateOptions:
     final_normals: str = "fine_model"
     clusters: int = 8
     confirm_fitness: float = 0.5
-    confirm_ppf_top: int = 1
+    confirm_ppf_top: int = 3
     free_space_scale: float = 0.25
     threads: int = 2
     retry_below: float = 0.35
@@ -715,6 +718,29 @@ def _map(threads: int, fn, items) -> list:
     if threads <= 1 or len(items) < 2:
         return [fn(x) for x in items]
     return list(_pool().map(fn, items))
+
+
+def _onto_seen_surface(T, points, normals, depth_map, viewpoint, voxel: float):
+    """``T`` (model to camera view) moved along the ray from ``viewpoint`` through the model's
+    centre so that its camera-facing points meet the nearest surface seen in their directions
+    (median depth offset, metres); None when the offset is under one ``voxel`` or nothing is seen."""
+    q = points @ T[:3, :3].T + T[:3, 3]
+    facing = np.sum((normals @ T[:3, :3].T) * (viewpoint - q), axis=1) > 0.0
+    a = q[facing] - viewpoint
+    a = a[a[:, 2] > 1e-6]
+    if len(a) < 10:
+        return None
+    hit, zmin = depth_map.lookup(depth_map.cells_of(a, depth_map.pix))
+    if hit.sum() < 10:
+        return None
+    dz = float(np.median(zmin[hit] - a[hit, 2]))
+    if abs(dz) < voxel:
+        return None
+    ray = a.mean(0)
+    ray /= np.linalg.norm(ray)
+    Ts = T.copy()
+    Ts[:3, 3] += ray * (dz / max(ray[2], 1e-6))
+    return Ts
 
 
 def _pose_close(Ta, Tb, ang_deg, dist):
@@ -939,7 +965,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         sd_pts = points_of(Sd)
         sparse = voxel_down(Sd, 2.0 * v) if len(sd_pts) > 4000 else Sd
         _, planes = remove_planes(sparse, 0.8 * v, max_planes=opt.max_planes, min_inliers=0.08,
-                                  min_extent=1.5 * D, seed=opt.seed)
+                                  min_extent=1.5 * D, seed=opt.seed, iterations=opt.plane_iterations)
         on_plane = np.zeros(len(sd_pts), dtype=bool)
         for pl in planes:
             on_plane |= np.abs(sd_pts @ pl.normal + pl.d) <= 0.8 * v
@@ -1209,6 +1235,14 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             P[:3, :3] = Rp
             P[:3, 3] = c - Rp @ c
             turns.append(distinct[0][2].T @ P)
+            # a half turn of a part whose centroid lies off its mid-plane (a flange with a hub
+            # seen from its flat side) puts the turned visible face a plate thickness away from the
+            # surface seen, beyond the ICP's reach: the turn is also tried slid along the viewing
+            # ray onto that surface (median depth offset of its camera-facing points)
+            if ang == math.pi and depth_map is not None:
+                Ts = _onto_seen_surface(turns[-1], m_pts, m_nrm, depth_map, vp_arr, v)
+                if Ts is not None:
+                    turns.append(Ts)
     # a turn that explains far less than the best before any refinement is no duplicate
     gate = _map(nth, score, turns)
     kept = [Tp for Tp, g in zip(turns, gate) if g >= opt.probe_gate * distinct[0][0]]
