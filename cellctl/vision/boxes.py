@@ -17,6 +17,7 @@ Method (see docs/boxes.md):
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -109,7 +110,6 @@ class _View:
         zm = cv2.medianBlur(z, 3)
         np.multiply(zm, self.valid, out=zm)
         self.zm = zm
-        self.P = cv2.merge([self.rx * z, self.ry * z, z])
         # smoothed depth by normalised box filter, then normals from central differences
         k = 5 if self.w <= 800 else 7
         wv = self.valid.astype(np.float32)
@@ -167,6 +167,31 @@ class _View:
             g = cv2.GaussianBlur(g, (3, 3), 0)
             med = float(np.median(g))
             self.seam = cv2.Canny(g, max(10, 0.4 * med), max(30, 0.9 * med)) > 0
+
+    @functools.cached_property
+    def P(self):
+        """H x W x 3 camera-frame points (float32, m), built on first use (most callers need a
+        few pixels only: ``points``, ``points_box``)."""
+        return cv2.merge([self.rx * self.z, self.ry * self.z, self.z])
+
+    def points(self, pix):
+        """Camera-frame points (N x 3 float32, m) at the flat pixel indices ``pix``: the rows
+        of ``P`` there, computed from the depth at those pixels only."""
+        if "P" in self.__dict__:
+            return self.P.reshape(-1, 3).take(pix, axis=0)
+        v, u = np.divmod(pix, self.w)
+        z = self.z.ravel().take(pix)
+        out = np.empty((len(z), 3), np.float32)
+        np.multiply(self.rx[0].take(u), z, out=out[:, 0])
+        np.multiply(self.ry[:, 0].take(v), z, out=out[:, 1])
+        out[:, 2] = z
+        return out
+
+    def points_box(self, v0, v1, u0, u1):
+        """Camera-frame points (N x 3 float32, m) of the pixel rows [v0, v1) and columns
+        [u0, u1) in raster order: ``P[v0:v1, u0:u1]`` flattened."""
+        z = self.z[v0:v1, u0:u1]
+        return cv2.merge([self.rx[v0:v1, u0:u1] * z, self.ry[v0:v1, u0:u1] * z, np.ascontiguousarray(z)]).reshape(-1, 3)
 
     def thin_at(self, pix):
         """Thin seams at the flat pixel indices ``pix``: a gap of a few mm between touching
@@ -264,7 +289,7 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
         if area * fp * fp < 0.2 * face_min_area:
             continue
         sub = pix[:: max(1, len(pix) // 3000)]
-        P = view.P.reshape(-1, 3).take(sub, axis=0)
+        P = view.points(sub)
         P = np.compress(P[:, 2] > 0, P, axis=0)
         if len(P) < 20:
             continue
@@ -285,12 +310,11 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
         else:
             layers.append([nrm, c, [pix]])
     out = []
-    Pf = view.P.reshape(-1, 3)
     for nrm, c, pixs in layers:
         pix = np.concatenate(pixs)
         if len(pixs) > 1:
             sub = pix[:: max(1, len(pix) // 4000)]
-            Ps = Pf.take(sub, axis=0)
+            Ps = view.points(sub)
             nrm2, c2, _, _ = _fit_plane(np.compress(Ps[:, 2] > 0, Ps, axis=0))
             if nrm2 @ nrm < 0:
                 nrm2, c2 = -nrm2, -c2
@@ -983,7 +1007,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
     if u1 - u0 < 3 or v1 - v0 < 3:
         return None
-    Pz = view.P[v0:v1, u0:u1].reshape(-1, 3)
+    Pz = view.points_box(v0, v1, u0, u1)
     zc = Pz[:, 2]
     dist = Pz @ n - (n @ o)
     Pz = np.compress((zc > 0) & (np.abs(dist) <= tol_fn(zc)), Pz, axis=0)
@@ -1413,10 +1437,9 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
         # floor: the lowest plane, when it is large (metric area) and below all the others
         if kind == "top" and len(layers) > 1:
             ref_up = up if up is not None else d_face
-            Pf = view.P.reshape(-1, 3)
             hts, areas = [], []
             for ly in layers:
-                sub = Pf.take(ly.pix[:: max(1, len(ly.pix) // 500)], axis=0)
+                sub = view.points(ly.pix[:: max(1, len(ly.pix) // 500)])
                 hts.append(_median(sub @ ref_up))
                 fpx = _median(sub[:, 2]) / view.fx
                 areas.append(len(ly.pix) * fpx * fpx)
@@ -1623,8 +1646,7 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
 
 def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas):
     n = ly.n
-    Pf = view.P.reshape(-1, 3)
-    pts = Pf.take(ly.pix[:: max(1, len(ly.pix) // 20000)], axis=0)
+    pts = view.points(ly.pix[:: max(1, len(ly.pix) // 20000)])
     pts = np.compress(pts[:, 2] > 0, pts, axis=0)
     if len(pts) < 20:
         return []
