@@ -59,29 +59,41 @@ class PPFModel:
     signed: bool = False      # True: normals consistently oriented, features over [0, pi]
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of two N x 3 arrays, summed x, y, z in that order (the order of
+    ``einsum("ij,ij->i")``); fastest when the arrays are transposed views of 3 x N ones."""
+    r = a[:, 0] * b[:, 0]
+    r += a[:, 1] * b[:, 1]
+    r += a[:, 2] * b[:, 2]
+    return r
+
+
 def _keys(d: np.ndarray, n_r: np.ndarray, n_i: np.ndarray, dist_step: float, angle_bins: int,
           signed: bool = False):
-    """Hash keys of point pairs: (distance bin, three angle bins), int64. ``d`` (N x 3) runs from
-    the reference point to the paired one (metres), ``n_r`` / ``n_i`` their unit normals."""
-    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    """Hash keys of point pairs: (distance bin, three angle bins), int32 when every key fits in
+    it, else int64. ``d`` (N x 3) runs from the reference point to the paired one (metres),
+    ``n_r`` / ``n_i`` their unit normals."""
+    dist = np.sqrt(_dot(d, d))
     inv = 1.0 / np.maximum(dist, 1e-12)
-    f2 = np.einsum("ij,ij->i", n_r, d)
+    f2 = _dot(n_r, d)
     f2 *= inv
-    f3 = np.einsum("ij,ij->i", n_i, d)
+    f3 = _dot(n_i, d)
     f3 *= inv
-    f4 = np.einsum("ij,ij->i", n_r, n_i)
+    f4 = _dot(n_r, n_i)
     if signed:
         lo, q = -1.0, angle_bins / np.pi
     else:
         f2, f3, f4 = np.abs(f2), np.abs(f3), np.abs(f4)
         lo, q = 0.0, angle_bins / (np.pi / 2)
-    key = (dist / dist_step).astype(np.int64)
+    top = float(dist.max()) / dist_step + 1 if len(dist) else 0.0
+    kind = np.int32 if top * angle_bins ** 3 < 2 ** 31 - 1 else np.int64
+    key = (dist / dist_step).astype(kind)
     for f in (f2, f3, f4):
         np.clip(f, lo, 1, out=f)
         a = np.arccos(f, out=f)
         a *= q
         key *= angle_bins
-        key += np.minimum(a.astype(np.int64), angle_bins - 1)
+        key += np.minimum(a.astype(kind), angle_bins - 1)
     return key
 
 
@@ -147,23 +159,27 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     order = np.argsort(pairs["i"].astype(np.int16 if len(ref_idx) < 32768 else np.int64), kind="stable")
     counts = np.bincount(pairs["i"], minlength=len(ref_idx)).astype(np.int64)
     # per-pair features of every pair at once, in float32 (bins of millimetres and degrees)
-    pi_all = pairs["i"][order].astype(np.int64)
-    nb_all = pairs["j"][order].astype(np.int64)
+    idx_t = np.int32 if len(S) < 2 ** 31 else np.int64
+    pi_all = pairs["i"].astype(idx_t)[order]
+    nb_all = pairs["j"].astype(idx_t)[order]
     r_all = ref_idx[pi_all]
-    S32, N32 = S.astype(np.float32), Ns.astype(np.float32)
+    # coordinates as 3 x N rows, so that the per-pair columns are contiguous
+    S32, N32 = np.ascontiguousarray(S.T, dtype=np.float32), np.ascontiguousarray(Ns.T, dtype=np.float32)
     keep = nb_all != r_all
     pi_all, nb_all, r_all = pi_all[keep], nb_all[keep], r_all[keep]
-    d_all = S32[nb_all] - S32[r_all]
-    key_all = _keys(d_all, N32[r_all], N32[nb_all], model.dist_step, model.angle_bins, model.signed)
+    d_all = S32[:, nb_all] - S32[:, r_all]
+    key_all = _keys(d_all.T, N32[:, r_all].T, N32[:, nb_all].T, model.dist_step, model.angle_bins, model.signed)
     lut = _lookup(model)
     ucount = lut["count"]
     n_keys = len(ucount)
     hit = key_all < n_keys
     hit[hit] = ucount[key_all[hit]] > 0
-    pi_all, d_all, key_all = pi_all[hit], d_all[hit], key_all[hit]
-    rows12 = R_s_all[:, 1:3, :].astype(np.float32)
-    a_all = _alpha(rows12[pi_all], d_all)
-    del d_all
+    pi_all, d_all, key_all = pi_all[hit], d_all[:, hit], key_all[hit]
+    # alpha of each pair (see _alpha), from the rows 1-2 of its reference's alignment as 6 x N
+    g = np.ascontiguousarray(R_s_all[:, 1:3, :].reshape(len(ref_idx), 6).T, dtype=np.float32)[:, pi_all]
+    p = [_dot(g[3 * k:3 * k + 3].T, d_all.T) for k in (0, 1)]
+    a_all = np.arctan2(p[1], p[0])
+    del d_all, g, p
     # the kept pairs of each reference: [kept_off[r], kept_off[r + 1])
     kept_off = np.concatenate([[0], np.cumsum(np.bincount(pi_all, minlength=len(ref_idx)))])
     out_R, out_t, out_v = [], [], []
