@@ -385,7 +385,8 @@ def _prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recognit
     o3d = _o3d()
     params = params or RecognitionParams()
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    P = P[np.isfinite(P).all(1)]
+    if not np.isfinite(P.sum(1)).all():    # one pass when every point is finite (the usual case)
+        P = P[np.isfinite(P).all(1)]
     if len(P) < 10:
         raise ValueError(f"scene has {len(P)} finite points; need at least 10")
     step = model.step
@@ -991,9 +992,9 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     _dense_target(model)
     _dense_tree(model)
     pool: list[_Candidate] = []
-    refined: set[int] = set()      # ids of accepted candidates already given the fine ICP
+    refined = _Marks()             # accepted candidates already given the fine ICP
     seen: list[np.ndarray] = []    # every pose refined so far
-    tried: set[int] = set()        # ids of candidates given the fine ICP as rivals
+    tried = _Marks()               # candidates given the fine ICP as rivals
     search = scene
     for rnd in range(max(1, params.rounds)):
         hyps = []
@@ -1018,7 +1019,8 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
             if chk.base() >= params.min_score:
                 pool.append(_Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
         log.info("round %d: verified %d hypotheses in %.0f ms", rnd, len(hyps), 1000 * (time.perf_counter() - tv))
-        before = {id(c) for c in sel.accepted}
+        before = _Marks()
+        before.mark_all(sel.accepted)
         sel.run(pool)
         if params.icp:
             _decide_rivals(model, scene, sel, pool, refined, tried, params.workers)
@@ -1163,8 +1165,20 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
     return out
 
 
+class _Marks(dict):
+    """A set of candidates by ``id``, holding the candidates (an ``id`` names one object only while
+    it lives: a freed candidate's id may be given to a new one, which would then count as marked)."""
+
+    def mark(self, c) -> None:
+        self[id(c)] = c
+
+    def mark_all(self, cs) -> None:
+        for c in cs:
+            self[id(c)] = c
+
+
 def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
-                   refined: set[int], tried: set[int], workers: int = 1):
+                   refined: _Marks, tried: _Marks, workers: int = 1):
     """Near-equal alternatives of the accepted instances (a flip of an almost symmetric part, a
     pose slid along a face) are re-decided after the fine refinement: the pose with the best
     score in the instance's context (taken before any of them moves) is kept. Each alternative
@@ -1180,7 +1194,7 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
         if id(best) in refined and not alts:
             continue
         alts = sorted(alts, key=lambda c: -c.chk.score(claimed))[:3]
-        tried.update(id(c) for c in alts)
+        tried.mark_all(alts)
         jobs.append((k, best, claimed, alts, id(best) not in refined))
     if model.oriented:
         _model_box(model)
@@ -1208,6 +1222,6 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
 
     for k, win in _map(decide, jobs, workers):
         sel.accepted[k] = win
-        refined.add(id(win))
-        tried.add(id(win))
+        refined.mark(win)
+        tried.mark(win)
     sel.reclaim()   # the claims follow the refined poses

@@ -166,9 +166,14 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     # coordinates as 3 x N rows, so that the per-pair columns are contiguous
     S32, N32 = np.ascontiguousarray(S.T, dtype=np.float32), np.ascontiguousarray(Ns.T, dtype=np.float32)
     keep = nb_all != r_all
-    pi_all, nb_all, r_all = pi_all[keep], nb_all[keep], r_all[keep]
-    d_all = S32[:, nb_all] - S32[:, r_all]
-    key_all = _keys(d_all.T, N32[:, r_all].T, N32[:, nb_all].T, model.dist_step, model.angle_bins, model.signed)
+    pi_all, nb_all = pi_all[keep], nb_all[keep]
+    del r_all, keep
+    # the reference's own values repeated over its run of pairs (the pairs are ordered by reference)
+    runs = np.bincount(pi_all, minlength=len(ref_idx))
+    d_all = S32[:, nb_all]
+    d_all -= np.repeat(S32[:, ref_idx], runs, axis=1)
+    key_all = _keys(d_all.T, np.repeat(N32[:, ref_idx], runs, axis=1).T, N32[:, nb_all].T, model.dist_step,
+                    model.angle_bins, model.signed)
     lut = _lookup(model)
     ucount = lut["count"]
     n_keys = len(ucount)
