@@ -1184,9 +1184,11 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
     score in the instance's context (taken before any of them moves) is kept. Each alternative
     is refined once, each instance once; the instances are decided on ``workers`` threads."""
     jobs = []
+    # pool candidates compatible with every accepted instance (``context``'s default), once
+    free = [c for c in pool if c not in sel.accepted and not sel.conflicts(c, sel.accepted)]
     for k in range(len(sel.accepted)):
         best = sel.accepted[k]
-        claimed = sel.context(k, pool)
+        claimed = sel.context(k, pool, free)
         ref_score = best.chk.score(claimed)
         alts = [c for c in pool if id(c) not in tried and c is not best and c not in sel.accepted
                 and np.linalg.norm(c.centre - best.centre) < 0.5 * model.diameter
