@@ -17,9 +17,25 @@ Public API (stable):
 """
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 from cellctl.vision.io import _o3d
+
+
+@contextlib.contextmanager
+def open3d_threads(n: int):
+    """Open3D's thread count set to ``n`` inside the block, restored after. One thread makes its
+    RANSAC and ICP reductions sum in one order, so identical inputs give bit-identical results;
+    the callers spread independent work over their own threads instead."""
+    o3d = _o3d()
+    prev = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(n)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(prev)
 
 
 def as_pcd(x):

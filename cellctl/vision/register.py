@@ -870,7 +870,18 @@ def locate(model, scene, *, model_has_normals: bool | None = None, model_feature
     in a camera view the final confidence is then multiplied by 1 - v / ``free_space_scale``
     (at least 0), v = ``quality["free_space_violation"]`` (see ``quality.free_space_violation``).
     ``model_view_features``: precomputed ``multiview_features`` of a complete model at the coarse
-    voxel (e.g. from the model library's cache); computed here when None."""
+    voxel (e.g. from the model library's cache); computed here when None. Open3D runs on one
+    thread inside (bit-identical results for identical inputs); independent work goes to the
+    module's worker threads (``options.threads``)."""
+    from cellctl.vision.preprocess import open3d_threads
+
+    with open3d_threads(1):
+        return _locate(model, scene, model_has_normals=model_has_normals, model_features=model_features,
+                       fine_model=fine_model, options=options, model_view_features=model_view_features)
+
+
+def _locate(model, scene, *, model_has_normals, model_features, fine_model, options, model_view_features):
+    """``locate``'s body (Open3D on one thread)."""
     import time
 
     t0 = time.perf_counter()

@@ -72,10 +72,18 @@ def test_pin_shaft_mesh_in_mm_located_in_a_synthetic_mm_scan(tmp_path, capsys):
 
 
 def test_identical_inputs_give_identical_output(capsys):
-    runs = [_run(capsys, "--model", DATA / "bun4.pcd", "--scene", DATA / "bun0.pcd", "--json") for _ in range(2)]
-    assert runs[0][0] == runs[1][0] == 0
-    a, b = (json.loads(r[1]) for r in runs)
-    assert a["T_scene_model"] == b["T_scene_model"] and a["fitness"] == b["fitness"]
+    """Bit for bit, also with Open3D allowed both cores as in a fresh CLI process (its
+    multi-threaded ICP reductions gave last-digit differences in 1 of 3 runs)."""
+    o3d.utility.set_max_threads(2)
+    try:
+        runs = [_run(capsys, "--model", DATA / "bun4.pcd", "--scene", DATA / "bun0.pcd", "--json") for _ in range(3)]
+    finally:
+        o3d.utility.set_max_threads(1)
+    assert [r[0] for r in runs] == [0, 0, 0]
+    outs = [json.loads(r[1]) for r in runs]
+    for o in outs:
+        o.pop("time_ms")
+    assert outs[0] == outs[1] == outs[2]
 
 
 def test_absent_model_exits_3_with_nothing_on_stdout(capsys):
