@@ -91,7 +91,16 @@ def merge_views(views, *, voxel: float | None = None, out_voxel: float | None = 
     surface in the other camera's free space (``MAX_PAIR_VIOLATION``), pose the views along a
     maximum-fitness spanning tree, drop edges that disagree with it (loop closure,
     ``LOOP_MAX_DEG`` / ``LOOP_MAX_VOXELS``), optimise an Open3D pose graph (view 0 fixed) and merge. Returns {"poses": [T_model_view], "cloud": PointCloud, "edges": [...]}.
-    Raises ValueError when some view cannot be connected to the others."""
+    Raises ValueError when some view cannot be connected to the others. Open3D runs on one thread
+    inside: identical inputs give bit-identical poses and model."""
+    from cellctl.vision.preprocess import open3d_threads
+
+    with open3d_threads(1):
+        return _merge_views(views, voxel=voxel, out_voxel=out_voxel, min_fitness=min_fitness, seed=seed)
+
+
+def _merge_views(views, *, voxel, out_voxel, min_fitness, seed) -> dict:
+    """``merge_views``' body."""
     from cellctl.vision.io import _o3d, to_o3d
     from cellctl.vision.preprocess import diameter, estimate_normals, voxel_down
     from cellctl.vision.register import LocateOptions, locate
@@ -143,7 +152,7 @@ def merge_views(views, *, voxel: float | None = None, out_voxel: float | None = 
     reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
                             reg.GlobalOptimizationConvergenceCriteria(), option)
     T0inv = np.linalg.inv(np.asarray(graph.nodes[0].pose))
-    out_poses = [T0inv @ np.asarray(nd.pose) for nd in graph.nodes]
+    out_poses = [np.eye(4)] + [T0inv @ np.asarray(nd.pose) for nd in graph.nodes[1:]]   # view 0 is the model frame
     merged = o3d.geometry.PointCloud()
     for k in range(n):
         merged += to_o3d(views[k]).transform(out_poses[k])

@@ -32,10 +32,20 @@ def test_two_pcl_bunny_views_merge_in_the_first_views_frame(tmp_path, capsys):
 
 
 def test_three_stanford_scans_with_pose_graph(shared_bunny, tmp_path, capsys):
+    """Accurate poses, and bit-identical ones in a second run with Open3D allowed both cores as in
+    a fresh CLI process (its threaded ICP and pose graph gave last-digit differences)."""
+    import open3d as o3d
+
     views = [shared_bunny / f"bun{a}.ply" for a in ("000", "045", "315")]
-    rc, out, err = _run(capsys, *views, "--out", tmp_path / "bunny.pcd", "--json")
-    assert rc == 0, err
-    res = json.loads(out)
+    o3d.utility.set_max_threads(2)
+    try:
+        runs = [_run(capsys, *views, "--out", tmp_path / f"bunny{i}.pcd", "--json") for i in range(2)]
+    finally:
+        o3d.utility.set_max_threads(1)
+    assert [r[0] for r in runs] == [0, 0], runs[0][2]
+    res, res2 = (json.loads(r[1]) for r in runs)
+    assert res["T_model_view"] == res2["T_model_view"] and res["T_model_view"][0] == np.eye(4).tolist()
+    assert (tmp_path / "bunny0.pcd").read_bytes() == (tmp_path / "bunny1.pcd").read_bytes()
     for k, G in ((1, T_BUN0_BUN4), (2, T_000_315)):
         ang, dist = pose_error(np.array(res["T_model_view"][k]), G)
         assert ang < 0.5 and dist < 0.001, (k, ang, dist)
