@@ -27,7 +27,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cellctl.vision import recognize_ppf as ppf
 from cellctl.vision import recognize_shot as shot
-from cellctl.vision.preprocess import estimate_normals, voxel_down
+from cellctl.vision.preprocess import estimate_normals, open3d_threads, voxel_down
 
 log = logging.getLogger(__name__)
 
@@ -111,22 +111,6 @@ class PreparedModel:
 
 
 MODEL_CACHE_VERSION = 1
-
-
-class _OneOpen3DThread:
-    """Open3D on one thread inside ``recognize`` / ``prepare_scene``: its multi-threaded RANSAC
-    plane fit and ICP reductions differ from run to run (and the differences grow into other
-    instances); the two cores are used by ``workers`` instead. Restores the previous setting."""
-
-    def __enter__(self):
-        o3d = _o3d()
-        self.prev = o3d.utility.get_max_threads()
-        o3d.utility.set_max_threads(1)
-        return self
-
-    def __exit__(self, *exc):
-        _o3d().utility.set_max_threads(self.prev)
-        return False
 
 
 def save_model(model: PreparedModel, path) -> None:
@@ -376,7 +360,7 @@ def prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recogniti
     """Sample a scene (N x 3 metres) for ``model``; ``viewpoint`` the camera centre (None: origin,
     checked for single-view consistency; the free-space test is dropped when it fails)."""
     params = params or RecognitionParams()
-    with _OneOpen3DThread(), _WorkerPool(params.workers):
+    with open3d_threads(1), _WorkerPool(params.workers):   # Open3D's threaded plane fit / ICP differ run to run
         return _prepare_scene(points, model, params=params, viewpoint=viewpoint)
 
 
@@ -969,7 +953,7 @@ def recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     ``fitness`` and the ICP ``rmse`` (metres). An empty list means nothing credible was found.
     Identical inputs give identical results (Open3D runs on one thread during the call)."""
     params = params or RecognitionParams()
-    with _OneOpen3DThread(), _WorkerPool(params.workers):
+    with open3d_threads(1), _WorkerPool(params.workers):   # Open3D's threaded plane fit / ICP differ run to run
         return _recognize(model, scene_points, params=params, viewpoint=viewpoint, scene=scene,
                           max_instances=max_instances)
 
