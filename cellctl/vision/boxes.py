@@ -739,30 +739,53 @@ def _tile(R: _Raster, options, opts, face_areas):
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
         # the same window in the static terms kept over their bounding box (see static_terms)
         swin = (slice(ya - r0 - by0, yb - r0 - by0), slice(xa - c0 - bx0, xb - c0 - bx0))
-        ok &= _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) <= 0.03 * A
-        if not ok.any():
-            return out_sc, vis, out_su
-        sup = None
-        bnd = []
+        # nothing placed yet: the taken terms are zero (skipped)
+        none_taken = not tk_any[0]
+        if not none_taken:
+            ok &= _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) <= 0.03 * A
+            if not ok.any():
+                return out_sc, vis, out_su
         # second phase (partly seen faces): a placed neighbour bounds a side also across a seam
         # gap of up to two cells (the greedy raster positions are a cell or two off; the
         # refinement solves them), and counted sides bound
         partly = phase_vis[0] <= min_vis
-        for (dy0, dx0, dy1, dx1), (bd0, cap, half) in zip(sides_off(wx, wy), side0):
-            bd = np.minimum(bd0[swin] + _rs(I_tk, ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[swin])
-            sup = bd if sup is None else sup + bd
-            if partly:
-                bd = np.minimum(bd0[swin] + _rs(I_tkd[0], ya, yb, xa, xb, dy0, dx0, dy1, dx1), cap[swin])
-            bnd.append(bd >= half)
+        offs = sides_off(wx, wy)
+
+        def bounded(k, I, ya, yb, xa, xb, swin):
+            """Outline cells of side ``k`` that bound (free, seam, edge or a box of ``I``), capped."""
+            bd0, cap, half = side0[k]
+            if none_taken:
+                return np.minimum(bd0[swin], cap[swin])
+            return np.minimum(bd0[swin] + _rs(I, ya, yb, xa, xb, *offs[k]), cap[swin])
+
+        bds = [bounded(k, I_tkd[0] if partly else I_tk, ya, yb, xa, xb, swin) for k in range(4)]
+        bnd = [bd >= side0[k][2] for k, bd in enumerate(bds)]
         for k, c in enumerate(counted_terms(oi) if partly else ()):
             bnd[k] = bnd[k] | c[swin]
-        # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
-        support = sup / cntm0[swin]
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
         ok &= (bnd[0] | bnd[1]) & (bnd[2] | bnd[3])
         # a partly seen face needs bounds on three sides (else it may be a strip of pallet deck)
         n_bound = bnd[0].astype(np.int8) + bnd[1] + bnd[2] + bnd[3]
         ok &= vis85[win] | (n_bound >= 3)
+        # the support (and the score) only over the positions still possible: every term is per
+        # position, the values are those of the whole window; outside it the support map is not
+        # read (only a placed position's is)
+        ys, xs = np.flatnonzero(ok.any(axis=1)), np.flatnonzero(ok.any(axis=0))
+        if not len(ys):
+            return out_sc, vis, out_su
+        q0, q1, p0, p1 = int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+        cut = (slice(q0, q1), slice(p0, p1))
+        ok = ok[cut]
+        sub = (slice(y0 + q0, y0 + q1), slice(x0 + p0, x0 + p1))
+        ya, yb, xa, xb = ya + q0, ya + q1, xa + p0, xa + p1
+        win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
+        swin = (slice(ya - r0 - by0, yb - r0 - by0), slice(xa - c0 - bx0, xb - c0 - bx0))
+        if partly and not none_taken:
+            bds = [bounded(k, I_tk, ya, yb, xa, xb, swin) for k in range(4)]
+        else:
+            bds = [bd[cut] for bd in bds]
+        # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
+        support = (((bds[0] + bds[1]) + bds[2]) + bds[3]) / cntm0[swin]
         ok &= support >= min_sup
         out_sc[sub] = np.where(ok, support + base0[swin], -1.0)
         out_su[sub] = support
@@ -809,6 +832,7 @@ def _tile(R: _Raster, options, opts, face_areas):
 
     front = bool(opts.get("_front", False))
     I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
+    tk_any = [False]
     k_gap = np.ones((5, 5), np.uint8)
     I_tkd = [I_tk]
     maps = []
@@ -862,6 +886,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         _, oi, y, x, vis, support = best
         wx, wy, kind, fi, _shr = options[oi]
         taken[y:y + wy, x:x + wx] = 1
+        tk_any[0] = True
         placements.append({"opt": fi, "x": x - pad, "y": y - pad, "wx": wx, "wy": wy, "kind": kind,
                            "vis": vis, "support": support})
         I_tk = cv2.integral(taken, sdepth=cv2.CV_32F)
