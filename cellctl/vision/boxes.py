@@ -759,6 +759,13 @@ def _tile(R: _Raster, options, opts, face_areas):
             return np.minimum(bd0[swin] + _rs(I, ya, yb, xa, xb, *offs[k]), cap[swin])
 
         bds = [bounded(k, I_tkd[0] if partly else I_tk, ya, yb, xa, xb, swin) for k in range(4)]
+        if none_taken:
+            # the support is that of these sides: its test first, and the counted sides (second
+            # phase) are not needed where no position has the support
+            support = (((bds[0] + bds[1]) + bds[2]) + bds[3]) / cntm0[swin]
+            ok &= support >= min_sup
+            if not ok.any():
+                return out_sc, vis, out_su
         bnd = [bd >= side0[k][2] for k, bd in enumerate(bds)]
         for k, c in enumerate(counted_terms(oi) if partly else ()):
             bnd[k] = bnd[k] | c[swin]
@@ -780,13 +787,16 @@ def _tile(R: _Raster, options, opts, face_areas):
         ya, yb, xa, xb = ya + q0, ya + q1, xa + p0, xa + p1
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
         swin = (slice(ya - r0 - by0, yb - r0 - by0), slice(xa - c0 - bx0, xb - c0 - bx0))
-        if partly and not none_taken:
-            bds = [bounded(k, I_tk, ya, yb, xa, xb, swin) for k in range(4)]
+        if none_taken:
+            support = support[cut]
         else:
-            bds = [bd[cut] for bd in bds]
-        # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
-        support = (((bds[0] + bds[1]) + bds[2]) + bds[3]) / cntm0[swin]
-        ok &= support >= min_sup
+            if partly:
+                bds = [bounded(k, I_tk, ya, yb, xa, xb, swin) for k in range(4)]
+            else:
+                bds = [bd[cut] for bd in bds]
+            # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
+            support = (((bds[0] + bds[1]) + bds[2]) + bds[3]) / cntm0[swin]
+            ok &= support >= min_sup
         out_sc[sub] = np.where(ok, support + base0[swin], -1.0)
         out_su[sub] = support
         return out_sc, vis, out_su
