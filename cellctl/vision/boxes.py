@@ -580,12 +580,24 @@ def _tile(R: _Raster, options, opts, face_areas):
                 bad += 1
         return bad
 
-    runs = [run_maps(taken)]
+    # the run maps are computed on first use (a layer where no position scores needs none):
+    # ``taken`` is still empty then, as a placement needs a candidate scored with them first
+    runs, runs0 = [None], []
+
+    def initial_runs():
+        """The run maps (see run_maps), and the runs over free space only (before any
+        placement) kept for the counted sides (not in front views)."""
+        if runs[0] is None:
+            runs[0] = run_maps(taken)
+            if not opts.get("_front", False):
+                runs0.extend([a.copy() for a in m] for m in runs[0])
+        return runs[0]
 
     # sides fixed by counting: where the plane strip beyond a side runs, unoccluded, to free
     # space, and its length is a whole number (1..2) of box sides, whole boxes fill it exactly
     # and the side is a seam even if none is seen (the layer's outer edge bounds the row)
     def count_maps():
+        initial_runs()
         hard, anyb = runs0
         ys, xs = np.flatnonzero(onP.any(axis=1)), np.flatnonzero(onP.any(axis=0))
         if not len(ys):
@@ -622,7 +634,6 @@ def _tile(R: _Raster, options, opts, face_areas):
         return out
     # runs over free space only (before any placement); counted sides are needed only in the
     # second phase and are computed then
-    runs0 = None if opts.get("_front", False) else [[a.copy() for a in m] for m in runs[0]]
     I_count = []
 
     def sides_off(wx, wy):
@@ -695,7 +706,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         """Per side, positions whose side is fixed by counting (see count_maps)."""
         if oi in counted_cache:
             return counted_cache[oi]
-        if runs0 is None:
+        if opts.get("_front", False):
             counted_cache[oi] = ()
             return ()
         if not I_count:
@@ -879,7 +890,7 @@ def _tile(R: _Raster, options, opts, face_areas):
             ya, yb, xa, xb = ranges[oi]
             ky, kx = divmod(j, maps[oi][0].shape[1])
             y, x = ky + ya, kx + xa
-            pen = 0.6 * sliver(runs[0], oi, y, x)
+            pen = 0.6 * sliver(initial_runs(), oi, y, x)
             if best is None or sc0 - pen > best[0]:
                 best = (sc0 - pen, oi, y, x, float(maps[oi][1][ky, kx]), float(maps[oi][2][ky, kx]))
         if best is None:
