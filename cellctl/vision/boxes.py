@@ -696,9 +696,23 @@ def _tile(R: _Raster, options, opts, face_areas):
         base = (0.5 * vis[sub] + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32)
         ok0 = np.zeros(shape, bool)
         if by1 > by0 and bx1 > bx0:
-            ok0[sub] = (fr <= max_free) & ~crossed(oi, ya, yb, xa, xb)
+            ok0[sub] = fr <= max_free
         static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, (ya, yb, xa, xb), (by0, bx0))
         return static[oi]
+
+    uncrossed_cache = {}
+
+    def uncrossed(oi):
+        """Positions of option ``oi`` with no free cells inside and not crossed by a line of
+        free cells (see crossed), over the option's whole range (computed on first use)."""
+        if oi not in uncrossed_cache:
+            ok0 = static_terms(oi)[4].copy()
+            ya, yb, xa, xb = static_terms(oi)[6]
+            by0, bx0 = static_terms(oi)[7]
+            if yb > ya and xb > xa:
+                ok0[by0:by0 + yb - ya, bx0:bx0 + xb - xa] &= ~crossed(oi, ya, yb, xa, xb)
+            uncrossed_cache[oi] = ok0
+        return uncrossed_cache[oi]
 
     counted_cache = {}
 
@@ -737,8 +751,11 @@ def _tile(R: _Raster, options, opts, face_areas):
         ok = vis >= phase_vis[0]
         if not ok.any():
             return out_sc, vis, out_su
-        vis0, cntm0, side0, base0, ok00, vis85, _, (by0, bx0) = static_terms(oi)
-        ok &= ok00[win]
+        vis0, cntm0, side0, base0, ok_free, vis85, _, (by0, bx0) = static_terms(oi)
+        # nothing placed yet: the taken terms are zero (skipped), and the crossed-seam test
+        # waits for the support test (a layer where no position has the support needs none)
+        none_taken = not tk_any[0]
+        ok &= (ok_free if none_taken else uncrossed(oi))[win]
         ys, xs = np.flatnonzero(ok.any(axis=1)), np.flatnonzero(ok.any(axis=0))
         if not len(ys):
             return out_sc, vis, out_su
@@ -750,8 +767,6 @@ def _tile(R: _Raster, options, opts, face_areas):
         win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
         # the same window in the static terms kept over their bounding box (see static_terms)
         swin = (slice(ya - r0 - by0, yb - r0 - by0), slice(xa - c0 - bx0, xb - c0 - bx0))
-        # nothing placed yet: the taken terms are zero (skipped)
-        none_taken = not tk_any[0]
         if not none_taken:
             ok &= _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) <= 0.03 * A
             if not ok.any():
@@ -777,6 +792,7 @@ def _tile(R: _Raster, options, opts, face_areas):
             ok &= support >= min_sup
             if not ok.any():
                 return out_sc, vis, out_su
+            ok &= uncrossed(oi)[win]
         bnd = [bd >= side0[k][2] for k, bd in enumerate(bds)]
         for k, c in enumerate(counted_terms(oi) if partly else ()):
             bnd[k] = bnd[k] | c[swin]
