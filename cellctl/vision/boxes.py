@@ -437,6 +437,15 @@ def _seam_fit_cost(prof, cuts):
     return chi + 2 * (len(edges) - 1) * math.log(len(x))
 
 
+def _true_bbox(mask):
+    """(row0, row1, col0, col1), end-exclusive, of the True cells of a 2-D mask; None when none is."""
+    ys = np.flatnonzero(mask.any(axis=1))
+    if not len(ys):
+        return None
+    xs = np.flatnonzero(mask.any(axis=0))
+    return int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+
+
 def _rs(I, ya, yb, xa, xb, dy0, dx0, dy1, dx1):
     """Sums over [Y+dy0:Y+dy1, X+dx0:X+dx1] for all Y in [ya, yb), X in [xa, xb) (integral image I)."""
     out = I[ya + dy1:yb + dy1, xa + dx1:xb + dx1] - I[ya + dy0:yb + dy0, xa + dx1:xb + dx1]
@@ -756,11 +765,11 @@ def _tile(R: _Raster, options, opts, face_areas):
         # waits for the support test (a layer where no position has the support needs none)
         none_taken = not tk_any[0]
         ok &= (ok_free if none_taken else uncrossed(oi))[win]
-        ys, xs = np.flatnonzero(ok.any(axis=1)), np.flatnonzero(ok.any(axis=0))
-        if not len(ys):
+        box = _true_bbox(ok)
+        if box is None:
             return out_sc, vis, out_su
         # the remaining terms only over the bounding box of the positions still possible
-        y0, y1, x0, x1 = int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+        y0, y1, x0, x1 = box
         sub = (slice(y0, y1), slice(x0, x1))
         ok = ok[sub]
         ya, yb, xa, xb = ya + y0, ya + y1, xa + x0, xa + x1
@@ -804,10 +813,10 @@ def _tile(R: _Raster, options, opts, face_areas):
         # the support (and the score) only over the positions still possible: every term is per
         # position, the values are those of the whole window; outside it the support map is not
         # read (only a placed position's is)
-        ys, xs = np.flatnonzero(ok.any(axis=1)), np.flatnonzero(ok.any(axis=0))
-        if not len(ys):
+        box = _true_bbox(ok)
+        if box is None:
             return out_sc, vis, out_su
-        q0, q1, p0, p1 = int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+        q0, q1, p0, p1 = box
         cut = (slice(q0, q1), slice(p0, p1))
         ok = ok[cut]
         sub = (slice(y0 + q0, y0 + q1), slice(x0 + p0, x0 + p1))
