@@ -768,14 +768,21 @@ def _tile(R: _Raster, options, opts, face_areas):
         box = _true_bbox(ok)
         if box is None:
             return out_sc, vis, out_su
+
+        def narrow(box, ya, xa):
+            """The positions' window moved to ``box`` (rows / columns from ``ya`` / ``xa``):
+            (ya, yb, xa, xb, win, swin), swin the same window in the static terms, which are
+            kept over their own bounding box (see static_terms)."""
+            b0, b1, a0, a1 = box
+            ya, yb, xa, xb = ya + b0, ya + b1, xa + a0, xa + a1
+            return (ya, yb, xa, xb, (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0)),
+                    (slice(ya - r0 - by0, yb - r0 - by0), slice(xa - c0 - bx0, xb - c0 - bx0)))
+
         # the remaining terms only over the bounding box of the positions still possible
         y0, y1, x0, x1 = box
         sub = (slice(y0, y1), slice(x0, x1))
         ok = ok[sub]
-        ya, yb, xa, xb = ya + y0, ya + y1, xa + x0, xa + x1
-        win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
-        # the same window in the static terms kept over their bounding box (see static_terms)
-        swin = (slice(ya - r0 - by0, yb - r0 - by0), slice(xa - c0 - bx0, xb - c0 - bx0))
+        ya, yb, xa, xb, win, swin = narrow(box, ya, xa)
         if not none_taken:
             ok &= _rs(I_tk, ya, yb, xa, xb, 0, 0, wy, wx) <= 0.03 * A
             if not ok.any():
@@ -820,9 +827,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         cut = (slice(q0, q1), slice(p0, p1))
         ok = ok[cut]
         sub = (slice(y0 + q0, y0 + q1), slice(x0 + p0, x0 + p1))
-        ya, yb, xa, xb = ya + q0, ya + q1, xa + p0, xa + p1
-        win = (slice(ya - r0, yb - r0), slice(xa - c0, xb - c0))
-        swin = (slice(ya - r0 - by0, yb - r0 - by0), slice(xa - c0 - bx0, xb - c0 - bx0))
+        ya, yb, xa, xb, win, swin = narrow(box, ya, xa)
         if none_taken:
             support = support[cut]
         else:
