@@ -10,6 +10,9 @@ import time
 
 import numpy as np
 import pytest
+from arm_properties import (BAD_TARGETS, check_error_during_move, check_estop_during_move, check_move_l_timing,
+                            check_random_targets_stay_in_workspace, check_refused_target_never_sent,
+                            check_stop_from_another_thread, free_port, offset)
 
 from cellctl.config import HansConfig, MotionLimits, WorkspaceConfig
 from cellctl.drivers.base import SafetyState
@@ -51,10 +54,27 @@ def sim_state(server, rid=0):
     return np.array(v[:6]), np.array(v[6:12]), int(v[12])
 
 
-def offset(T, dx=0.0, dy=0.0, dz=0.0):
-    T2 = T.copy()
-    T2[:3, 3] += [dx, dy, dz]
-    return T2
+class HansProbe:
+    """What the fake Han's controller saw of arm ``rid`` (see arm_properties)."""
+
+    def __init__(self, server, rid=0):
+        self.server, self.rid = server, rid
+
+    def motions(self) -> int:
+        return sim_state(self.server, self.rid)[2]
+
+    def snapshot(self):
+        q, pose, _ = sim_state(self.server, self.rid)
+        return q, pose, self.server.sim.log.count("WayPoint")
+
+    def assert_unchanged(self, snapshot) -> None:
+        q_before, pose_before, waypoints = snapshot
+        q_after, pose_after, _ = sim_state(self.server, self.rid)
+        assert np.allclose(q_before, q_after) and np.allclose(pose_before, pose_after)
+        assert self.server.sim.log.count("WayPoint") == waypoints
+
+    def requested(self) -> list:
+        return self.server.sim.arms[self.rid].requested
 
 
 def test_bring_up_sequence_reaches_standby(server):
@@ -73,17 +93,8 @@ def test_bring_up_sequence_reaches_standby(server):
 
 
 def test_move_l_reaches_target_in_trapezoid_time(robot, server):
-    T0 = robot.tcp_pose()
-    T1 = offset(T0, 0.10, 0.05, -0.10)
-    d = 0.15                               # path length, m
-    v, a = 0.25, 1.0
-    expected = d / v + v / a              # rest-to-rest trapezoid
-    t = time.monotonic()
-    robot.move_l(T1, speed=v, accel=a)
-    took = time.monotonic() - t
-    assert np.linalg.norm(robot.tcp_pose()[:3, 3] - T1[:3, 3]) < 1e-4
-    assert np.allclose(robot.tcp_pose()[:3, :3], T1[:3, :3], atol=1e-4)
-    assert 0.9 * expected < took < 2 * expected + 1.0    # never faster than the profile; no hang
+    T1 = offset(robot.tcp_pose(), 0.10, 0.05, -0.10)      # a 0.15 m path
+    check_move_l_timing(robot, T1, speed=0.25, accel=1.0)
     _, pose, n = sim_state(server)
     assert n == 1 and np.allclose(hans_pose_to_T(pose)[:3, 3], T1[:3, 3], atol=1e-4)
 
@@ -113,24 +124,9 @@ def test_linear_move_path_is_straight(robot):
     assert np.all(np.diff(s[:, 0]) >= -1e-9)                       # monotone along x
 
 
-@pytest.mark.parametrize("make_target", [
-    lambda T: offset(T, dz=-0.6),                                   # below the workspace floor
-    lambda T: offset(T, dx=1.5),                                    # outside in x
-    lambda T: T @ np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1.0]]),   # tool sideways
-    lambda T: np.full((4, 4), np.nan),
-    lambda T: np.diag([2.0, 2.0, 2.0, 1.0]) @ T,                   # not a rigid transform
-    lambda T: [[1, 2], [3]],                                        # malformed
-])
+@pytest.mark.parametrize("make_target", BAD_TARGETS.values(), ids=BAD_TARGETS.keys())
 def test_workspace_refusal_is_never_sent(robot, server, make_target):
-    q_before, pose_before, n_before = sim_state(server)
-    with pytest.raises(MotionRefused):
-        robot.move_l(make_target(robot.tcp_pose()), speed=0.2)
-    q_after, pose_after, n_after = sim_state(server)
-    assert n_after == n_before
-    assert np.allclose(q_before, q_after) and np.allclose(pose_before, pose_after)
-    assert "WayPoint" not in server.sim.log
-    robot.move_l(offset(robot.tcp_pose(), dz=-0.02), speed=0.2)   # still usable
-    assert sim_state(server)[2] == n_before + 1
+    check_refused_target_never_sent(robot, HansProbe(server), make_target)
 
 
 def test_joint_target_outside_workspace_refused(robot, server):
@@ -170,23 +166,8 @@ def test_controller_refusal_unreachable(robot, server):
 
 
 def test_estop_during_move_faults_and_blocks_bring_up(robot, server):
-    T1 = offset(robot.tcp_pose(), 0.2, 0.0, -0.1)
-    threading.Timer(0.3, lambda: server.sim.handle("SimFault,0,estop,")).start()
-    t = time.monotonic()
-    with pytest.raises(DeviceFault, match="EmergencyStop"):
-        robot.move_l(T1, speed=0.2, accel=1.0)
-    assert time.monotonic() - t < 1.1                 # the move alone would take 1.3 s
-    assert robot.safety() is SafetyState.ESTOP
-    pose_stopped = sim_state(server)[1]
-    with pytest.raises(DeviceFault, match="emergency stop"):
-        robot.move_l(T1, speed=0.2)
-    with pytest.raises(DeviceFault, match="emergency stop"):
-        robot.activate()
-    assert np.allclose(sim_state(server)[1], pose_stopped)
-    server.sim.handle("SimFault,0,estop_release,")
-    robot.activate()
-    robot.move_l(T1, speed=0.5, accel=2.0)
-    assert np.linalg.norm(robot.tcp_pose()[:3, 3] - T1[:3, 3]) < 1e-4
+    check_estop_during_move(robot, lambda: server.sim.handle("SimFault,0,estop,"),
+                            lambda: server.sim.handle("SimFault,0,estop_release,"), match="EmergencyStop")
 
 
 def test_safety_guard_and_error_codes(robot, server):
@@ -217,25 +198,13 @@ def test_safety_guard_and_error_codes(robot, server):
 
 
 def test_error_during_move_reports_code(robot, server):
-    threading.Timer(0.2, lambda: server.sim.handle("SimFault,0,error,20211,2,")).start()
-    with pytest.raises(H.HansMotionFailed) as e:
-        robot.move_l(offset(robot.tcp_pose(), 0.2, 0, -0.1), speed=0.2)
-    assert e.value.code == 20211 and e.value.fsm == H.FSM_ERROR
+    e = check_error_during_move(robot, lambda: server.sim.handle("SimFault,0,error,20211,2,"),
+                                H.HansMotionFailed, 20211)
+    assert e.fsm == H.FSM_ERROR
 
 
 def test_stop_during_move_from_another_thread(robot, server):
-    T0 = robot.tcp_pose()
-    T1 = offset(T0, 0.25, 0.0, 0.0)
-    threading.Timer(0.4, robot.stop).start()
-    t = time.monotonic()
-    with pytest.raises(H.HansMotionFailed, match="stopped"):
-        robot.move_l(T1, speed=0.2, accel=1.0)
-    assert time.monotonic() - t < 1.2                 # the move alone would take 1.45 s
-    x = robot.tcp_pose()[0, 3]
-    assert T0[0, 3] + 0.01 < x < T1[0, 3] - 0.05
-    time.sleep(0.2)
-    assert abs(robot.tcp_pose()[0, 3] - x) < 1e-9          # really stopped
-    assert not robot.is_moving()
+    check_stop_from_another_thread(robot, H.HansMotionFailed, still_tol=1e-9)
 
 
 def test_interrupt_and_continue(robot):
@@ -291,11 +260,7 @@ def test_silent_controller_times_out(server):
 
 
 def test_connection_refused_is_unavailable():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    r = HansRobot("x", HansConfig(type="hans", port=port, connect_timeout=0.5))
+    r = HansRobot("x", HansConfig(type="hans", port=free_port(), connect_timeout=0.5))
     with pytest.raises(DeviceUnavailable):
         r.configure()
 
@@ -362,31 +327,7 @@ def test_cli_prints_port_and_serves():
 def test_random_targets_never_command_outside_workspace(robot, server):
     """Property: of 10,000 random targets (random position, orientation, some NaN), every one
     the fake received lies in the workspace, and every refused one left the arm untouched."""
-    from scipy.spatial.transform import Rotation
+    def spoil(T, i):
+        T[i % 3, 3] = np.nan
 
-    from cellctl.safety import check_target
-    ws = WorkspaceConfig(min=[-0.7, -0.5, 0.1], max=[-0.1, 0.4, 0.7], tool_cone_deg=45.0)   # the arm's dexterous zone
-    robot.workspace = ws
-    rng = np.random.default_rng(11)
-    n = 10_000
-    down = Rotation.from_rotvec([np.pi, 0, 0])
-    Rs = np.concatenate([Rotation.random(n // 2, random_state=rng).as_matrix(),
-                         (Rotation.from_rotvec(rng.normal(scale=0.6, size=(n - n // 2, 3))) * down).as_matrix()])
-    ps = rng.uniform([-1.5, -1.5, -0.6], [1.5, 1.5, 1.4], size=(n, 3))
-    sent = 0
-    for i in range(n):
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = Rs[i], ps[i]
-        if i % 97 == 0:
-            T[i % 3, 3] = np.nan
-        try:
-            robot.move_l(T, speed=0.5, accel=2.0, wait=False)
-        except MotionRefused as e:
-            sent += hasattr(e, "code")          # refused by the controller itself (IK, joint limits)
-            continue
-        sent += 1
-        robot.stop()
-    requested = server.sim.arms[0].requested
-    assert sent == len(requested) and sent >= 10, sent
-    for T in requested:
-        check_target(T, ws)                 # raises if anything outside was ever sent
+    check_random_targets_stay_in_workspace(robot, HansProbe(server), seed=11, corrupt_every=97, corrupt=spoil)

@@ -3,13 +3,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from arm_properties import (BAD_TARGETS, check_error_during_move, check_estop_during_move, check_move_l_timing,
+                            check_random_targets_stay_in_workspace, check_refused_target_never_sent,
+                            check_stop_from_another_thread, free_port, offset)
 
 from cellctl.config import ConfigError, ModbusRobotConfig, WorkspaceConfig
 from cellctl.drivers.base import SafetyState
@@ -51,10 +53,30 @@ def cell():
     srv.close()
 
 
-def offset(T, dx=0.0, dy=0.0, dz=0.0):
-    T2 = T.copy()
-    T2[:3, 3] += [dx, dy, dz]
-    return T2
+class ModbusProbe:
+    """What the simulated PLC saw (see arm_properties): motions started, the words the client
+    wrote (the heartbeat register aside: it keeps ticking) and the arm's joints."""
+
+    def __init__(self, sim):
+        self.sim = sim
+        self.heartbeat = sim.map.registers[sim.map.heartbeat.reg].address
+
+    def motions(self) -> int:
+        return self.sim.starts
+
+    def _written(self) -> dict:
+        return {a: v for a, v in self.sim.holding.items() if a != self.heartbeat}
+
+    def snapshot(self):
+        return self._written(), self.sim.q.copy()
+
+    def assert_unchanged(self, snapshot) -> None:
+        written, q = snapshot
+        assert self._written() == written
+        assert np.allclose(self.sim.q, q)
+
+    def requested(self) -> list:
+        return self.sim.requested
 
 
 # ---------------------------------------------------------------- map validation and codec
@@ -138,14 +160,7 @@ def test_bring_up_and_state():
 
 def test_move_l_and_move_j_reach_targets(cell):
     sim, _, robot = cell
-    T1 = offset(robot.tcp_pose(), 0.10, 0.0, -0.10)
-    v, a = 0.2, 1.0
-    expected = 0.1414 / v + v / a
-    t = time.monotonic()
-    robot.move_l(T1, speed=v, accel=a)
-    took = time.monotonic() - t
-    assert np.linalg.norm(robot.tcp_pose()[:3, 3] - T1[:3, 3]) < 1e-4
-    assert 0.9 * expected < took < 2 * expected + 1.0
+    check_move_l_timing(robot, offset(robot.tcp_pose(), 0.10, 0.0, -0.10), speed=0.2, accel=1.0)
     q1 = robot.joints() + np.radians([10, 5, -5, 0, 10, 20])
     robot.move_j(q1, speed=1.0, accel=3.0)
     assert np.max(np.abs(robot.joints() - q1)) < 1e-4
@@ -172,25 +187,10 @@ def test_other_encodings_end_to_end(tmp_path, variant):
         srv.close()
 
 
-@pytest.mark.parametrize("target", [
-    lambda T: offset(T, dz=-0.6), lambda T: offset(T, dx=2.0),
-    lambda T: T @ np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1.0]]),
-    lambda T: np.full((4, 4), np.inf),
-    lambda T: T @ np.diag([1.0, 1.0, 3.0, 1.0]),                    # not a rigid transform
-    lambda T: "home",                                               # malformed
-])
+@pytest.mark.parametrize("target", BAD_TARGETS.values(), ids=BAD_TARGETS.keys())
 def test_workspace_refusal_writes_nothing(cell, target):
     sim, _, robot = cell
-    before = dict(sim.holding)
-    q0 = sim.q.copy()
-    with pytest.raises(MotionRefused):
-        robot.move_l(target(robot.tcp_pose()), speed=0.2)
-    time.sleep(0.05)
-    after = {a: v for a, v in sim.holding.items() if a != 101}     # the heartbeat keeps ticking
-    assert after == {a: v for a, v in before.items() if a != 101}
-    assert sim.starts == 0 and np.allclose(sim.q, q0)
-    robot.move_l(offset(robot.tcp_pose(), dz=-0.03), speed=0.3)     # still usable
-    assert sim.starts == 1
+    check_refused_target_never_sent(robot, ModbusProbe(sim), target, settle=0.05, after_dz=-0.03, after_speed=0.3)
 
 
 def test_bad_joint_targets_and_speeds_refused(cell):
@@ -222,10 +222,7 @@ def test_handshake_timeout_when_plc_never_acknowledges(cell):
 
 def test_error_flag_during_move_reports_code_and_reset(cell):
     sim, _, robot = cell
-    threading.Timer(0.2, sim.inject_error, args=(777,)).start()
-    with pytest.raises(ModbusMotionFailed) as e:
-        robot.move_l(offset(robot.tcp_pose(), 0.2, 0, -0.1), speed=0.2)
-    assert e.value.code == 777
+    check_error_during_move(robot, lambda: sim.inject_error(777), ModbusMotionFailed, 777)
     assert robot.safety() is SafetyState.FAULT
     with pytest.raises(ModbusMotionFailed, match="reset"):
         robot.move_l(offset(robot.tcp_pose(), dz=-0.02))
@@ -236,14 +233,7 @@ def test_error_flag_during_move_reports_code_and_reset(cell):
 
 def test_estop_and_safeguard(cell):
     sim, _, robot = cell
-    threading.Timer(0.2, sim.set_estop, args=(True,)).start()
-    with pytest.raises(DeviceFault, match="emergency stop"):
-        robot.move_l(offset(robot.tcp_pose(), 0.2, 0, -0.1), speed=0.2)
-    assert robot.safety() is SafetyState.ESTOP
-    with pytest.raises(DeviceFault, match="emergency stop"):
-        robot.activate()
-    sim.set_estop(False)
-    robot.activate()
+    check_estop_during_move(robot, lambda: sim.set_estop(True), lambda: sim.set_estop(False), match="emergency stop")
     sim.set_safeguard(True)
     assert robot.safety() is SafetyState.SAFEGUARD_STOP
     with pytest.raises(DeviceFault, match="safeguard"):
@@ -252,17 +242,7 @@ def test_estop_and_safeguard(cell):
 
 def test_stop_during_move(cell):
     sim, _, robot = cell
-    T0 = robot.tcp_pose()
-    T1 = offset(T0, 0.25, 0, 0)
-    threading.Timer(0.4, robot.stop).start()
-    t = time.monotonic()
-    with pytest.raises(ModbusMotionFailed, match="stopped"):
-        robot.move_l(T1, speed=0.2, accel=1.0)
-    assert time.monotonic() - t < 1.2                              # the move alone takes 1.45 s
-    x = robot.tcp_pose()[0, 3]
-    assert T0[0, 3] + 0.01 < x < T1[0, 3] - 0.05
-    time.sleep(0.1)
-    assert abs(robot.tcp_pose()[0, 3] - x) < 1e-6 and not robot.is_moving()
+    check_stop_from_another_thread(robot, ModbusMotionFailed, still_tol=1e-6)
 
 
 def test_heartbeat_loss_stops_the_arm(cell):
@@ -306,12 +286,7 @@ def test_slow_plc_times_out(cell):
 
 
 def test_connection_refused():
-    import socket
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    r = ModbusRobot("x", ModbusRobotConfig(type="modbus", port=port, register_map=str(EXAMPLE), timeout=0.3))
+    r = ModbusRobot("x", ModbusRobotConfig(type="modbus", port=free_port(), register_map=str(EXAMPLE), timeout=0.3))
     with pytest.raises(DeviceUnavailable):
         r.configure()
 
@@ -359,39 +334,15 @@ def test_cli_serves_map_and_rejects_bad_map(tmp_path):
 
 
 def test_random_targets_never_command_outside_workspace(cell):
-    """Property: of 10,000 random targets (random pose, some NaN), every motion the PLC started
+    """Property: of 10,000 random targets (random pose, some infinite), every motion the PLC started
     lies in the workspace; the refused ones wrote nothing."""
-    from scipy.spatial.transform import Rotation
-
-    from cellctl.safety import check_target
     sim, _, robot = cell
-    ws = WorkspaceConfig(min=[-0.7, -0.5, 0.1], max=[-0.1, 0.4, 0.7], tool_cone_deg=45.0)
-    robot.workspace = ws
-    rng = np.random.default_rng(5)
-    n = 10_000
-    down = Rotation.from_rotvec([np.pi, 0, 0])
-    Rs = np.concatenate([Rotation.random(n // 2, random_state=rng).as_matrix(),
-                         (Rotation.from_rotvec(rng.normal(scale=0.6, size=(n - n // 2, 3))) * down).as_matrix()])
-    ps = rng.uniform([-1.5, -1.5, -0.6], [1.5, 1.5, 1.4], size=(n, 3))
-    sent = 0
-    for i in range(n):
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = Rs[i], ps[i]
-        if i % 89 == 0:
-            T[1, i % 3] = np.inf
-        try:
-            robot.move_l(T, speed=0.5, accel=2.0, wait=False)
-        except MotionRefused:
-            continue
-        except ModbusMotionFailed:            # sent, but the PLC found no IK solution
-            robot.reset()
-            sent += 1
-            continue
-        sent += 1
-        robot.stop()
-    assert sent == len(sim.requested) and sent >= 10, sent
-    for T in sim.requested:
-        check_target(T, ws)                 # raises if anything outside was ever sent
+
+    def spoil(T, i):
+        T[1, i % 3] = np.inf
+
+    check_random_targets_stay_in_workspace(robot, ModbusProbe(sim), seed=5, corrupt_every=89, corrupt=spoil,
+                                           controller_failure=ModbusMotionFailed)
 
 
 def test_example_cell_configs_build_through_the_registry():
