@@ -20,9 +20,10 @@ import numpy as np
 
 from cellctl.config import HansConfig, WorkspaceConfig
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused
-from cellctl.geometry import T_from_json, T_to_hans_pose, hans_pose_to_T
+from cellctl.geometry import T_to_hans_pose, hans_pose_to_T
 from cellctl.safety import check_target
 from cellctl.drivers.base import SafetyState, ShutdownStopsMotion
+from cellctl.drivers.robot._common import check_positive, joint_target, pose_target
 
 log = logging.getLogger(__name__)
 
@@ -374,12 +375,8 @@ class HansRobot(ShutdownStopsMotion):
 
     # ------------------------------------------------------------ motion
     def _check_speed(self, speed: float, accel: float, vmax: float, amax: float, unit: str):
-        for what, v, cap in (("speed", speed, vmax), ("accel", accel, amax)):
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise MotionRefused(f"{self.name}: {what} must be a positive finite number, got {v!r}")
-            if v > cap:
-                raise MotionRefused(f"{self.name}: {what} {v:g} {unit if what == 'speed' else unit + '/s'} "
-                                    f"over the cap {cap:g}")
+        check_positive(self.name, "speed", speed, vmax, unit)
+        check_positive(self.name, "accel", accel, amax, unit + "/s")
 
     def _ready_for_motion(self) -> dict:
         st = self.read_state()
@@ -403,15 +400,7 @@ class HansRobot(ShutdownStopsMotion):
 
     def move_l(self, T_base_tool, *, speed: float = 0.25, accel: float = 1.2, wait: bool = True) -> None:
         """Linear tool move to T_base_tool (4x4, metres); speed m/s, accel m/s^2."""
-        try:
-            T = np.asarray(T_base_tool, dtype=float)
-        except (TypeError, ValueError):
-            raise MotionRefused(f"{self.name}: target is not a 4x4 transform") from None
-        check_target(T, self.workspace)
-        try:
-            T_from_json(T)
-        except ValueError as e:
-            raise MotionRefused(f"{self.name}: {e}") from None
+        T = pose_target(self.name, T_base_tool, self.workspace)
         lim = self.cfg.limits
         self._check_speed(speed, accel, lim.max_speed_l, lim.max_accel_l, "m/s")
         pose = T_to_hans_pose(T)
@@ -424,12 +413,7 @@ class HansRobot(ShutdownStopsMotion):
     def move_j(self, q, *, speed: float = 1.0, accel: float = 1.4, wait: bool = True) -> None:
         """Joint move to q (6 joints, radians); speed rad/s, accel rad/s^2. The tool pose at q
         (from the controller's forward kinematics) must lie in the workspace."""
-        try:
-            q = np.asarray(q, dtype=float).reshape(6)
-        except (TypeError, ValueError):
-            raise MotionRefused(f"{self.name}: joint target must be 6 numbers (radians)") from None
-        if not np.all(np.isfinite(q)):
-            raise MotionRefused(f"{self.name}: joint target has non-finite values")
+        q = joint_target(self.name, q)
         lim = self.cfg.limits
         self._check_speed(speed, accel, lim.max_speed_j, lim.max_accel_j, "rad/s")
         check_target(self.forward_kinematics(q), self.workspace)

@@ -31,8 +31,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from cellctl.config import ConfigError, ModbusRobotConfig, WorkspaceConfig, _fmt_loc, _lines_of
 from cellctl.drivers.base import SafetyState, ShutdownStopsMotion
+from cellctl.drivers.robot._common import check_positive, joint_target, pose_target
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused
-from cellctl.geometry import R_to_rotvec, T_from_json, make_T, rotvec_to_R
+from cellctl.geometry import R_to_rotvec, make_T, rotvec_to_R
 from cellctl.safety import check_target
 
 log = logging.getLogger(__name__)
@@ -641,13 +642,6 @@ class ModbusRobot(ShutdownStopsMotion):
         if st["protective_stop"]:
             raise DeviceFault(f"{self.name}: protective stop active, motion refused")
 
-    @staticmethod
-    def _positive(name, what, v, cap, unit):
-        if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-            raise MotionRefused(f"{name}: {what} must be a positive finite number, got {v!r}")
-        if v > cap:
-            raise MotionRefused(f"{name}: {what} {v:g} {unit} over the cap {cap:g}")
-
     def _encode_all(self, pairs: list[tuple[str | None, float]]) -> list[tuple[str, list[int]]]:
         out = []
         for reg, v in pairs:
@@ -661,20 +655,12 @@ class ModbusRobot(ShutdownStopsMotion):
 
     def move_l(self, T_base_tool, *, speed: float = 0.25, accel: float = 1.2, wait: bool = True) -> None:
         """Linear move to T_base_tool (4x4, metres); speed m/s, accel m/s^2."""
-        try:
-            T_base_tool = np.asarray(T_base_tool, dtype=float)
-        except (TypeError, ValueError):
-            raise MotionRefused(f"{self.name}: target is not a 4x4 transform") from None
-        check_target(T_base_tool, self.workspace)
-        try:
-            T_from_json(T_base_tool)
-        except ValueError as e:
-            raise MotionRefused(f"{self.name}: {e}") from None
+        T_base_tool = pose_target(self.name, T_base_tool, self.workspace)
         if self.map is None:
             raise DeviceUnavailable(f"{self.name}: not configured")
         lim = self.cfg.limits
-        self._positive(self.name, "speed", speed, lim.max_speed_l, "m/s")
-        self._positive(self.name, "accel", accel, lim.max_accel_l, "m/s^2")
+        check_positive(self.name, "speed", speed, lim.max_speed_l, "m/s")
+        check_positive(self.name, "accel", accel, lim.max_accel_l, "m/s^2")
         m = self.map
         vals = m.pose_to_values(T_base_tool)
         items = self._encode_all(list(zip(m.pose.target, vals)) +
@@ -689,15 +675,10 @@ class ModbusRobot(ShutdownStopsMotion):
             raise DeviceUnavailable(f"{self.name}: not configured")
         if m.joints.target is None:
             raise MotionRefused(f"{self.name}: the register map has no joint target registers")
-        try:
-            q = np.asarray(q, dtype=float).reshape(6)
-        except (TypeError, ValueError):
-            raise MotionRefused(f"{self.name}: joint target must be 6 numbers (radians)") from None
-        if not np.all(np.isfinite(q)):
-            raise MotionRefused(f"{self.name}: joint target has non-finite values")
+        q = joint_target(self.name, q)
         lim = self.cfg.limits
-        self._positive(self.name, "speed", speed, lim.max_speed_j, "rad/s")
-        self._positive(self.name, "accel", accel, lim.max_accel_j, "rad/s^2")
+        check_positive(self.name, "speed", speed, lim.max_speed_j, "rad/s")
+        check_positive(self.name, "accel", accel, lim.max_accel_j, "rad/s^2")
         if m.joint_limits_deg is not None:
             for i, (qi, (lo, hi)) in enumerate(zip(np.degrees(q), m.joint_limits_deg)):
                 if not lo <= qi <= hi:
