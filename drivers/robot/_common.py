@@ -7,7 +7,7 @@ import numpy as np
 
 from cellctl.errors import MotionRefused
 from cellctl.geometry import T_from_json
-from cellctl.safety import check_target
+from cellctl.safety import check_segment, check_target
 
 
 def pose_target(name: str, T_base_tool, workspace) -> np.ndarray:
@@ -43,3 +43,44 @@ def check_positive(name: str, what: str, v, cap: float, unit: str) -> None:
         raise MotionRefused(f"{name}: {what} must be a positive finite number, got {v!r}")
     if v > cap:
         raise MotionRefused(f"{name}: {what} {v:g} {unit} over the cap {cap:g}")
+
+
+def _inside(T_base_tool, workspace) -> bool:
+    try:
+        check_target(T_base_tool, workspace)
+    except MotionRefused:
+        return False
+    return True
+
+
+def check_linear_path(name: str, T_from, T_to, workspace) -> None:
+    """MotionRefused when a linear move from T_from to T_to (4x4, metres; positions on the line,
+    orientation by slerp) leaves ``workspace`` on the way: the tool cone is not convex along a
+    slerp. Checked at every 5 deg of rotation (at least every tenth of the way), and only when the
+    start lies inside, so that an arm found outside can be moved back in."""
+    if not _inside(T_from, workspace):
+        return
+    A, B = np.asarray(T_from, dtype=float), np.asarray(T_to, dtype=float)
+    cos_angle = np.clip((np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    steps = max(10, math.ceil(math.degrees(math.acos(cos_angle)) / 5.0))
+    try:
+        check_segment(A, B, workspace, steps=steps)
+    except MotionRefused as e:
+        raise MotionRefused(f"{name}: {e}") from None
+
+
+def check_joint_path(name: str, fk, q_from, q_to, workspace, *, max_step: float = math.radians(5.0)) -> None:
+    """MotionRefused when a joint move from q_from to q_to (radians; joints interpolated linearly)
+    sweeps the tool out of ``workspace`` on the way: ``fk`` (joints -> T_base_tool, metres) is
+    checked every ``max_step`` radians of the joint that moves most, the end excluded (the caller
+    checks it), and only when the start lies inside (an arm found outside can be moved back in)."""
+    q_from, q_to = np.asarray(q_from, dtype=float), np.asarray(q_to, dtype=float)
+    if not _inside(fk(q_from), workspace):
+        return
+    n = max(2, math.ceil(float(np.max(np.abs(q_to - q_from))) / max_step))
+    for k in range(1, n):
+        f = k / n
+        try:
+            check_target(fk(q_from + f * (q_to - q_from)), workspace)
+        except MotionRefused as e:
+            raise MotionRefused(f"{name}: joint path leaves the workspace at {f:.0%}: {e}") from None

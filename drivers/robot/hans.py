@@ -23,7 +23,8 @@ from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRe
 from cellctl.geometry import T_to_hans_pose, hans_pose_to_T
 from cellctl.safety import check_target
 from cellctl.drivers.base import SafetyState, ShutdownStopsMotion
-from cellctl.drivers.robot._common import check_positive, joint_target, pose_target
+from cellctl.drivers.robot._common import (check_joint_path, check_linear_path, check_positive, joint_target,
+                                           pose_target)
 
 log = logging.getLogger(__name__)
 
@@ -399,26 +400,30 @@ class HansRobot(ShutdownStopsMotion):
         return st
 
     def move_l(self, T_base_tool, *, speed: float = 0.25, accel: float = 1.2, wait: bool = True) -> None:
-        """Linear tool move to T_base_tool (4x4, metres); speed m/s, accel m/s^2."""
+        """Linear tool move to T_base_tool (4x4, metres); speed m/s, accel m/s^2. The target, and
+        the way there (when the arm starts inside), must lie in the workspace."""
         T = pose_target(self.name, T_base_tool, self.workspace)
         lim = self.cfg.limits
         self._check_speed(speed, accel, lim.max_speed_l, lim.max_accel_l, "m/s")
         pose = T_to_hans_pose(T)
         self._ready_for_motion()
-        q_ref, _ = self._act_pos()
+        q_ref, pose_now = self._act_pos()
+        check_linear_path(self.name, hans_pose_to_T(pose_now), T, self.workspace)
         self._waypoint(pose, q_ref, speed * 1000.0, accel * 1000.0, move_type=1, use_joint=0)
         if wait:
             self._wait_motion(target_pose=pose)
 
     def move_j(self, q, *, speed: float = 1.0, accel: float = 1.4, wait: bool = True) -> None:
         """Joint move to q (6 joints, radians); speed rad/s, accel rad/s^2. The tool pose at q
-        (from the controller's forward kinematics) must lie in the workspace."""
+        (from the controller's forward kinematics) must lie in the workspace, and so must the
+        poses along the joint-interpolated way there (when the arm starts inside)."""
         q = joint_target(self.name, q)
         lim = self.cfg.limits
         self._check_speed(speed, accel, lim.max_speed_j, lim.max_accel_j, "rad/s")
         check_target(self.forward_kinematics(q), self.workspace)
         self._ready_for_motion()
-        _, pose_now = self._act_pos()
+        q_now, pose_now = self._act_pos()
+        check_joint_path(self.name, self.forward_kinematics, np.radians(q_now), q, self.workspace)
         q_deg = [float(v) for v in np.degrees(q)]
         self._waypoint(pose_now, q_deg, math.degrees(speed), math.degrees(accel), move_type=0, use_joint=1)
         if wait:

@@ -31,7 +31,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from cellctl.config import ConfigError, ModbusRobotConfig, WorkspaceConfig, _fmt_loc, _lines_of
 from cellctl.drivers.base import SafetyState, ShutdownStopsMotion
-from cellctl.drivers.robot._common import check_positive, joint_target, pose_target
+from cellctl.drivers.robot._common import (check_joint_path, check_linear_path, check_positive, joint_target,
+                                           pose_target)
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused
 from cellctl.geometry import R_to_rotvec, make_T, rotvec_to_R
 from cellctl.safety import check_target
@@ -654,7 +655,8 @@ class ModbusRobot(ShutdownStopsMotion):
         return out
 
     def move_l(self, T_base_tool, *, speed: float = 0.25, accel: float = 1.2, wait: bool = True) -> None:
-        """Linear move to T_base_tool (4x4, metres); speed m/s, accel m/s^2."""
+        """Linear move to T_base_tool (4x4, metres); speed m/s, accel m/s^2. The target, and the way
+        there (when the arm starts inside), must lie in the workspace."""
         T_base_tool = pose_target(self.name, T_base_tool, self.workspace)
         if self.map is None:
             raise DeviceUnavailable(f"{self.name}: not configured")
@@ -666,10 +668,13 @@ class ModbusRobot(ShutdownStopsMotion):
         items = self._encode_all(list(zip(m.pose.target, vals)) +
                                  [(m.move.speed_linear, speed), (m.move.accel_linear, accel)])
         items.append((m.move.type_register, m.encode_raw(m.move.type_register, m.move.linear)))
+        check_linear_path(self.name, self.tcp_pose(), T_base_tool, self.workspace)
         self._run(items, wait)
 
     def move_j(self, q, *, speed: float = 1.0, accel: float = 1.4, wait: bool = True) -> None:
-        """Joint move to q (6 joints, radians); speed rad/s, accel rad/s^2."""
+        """Joint move to q (6 joints, radians); speed rad/s, accel rad/s^2. The tool pose at q, and
+        the poses along the joint-interpolated way there (when the arm starts inside), must lie in
+        the workspace."""
         m = self.map
         if m is None:
             raise DeviceUnavailable(f"{self.name}: not configured")
@@ -687,6 +692,7 @@ class ModbusRobot(ShutdownStopsMotion):
         items = self._encode_all(list(zip(m.joints.target, q)) +
                                  [(m.move.speed_joint, speed), (m.move.accel_joint, accel)])
         items.append((m.move.type_register, m.encode_raw(m.move.type_register, m.move.joint)))
+        check_joint_path(self.name, self.forward_kinematics, self.joints(), q, self.workspace)
         self._run(items, wait)
 
     def _run(self, items, wait: bool):

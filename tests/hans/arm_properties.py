@@ -7,6 +7,7 @@ A probe tells what the fake controller saw: ``motions()`` (motions it accepted s
 """
 from __future__ import annotations
 
+import math
 import socket
 import threading
 import time
@@ -173,3 +174,50 @@ def check_random_targets_stay_in_workspace(robot, probe, *, seed: int, corrupt_e
     assert sent == len(requested) and sent >= 10, sent
     for T in requested:
         check_target(T, ws)                 # raises if anything outside was ever sent
+def half_turn_workspace() -> WorkspaceConfig:
+    """The cell's half x <= 0 (something stands at x > 0), tool pointing down within 45 deg."""
+    return WorkspaceConfig(min=[-1.0, -1.0, 0.05], max=[0.0, 1.0, 1.0], tool_cone_deg=45.0)
+
+
+def check_joint_path_leaving_workspace_refused(robot, probe) -> None:
+    """A joint move whose end pose lies in the workspace but whose joint-interpolated path sweeps
+    out of it (the base turned 340 deg through x > 0) is refused and never sent; the same pose
+    reached the short way (-20 deg) is allowed."""
+    robot.workspace = half_turn_workspace()
+    q0 = robot.joints()
+    n_before, sent_before = probe.motions(), len(probe.requested())
+    with pytest.raises(MotionRefused, match="path"):
+        robot.move_j(q0 + np.radians([340, 0, 0, 0, 0, 0]), speed=1.0, accel=3.0)
+    assert probe.motions() == n_before and len(probe.requested()) == sent_before
+    q1 = q0 + np.radians([-20, 0, 0, 0, 0, 0])
+    robot.move_j(q1, speed=1.0, accel=3.0)
+    assert probe.motions() == n_before + 1
+    assert np.max(np.abs(robot.joints() - q1)) < math.radians(0.01)
+
+
+def check_linear_path_leaving_cone_refused(robot, probe) -> None:
+    """A move_l whose end orientation lies in the tool cone but whose way there (orientation by
+    slerp) tilts the tool out of it is refused and never sent: from a tool tilted 40 deg, a turn of
+    130 deg about an axis 20 deg off the vertical ends 42 deg off it but passes 49 deg (cone 45)."""
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.safety import check_target
+    robot.workspace = WorkspaceConfig(min=[-1.0, -1.0, 0.05], max=[1.0, 1.0, 1.0], tool_cone_deg=45.0)
+    q = robot.joints()
+    q[4] += math.radians(40)                          # wrist: tool 40 deg off the vertical
+    robot.move_j(q, speed=1.0, accel=3.0)
+    T0 = robot.tcp_pose()
+    z0 = T0[:3, 2]
+    tilt_dir = math.atan2(z0[1], z0[0])               # where the tool leans, seen from above
+    axis_dir = tilt_dir - math.radians(135)
+    axis = Rotation.from_rotvec(math.radians(20) * np.array([math.cos(axis_dir), math.sin(axis_dir), 0.0])).apply(
+        [0.0, 0.0, -1.0])
+    T1 = T0.copy()
+    T1[:3, :3] = Rotation.from_rotvec(math.radians(130) * axis).as_matrix() @ T0[:3, :3]
+    check_target(T1, robot.workspace)                 # the end itself is allowed
+    n_before, sent_before = probe.motions(), len(probe.requested())
+    with pytest.raises(MotionRefused, match="path"):
+        robot.move_l(T1, speed=0.2)
+    assert probe.motions() == n_before and len(probe.requested()) == sent_before
+    robot.move_l(offset(T0, dz=-0.02), speed=0.2)     # still usable
+    assert probe.motions() == n_before + 1

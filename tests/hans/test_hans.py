@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 from arm_properties import (BAD_TARGETS, check_error_during_move, check_estop_during_move, check_move_l_timing,
+                            check_joint_path_leaving_workspace_refused, check_linear_path_leaving_cone_refused,
                             check_random_targets_stay_in_workspace, check_refused_target_never_sent,
                             check_stop_from_another_thread, free_port, offset)
 
@@ -135,6 +136,14 @@ def test_joint_target_outside_workspace_refused(robot, server):
     with pytest.raises(MotionRefused):
         robot.move_j(q, speed=1.0, accel=2.0)
     assert sim_state(server)[2] == 0
+
+
+def test_joint_move_sweeping_out_of_workspace_refused(robot, server):
+    check_joint_path_leaving_workspace_refused(robot, HansProbe(server))
+
+
+def test_linear_move_tilting_out_of_cone_refused(robot, server):
+    check_linear_path_leaving_cone_refused(robot, HansProbe(server))
 
 
 def test_speed_over_cap_and_bad_input_refused(server):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import yaml
 from arm_properties import (BAD_TARGETS, check_error_during_move, check_estop_during_move, check_move_l_timing,
+                            check_joint_path_leaving_workspace_refused, check_linear_path_leaving_cone_refused,
                             check_random_targets_stay_in_workspace, check_refused_target_never_sent,
                             check_stop_from_another_thread, free_port, offset)
 
@@ -207,6 +208,16 @@ def test_bad_joint_targets_and_speeds_refused(cell):
     with pytest.raises(MotionRefused):
         robot.move_j([1, 2, 3], speed=0.5)
     assert sim.starts == 0
+
+
+def test_joint_move_sweeping_out_of_workspace_refused(cell):
+    sim, _, robot = cell
+    check_joint_path_leaving_workspace_refused(robot, ModbusProbe(sim))
+
+
+def test_linear_move_tilting_out_of_cone_refused(cell):
+    sim, _, robot = cell
+    check_linear_path_leaving_cone_refused(robot, ModbusProbe(sim))
 
 
 def test_handshake_timeout_when_plc_never_acknowledges(cell):
