@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cellctl.drivers.base import ShutdownViaCleanup
+from cellctl.drivers.camera._common import CameraLifecycle
 from cellctl.errors import DeviceFault, DeviceUnavailable
 from cellctl.frame import Frame, Intrinsics
 from cellctl.frameio import fit_pinhole
@@ -202,7 +202,7 @@ def _aravis():
     return Aravis
 
 
-class GenICam3DCamera(ShutdownViaCleanup):
+class GenICam3DCamera(CameraLifecycle):
     """A GenICam 3D camera (structured light, stereo, laser) on GigE Vision through Aravis.
 
     ``cfg``: cellctl.config.GenICam3DConfig. The camera is found by ``address`` (direct), else
@@ -318,15 +318,6 @@ class GenICam3DCamera(ShutdownViaCleanup):
         return None
 
     # ------------------------------------------------------------ lifecycle
-    def configure(self) -> None:
-        with self._lock:
-            try:
-                self._configure()
-            except Exception:
-                self._close()       # release the control channel: another client may take the camera
-                self._state = "unconfigured"
-                raise
-
     def _configure(self) -> None:
         c = self.cfg
         self._close()
@@ -385,7 +376,6 @@ class GenICam3DCamera(ShutdownViaCleanup):
             raise DeviceFault(f"{self.name}: intrinsics are {self._intr.width}x{self._intr.height}, "
                               f"the camera streams {w}x{h}")
         self._info.update(width=w, height=h)
-        self._state = "configured"
 
     def _enable_components(self, components: list[str]) -> None:
         names = {"intensity": "Intensity", "range": "Range", "confidence": "Confidence"}
@@ -434,12 +424,6 @@ class GenICam3DCamera(ShutdownViaCleanup):
             if self._state == "active":
                 self._state = "configured"
 
-    def cleanup(self) -> None:
-        self.deactivate()
-        with self._lock:
-            self._close()
-            self._state = "unconfigured"
-
     def _close(self) -> None:
         self._stream = None
         self._dev = None
@@ -463,8 +447,7 @@ class GenICam3DCamera(ShutdownViaCleanup):
     def capture(self, *, timeout: float = 5.0) -> Frame:
         """Next complete frame, taken after the call (older queued frames are dropped). Seconds."""
         with self._lock:
-            if self._state != "active":
-                raise DeviceFault(f"{self.name}: capture while not active")
+            self._require_active()
             if self._lost:
                 self._reconnect()
             return self._capture(timeout)
@@ -515,9 +498,7 @@ class GenICam3DCamera(ShutdownViaCleanup):
                                    max_invalid_fraction=self.cfg.max_invalid_fraction)
             if self._intr is None and frame.intrinsics is not None:
                 self._intr, self._intr_source = frame.intrinsics, "pinhole fit"
-            self._frames += 1
-            self._last_invalid = frame.meta["invalid_fraction"]
-            self._flagged += int(frame.meta["too_many_invalid"])
+            self._count_frame(frame.meta["invalid_fraction"], frame.meta["too_many_invalid"])
             frame.meta["intrinsics_source"] = self._intr_source
             return frame
 
@@ -540,7 +521,7 @@ class GenICam3DCamera(ShutdownViaCleanup):
 
 
 # ====================================================================== GenTL (harvesters)
-class GenTLCamera(ShutdownViaCleanup):
+class GenTLCamera(CameraLifecycle):
     """Any GenTL producer (.cti) through harvesters.
 
     ``cfg``: cellctl.config.GenTLConfig. The device is chosen by ``serial`` or ``index``;
@@ -706,12 +687,6 @@ class GenTLCamera(ShutdownViaCleanup):
                     log.warning("%s: stop: %s", self.name, e)
                 self._state = "configured"
 
-    def cleanup(self) -> None:
-        self.deactivate()
-        with self._lock:
-            self._close()
-            self._state = "unconfigured"
-
     def _close(self) -> None:
         if self._ia is not None:
             try:
@@ -733,8 +708,7 @@ class GenTLCamera(ShutdownViaCleanup):
     def capture(self, *, timeout: float = 5.0) -> Frame:
         """Next frame (seconds). DeviceUnavailable when none arrives in time."""
         with self._lock:
-            if self._state != "active":
-                raise DeviceFault(f"{self.name}: capture while not active")
+            self._require_active()
             parts = []
             frame_id = None
             try:
@@ -767,7 +741,5 @@ class GenTLCamera(ShutdownViaCleanup):
                                    intrinsics=self._intr, max_invalid_fraction=self.cfg.max_invalid_fraction,
                                    mono_as=self.cfg.mono_as, depth_scale_m=self.cfg.depth_scale_m)
             frame.meta["frame_id"] = frame_id
-            self._frames += 1
-            self._last_invalid = frame.meta["invalid_fraction"]
-            self._flagged += int(frame.meta["too_many_invalid"])
+            self._count_frame(frame.meta["invalid_fraction"], frame.meta["too_many_invalid"])
             return frame

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from cellctl.drivers.base import ShutdownViaCleanup
+from cellctl.drivers.camera._common import CameraLifecycle
 from cellctl.errors import DeviceFault, DeviceUnavailable
 from cellctl.frame import Frame, Intrinsics, depth_to_points
 
@@ -43,7 +43,7 @@ def intrinsics_from_fov(width: int, height: int, hfov_rad: float, vfov_rad: floa
     return Intrinsics(width, height, fx, fy, (width - 1) / 2.0, (height - 1) / 2.0)
 
 
-class XtionCamera(ShutdownViaCleanup):
+class XtionCamera(CameraLifecycle):
     """An OpenNI2 RGB-D camera (Asus Xtion, PrimeSense Carmine; OpenNI2's Dummy device for tests).
 
     ``cfg``: cellctl.config.XtionConfig. ``configure()`` opens ``uri`` (the first device when
@@ -74,16 +74,6 @@ class XtionCamera(ShutdownViaCleanup):
         return self.cfg.uri if self.cfg.uri else "(first device)"
 
     # ------------------------------------------------------------ lifecycle
-    def configure(self) -> None:
-        with self._lock:
-            try:
-                self._configure()
-            except Exception:
-                self._close()
-                self._state = "unconfigured"
-                raise
-            self._state = "configured"
-
     def _configure(self) -> None:
         c = self.cfg
         openni2 = _openni2(c.library_path)
@@ -211,12 +201,6 @@ class XtionCamera(ShutdownViaCleanup):
                 self._stopped_at = time.monotonic()
                 self._state = "configured"
 
-    def cleanup(self) -> None:
-        self.deactivate()
-        with self._lock:
-            self._close()
-            self._state = "unconfigured"
-
     def _close(self) -> None:
         # OpenNI2 drivers keep producing frames for a moment after stop(); destroying a stream or the
         # device in that window crashed the process (seen with the Dummy device), so let them settle
@@ -254,8 +238,7 @@ class XtionCamera(ShutdownViaCleanup):
     def capture(self, *, timeout: float = 5.0) -> Frame:
         """Next depth frame (and the matching color frame), seconds. DeviceUnavailable on timeout."""
         with self._lock:
-            if self._state != "active":
-                raise DeviceFault(f"{self.name}: capture while not active")
+            self._require_active()
             deadline = time.monotonic() + timeout
             df = self._read(self._depth, timeout, "depth")
             raw = np.frombuffer(df.get_buffer_as_uint16(), dtype=np.uint16).reshape(df.height, df.width)
@@ -267,10 +250,8 @@ class XtionCamera(ShutdownViaCleanup):
             intr = self._intr
             points = depth_to_points(depth, intr)
             invalid = float(np.count_nonzero(raw == 0)) / raw.size
-            self._frames += 1
-            self._last_invalid = invalid
             too_many = invalid > self.cfg.max_invalid_fraction
-            self._flagged += int(too_many)
+            self._count_frame(invalid, too_many)
             meta = {"invalid_fraction": invalid, "too_many_invalid": too_many, "frame_index": int(df.frameIndex),
                     "device_timestamp_us": int(df.timestamp), "registered": self._registration == "depth_to_color",
                     "intrinsics_source": self._intr_source}
