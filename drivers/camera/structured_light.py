@@ -480,8 +480,8 @@ class GenICam3DCamera(CameraLifecycle):
             left = deadline - time.monotonic()
             if left <= 0 or self._lost:
                 self._timeouts += 1
-                self._lost = True    # the next capture reconnects (the camera may have restarted)
                 why = "the camera stopped answering" if self._lost else f"no complete frame within {timeout:.3g} s"
+                self._lost = True    # the next capture reconnects (the camera may have restarted)
                 raise DeviceUnavailable(f"{self.name}: {why} ({self._where()})")
             b = stream.timeout_pop_buffer(int(min(left, 0.5) * 1e6))
             if b is None:

@@ -16,7 +16,7 @@ pytest.importorskip("gi")
 
 W, H, FX = 160, 120, 140.0
 C16_SCALE_MM, C16_OFFSET_MM = 0.1, 500.0
-HOST_MAIN, HOST_VANISH, HOST_TOF, HOST_ABSENT = "127.0.0.50", "127.0.0.51", "127.0.0.53", "127.0.0.69"
+HOST_MAIN, HOST_VANISH, HOST_SLOW, HOST_TOF, HOST_ABSENT = "127.0.0.50", "127.0.0.51", "127.0.0.52", "127.0.0.53", "127.0.0.69"
 
 
 def _fake_argv(host, serial, truth):
@@ -113,6 +113,28 @@ def test_features_from_the_config_are_written(fake):
         cam.shutdown()
     # 5 frames/s now (0.2 s apart), the fake's 20 frames/s (0.05 s) before
     assert np.median(np.diff(stamps)) > 0.15
+
+
+def test_no_frame_within_the_timeout_says_so(tmp_path):
+    """A camera that sends no frame in time (1 frame/s, 0.3 s timeout) gives DeviceUnavailable
+    saying that no frame came within the timeout, not that the camera stopped answering."""
+    host = loopback_address(HOST_SLOW)
+    argv = _fake_argv(host, "SL52", tmp_path / "t.npy")
+    argv[argv.index("--frame-rate") + 1] = "1"
+    fp = FakeProcess(argv)
+    cam = make_camera("sl", GenICam3DConfig(type="genicam3d_aravis", address=host))
+    try:
+        cam.configure()
+        cam.activate()
+        cam.capture(timeout=5.0)                      # just after a frame: the next is 1 s away
+        t0 = time.monotonic()
+        with pytest.raises(DeviceUnavailable, match=r"no complete frame within 0\.3 s"):
+            cam.capture(timeout=0.3)
+        assert time.monotonic() - t0 < 2.0
+        assert cam.status()["timeouts"] == 1
+    finally:
+        cam.shutdown()
+        fp.stop()
 
 
 def test_absent_camera_is_unavailable_naming_the_address():
