@@ -122,6 +122,7 @@ class _Channel:
         self.lock = threading.Lock()
         self._buf = b""
         self.broken = False
+        self.reply_timeout = reply_timeout
         try:
             self.sock = socket.create_connection((host, port), timeout=connect_timeout)
         except OSError as e:
@@ -131,14 +132,21 @@ class _Channel:
 
     def call(self, line: str) -> list[str]:
         """Send one request; return the reply split on commas (trailing empty field dropped).
+        The whole reply must arrive within the reply timeout (s), however it trickles in.
         After a timeout or error the channel is closed for good (a late reply must never be
         taken for the answer to a later request)."""
         with self.lock:
             if self.broken:
                 raise HansUnavailable("connection to Han's controller already closed")
             try:
+                self.sock.settimeout(self.reply_timeout)
                 self.sock.sendall(line.encode("ascii"))
+                deadline = time.monotonic() + self.reply_timeout
                 while b";" not in self._buf:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise socket.timeout
+                    self.sock.settimeout(left)
                     chunk = self.sock.recv(4096)
                     if not chunk:
                         self.close()
@@ -147,7 +155,7 @@ class _Channel:
             except socket.timeout:
                 self.close()
                 raise HansUnavailable(f"no reply from Han's controller to {line.split(',')[0]} "
-                                      f"within {self.sock.gettimeout():.1f} s") from None
+                                      f"within {self.reply_timeout:.1f} s") from None
             except OSError as e:
                 self.close()
                 raise HansUnavailable(f"connection to Han's controller lost: {e}") from None

@@ -268,6 +268,52 @@ def test_silent_controller_times_out(server):
     assert time.monotonic() - t < 2.0
 
 
+def test_trickling_controller_times_out():
+    """A peer that keeps sending bytes but never ends a reply (no ';') gives no reply:
+    DeviceUnavailable within the reply timeout, not a read that waits for ever."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    stop = threading.Event()
+
+    def trickle(conn):
+        with conn:
+            try:
+                while not stop.wait(0.05):
+                    conn.sendall(b"R")
+            except OSError:
+                pass
+
+    def serve():
+        while True:
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                return
+            threading.Thread(target=trickle, args=(conn,), daemon=True).start()
+
+    threading.Thread(target=serve, daemon=True).start()
+    outcome = []
+
+    def bring_up():
+        r = HansRobot("x", HansConfig(type="hans", port=srv.getsockname()[1], reply_timeout=0.5))
+        t = time.monotonic()
+        try:
+            r.configure()
+        except Exception as e:  # noqa: BLE001 - the outcome is checked below
+            outcome.append((e, time.monotonic() - t))
+        r.shutdown()
+
+    th = threading.Thread(target=bring_up, daemon=True)
+    th.start()
+    th.join(5.0)
+    stop.set()
+    srv.close()
+    th.join(5.0)
+    assert outcome and isinstance(outcome[0][0], DeviceUnavailable), outcome
+    assert "no reply" in str(outcome[0][0]) and outcome[0][1] < 2.0
+
+
 def test_connection_refused_is_unavailable():
     r = HansRobot("x", HansConfig(type="hans", port=free_port(), connect_timeout=0.5))
     with pytest.raises(DeviceUnavailable):
