@@ -1643,6 +1643,12 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     sp = np.einsum("ij,ij->i", Qk, Qk) / (view.fy * -h_top)
     gaps = np.flatnonzero(np.diff(bh) > np.maximum(0.03, 1.5 * sp[1:]))
     i_end = int(gaps[0]) if len(gaps) else len(bh) - 1
+    # one or two stray points beyond the run's last image row (noise the median let through,
+    # more than 3/4 of a row spacing behind the rest) do not extend the top
+    for k in (1, 2):
+        if i_end - k >= 0 and bh[i_end - k + 1] - bh[i_end - k] > 0.75 * float(sp[i_end]):
+            i_end -= k
+            break
     spacing = float(sp[i_end])
     if spacing > 0.04:
         return None
@@ -1863,15 +1869,21 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
                                 face=kind, info={"edges": r["n_edges"], "support": p["support"],
                                                  "face_centre": r["center"]}))
     if len(flip) == 1:
-        # the wall tiled with the other face only; its boxes are taken where a refused face was
+        # the wall tiled with the other face only. In a row where a face was refused the first
+        # tiling was laid out with the refused orientation (its other faces placed against the
+        # refused ones): the re-tiling's faces replace that row's (a row the re-tiling finds
+        # nothing in keeps its faces)
         tag, spots = flip.popitem()
         forced = [f if f is not None and f[2] == tag else None for f in faces]
-        sep = 0.5 * min(min(f[0], f[1]) for _, f in _enum_faces(faces))
-        for dd in _detect_on_layer(view, ly, forced, depth_off, d_face, up, kind, o, tol_fn, face_areas):
-            fc = dd.info["face_centre"]
-            at_spot = any(abs((fc - c) @ lat) < hw and abs((fc - c) @ up) < 0.5 * faces[0][1] for c, lat, hw in spots)
-            if at_spot and all(np.linalg.norm(dd.T[:3, 3] - k.T[:3, 3]) > sep for k in out):
-                out.append(dd)
+        half_h = 0.5 * faces[0][1]
+
+        def in_row(fc):
+            return any(abs((fc - c) @ up) < half_h for c, _, _ in spots)
+
+        again = _detect_on_layer(view, ly, forced, depth_off, d_face, up, kind, o, tol_fn, face_areas)
+        row_new = [dd for dd in again if in_row(dd.info["face_centre"])]
+        if row_new:
+            out = [k for k in out if not in_row(k.info["face_centre"])] + row_new
     return out
 
 

@@ -66,3 +66,22 @@ def test_wall_row_orientation_from_the_depth_profile(interlocked_wall):
     for d in dets:
         g = min(sc.boxes, key=lambda g: np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
         assert np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.01
+
+
+@pytest.fixture(scope="module")
+def flipped_row(synth):
+    # a front view of a partial top layer whose first tiling laid the row out with the wrong
+    # face kind: the top seen behind a face refuses it and the row is tiled again
+    return synth.make_scene(np.random.default_rng(426), kind="partial", view="front")
+
+
+def test_a_row_tiled_again_with_the_other_face_keeps_no_face_of_the_first_tiling(flipped_row):
+    sc = flipped_row
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    req, found, false, yaw = _match(dets, sc)
+    assert req >= 3
+    # the first tiling's face in the row of the refused one (a bottom box read through its
+    # width face, 15 cm off) is dropped with the row; the re-tiling's faces are the true ones
+    assert false == 0
+    assert found >= req - 1          # measured: the 97 % seen right-hand bottom box is missed
+    assert max(yaw) < 2.0
