@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import threading
 import time
 from typing import Any
@@ -21,6 +20,7 @@ from cellctl.config import Config
 from cellctl.errors import DeviceError, DeviceFault, MotionRefused, PerceptionFailed
 from cellctl.journal import Journal
 from cellctl.machine import LATCHED, RUNNING, CellMachine, InvalidTransition, State
+from cellctl.stopsignal import StopSignal
 from cellctl.tasks.base import TaskContext, task_class
 
 log = logging.getLogger(__name__)
@@ -390,7 +390,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ shutdown
     def request_stop(self, *_):
-        """Signal handler: stop the robot at once, then let run_forever finish the journal and exit."""
+        """Stop the robot at once, then let run_forever finish the journal and exit (on SIGTERM/SIGINT)."""
         self.stopped_by_signal = True
         self._stop.set()
         self._wake.set()
@@ -401,11 +401,11 @@ class Daemon:
                 pass
 
     def run_forever(self) -> int:
-        signal.signal(signal.SIGTERM, self.request_stop)
-        signal.signal(signal.SIGINT, self.request_stop)
+        stop = StopSignal()          # its handler takes no lock; request_stop runs here, not in it
         self.start()
-        while not self._stop.wait(0.5):
-            pass
+        while not self._stop.is_set():
+            if stop.wait(0.5):
+                self.request_stop()
         self.shutdown()
         return 0
 

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from cellctl.config import Config, dump_config, load_config
+from cellctl.stopsignal import StopSignal
 
 log = logging.getLogger(__name__)
 
@@ -162,9 +163,7 @@ def run_cell_foreground(config_path: str | None) -> int:
         return 2
     cell = SimCell(cfg).start()
     print(f"simulated cell running; world server on {cell.world_address[0]}:{cell.world_address[1]}", flush=True)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    stop = StopSignal()
     try:
         while not stop.wait(1.0):
             if not all(cell.alive().values()):

@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 from typing import Callable
+
+from cellctl.stopsignal import StopSignal
 
 
 def port_arg(text: str) -> int:
@@ -20,12 +20,8 @@ def port_arg(text: str) -> int:
 
 def serve_until_signalled(close: Callable[[], None]) -> int:
     """Print READY, block until SIGTERM or Ctrl-C, then call ``close``. Returns the exit code 0."""
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    stop = StopSignal()
     print("READY", flush=True)
-    try:
-        done.wait()
-    except KeyboardInterrupt:
-        pass
+    stop.wait()
     close()
     return 0

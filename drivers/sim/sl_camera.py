@@ -15,7 +15,6 @@ import argparse
 import ctypes
 import ctypes.util
 import json
-import signal
 import struct
 import sys
 import threading
@@ -24,6 +23,7 @@ from importlib import resources
 import numpy as np
 
 from cellctl.frame import Intrinsics
+from cellctl.stopsignal import StopSignal
 
 # PFNC pixel format codes served by sl_camera.xml
 PF_COORD3D_ABC32F = 0x026000C0
@@ -243,9 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:
         print(f"sl_camera: {e}", file=sys.stderr)
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopSignal()
     print(json.dumps({"ready": True, "host": a.host, "serial": a.serial, "intrinsics": intr.to_json()}), flush=True)
     while not stop.wait(0.5):
         pass

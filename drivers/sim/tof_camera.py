@@ -18,7 +18,6 @@ import argparse
 import ctypes
 import json
 import os
-import signal
 import socket
 import struct
 import subprocess
@@ -29,6 +28,8 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
+
+from cellctl.stopsignal import StopSignal
 
 GVCP_PORT = 3956
 
@@ -562,14 +563,11 @@ def main(argv=None) -> int:
         sim.render_group()           # warm up: imports, ray-casting scene
     except RuntimeError as e:
         _log(f"first render failed: {e}")
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopSignal()
     _log(f"serving {serial} on {host}:{GVCP_PORT} ({intr.width}x{intr.height}, noise {'on' if noise_on else 'off'})")
     print("READY", flush=True)
     while not stop.wait(0.01):
         sim.poll()
-    sim.stop()
     _log(f"stopped after {sim.frames_rendered} frames"
          + (f", {1000 * sim.render_seconds / sim.frames_rendered:.0f} ms/frame" if sim.frames_rendered else ""))
     sys.stdout.flush()

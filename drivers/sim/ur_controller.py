@@ -28,6 +28,7 @@ import numpy as np
 from cellctl.drivers.sim import ur_kinematics as K
 from cellctl.drivers.sim.world import World, WorldServer
 from cellctl.geometry import T_to_ur_pose, inv_T, make_T, rotation_angle, ur_pose_to_T
+from cellctl.stopsignal import StopSignal
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
 
@@ -1178,11 +1179,7 @@ def main(argv=None) -> int:
     print("READY", flush=True)
     _log(f"{model} on {args.host} (RTDE {ctl.rtde_port}, dashboard {ctl.dashboard_port}, "
          f"script {ctl.script_port}) at {ctl.sim.freq:.0f} Hz")
-    stop = threading.Event()
-    import signal
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    stop.wait()
+    StopSignal().wait()
     ctl.close()
     return 0
 

@@ -46,7 +46,13 @@ try:
 finally:
     for p in fakes:
         p.terminate()
-        p.wait(10)
+    for p in fakes:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(10)
+            raise SystemExit("a fake camera did not stop within 10 s of SIGTERM")
 """
 
 
