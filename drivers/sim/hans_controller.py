@@ -279,14 +279,30 @@ class HansControllerSim:
             raise _Fail(H.ERR_BAD_PARAMETERS)
         return v
 
+    def _require_box(self, *, electrified: bool = False, master: bool = False) -> None:
+        """Fail unless the box is connected (and electrified, and its master started, when asked),
+        checked in that order."""
+        if not self.box_connected:
+            raise _Fail(H.ERR_BOX_NOT_CONNECTED)
+        if (electrified or master) and not self.electrified:
+            raise _Fail(H.ERR_NOT_ELECTRIFIED)
+        if master and not self.master_started:
+            raise _Fail(H.ERR_MASTER_NOT_STARTED)
+
+    def _freeze_all(self, *, disable: bool) -> None:
+        """Stop every arm where it is (and disable its servos when ``disable``)."""
+        for a in self.arms:
+            self._freeze(a)
+            if disable:
+                a.enabled = False
+
     # box level
     def cmd_ConnectToBox(self, args):
         self.box_connected = True
         return []
 
     def cmd_Electrify(self, args):
-        if not self.box_connected:
-            raise _Fail(H.ERR_BOX_NOT_CONNECTED)
+        self._require_box()
         if self.electrified:
             raise _Fail(H.ERR_ALREADY_ELECTRIFIED)
         self.electrified = True
@@ -294,16 +310,11 @@ class HansControllerSim:
 
     def cmd_BlackOut(self, args):
         self.electrified = self.master_started = False
-        for a in self.arms:
-            self._freeze(a)
-            a.enabled = False
+        self._freeze_all(disable=True)
         return []
 
     def cmd_StartMaster(self, args):
-        if not self.box_connected:
-            raise _Fail(H.ERR_BOX_NOT_CONNECTED)
-        if not self.electrified:
-            raise _Fail(H.ERR_NOT_ELECTRIFIED)
+        self._require_box(electrified=True)
         if self.master_started:
             raise _Fail(H.ERR_ALREADY_STARTED)
         self.master_started = True
@@ -320,12 +331,7 @@ class HansControllerSim:
 
     def cmd_GrpPowerOn(self, args):
         arm = self._arm(args)
-        if not self.box_connected:
-            raise _Fail(H.ERR_BOX_NOT_CONNECTED)
-        if not self.electrified:
-            raise _Fail(H.ERR_NOT_ELECTRIFIED)
-        if not self.master_started:
-            raise _Fail(H.ERR_MASTER_NOT_STARTED)
+        self._require_box(master=True)
         if self.estop:
             raise _Fail(H.ERR_EMERGENCY_STOP)
         if self.guard:
@@ -466,15 +472,12 @@ class HansControllerSim:
         kind = args[1] if len(args) > 1 else ""
         if kind == "estop":
             self.estop = True
-            for a in self.arms:
-                self._freeze(a)
-                a.enabled = False
+            self._freeze_all(disable=True)
         elif kind == "estop_release":
             self.estop = False
         elif kind == "guard":
             self.guard = True
-            for a in self.arms:
-                self._freeze(a)
+            self._freeze_all(disable=False)
         elif kind == "guard_release":
             self.guard = False
         elif kind == "error":

@@ -204,19 +204,18 @@ class ModbusRobotSim:
                 self.hb_value = None
 
     # ------------------------------------------------------------ fault injection
-    def set_estop(self, on: bool) -> None:
+    def _safety_stop(self, kind: str, on: bool) -> None:
         with self.lock:
-            self.estop = on
+            setattr(self, kind, on)
             if on:
                 self._halt()
                 self.ready = self.done = False
 
+    def set_estop(self, on: bool) -> None:
+        self._safety_stop("estop", on)
+
     def set_safeguard(self, on: bool) -> None:
-        with self.lock:
-            self.safeguard = on
-            if on:
-                self._halt()
-                self.ready = self.done = False
+        self._safety_stop("safeguard", on)
 
     def inject_error(self, code: int = ERR_INJECTED) -> None:
         with self.lock:
