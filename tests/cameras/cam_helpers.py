@@ -45,6 +45,21 @@ def synthetic_depth(h=48, w=64, seed=0) -> np.ndarray:
     return (np.round(d * 1000) / 1000).astype(np.float32)
 
 
+def started_camera(name: str, cfg):
+    """A camera built from ``cfg`` through the driver registry, configured and activated (shut
+    down again when activation fails, so that the device is free for the next test)."""
+    from cellctl.drivers import make_camera
+
+    cam = make_camera(name, cfg)
+    cam.configure()
+    try:
+        cam.activate()
+    except Exception:
+        cam.shutdown()
+        raise
+    return cam
+
+
 def loopback_address(host: str) -> str:
     """Make sure ``host`` (one of this area's 127.0.0.50-69) is an address of lo, so that Aravis'
     fake camera can bind its GVCP port there; skip when it cannot be added (no CAP_NET_ADMIN)."""

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 import pytest
-from cam_helpers import FakeProcess, loopback_address, run_cli, write_yaml
+from cam_helpers import FakeProcess, loopback_address, run_cli, started_camera, write_yaml
 
 from cellctl.config import GenICam3DConfig, ReplayConfig
 from cellctl.drivers import make_camera
@@ -38,10 +38,7 @@ def fake(tmp_path_factory):
 
 
 def _cam(**kw):
-    cam = make_camera("sl", GenICam3DConfig(type="genicam3d_aravis", **kw))
-    cam.configure()
-    cam.activate()
-    return cam
+    return started_camera("sl", GenICam3DConfig(type="genicam3d_aravis", **kw))
 
 
 def test_point_cloud_matches_the_rendered_world(fake):

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cam_helpers import started_camera
 
 from cellctl.config import GenTLConfig
 from cellctl.drivers import make_camera
@@ -20,10 +21,7 @@ INTR = {"width": 400, "height": 400, "fx": 400.0, "fy": 400.0, "cx": 199.5, "cy"
 
 
 def _cam(**kw):
-    cam = make_camera("vk", GenTLConfig(type="gentl", cti=str(CTI), **kw))
-    cam.configure()
-    cam.activate()
-    return cam
+    return started_camera("vk", GenTLConfig(type="gentl", cti=str(CTI), **kw))
 
 
 def test_multipart_range_and_intensity_become_points_and_color():

@@ -5,10 +5,9 @@ import json
 
 import numpy as np
 import pytest
-from cam_helpers import run_cli, shared, synthetic_depth, write_yaml
+from cam_helpers import run_cli, shared, started_camera, synthetic_depth, write_yaml
 
 from cellctl.config import ReplayConfig
-from cellctl.drivers import make_camera
 from cellctl.errors import DeviceFault, DeviceUnavailable
 from cellctl.frame import Intrinsics, depth_to_points
 from cellctl.frameio import (depth_to_png_mm, fit_pinhole, read_extrinsics, write_extrinsics, write_intrinsics,
@@ -19,10 +18,7 @@ T_BC = [[0.0, -1.0, 0.0, 0.75], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.6], [0
 
 
 def _replay(path, **kw):
-    cam = make_camera("rp", ReplayConfig(type="replay", path=str(path), **kw))
-    cam.configure()
-    cam.activate()
-    return cam
+    return started_camera("rp", ReplayConfig(type="replay", path=str(path), **kw))
 
 
 def _vendor_dir(tmp_path, n=3):

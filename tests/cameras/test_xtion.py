@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cam_helpers import started_camera
 
 from cellctl.config import XtionConfig
 from cellctl.drivers import make_camera
@@ -18,10 +19,7 @@ if not (Path(LIB) / "libOpenNI2.so.0").exists() and not (Path(LIB) / "libOpenNI2
 
 
 def _cam(**kw):
-    cam = make_camera("xt", XtionConfig(type="xtion_openni2", uri="Dummy", **kw))
-    cam.configure()
-    cam.activate()
-    return cam
+    return started_camera("xt", XtionConfig(type="xtion_openni2", uri="Dummy", **kw))
 
 
 def test_dummy_device_streams_depth_in_metres_and_color():
