@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cellctl.commands import fail
+
 log = logging.getLogger("cellctl.capture")
 
 
@@ -28,10 +30,7 @@ def add_arguments(p):
 
 
 def _fail(msg: str, code: int, as_json: bool) -> int:
-    print(f"cellctl capture: {msg}", file=sys.stderr)
-    if as_json:
-        print(json.dumps({"ok": False, "error": msg}))
-    return code
+    return fail("capture", msg, code, as_json=as_json, ok=False)
 
 
 def _calibrated_T(cfg, name: str):

@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import json
-import sys
 import time
+
+from cellctl.commands import fail
 
 
 def add_arguments(p) -> None:
@@ -15,10 +16,7 @@ def add_arguments(p) -> None:
 
 
 def _fail(args, msg: str) -> int:
-    print(f"cellctl measure: {msg}", file=sys.stderr)
-    if args.json:
-        print(json.dumps({"error": msg}))
-    return 2
+    return fail("measure", msg, as_json=args.json)
 
 
 def run(args) -> int:

@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
+
+from cellctl.commands import fail
 
 
 def add_arguments(p) -> None:
@@ -21,10 +22,7 @@ def add_arguments(p) -> None:
 
 
 def _fail(args, msg: str) -> int:
-    print(f"cellctl mesh: {msg}", file=sys.stderr)
-    if args.json:
-        print(json.dumps({"error": msg}))
-    return 2
+    return fail("mesh", msg, as_json=args.json)
 
 
 def run(args) -> int:

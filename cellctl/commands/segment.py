@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
+
+from cellctl.commands import fail
 
 
 def add_arguments(p) -> None:
@@ -55,10 +56,7 @@ def _viewpoint(args, cloud):
 
 
 def _fail(args, msg: str) -> int:
-    print(f"cellctl segment: {msg}", file=sys.stderr)
-    if args.json:
-        print(json.dumps({"error": msg}))
-    return 2
+    return fail("segment", msg, as_json=args.json)
 
 
 def run(args) -> int:
