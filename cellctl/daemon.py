@@ -17,7 +17,7 @@ import numpy as np
 from cellctl import drivers, messages
 from cellctl.bus import Bus
 from cellctl.config import Config
-from cellctl.errors import DeviceError, DeviceFault, MotionRefused, PerceptionFailed
+from cellctl.errors import DeviceError, MotionRefused, PerceptionFailed
 from cellctl.journal import Journal
 from cellctl.machine import LATCHED, RUNNING, CellMachine, InvalidTransition, State
 from cellctl.stopsignal import StopSignal

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cellctl.geometry import inv_T, make_T, rotation_angle
+from cellctl.geometry import inv_T, make_T
 
 
 @dataclass
