@@ -719,11 +719,10 @@ def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> n
     return Tn
 
 
-def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_base: float = -np.inf) -> _Check:
-    """Explained visible surface, free-space violations, clutter ring and supporting scene points
-    of a pose. A pose whose score without the clutter term is below ``min_base`` (the caller
-    drops it) gets no clutter ring (empty ``explained`` / ``loose``)."""
-    P = model.dense @ T[:3, :3].T + T[:3, 3]
+def _visible(model: PreparedModel, scene: PreparedScene, P: np.ndarray, T: np.ndarray):
+    """Which points of the placed dense model ``P`` (at pose ``T``) the camera would see (facing
+    it, not hidden by the model itself), the scene's unsplatted range in each point's bin and the
+    point's range (metres; every point visible and ranges inf / 0 without a camera centre)."""
     thr = 0.75 * model.step
     if scene.zbuf is not None:
         # visible model points: nearest to the camera in their (splatted) bin, facing it
@@ -751,6 +750,16 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_base:
     else:
         vis = np.ones(len(P), dtype=bool)
         zs, rr = np.full(len(P), np.inf), np.zeros(len(P))
+    return vis, zs, rr
+
+
+def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_base: float = -np.inf) -> _Check:
+    """Explained visible surface, free-space violations, clutter ring and supporting scene points
+    of a pose. A pose whose score without the clutter term is below ``min_base`` (the caller
+    drops it) gets no clutter ring (empty ``explained`` / ``loose``)."""
+    P = model.dense @ T[:3, :3].T + T[:3, 3]
+    thr = 0.75 * model.step
+    vis, zs, rr = _visible(model, scene, P, T)
     nvis = int(vis.sum())
     if nvis < 5:
         return _Check(0.0, 0.0, 0.0, 0.0, _EMPTY, _EMPTY, _EMPTY, np.zeros(0, bool))
@@ -1149,6 +1158,54 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
     return out
 
 
+_TIE = 0.02   # scores of one instance's rival poses this close are decided by the scene points they explain
+
+
+def _explained_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
+    """Fine-scene indices within half a sampling step of the surface of the model placed at ``T``
+    that faces the camera (sorted, unique): the scene points that pose accounts for. Points the
+    model's own visibility test calls hidden count too: a sliver of a part seen past an edge of
+    its near side is within that test's tolerance."""
+    P = model.dense @ T[:3, :3].T + T[:3, 3]
+    if scene.viewpoint is not None:
+        P = P[np.einsum("ij,ij->i", model.dense_normals @ T[:3, :3].T, scene.viewpoint - P) > 0.0]
+    hits = scene.fine_tree.query_ball_point(P, r=0.5 * model.step)
+    return np.unique(np.fromiter((i for h in hits for i in h), dtype=np.int64))
+
+
+def _far_from(model: PreparedModel, scene: PreparedScene, idx: np.ndarray, T: np.ndarray) -> int:
+    """How many of the fine-scene points ``idx`` lie farther than one sampling step from the
+    model placed at ``T`` (any face)."""
+    if len(idx) == 0:
+        return 0
+    d, _ = _dense_tree(model).query((scene.fine[idx] - T[:3, 3]) @ T[:3, :3], k=1,
+                                    distance_upper_bound=model.step)
+    return int(np.isinf(d).sum())
+
+
+def _break_tie(model: PreparedModel, scene: PreparedScene, done: list, w: int) -> int:
+    """Index of the pose kept among one instance's rivals ``done`` ((score, T, check, method)
+    each; ``w`` the best scored). Rivals within ``_TIE`` of the best score fit the scene equally
+    well (a flat part turned about its face normal, its features hidden behind it); of those the
+    one accounting for the most scene points that lie off the other pose's surface altogether
+    (farther than one sampling step: a sliver of a hidden feature showing past an edge, not the
+    noise-level differences along the outline) wins, by more than 2 points."""
+    ties = [i for i in range(len(done)) if i != w and done[i][0] >= done[w][0] - _TIE]
+    if not ties:
+        return w
+    Tw = done[w][1]
+    ew = _explained_fine(model, scene, Tw)
+    best, best_gain = w, 2
+    for i in ties:
+        Ti = done[i][1]
+        ei = _explained_fine(model, scene, Ti)
+        gain = (_far_from(model, scene, np.setdiff1d(ei, ew, assume_unique=True), Tw)
+                - _far_from(model, scene, np.setdiff1d(ew, ei, assume_unique=True), Ti))
+        if gain > best_gain:
+            best, best_gain = i, gain
+    return best
+
+
 class _Marks(dict):
     """A set of candidates by ``id``, holding the candidates (an ``id`` names one object only while
     it lives: a freed candidate's id may be given to a new one, which would then count as marked)."""
@@ -1194,17 +1251,18 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
             moved = _shifted(model, scene, best)
             if moved is not best:
                 alts = alts + [moved]
-        win, win_s = None, -1.0
+        done = []
         for alt in [best] + alts:
             if id(alt) in refined:
                 T, chk = alt.T, alt.chk
             else:
                 T = _refine_fine(model, scene, alt.T)
                 chk = _verify(model, scene, T)
-            sc = chk.score(claimed)
-            if win is None or sc > win_s:
-                win, win_s = _Candidate(T, alt.method, chk, T[:3, :3] @ model.centre + T[:3, 3]), sc
-        return k, win
+            done.append((chk.score(claimed), T, chk, alt.method))
+        w = max(range(len(done)), key=lambda i: done[i][0])   # the first of equal scores
+        w = _break_tie(model, scene, done, w)
+        _, T, chk, method = done[w]
+        return k, _Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3])
 
     for k, win in _map(decide, jobs, workers):
         sel.accepted[k] = win
