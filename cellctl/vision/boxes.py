@@ -487,6 +487,13 @@ def _tile(R: _Raster, options, opts, face_areas):
     taken = np.zeros_like(onP)
     I_on, I_free, I_neut = _integral(onP), _integral(freeP), _integral(neutP)
     I_seam = _integral(seamP) if seamP is not None else None
+    # colour seams as lines, overhead views: dilated across (5 cells, for seams a little oblique
+    # to the raster); integrals of the seams spread along y (lines along x) and along x
+    I_sy = I_sx = None
+    if seamP is not None and not opts.get("_front", False):
+        sp_ = seamP.astype(np.uint8)
+        I_sy = _integral(cv2.dilate(sp_, np.ones((5, 1), np.uint8)))
+        I_sx = _integral(cv2.dilate(sp_, np.ones((1, 5), np.uint8)))
     H, W = onP.shape
     placements = []
     min_vis, max_free, min_sup = opts["min_visible"], opts["max_free"], opts["min_support"]
@@ -673,6 +680,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         fr = _rs(I_free, ya, yb, xa, xb, 1, 1, wy - 1, wx - 1) / max(1, (wx - 2) * (wy - 2))
         cnt = np.zeros(fr.shape, np.float32)
         side = []
+        sbound = []
         for si, (dy0, dx0, dy1, dx1) in enumerate(sides_off(wx, wy)):
             tot = (dy1 - dy0) * (dx1 - dx0)
             ne = _rs(I_neut, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
@@ -700,13 +708,17 @@ def _tile(R: _Raster, options, opts, face_areas):
             cap = (tot - ne).astype(np.float32)
             cnt += cap
             side.append((bd, cap, 0.5 * tot))
+            if I_sy is not None:
+                # a colour seam along 70 % of the side bounds it (two cartons touching there;
+                # second phase only: partly seen faces)
+                sbound.append(_rs(I_sy if si < 2 else I_sx, ya, yb, xa, xb, dy0, dx0, dy1, dx1) >= 0.7 * tot)
         # prefer length faces (front views) and nominal sizes over the shrunk ones
         bonus = (0.02 if options[oi][3] == 0 else 0.0) + (0.0 if options[oi][4] else 0.1)
         base = (0.5 * vis[sub] + 0.1 * (1 - fr) + 1.0 + bonus).astype(np.float32)
         ok0 = np.zeros(shape, bool)
         if by1 > by0 and bx1 > bx0:
             ok0[sub] = fr <= max_free
-        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, (ya, yb, xa, xb), (by0, bx0))
+        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, (ya, yb, xa, xb), (by0, bx0), sbound)
         return static[oi]
 
     uncrossed_cache = {}
@@ -760,7 +772,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         ok = vis >= phase_vis[0]
         if not ok.any():
             return out_sc, vis, out_su
-        vis0, cntm0, side0, base0, ok_free, vis85, _, (by0, bx0) = static_terms(oi)
+        vis0, cntm0, side0, base0, ok_free, vis85, _, (by0, bx0), sbound = static_terms(oi)
         # nothing placed yet: the taken terms are zero (skipped), and the crossed-seam test
         # waits for the support test (a layer where no position has the support needs none)
         none_taken = not tk_any[0]
@@ -810,6 +822,8 @@ def _tile(R: _Raster, options, opts, face_areas):
                 return out_sc, vis, out_su
             ok &= uncrossed(oi)[win]
         bnd = [bd >= side0[k][2] for k, bd in enumerate(bds)]
+        for k, sb in enumerate(sbound if partly else ()):
+            bnd[k] = bnd[k] | sb[swin]
         for k, c in enumerate(counted_terms(oi) if partly else ()):
             bnd[k] = bnd[k] | c[swin]
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
@@ -846,6 +860,11 @@ def _tile(R: _Raster, options, opts, face_areas):
     fr2 = np.maximum(freeP, np.maximum(np.roll(freeP, 1, 0), np.roll(freeP, 1, 1))).astype(np.int32)
     Ivert = np.concatenate([np.zeros((1, W), np.int32), np.cumsum(fr2, 0)], 0)
     Ihorz = np.concatenate([np.zeros((H, 1), np.int32), np.cumsum(fr2, 1)], 1)
+    # colour seams across the raster's columns / rows (cumulative sums along the line)
+    seam_cross = None
+    if I_sx is not None:
+        seam_cross = (I_sx[:, 1:] - I_sx[:, :-1], I_sy[1:, :] - I_sy[:-1, :])
+
     def crossed(oi, ya, yb, xa, xb):
         """Positions [ya, yb) x [xa, xb) of option ``oi`` whose rectangle a line of free cells
         crosses: a column (row) of the rectangle, 4 cells or more inside its sides, with free
@@ -863,6 +882,23 @@ def _tile(R: _Raster, options, opts, face_areas):
         cs = np.zeros((nyy + L, nxx), np.int32)
         np.cumsum(rowsum > 0.5 * wx, axis=0, out=cs[1:])
         cross_r = (cs[L:] - cs[:nyy]) > 0
+        if seam_cross is not None and options[oi][0] != options[oi][1]:
+            # a colour seam straight across an oblong top, away from its ends: two cartons side
+            # by side, the face laid across them (a seam along the length may be tape)
+            along_x = options[oi][2] == "L"
+            I_s, n_len = seam_cross[0 if along_x else 1], (wx if along_x else wy)
+            ms = max(m + 2, int(round(0.25 * n_len)))
+            L = max(1, n_len - 2 * ms)
+            if along_x:
+                ssum = I_s[ya + wy:yb + wy, xa + ms:xb + ms + L - 1] - I_s[ya:yb, xa + ms:xb + ms + L - 1]
+                cs = np.zeros((nyy, nxx + L), np.int32)
+                np.cumsum(ssum >= 0.7 * wy, axis=1, out=cs[:, 1:])
+                cross_c |= (cs[:, L:] - cs[:, :nxx]) > 0
+            else:
+                ssum = I_s[ya + ms:yb + ms + L - 1, xa + wx:xb + wx] - I_s[ya + ms:yb + ms + L - 1, xa:xb]
+                cs = np.zeros((nyy + L, nxx), np.int32)
+                np.cumsum(ssum >= 0.7 * wx, axis=0, out=cs[1:])
+                cross_r |= (cs[L:] - cs[:nyy]) > 0
         return cross_c | cross_r
 
     phase_vis = [max(min_vis, 0.95)]

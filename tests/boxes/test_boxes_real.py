@@ -41,6 +41,20 @@ def masks_hit(dets, T_base_camera, intr, masks):
     return out
 
 
+def top_face_pixels(d, T_base_camera, intr, size):
+    """Boolean image of the detection's top-face rectangle projected into the camera."""
+    T_cb = np.linalg.inv(T_base_camera)
+    top = d.T[:3, 3] + d.T[:3, 2] * size[2] / 2
+    corners = []
+    for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+        p = top + d.T[:3, 0] * sx * size[0] / 2 + d.T[:3, 1] * sy * size[1] / 2
+        q = T_cb[:3, :3] @ p + T_cb[:3, 3]
+        corners.append((intr.fx * q[0] / q[2] + intr.cx, intr.fy * q[1] / q[2] + intr.cy))
+    img = np.zeros((intr.height, intr.width), np.uint8)
+    cv2.fillPoly(img, [np.int32(np.round(corners))], 1)
+    return img > 0
+
+
 def test_neura_small_boxes():
     depth, intr, T, color, masks, size = neura("small_box")
     assert len(masks) == 11 and np.allclose(size, (0.2646, 0.170, 0.1082), atol=0.002)
@@ -50,9 +64,12 @@ def test_neura_small_boxes():
     assert all(len(h) == 1 for h in hits), hits
     found = [h[0] for h in hits]
     assert len(found) == len(set(found))
-    # measured on this capture: 10 of the 11 masked cartons (mask 8 is missed, see docs/boxes.md)
-    assert len(found) >= 10
-    for d in dets:
+    # every masked carton, once
+    assert sorted(found) == list(range(11))
+    for d, h in zip(dets, hits):
+        # the face is laid along its own carton, not across two side by side (a carton rotated
+        # 90 deg over the seam): little of its outline falls on another carton's mask
+        assert max(np.mean(m[top_face_pixels(d, T, intr, size)]) for i, m in enumerate(masks) if i != h[0]) < 0.3
         assert np.allclose(d.size, size)
         assert d.T[:3, 2] @ (T[:3, :3] @ [0, 0, -1.0]) > 0.9      # top faces towards the camera
         # the reported top face lies on the measured depth: 3D points near its centre
