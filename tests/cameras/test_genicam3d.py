@@ -123,7 +123,8 @@ def test_no_frame_within_the_timeout_says_so(tmp_path):
     try:
         cam.configure()
         cam.activate()
-        cam.capture(timeout=5.0)                      # just after a frame: the next is 1 s away
+        for _ in range(2):                            # the second frame is on the fake's 1 s beat
+            cam.capture(timeout=5.0)                  # just after a frame: the next is 1 s away
         t0 = time.monotonic()
         with pytest.raises(DeviceUnavailable, match=r"no complete frame within 0\.3 s"):
             cam.capture(timeout=0.3)
