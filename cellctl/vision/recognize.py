@@ -655,10 +655,22 @@ def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float,
         return _EMPTY, _EMPTY, np.zeros(0, bool)
     # distances to the placed model, computed in the model frame (one tree per model)
     q = (scene.all_points[cand] - T[:3, 3]) @ T[:3, :3]
-    dm, _ = _dense_tree(model).query(q, k=1, distance_upper_bound=2.0 * model.step)
+    dm, jm = _dense_tree(model).query(q, k=1, distance_upper_bound=2.0 * model.step)
     near = dm < np.inf
-    cand, dm = cand[near], dm[near]
-    explained = cand[dm < thr]
+    cand, dm, jm = cand[near], dm[near], jm[near]
+    close = dm < thr
+    if scene.viewpoint is not None and close.any():
+        # the camera sees only model faces turned towards it: a scene point within ``thr`` of
+        # the model's back faces only (the floor beside or under the face a part rests on) is
+        # not the model's surface, neither explained nor in the ring
+        eye = T[:3, :3].T @ (scene.viewpoint - T[:3, 3])
+        front = np.einsum("ij,ij->i", model.dense_normals, eye - model.dense) > 0.0
+        back = np.flatnonzero(close)[~front[jm[close]]]
+        if len(back):
+            _, jk = _dense_tree(model).query(q[near][back], k=8, distance_upper_bound=thr)
+            ok = jk < len(model.dense)
+            close[back] = (ok & front[np.where(ok, jk, 0)]).any(1)
+    explained = cand[close]
     loose = cand[dm >= 1.5 * thr]
     if len(explained) < 5 or len(loose) == 0:
         return explained, loose, np.zeros(len(loose), bool)
@@ -1158,7 +1170,7 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
     return out
 
 
-_TIE = 0.02   # scores of one instance's rival poses this close are decided by the scene points they explain
+_TIE = 0.05   # scores of one instance's rival poses this close are decided by the scene points they explain
 
 
 def _explained_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
