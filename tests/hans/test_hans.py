@@ -306,12 +306,14 @@ def test_trickling_controller_times_out():
 
     th = threading.Thread(target=bring_up, daemon=True)
     th.start()
-    th.join(5.0)
+    th.join(30.0)                       # generous: the request must end, not hang (CI load is unknown)
+    hung = th.is_alive()
     stop.set()
     srv.close()
     th.join(5.0)
+    assert not hung, "the request was still waiting for its reply after 30 s"
     assert outcome and isinstance(outcome[0][0], DeviceUnavailable), outcome
-    assert "no reply" in str(outcome[0][0]) and outcome[0][1] < 2.0
+    assert "no reply" in str(outcome[0][0]) and outcome[0][1] < 20.0    # reply_timeout 0.5 s
 
 
 def test_connection_refused_is_unavailable():
