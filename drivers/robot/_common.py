@@ -84,3 +84,12 @@ def check_joint_path(name: str, fk, q_from, q_to, workspace, *, max_step: float 
             check_target(fk(q_from + f * (q_to - q_from)), workspace)
         except MotionRefused as e:
             raise MotionRefused(f"{name}: joint path leaves the workspace at {f:.0%}: {e}") from None
+
+
+def near_pose(T_a, T_b, *, tol_m: float = 1e-3, tol_rot: float = 2e-3) -> bool:
+    """True when two tool poses (4x4, metres) agree within ``tol_m`` metres and ``tol_rot`` in
+    rotation (Frobenius norm of R_a^T R_b - I, about 1.41 x the angle in radians)."""
+    A, B = np.asarray(T_a, dtype=float), np.asarray(T_b, dtype=float)
+    dp = np.linalg.norm(A[:3, 3] - B[:3, 3])
+    dR = np.linalg.norm(A[:3, :3].T @ B[:3, :3] - np.eye(3))
+    return bool(dp < tol_m and dR < tol_rot)

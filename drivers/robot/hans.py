@@ -24,7 +24,7 @@ from cellctl.geometry import T_to_hans_pose, hans_pose_to_T
 from cellctl.safety import check_target
 from cellctl.drivers.base import SafetyState, ShutdownStopsMotion
 from cellctl.drivers.robot._common import (check_joint_path, check_linear_path, check_positive, joint_target,
-                                           pose_target)
+                                           near_pose, pose_target)
 
 log = logging.getLogger(__name__)
 
@@ -478,10 +478,7 @@ class HansRobot(ShutdownStopsMotion):
         if target_joints is not None:
             return bool(np.max(np.abs(np.subtract(q, target_joints))) < 0.05)
         if target_pose is not None:
-            T_now, T_goal = hans_pose_to_T(pose), hans_pose_to_T(target_pose)
-            dp = np.linalg.norm(T_now[:3, 3] - T_goal[:3, 3])
-            dR = np.linalg.norm((T_now[:3, :3].T @ T_goal[:3, :3]) - np.eye(3))
-            return bool(dp < 1e-3 and dR < 2e-3)
+            return near_pose(hans_pose_to_T(pose), hans_pose_to_T(target_pose))
         return True
 
     def stop(self) -> None:

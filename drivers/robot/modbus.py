@@ -32,7 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from cellctl.config import ConfigError, ModbusRobotConfig, WorkspaceConfig, _fmt_loc, _lines_of
 from cellctl.drivers.base import SafetyState, ShutdownStopsMotion
 from cellctl.drivers.robot._common import (check_joint_path, check_linear_path, check_positive, joint_target,
-                                           pose_target)
+                                           near_pose, pose_target)
 from cellctl.errors import DeviceError, DeviceFault, DeviceUnavailable, MotionRefused
 from cellctl.geometry import R_to_rotvec, make_T, rotvec_to_R
 from cellctl.safety import check_target
@@ -669,7 +669,7 @@ class ModbusRobot(ShutdownStopsMotion):
                                  [(m.move.speed_linear, speed), (m.move.accel_linear, accel)])
         items.append((m.move.type_register, m.encode_raw(m.move.type_register, m.move.linear)))
         check_linear_path(self.name, self.tcp_pose(), T_base_tool, self.workspace)
-        self._run(items, wait)
+        self._run(items, wait, lambda st: near_pose(st["T_base_tool"], T_base_tool))
 
     def move_j(self, q, *, speed: float = 1.0, accel: float = 1.4, wait: bool = True) -> None:
         """Joint move to q (6 joints, radians); speed rad/s, accel rad/s^2. The tool pose at q, and
@@ -693,9 +693,11 @@ class ModbusRobot(ShutdownStopsMotion):
                                  [(m.move.speed_joint, speed), (m.move.accel_joint, accel)])
         items.append((m.move.type_register, m.encode_raw(m.move.type_register, m.move.joint)))
         check_joint_path(self.name, self.forward_kinematics, self.joints(), q, self.workspace)
-        self._run(items, wait)
+        self._run(items, wait, lambda st: bool(np.max(np.abs(st["joints"] - q)) < math.radians(0.05)))
 
-    def _run(self, items, wait: bool):
+    def _run(self, items, wait: bool, at_target):
+        """Write the motion ``items``, start it and wait for the PLC's acknowledgement (then for the
+        end when ``wait``); ``at_target(status)`` tells whether the arm already is where it goes."""
         m = self.map
         st = self.read_status()
         self._refuse_on_safety(st)
@@ -707,14 +709,19 @@ class ModbusRobot(ShutdownStopsMotion):
         if st["busy"]:
             raise DeviceUnavailable(f"{self.name}: arm is busy with another motion")
         self._stop_event.clear()
+        stale_done = st["done"]
         self._write_values(items)
         self._command(m.commands.start)
-        # acknowledge: busy (or done for a zero-length move) within ack_timeout
+        # acknowledge: busy (or done for a zero-length move) within ack_timeout. A done still high
+        # from the last motion acknowledges nothing (a PLC acts on the start at its next scan)
+        # unless the arm already is at the target.
         t0 = time.monotonic()
         while True:
             st = self.read_status()
-            if st["busy"] or st["done"]:
+            if st["busy"] or (st["done"] and (not stale_done or at_target(st))):
                 break
+            if not st["done"]:
+                stale_done = False
             if st["error"]:
                 self._command(m.commands.idle)
                 raise ModbusMotionFailed(f"{self.name}: PLC refused the motion with error {st['error_code']}",

@@ -4,7 +4,8 @@
 Follows the handshake described in cellctl.drivers.robot.modbus. Fault injection from outside:
 ``--control-port P`` opens a line-based TCP socket taking ``estop on|off``, ``safeguard on|off``,
 ``error [CODE]``, ``ack on|off`` (off: accept starts but never raise busy), ``delay S`` (reply
-delay, a slow PLC); each line is answered ``OK`` or ``ERR <reason>``. Error codes it raises:
+delay, a slow PLC), ``scan S`` (a written command is acted on S seconds later, as a PLC does on
+its next scan); each line is answered ``OK`` or ``ERR <reason>``. Error codes it raises:
 heartbeat lost (the map's ``heartbeat.lost_error_code``), 902 start while not ready,
 903 target unreachable, 904 joint limit, 905 bad speed, 906 injected fault (default).
 """
@@ -63,6 +64,8 @@ class ModbusRobotSim:
         self.never_ack = False                    # accept start but never raise busy
         self.response_delay = 0.0                 # s before every reply (a slow / hung PLC)
         self.echo_frozen = False                  # stop mirroring the heartbeat (PLC logic stalled)
+        self.scan_time = 0.0                      # s a written command waits before the PLC acts on it
+        self._pending: list[tuple[float, int]] = []   # (due time, command value) not yet acted on
         self.echo_value = 0
 
     # ------------------------------------------------------------ kinematics / motion
@@ -193,9 +196,17 @@ class ModbusRobotSim:
             if not (self.estop or self.safeguard or self.error):
                 self.ready = True
 
+    def _command_written(self, value: int) -> None:
+        if self.scan_time > 0 or self._pending:
+            self._pending.append((time.monotonic() + self.scan_time, value))
+        else:
+            self._on_command(value)
+
     def tick(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
         with self.lock:
+            while self._pending and self._pending[0][0] <= now:
+                self._on_command(self._pending.pop(0)[1])
             self._advance(now)
             hb = self.map.heartbeat
             if hb is not None and self.hb_value is not None and now - self.hb_changed > hb.timeout:
@@ -267,7 +278,7 @@ class ModbusRobotSim:
                 m = self.map
                 creg = m.registers[m.commands.reg]
                 if address <= creg.address < address + len(vals):
-                    self._on_command(self._raw(m.commands.reg))
+                    self._command_written(self._raw(m.commands.reg))
                 hb = m.heartbeat
                 if hb is not None:
                     hreg = m.registers[hb.reg]
@@ -396,6 +407,8 @@ class ControlServer:
             sim.never_ack = not onoff[args[0]]
         elif cmd == "delay":
             sim.response_delay = max(0.0, float(args[0]))
+        elif cmd == "scan":
+            sim.scan_time = max(0.0, float(args[0]))
         else:
             return f"ERR unknown command {cmd!r}"
         return "OK"

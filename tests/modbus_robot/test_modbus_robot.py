@@ -220,6 +220,26 @@ def test_linear_move_tilting_out_of_cone_refused(cell):
     check_linear_path_leaving_cone_refused(robot, ModbusProbe(sim))
 
 
+def test_plc_acting_a_scan_later_is_waited_for(cell):
+    """A PLC that acts on a command on its next scan (here 100 ms later) still shows the last
+    motion's done right after the start: that done acknowledges nothing, so each move returns
+    with the arm at its new target, and a move to where the arm already is still returns."""
+    sim, _, robot = cell
+    robot.move_l(offset(robot.tcp_pose(), dz=-0.02), speed=0.3)
+    assert robot.read_status()["done"]                           # stays high after a motion
+    sim.scan_time = 0.1
+    T1 = offset(robot.tcp_pose(), 0.05, 0.0, -0.03)
+    robot.move_l(T1, speed=0.3, accel=2.0)
+    assert np.linalg.norm(robot.tcp_pose()[:3, 3] - T1[:3, 3]) < 1e-4
+    q1 = robot.joints() + np.radians([5, 0, 0, 0, 0, 5])
+    robot.move_j(q1, speed=1.0, accel=3.0)
+    assert np.max(np.abs(robot.joints() - q1)) < 1e-4
+    starts = sim.starts
+    robot.move_l(robot.tcp_pose(), speed=0.3)                    # already there
+    time.sleep(0.2)
+    assert sim.starts == starts + 1 and np.max(np.abs(robot.joints() - q1)) < 1e-4
+
+
 def test_handshake_timeout_when_plc_never_acknowledges(cell):
     sim, _, robot = cell
     sim.never_ack = True
