@@ -1648,6 +1648,33 @@ def _view_heights(view, up):
     return cache[1], cache[2]
 
 
+def _flying_tail(bh, hk, i_end):
+    """Index of the last point of a top-surface run (``bh`` distances behind the face, sorted,
+    ``hk`` heights, metres) once the flying pixels beyond its far edge are dropped: seen at a
+    grazing angle they lie on the rays past the edge, within the height band but sinking
+    steadily below the top. Height is fitted linearly over the inner 70 % of the run (trimmed);
+    trailing points more than max(4 mm, 2 sigma) below the fit go, at most 8 cm of the run."""
+    b, h = bh[:i_end + 1], hk[:i_end + 1]
+    inner = b < 0.7 * b[-1]
+    if inner.sum() < 20:
+        return i_end
+    A = np.stack([np.ones(int(inner.sum())), b[inner]], axis=1)
+    hi = h[inner]
+    coef = np.linalg.lstsq(A, hi, rcond=None)[0]
+    r = hi - A @ coef
+    sd = float(np.std(r))
+    ok = np.abs(r) < 3 * sd + 1e-6
+    if ok.sum() >= 10:
+        coef = np.linalg.lstsq(A[ok], hi[ok], rcond=None)[0]
+        sd = float(np.std(hi[ok] - A[ok] @ coef))
+    thr = max(0.004, 2 * sd)
+    res = h - (coef[0] + coef[1] * b)
+    j = i_end
+    while j > 0 and res[j] < -thr and b[i_end] - b[j - 1] < 0.08:
+        j -= 1
+    return j if res[j] >= -thr else i_end
+
+
 def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     """How far (m) the top surface seen behind one front face's upper edge (camera above it),
     from the face back to its first gap or drop, is from a whole number of box depths ``depth``
@@ -1669,9 +1696,9 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     keep = (behind > -0.01) & (behind < 2.5) & (side < 0.6 * half_w)
     if keep.sum() < 30:
         return None
-    Qk, bk = np.compress(keep, Q, axis=0), np.compress(keep, behind)
+    Qk, bk, hk = np.compress(keep, Q, axis=0), np.compress(keep, behind), np.compress(keep, ph[near])
     order = np.argsort(bk)
-    bh, Qk = bk[order], Qk[order]
+    bh, Qk, hk = bk[order], Qk[order], hk[order]
     if bh[0] > 0.03:
         return None                           # nothing attached to the upper edge
     # image rows sample the top every r^2 / (f dh) metres at range r: the run's end lies up to
@@ -1685,6 +1712,7 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
         if i_end - k >= 0 and bh[i_end - k + 1] - bh[i_end - k] > 0.75 * float(sp[i_end]):
             i_end -= k
             break
+    i_end = _flying_tail(bh, hk, i_end)
     spacing = float(sp[i_end])
     if spacing > 0.04:
         return None

@@ -85,3 +85,22 @@ def test_a_row_tiled_again_with_the_other_face_keeps_no_face_of_the_first_tiling
     assert false == 0
     assert found >= req - 1          # measured: the 97 % seen right-hand bottom box is missed
     assert max(yaw) < 2.0
+
+
+@pytest.fixture(scope="module")
+def wrong_depth_top(synth):
+    # a front view (camera above the stack) of a top layer of cartons with the requested front
+    # face but 0.8 of its depth
+    return synth.make_scene(np.random.default_rng(212), kind="wrong", view="front")
+
+
+def test_cartons_of_another_depth_are_refused_by_the_top_seen_behind_them(wrong_depth_top):
+    sc = wrong_depth_top
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    req, found, false, yaw = _match(dets, sc)
+    assert req >= 3
+    # their top, seen behind the upper edge, ends at the carton's own depth: the flying pixels
+    # past its far edge (on the rays, sinking below the top) do not lengthen it
+    assert false == 0
+    assert found == req
+    assert max(yaw) < 2.0
