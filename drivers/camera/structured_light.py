@@ -69,6 +69,20 @@ class Scan3d:
     invalid_value: float | None = None
 
 
+def read_scan3d_coordinates(s: Scan3d, select, get) -> Scan3d:
+    """Fill ``s`` with the device's scale, offset (and, for C, invalid value) of each coordinate
+    A, B, C: ``select(coordinate)`` points Scan3dCoordinateSelector at "CoordinateA"... (False:
+    skip that coordinate), ``get(feature, default)`` reads a feature of the selected one."""
+    for i, coord in enumerate(("CoordinateA", "CoordinateB", "CoordinateC")):
+        if not select(coord):
+            continue
+        s.scale[i] = float(get("Scan3dCoordinateScale", 1.0))
+        s.offset[i] = float(get("Scan3dCoordinateOffset", 0.0))
+        if coord == "CoordinateC" and get("Scan3dInvalidDataFlag", False):
+            s.invalid_value = float(get("Scan3dInvalidDataValue", 0.0))
+    return s
+
+
 def decode_part(data, fmt: str, width: int, height: int) -> np.ndarray:
     """Raw bytes of one image/part -> H x W (x C) array of the format's native type."""
     if fmt not in PIXEL_FORMATS:
@@ -295,18 +309,21 @@ class GenICam3DCamera(CameraLifecycle):
         unit = self._get("string", "Scan3dDistanceUnit", "Millimeter")
         if unit not in DISTANCE_UNITS_M:
             raise DeviceFault(f"{self.name}: Scan3dDistanceUnit {unit!r} is not supported")
-        s = Scan3d(unit_m=DISTANCE_UNITS_M[unit])
-        for i, coord in enumerate(("CoordinateA", "CoordinateB", "CoordinateC")):
-            if self._feature("Scan3dCoordinateSelector"):
-                try:
-                    self._dev.set_string_feature_value("Scan3dCoordinateSelector", coord)
-                except Exception:
-                    continue
-            s.scale[i] = float(self._get("float", "Scan3dCoordinateScale", 1.0))
-            s.offset[i] = float(self._get("float", "Scan3dCoordinateOffset", 0.0))
-            if coord == "CoordinateC" and self._get("boolean", "Scan3dInvalidDataFlag", False):
-                s.invalid_value = float(self._get("float", "Scan3dInvalidDataValue", 0.0))
-        return s
+        has_selector = self._feature("Scan3dCoordinateSelector")
+
+        def select(coord: str) -> bool:
+            if not has_selector:
+                return True          # one set of Scan3d features for every coordinate
+            try:
+                self._dev.set_string_feature_value("Scan3dCoordinateSelector", coord)
+            except Exception:
+                return False
+            return True
+
+        def get(feature: str, default):
+            return self._get("boolean" if feature == "Scan3dInvalidDataFlag" else "float", feature, default)
+
+        return read_scan3d_coordinates(Scan3d(unit_m=DISTANCE_UNITS_M[unit]), select, get)
 
     def _device_intrinsics(self, w: int, h: int) -> Intrinsics | None:
         f = self._get("float", "Scan3dFocalLength")
@@ -653,15 +670,15 @@ class GenTLCamera(CameraLifecycle):
         if self._node("Scan3dCoordinateSelector") is not None:
             if self._node("ComponentSelector") is not None and "Range" in self._node("ComponentSelector").symbolics:
                 self._set("ComponentSelector", "Range")
-            for i, coord in enumerate(("CoordinateA", "CoordinateB", "CoordinateC")):
+
+            def select(coord: str) -> bool:
                 try:
                     self._node("Scan3dCoordinateSelector").value = coord
                 except Exception:
-                    continue
-                s.scale[i] = float(self._get("Scan3dCoordinateScale", 1.0))
-                s.offset[i] = float(self._get("Scan3dCoordinateOffset", 0.0))
-                if coord == "CoordinateC" and self._get("Scan3dInvalidDataFlag", False):
-                    s.invalid_value = float(self._get("Scan3dInvalidDataValue", 0.0))
+                    return False
+                return True
+
+            read_scan3d_coordinates(s, select, self._get)
         self._scan3d = s
         self._intr = Intrinsics.from_json(c.intrinsics) if c.intrinsics is not None else None
         if (self._intr is None and c.mono_as == "depth" and c.pixel_format in ("Mono8", "Mono16")

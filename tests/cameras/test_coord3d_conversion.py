@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cellctl.drivers.camera.structured_light import Scan3d, assemble_frame, decode_part
+from cellctl.drivers.camera.structured_light import Scan3d, assemble_frame, decode_part, read_scan3d_coordinates
 from cellctl.errors import DeviceFault, DeviceUnavailable
 from cellctl.frame import Intrinsics, depth_to_points
 
@@ -70,3 +70,29 @@ def test_unusable_buffers_are_refused():
         decode_part(b"\0" * 10, "Coord3D_C16", 8, 6)
     with pytest.raises(DeviceFault, match="not supported"):
         decode_part(b"\0" * 96, "YUV422_8", 8, 6)
+
+
+def test_scan3d_features_are_read_per_coordinate():
+    """Each coordinate's scale and offset come from the features while the selector points at it;
+    the invalid value only from C and only when its flag is set; a coordinate the selector refuses
+    keeps the defaults."""
+    features = {"CoordinateA": {"Scan3dCoordinateScale": 0.05, "Scan3dCoordinateOffset": -400.0},
+                "CoordinateB": {"Scan3dCoordinateScale": 0.07, "Scan3dCoordinateOffset": -300.0,
+                                "Scan3dInvalidDataFlag": True, "Scan3dInvalidDataValue": 7.0},
+                "CoordinateC": {"Scan3dCoordinateScale": 0.02, "Scan3dCoordinateOffset": 100.0,
+                                "Scan3dInvalidDataFlag": True, "Scan3dInvalidDataValue": 65535.0}}
+    selected = []
+
+    def select(coord):
+        selected.append(coord)
+        return coord != "CoordinateB"
+
+    def get(name, default):
+        return features[selected[-1]].get(name, default)
+
+    s = read_scan3d_coordinates(Scan3d(unit_m=0.001), select, get)
+    assert selected == ["CoordinateA", "CoordinateB", "CoordinateC"]
+    assert s.scale == [0.05, 1.0, 0.02] and s.offset == [-400.0, 0.0, 100.0]
+    assert s.invalid_value == 65535.0 and s.unit_m == 0.001
+    features["CoordinateC"]["Scan3dInvalidDataFlag"] = False
+    assert read_scan3d_coordinates(Scan3d(), select, get).invalid_value is None
