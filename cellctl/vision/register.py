@@ -284,7 +284,6 @@ def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, m
     reference: (R K x 3 x 3, t K x 3, votes K), p_scene = R p_model + t. Buckets of more than
     ``max_bucket`` model pairs (flat areas) are thinned to that many evenly spread entries, so
     large flat regions do not drown the vote."""
-    from scipy.spatial import cKDTree
 
     S = np.asarray(scene_pts, dtype=np.float64)
     Ns = np.asarray(scene_nrm, dtype=np.float64)
@@ -296,17 +295,20 @@ def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, m
     R_sy, R_sz = np.ascontiguousarray(R_s[:, 1]), np.ascontiguousarray(R_s[:, 2])
     R_m = _to_x(table.normals)
     ref_a = table.ref.astype(np.int64) * A
-    tree = cKDTree(S)
-    nbrs = tree.query_ball_point(S[ref_idx], radius)
+    r2 = float(radius) ** 2
+    X, Y, Z = (np.ascontiguousarray(S[:, k]) for k in range(3))
     outR, outt, outv = [], [], []
     for c0 in range(0, len(ref_idx), chunk):
         rows = range(c0, min(c0 + chunk, len(ref_idx)))
-        loc = np.concatenate([np.full(len(nbrs[r]), r - c0, dtype=np.int64) for r in rows])
-        nb = np.concatenate([np.asarray(nbrs[r], dtype=np.int64) for r in rows])
-        rg = ref_idx[c0 + loc]
-        keep = nb != rg
-        loc, nb, rg = loc[keep], nb[keep], rg[keep]
-        d = S[nb] - S[rg]
+        # the pairs (reference, scene point within the radius, itself excluded) of the chunk in
+        # one pass over coordinate columns, row by row in index order
+        q = ref_idx[c0:c0 + len(rows)]
+        dx, dy, dz = X[None, :] - X[q][:, None], Y[None, :] - Y[q][:, None], Z[None, :] - Z[q][:, None]
+        near = dx * dx + dy * dy + dz * dz <= r2
+        near[np.arange(len(rows)), q] = False
+        loc, nb = np.nonzero(near)
+        d = np.stack([dx[loc, nb], dy[loc, nb], dz[loc, nb]], axis=1)
+        rg = q[loc]
         key = _ppf_keys(d, Ns[rg], Ns[nb], table.dist_step, table.angle_bins)
         inside = key < n_keys
         key = np.where(inside, key, 0)
@@ -619,7 +621,10 @@ class LocateOptions:
     confirm_fitness: early confirmation of a pose by two agreeing hypothesis sources (see the
     pipeline notes; 0 = off; for a complete model the whole-scene RANSAC pose confirms when it
     lands on one of the ``confirm_ppf_top`` strongest voting poses); free_space_scale: free-space violation share that brings the
-    confidence of a complete model in a camera view to 0 (0 = no free-space factor); threads:
+    confidence of a complete model in a camera view to 0 (0 = no free-space factor);
+    flip_violation: for a near-revolution model in a camera view, when more than that share of the
+    final candidate's camera-facing points lies in front of the surface seen, its 180-deg flip about an
+    in-plane axis is searched too (0 = off); threads:
     worker threads for independent work (the PPF voting beside the whole-scene RANSAC run, the
     hypotheses' refinement and scoring, symmetry probes, revolution steps, quality figures);
     1 = all in the calling thread. The result does not depend on it."""
@@ -654,6 +659,7 @@ class LocateOptions:
     confirm_fitness: float = 0.5
     confirm_ppf_top: int = 3
     free_space_scale: float = 0.25
+    flip_violation: float = 0.05
     threads: int = 2
     retry_below: float = 0.35
     retry_divisor: float | None = 40.0
@@ -1114,12 +1120,60 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     ppf_hyps: list[Registration] = []
     use_ppf = opt.ppf_hypotheses > 0 and keep_normals and opt.coarse != "constellation"
     whole = None
+
+    def cluster_sets():
+        # segmentation-first: the object-sized Euclidean clusters of the plane-free scene
+        from cellctl.vision.segment import euclidean_clusters
+
+        sp = points_of(sf.pcd)
+        n_min = max(10, int(0.05 * len(mf.pcd.points)))
+        cands = [c for c in euclidean_clusters(sp, 2.0 * v, min_points=n_min)
+                 if 0.25 * D <= np.linalg.norm(sp[c].max(0) - sp[c].min(0)) <= 3.0 * D]
+        return cands if len(cands) > 1 or (cands and len(cands[0]) < 0.9 * len(sp)) else []
+
+    def cluster_run(j, c, n_iter_c):
+        sub = Features(pcd=sf.pcd.select_by_index(c.tolist()), fpfh=sf.fpfh[c], voxel=v)
+        h = coarse_ransac(rf, sub, 1.5 * v, mutual=True, max_iterations=n_iter_c,
+                          confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
+        h.method = "ransac-cluster"
+        return h
+
+    ahead = None
     if opt.coarse in ("ransac", "ransac+fgr") and use_ppf:
-        # the whole-scene RANSAC runs (Open3D, no Python lock held) beside the voting
-        whole = _submit(nth, lambda: [coarse_ransac(rf, sf, 1.5 * v, mutual=True,
-                                                    max_iterations=opt.ransac_iterations_with_ppf,
-                                                    confidence=opt.ransac_confidence, seed=opt.seed + k)
-                                      for k in range(opt.hypotheses_with_ppf)])
+        # the whole-scene RANSAC runs (Open3D, no Python lock held) beside the voting; with worker
+        # threads the per-cluster runs follow on the same worker while the voting goes on (one
+        # RANSAC at a time: Open3D's random generator is global), each refined as soon as it
+        # exists; they are dropped unused when the whole-scene run confirms a voting pose
+        def whole_runs():
+            return [coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations_with_ppf,
+                                  confidence=opt.ransac_confidence, seed=opt.seed + k)
+                    for k in range(opt.hypotheses_with_ppf)]
+
+        if nth > 1 and sf_alt is None and opt.clusters_with_ppf > 0:
+            import threading
+            from concurrent.futures import Future
+
+            whole = Future()
+            ahead = {"stop": threading.Event(), "hyps": []}
+
+            def whole_then_clusters():
+                try:
+                    whole.set_result(whole_runs())
+                except BaseException as e:
+                    whole.set_exception(e)
+                    raise
+                for j, c in enumerate(cluster_sets()[: opt.clusters_with_ppf]):
+                    if ahead["stop"].is_set():
+                        break
+                    h = cluster_run(j, c, opt.cluster_iterations_with_ppf)
+                    if not ahead["stop"].is_set():
+                        check(h)
+                    ahead["hyps"].append(h)
+                return ahead["hyps"]
+
+            ahead["future"] = _pool().submit(whole_then_clusters)
+        else:
+            whole = _submit(nth, whole_runs)
     if use_ppf:
         t_ppf = time.perf_counter()
         ppf_hyps = coarse_ppf(M, sf_alt or sf, v, D, top_k=opt.ppf_hypotheses, ref_step=opt.ppf_ref_step)
@@ -1165,22 +1219,19 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                 check(h)
         # segmentation-first: each object-sized Euclidean cluster of the plane-free scene is
         # matched on its own (far fewer wrong correspondences than the whole cluttered scene)
-        if n_clusters > 0 and not confirmed:
-            from cellctl.vision.segment import euclidean_clusters
-
-            sp = points_of(sf.pcd)
-            n_min = max(10, int(0.05 * len(mf.pcd.points)))
-            cands = [c for c in euclidean_clusters(sp, 2.0 * v, min_points=n_min)
-                     if 0.25 * D <= np.linalg.norm(sp[c].max(0) - sp[c].min(0)) <= 3.0 * D]
-            if len(cands) > 1 or (cands and len(cands[0]) < 0.9 * len(sp)):
-                for j, c in enumerate(cands[:n_clusters]):
-                    sub = Features(pcd=sf.pcd.select_by_index(c.tolist()), fpfh=sf.fpfh[c], voxel=v)
-                    h = coarse_ransac(rf, sub, 1.5 * v, mutual=True,
-                                      max_iterations=opt.cluster_iterations_with_ppf if use_ppf else n_iter // 2,
-                                      confidence=opt.ransac_confidence, seed=opt.seed + 101 + j)
-                    h.method = "ransac-cluster"
-                    hyps.append(h)
-                    check(h)
+        if ahead is not None:
+            if confirmed:
+                ahead["stop"].set()
+            else:
+                hyps.extend(ahead["future"].result())
+        elif n_clusters > 0 and not confirmed:
+            for j, c in enumerate(cluster_sets()[:n_clusters]):
+                h = cluster_run(j, c, opt.cluster_iterations_with_ppf if use_ppf else n_iter // 2)
+                hyps.append(h)
+                check(h)
+    if ahead is not None:
+        # a cluster run still going after a confirmation finishes before any other RANSAC can start
+        ahead["future"].result()
     hyps.extend(ppf_hyps)
     if opt.coarse in ("fgr", "ransac+fgr"):
         hyps.append(coarse_fgr(mf, sf, 1.5 * v, seed=opt.seed))
@@ -1396,37 +1447,76 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             hit_, zmin_ = fine_depth.lookup(fine_depth.cells_of(q_, fine_depth.pix))
             return float(np.sum(hit_ & (q_[:, 2] < zmin_ - 2.0 * d_in))) / len(q_)
 
-        def step_T(deg):
+        def step_T(deg, base):
             Rp = Rotation.from_rotvec(ax * math.radians(deg)).as_matrix()
             P = np.eye(4)
             P[:3, :3] = Rp
             P[:3, 3] = c_m - Rp @ c_m
-            return np.linalg.inv(P) @ T_ms
+            return np.linalg.inv(P) @ base
 
-        fr72 = _map(nth, lambda k: inlier_frac(step_T(5.0 * k), c_pts), range(72))
-        steps = [(f72, k) for k, f72 in enumerate(fr72)]
-        steps.sort(key=lambda t: (-round(t[0], 4), t[1]))
-        # at least the 6 best distinct steps, up to 12 while they score within 85 % of the best
-        picked: list = []
-        for f0, k in steps:
-            if len(picked) >= 6 and f0 < 0.85 * steps[0][0]:
-                break
-            if all(min(abs(k - j), 72 - abs(k - j)) > 2 for _, j in picked):
-                picked.append((f0, k))
-            if len(picked) >= 12:
-                break
-        def try_step(k):
-            T0_ = step_T(5.0 * k)
-            r = refine_icp(crop_c, facing_target(T0_), T0_, dist, method=opt.icp_method,
-                           kernel=opt.kernel, max_iterations=10, relative_rmse=1e-6)
-            return (round(inlier_frac(r.T, f_pts) + model_support(r.T) - violation_frac(r.T), 4),
-                    -r.rmse, k, r.T)
+        def search(base, tag):
+            fr72 = _map(nth, lambda k: inlier_frac(step_T(5.0 * k, base), c_pts), range(72))
+            steps = [(f72, k) for k, f72 in enumerate(fr72)]
+            steps.sort(key=lambda t: (-round(t[0], 4), t[1]))
+            # at least the 6 best distinct steps, up to 12 while they score within 85 % of the best
+            picked: list = []
+            for f0, k in steps:
+                if len(picked) >= 6 and f0 < 0.85 * steps[0][0]:
+                    break
+                if all(min(abs(k - j), 72 - abs(k - j)) > 2 for _, j in picked):
+                    picked.append((f0, k))
+                if len(picked) >= 12:
+                    break
 
-        tries = _map(nth, try_step, [k for _, k in picked])
+            def try_step(k):
+                T0_ = step_T(5.0 * k, base)
+                r = refine_icp(crop_c, facing_target(T0_), T0_, dist, method=opt.icp_method,
+                               kernel=opt.kernel, max_iterations=10, relative_rmse=1e-6)
+                return (round(inlier_frac(r.T, f_pts) + model_support(r.T) - violation_frac(r.T), 4),
+                        -r.rmse, tag + k, r.T)
+
+            return _map(nth, try_step, [k for _, k in picked])
+
+        tries = search(T_ms, 0)
         tries.sort(key=lambda t: (-t[0], -t[1], t[2]))
+        # flip test (camera views): when the winner would hide surfaces the camera saw (a flange
+        # kept upside down, its hub in front of the plate face seen), the pose turned 180 deg about
+        # an in-plane axis, slid along the axis to where it fits the scene best (the turn swaps
+        # the faces of a plate about a mid-plane that is not known) and pulled in by the coarse
+        # ICP levels, is searched the same way; the better candidate by the same criterion wins
+        flipped = flip_tested = False
+        if fine_depth is not None and opt.flip_violation > 0 and violation_frac(tries[0][3]) > opt.flip_violation:
+            flip_tested = True
+            u = np.cross(ax, [1.0, 0.0, 0.0])
+            if np.linalg.norm(u) < 0.1:
+                u = np.cross(ax, [0.0, 1.0, 0.0])
+            Rf = Rotation.from_rotvec(u / np.linalg.norm(u) * math.pi).as_matrix()
+            P = np.eye(4)
+            P[:3, :3] = Rf
+            P[:3, 3] = c_m - Rf @ c_m
+            T_fm = np.linalg.inv(P) @ tries[0][3]
+            h = mf_pts @ ax
+            span = float(h.max() - h.min())
+            step = max(vf, span / 30.0)
+
+            def slid(s_):
+                Tt = np.eye(4)
+                Tt[:3, 3] = -s_ * ax
+                return Tt @ T_fm
+
+            offs = np.arange(-span, span + 0.5 * step, step)
+            fit = _map(nth, lambda s_: round(inlier_frac(slid(s_), c_pts) + model_support(slid(s_))
+                                             - violation_frac(slid(s_)), 4), offs)
+            T_fm = slid(offs[int(np.argmax(fit))])
+            for dist_f in (1.5 * v, 0.5 * v):
+                T_fm = refine_icp(crop_c, facing_target(T_fm), T_fm, dist_f, method=opt.icp_method,
+                                  kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
+            tries_f = search(T_fm, 1000)
+            tries = sorted(tries + tries_f, key=lambda t: (-t[0], -t[1], t[2]))
+            flipped = tries[0][2] >= 1000
         T_ms = refine_icp(src_f, facing_target(tries[0][3]), tries[0][3], dist, method=opt.icp_method,
                           kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
-        fine_sym = {"axis": ax.tolist(), "best_step_deg": 5 * tries[0][2],
+        fine_sym = {"axis": ax.tolist(), "best_step_deg": 5 * (tries[0][2] % 1000), "flipped": flipped, "flip_tested": flip_tested,
                     "equal_steps": sum(1 for t in tries if t[0] >= 0.99 * tries[0][0])}
         if fine_sym["equal_steps"] > 1:
             candidates = candidates + [(np.linalg.inv(t[3]), distinct[0][0]) for t in tries[1:]

@@ -94,3 +94,30 @@ def test_small_part_seen_close_is_not_marked_as_seen_through(tmp_path):
     assert ang < 2.0 and dist < 0.01 * tpl.diameter, (ang, dist)
     assert res.quality["free_space_violation"] < 0.01
     assert res.quality["confidence"] >= 0.35
+
+
+def test_flange_seen_from_its_flat_side_is_not_kept_upside_down(tmp_path):
+    # seed 5004: the flange's flat face seen, its hub hidden behind the plate, noise 0.5 mm; every
+    # hypothesis put the plate upside down (180 deg, 12 mm: the plate thickness, the hub in front
+    # of the face seen) until the flip test searched the pose turned about an in-plane axis
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.vision.metrics import symmetric_pose_error
+
+    mesh = Mo.flange()
+    mesh.compute_vertex_normals()
+    path = tmp_path / "flange.ply"
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    lib = Mo.ModelLibrary(tmp_path / "cache")
+    tpl = lib.template(path, units="m")
+    D = tpl.diameter
+    sc = Mo.synthetic_scene(mesh, seed=5004, template=tpl, noise_sigma=0.0005, outlier_fraction=0.01)
+    res, _ = locate_in_points(sc.points, str(path), units="m", cache_dir=lib.cache_dir)
+    quarter = [np.r_[np.c_[Rotation.from_euler("z", 90 * k, degrees=True).as_matrix(), np.zeros(3)], [[0, 0, 0, 1]]]
+               for k in (1, 2, 3)]
+    ang, dist = symmetric_pose_error(res.T_scene_model, sc.T_camera_model, symmetries=quarter)
+    assert ang < 2.0 and dist < 0.01 * D, (ang, dist)
+    assert res.info["revolution_search"]["flipped"]
+    assert res.quality["free_space_violation"] < 0.05
+    assert res.quality["confidence"] >= 0.35
