@@ -1001,13 +1001,15 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     seen: list[np.ndarray] = []    # every pose refined so far
     tried = _Marks()               # candidates given the fine ICP as rivals
     search = scene
+    hyps = None                    # the previous round's hypotheses while its search set is unchanged
     for rnd in range(max(1, params.rounds)):
-        hyps = []
-        for m in params.methods:
-            th = time.perf_counter()
-            h = gen[m](model, search, params)
-            log.info("round %d %s: %d hypotheses in %.0f ms", rnd, m, len(h), 1000 * (time.perf_counter() - th))
-            hyps.extend(h)
+        if hyps is None:
+            hyps = []
+            for m in params.methods:
+                th = time.perf_counter()
+                h = gen[m](model, search, params)
+                log.info("round %d %s: %d hypotheses in %.0f ms", rnd, m, len(h), 1000 * (time.perf_counter() - th))
+                hyps.extend(h)
         tv = time.perf_counter()
         todo = []
         for R, t, _, method in hyps:
@@ -1040,6 +1042,9 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         rest = d > 1.5 * model.step
         if rest.sum() < max(20, 0.1 * len(model.points)):
             break
+        if rest.all():
+            continue   # the same search set: the hypotheses would be the same (the votes are deterministic)
+        hyps = None
         search = PreparedScene(points=search.points[rest], normals=search.normals[rest],
                                tree=cKDTree(search.points[rest]), fine=scene.fine, fine_tree=scene.fine_tree,
                                viewpoint=scene.viewpoint, zbuf=scene.zbuf, all_points=scene.all_points,
@@ -1173,16 +1178,33 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
 _TIE = 0.05   # scores of one instance's rival poses this close are decided by the scene points they explain
 
 
+def _model_radius(model: PreparedModel) -> float:
+    """Largest distance of a dense model point from the model centre (metres)."""
+    r = model._cache.get("radius")
+    if r is None:
+        r = model._cache["radius"] = float(np.sqrt(((model.dense - model.centre) ** 2).sum(1).max()))
+    return r
+
+
 def _explained_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
-    """Fine-scene indices within half a sampling step of the surface of the model placed at ``T``
-    that faces the camera (sorted, unique): the scene points that pose accounts for. Points the
-    model's own visibility test calls hidden count too: a sliver of a part seen past an edge of
-    its near side is within that test's tolerance."""
-    P = model.dense @ T[:3, :3].T + T[:3, 3]
+    """Fine-scene indices (sorted) with a point of the model placed at ``T`` within half a
+    sampling step among their 8 nearest model points, on a face turned towards the camera: the
+    scene points that pose accounts for. Points the model's own visibility test calls hidden
+    count too: a sliver of a part seen past an edge of its near side is within that test's
+    tolerance."""
+    c = T[:3, :3] @ model.centre + T[:3, 3]
+    cand = np.sort(np.asarray(scene.fine_tree.query_ball_point(c, r=_model_radius(model) + model.step),
+                              dtype=np.int64))
+    if len(cand) == 0:
+        return cand
+    _, jk = _dense_tree(model).query((scene.fine[cand] - T[:3, 3]) @ T[:3, :3], k=8,
+                                     distance_upper_bound=0.5 * model.step)
+    ok = jk < len(model.dense)
     if scene.viewpoint is not None:
-        P = P[np.einsum("ij,ij->i", model.dense_normals @ T[:3, :3].T, scene.viewpoint - P) > 0.0]
-    hits = scene.fine_tree.query_ball_point(P, r=0.5 * model.step)
-    return np.unique(np.fromiter((i for h in hits for i in h), dtype=np.int64))
+        eye = T[:3, :3].T @ (scene.viewpoint - T[:3, 3])
+        front = np.einsum("ij,ij->i", model.dense_normals, eye - model.dense) > 0.0
+        ok &= front[np.where(ok, jk, 0)]
+    return cand[ok.any(1)]
 
 
 def _far_from(model: PreparedModel, scene: PreparedScene, idx: np.ndarray, T: np.ndarray) -> int:
@@ -1202,10 +1224,11 @@ def _break_tie(model: PreparedModel, scene: PreparedScene, done: list, w: int) -
     one accounting for the most scene points that lie off the other pose's surface altogether
     (farther than one sampling step: a sliver of a hidden feature showing past an edge, not the
     noise-level differences along the outline) wins, by more than 2 points."""
-    ties = [i for i in range(len(done)) if i != w and done[i][0] >= done[w][0] - _TIE]
+    Tw = done[w][1]
+    ties = [i for i in range(len(done)) if i != w and done[i][0] >= done[w][0] - _TIE
+            and not _same_pose(model, done[i][1], Tw, 0.01, 1.0)]
     if not ties:
         return w
-    Tw = done[w][1]
     ew = _explained_fine(model, scene, Tw)
     best, best_gain = w, 2
     for i in ties:
