@@ -55,6 +55,8 @@ PFNC_CODES = {
     0x010800B1: "Coord3D_C8", 0x01080001: "Mono8", 0x01100007: "Mono16", 0x02180014: "RGB8", 0x02180015: "BGR8",
     0x02200016: "RGBa8", 0x02200017: "BGRa8", 0x010800C6: "Confidence8", 0x011000C7: "Confidence16",
 }
+# config component name -> GenICam ComponentSelector entry
+COMPONENTS = {"intensity": "Intensity", "range": "Range", "confidence": "Confidence"}
 DISTANCE_UNITS_M = {"Millimeter": 0.001, "Meter": 1.0, "Inch": 0.0254, "Micrometer": 1e-6, "Centimeter": 0.01}
 
 
@@ -395,14 +397,13 @@ class GenICam3DCamera(CameraLifecycle):
         self._info.update(width=w, height=h)
 
     def _enable_components(self, components: list[str]) -> None:
-        names = {"intensity": "Intensity", "range": "Range", "confidence": "Confidence"}
         if not self._feature("ComponentSelector"):
             raise DeviceFault(f"{self.name}: components given but the camera has no ComponentSelector")
         offered = list(self._dev.dup_available_enumeration_feature_values_as_strings("ComponentSelector"))
-        missing = [k for k in components if names[k] not in offered]
+        missing = [k for k in components if COMPONENTS[k] not in offered]
         if missing:
             raise DeviceFault(f"{self.name}: the camera has no component {missing[0]} (offers {offered})")
-        for key, comp in names.items():
+        for key, comp in COMPONENTS.items():
             if comp in offered:
                 self._set("ComponentSelector", comp)
                 if self._get("boolean", "ComponentEnable") != (key in components):
@@ -635,9 +636,8 @@ class GenTLCamera(CameraLifecycle):
             sel = self._node("ComponentSelector")
             if sel is None:
                 raise DeviceFault(f"{self.name}: components given but the device has no ComponentSelector")
-            names = {"intensity": "Intensity", "range": "Range", "confidence": "Confidence"}
             offered = list(sel.symbolics)
-            for key, want in names.items():
+            for key, want in COMPONENTS.items():
                 if want not in offered:
                     continue
                 self._set("ComponentSelector", want)
@@ -650,7 +650,7 @@ class GenTLCamera(CameraLifecycle):
                     if on:
                         raise DeviceFault(f"{self.name}: cannot enable component {key}: {e}") from None
                     log.info("%s: component %s cannot be disabled; its part is ignored", self.name, key)
-            missing = [k for k in c.components if names[k] not in offered]
+            missing = [k for k in c.components if COMPONENTS[k] not in offered]
             if missing:
                 raise DeviceFault(f"{self.name}: the device has no component {missing[0]} (offers {offered})")
         for k, v in c.features.items():
