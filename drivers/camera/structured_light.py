@@ -476,12 +476,9 @@ class GenICam3DCamera(CameraLifecycle):
         try:
             self._configure()
             self._activate()
-        except DeviceUnavailable:
+        except (DeviceUnavailable, DeviceFault):
+            self._close()            # release the control channel: another client may take the camera
             self._state = "active"   # stay active so that a later capture retries
-            self._lost = True
-            raise
-        except DeviceFault:
-            self._state = "active"
             self._lost = True
             raise
 

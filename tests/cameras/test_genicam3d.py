@@ -16,7 +16,8 @@ pytest.importorskip("gi")
 
 W, H, FX = 160, 120, 140.0
 C16_SCALE_MM, C16_OFFSET_MM = 0.1, 500.0
-HOST_MAIN, HOST_VANISH, HOST_SLOW, HOST_TOF, HOST_ABSENT = "127.0.0.50", "127.0.0.51", "127.0.0.52", "127.0.0.53", "127.0.0.69"
+HOST_MAIN, HOST_VANISH, HOST_SLOW, HOST_TOF, HOST_SWAP = "127.0.0.50", "127.0.0.51", "127.0.0.52", "127.0.0.53", "127.0.0.54"
+HOST_ABSENT = "127.0.0.69"
 
 
 def _fake_argv(host, serial, truth):
@@ -176,6 +177,32 @@ def test_camera_vanishing_mid_stream_then_coming_back(tmp_path):
         assert len(f.points) == int((np.load(truth) > 0).sum())
         assert cam.status()["reconnects"] >= 1
     finally:
+        cam.shutdown()
+        fp.stop()
+
+
+def test_failed_reconnect_releases_the_camera(tmp_path):
+    """When the camera at the address comes back as another one (serial mismatch), the reconnect
+    fails with DeviceFault and lets the camera go, so that another client can open it."""
+    host = loopback_address(HOST_SWAP)
+    fp = FakeProcess(_fake_argv(host, "SL54", tmp_path / "a.npy"))
+    cam = make_camera("sl", GenICam3DConfig(type="genicam3d_aravis", address=host, serial="SL54"))
+    other = None
+    try:
+        cam.configure()
+        cam.activate()
+        cam.capture(timeout=5.0)
+        fp.stop()
+        with pytest.raises(DeviceUnavailable):
+            cam.capture(timeout=1.5)
+        fp = FakeProcess(_fake_argv(host, "SL55", tmp_path / "b.npy"))
+        with pytest.raises(DeviceFault, match="serial"):
+            cam.capture(timeout=5.0)
+        other = started_camera("sl2", GenICam3DConfig(type="genicam3d_aravis", address=host, serial="SL55"))
+        assert len(other.capture(timeout=5.0).points) > 0
+    finally:
+        if other is not None:
+            other.shutdown()
         cam.shutdown()
         fp.stop()
 
