@@ -60,6 +60,16 @@ def started_camera(name: str, cfg):
     return cam
 
 
+def capture_then_shutdown(cam, n: int = 1, *, timeout: float = 5.0):
+    """``n`` frames from an active camera (``timeout`` s each), then its status; the camera is shut
+    down in any case. Returns (frames, status)."""
+    try:
+        frames = [cam.capture(timeout=timeout) for _ in range(n)]
+        return frames, cam.status()
+    finally:
+        cam.shutdown()
+
+
 def loopback_address(host: str) -> str:
     """Make sure ``host`` (one of this area's 127.0.0.50-69) is an address of lo, so that Aravis'
     fake camera can bind its GVCP port there; skip when it cannot be added (no CAP_NET_ADMIN)."""

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 import pytest
-from cam_helpers import FakeProcess, loopback_address, run_cli, started_camera, write_yaml
+from cam_helpers import FakeProcess, capture_then_shutdown, loopback_address, run_cli, started_camera, write_yaml
 
 from cellctl.config import GenICam3DConfig, ReplayConfig
 from cellctl.drivers import make_camera
@@ -43,11 +43,7 @@ def _cam(**kw):
 
 
 def test_point_cloud_matches_the_rendered_world(fake):
-    cam = _cam(address=HOST_MAIN, pixel_format="Coord3D_ABC32f")
-    try:
-        f = cam.capture(timeout=5.0)
-    finally:
-        cam.shutdown()
+    (f,), _ = capture_then_shutdown(_cam(address=HOST_MAIN, pixel_format="Coord3D_ABC32f"))
     truth = fake.truth
     assert f.intrinsics == fake.intr                                   # from Scan3dFocalLength / PrincipalPoint
     np.testing.assert_allclose(f.depth, truth, atol=1e-6)
@@ -59,12 +55,7 @@ def test_point_cloud_matches_the_rendered_world(fake):
 
 def test_depth_map_scaling_is_right_to_a_tenth_of_a_millimetre(fake):
     """Coord3D_C16 with Scan3dCoordinateScale 0.1 mm and Offset 500 mm, found by serial (discovery)."""
-    cam = _cam(serial="SL50", pixel_format="Coord3D_C16")
-    try:
-        f = cam.capture(timeout=5.0)
-        st = cam.status()
-    finally:
-        cam.shutdown()
+    (f,), st = capture_then_shutdown(_cam(serial="SL50", pixel_format="Coord3D_C16"))
     ok = fake.truth > 0
     np.testing.assert_array_equal(f.depth > 0, ok)
     assert np.abs(f.depth[ok] - fake.truth[ok]).max() <= C16_SCALE_MM / 2 / 1000 + 1e-6

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cam_helpers import started_camera
+from cam_helpers import capture_then_shutdown, started_camera
 
 from cellctl.config import GenTLConfig
 from cellctl.drivers import make_camera
@@ -27,12 +27,7 @@ def _cam(**kw):
 def test_multipart_range_and_intensity_become_points_and_color():
     """Viky's Range component is Coord3D A/B/C 32f in mm: A, B are the pixel's column and row, C the
     height of a bouncing ball (0 elsewhere, which is no measurement)."""
-    cam = _cam(serial="1", components=["intensity", "range"])
-    try:
-        frames = [cam.capture(timeout=5.0) for _ in range(2)]
-        st = cam.status()
-    finally:
-        cam.shutdown()
+    frames, st = capture_then_shutdown(_cam(serial="1", components=["intensity", "range"]), 2)
     for f in frames:
         assert f.meta["pixel_formats"] == ["RGBa8", "Coord3D_A32f", "Coord3D_B32f", "Coord3D_C32f"]
         assert f.color.shape == (400, 400, 3) and f.color.dtype == np.uint8
@@ -47,11 +42,7 @@ def test_multipart_range_and_intensity_become_points_and_color():
 
 
 def test_mono_image_as_depth_uses_the_configured_scale():
-    cam = _cam(index=0, pixel_format="Mono8", depth_scale_m=0.002, intrinsics=INTR)
-    try:
-        f = cam.capture(timeout=5.0)
-    finally:
-        cam.shutdown()
+    (f,), _ = capture_then_shutdown(_cam(index=0, pixel_format="Mono8", depth_scale_m=0.002, intrinsics=INTR))
     raw = f.depth / 0.002
     np.testing.assert_allclose(raw, np.round(raw), atol=1e-3)                # whole raw values x scale
     assert raw.max() <= 255 + 1e-3 and f.meta["depth_from"] == "mono"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cam_helpers import started_camera
+from cam_helpers import capture_then_shutdown, started_camera
 
 from cellctl.config import XtionConfig
 from cellctl.drivers import make_camera
@@ -23,12 +23,7 @@ def _cam(**kw):
 
 
 def test_dummy_device_streams_depth_in_metres_and_color():
-    cam = _cam()
-    try:
-        frames = [cam.capture(timeout=2.0) for _ in range(3)]
-        st = cam.status()
-    finally:
-        cam.shutdown()
+    frames, st = capture_then_shutdown(_cam(), 3, timeout=2.0)
     for f in frames:
         assert f.depth.shape == (240, 320) and f.depth.dtype == np.float32
         mm = f.depth * 1000
@@ -46,11 +41,7 @@ def test_dummy_device_streams_depth_in_metres_and_color():
 
 
 def test_intrinsics_from_field_of_view_or_config():
-    cam = _cam(fov_deg=[60.0, 46.0], color=False)
-    try:
-        f = cam.capture(timeout=2.0)
-    finally:
-        cam.shutdown()
+    (f,), _ = capture_then_shutdown(_cam(fov_deg=[60.0, 46.0], color=False), timeout=2.0)
     assert f.color is None
     assert abs(f.intrinsics.fx - 160 / math.tan(math.radians(30))) < 1e-9
     assert abs(f.intrinsics.fy - 120 / math.tan(math.radians(23))) < 1e-9
