@@ -591,6 +591,7 @@ class GenTLCamera(CameraLifecycle):
             raise DeviceFault(f"{self.name}: harvesters is not installed: {e}") from None
         with self._lock:
             self._close()
+            self._state = "unconfigured"     # nothing is open until the device is set up again
             h = Harvester()
             try:
                 h.add_file(str(cti), check_existence=True, check_validity=True)
@@ -620,7 +621,7 @@ class GenTLCamera(CameraLifecycle):
             self._info = {"serial": str(d.serial_number), "model": d.model, "vendor": d.vendor, "device_id": d.id_}
             try:
                 self._setup()
-            except DeviceFault:
+            except Exception:
                 self._close()
                 raise
             self._state = "configured"

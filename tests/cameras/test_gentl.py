@@ -70,6 +70,23 @@ def test_a_plain_intensity_image_is_no_3d_frame():
         cam.shutdown()
 
 
+def test_failed_reconfigure_leaves_the_camera_unconfigured():
+    """configure() again after the device went away (here the config now names a serial the
+    producer does not have) ends unconfigured: status says so and capture is refused as not
+    active, instead of the driver claiming to stream with nothing open."""
+    cam = _cam(index=0, pixel_format="Mono8", intrinsics=INTR)
+    try:
+        cam.capture(timeout=5.0)
+        cam.cfg = cam.cfg.model_copy(update={"serial": "7"})
+        with pytest.raises(DeviceUnavailable, match="no GenTL device"):
+            cam.configure()
+        assert cam.status()["state"] == "unconfigured"
+        with pytest.raises(DeviceFault, match="not active"):
+            cam.capture(timeout=1.0)
+    finally:
+        cam.shutdown()
+
+
 def test_capture_returns_a_fresh_frame_not_a_queued_one():
     import time
 
