@@ -1,9 +1,9 @@
-"""Properties every Han's arm transport must keep (vendor TCP protocol in tests/hans, a PLC over
-Modbus in tests/modbus_robot): checks called by both folders' tests with a probe of their fake.
+"""Properties both Han's arm transports must keep, written once for tests/hans and tests/modbus_robot.
 
-A probe tells what the fake controller saw: ``motions()`` (motions it accepted so far),
-``snapshot()`` / ``assert_unchanged(snapshot)`` (arm state a refused command must not touch) and
-``requested()`` (every tool target T_base (4x4, metres) it was sent).
+The vendor TCP protocol (tests/hans) and a PLC over Modbus (tests/modbus_robot) call these checks
+with a probe of their fake, which tells what the fake controller saw: ``motions()`` (motions it
+accepted so far), ``snapshot()`` / ``assert_unchanged(snapshot)`` (arm state a refused command must
+not touch) and ``requested()`` (every tool target T_base (4x4, metres) it was sent).
 """
 from __future__ import annotations
 
