@@ -995,17 +995,22 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     vp = opt.viewpoint if opt.viewpoint is not None else (0.0, 0.0, 0.0)
     fr, nr = opt.feature_radius_voxels * v, opt.normal_radius_voxels * v
     mf = model_features
-    if mf is None:
-        # kept in memory per model and voxel (the same model located again)
-        mkey = (_points_key(M), round(float(v), 9), round(float(nr), 9), round(float(fr), 9), bool(keep_normals))
-        if mkey not in _MODEL_FEATURES:
-            if len(_MODEL_FEATURES) >= 8:
-                _MODEL_FEATURES.pop(next(iter(_MODEL_FEATURES)))
-            _MODEL_FEATURES[mkey] = prepare_features(M, v, normal_radius=nr, feature_radius=fr,
-                                                     orient="keep" if keep_normals else "auto")
-        mf = _MODEL_FEATURES[mkey]
-    sf = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="auto", viewpoint=vp,
-                          downsample=False)
+    # normals and FPFH are computed point by point (no sums across points), so Open3D may use
+    # both cores here with the same result; nothing else of this call runs yet
+    from cellctl.vision.preprocess import open3d_threads
+
+    with open3d_threads(2 if opt.threads > 1 else 1):
+        if mf is None:
+            # kept in memory per model and voxel (the same model located again)
+            mkey = (_points_key(M), round(float(v), 9), round(float(nr), 9), round(float(fr), 9), bool(keep_normals))
+            if mkey not in _MODEL_FEATURES:
+                if len(_MODEL_FEATURES) >= 8:
+                    _MODEL_FEATURES.pop(next(iter(_MODEL_FEATURES)))
+                _MODEL_FEATURES[mkey] = prepare_features(M, v, normal_radius=nr, feature_radius=fr,
+                                                         orient="keep" if keep_normals else "auto")
+            mf = _MODEL_FEATURES[mkey]
+        sf = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="auto", viewpoint=vp,
+                              downsample=False)
     # a scene sampled all round (many points hidden from the viewpoint) gets a second set of
     # features with the far sides oriented outwards; both sets give hypotheses
     sf_alt = None
