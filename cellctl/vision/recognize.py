@@ -1220,24 +1220,27 @@ def _far_from(model: PreparedModel, scene: PreparedScene, idx: np.ndarray, T: np
 def _break_tie(model: PreparedModel, scene: PreparedScene, done: list, w: int) -> int:
     """Index of the pose kept among one instance's rivals ``done`` ((score, T, check, method)
     each; ``w`` the best scored). Rivals within ``_TIE`` of the best score fit the scene equally
-    well (a flat part turned about its face normal, its features hidden behind it); of those the
-    one accounting for the most scene points that lie off the other pose's surface altogether
-    (farther than one sampling step: a sliver of a hidden feature showing past an edge, not the
-    noise-level differences along the outline) wins, by more than 2 points."""
+    well (a flat part turned about its face normal, its features hidden behind it); each is
+    credited with the scene points it accounts for that lie off the best pose's surface
+    altogether (farther than one sampling step: a sliver of a hidden feature showing past an
+    edge, not the noise-level differences along the outline), net of the converse, as a share of
+    the best pose's explained points; a rival whose score plus that share beats the best score
+    wins when the net count exceeds 2 points."""
     Tw = done[w][1]
     ties = [i for i in range(len(done)) if i != w and done[i][0] >= done[w][0] - _TIE
             and not _same_pose(model, done[i][1], Tw, 0.01, 1.0)]
     if not ties:
         return w
     ew = _explained_fine(model, scene, Tw)
-    best, best_gain = w, 2
+    best, best_s = w, done[w][0]
     for i in ties:
         Ti = done[i][1]
         ei = _explained_fine(model, scene, Ti)
         gain = (_far_from(model, scene, np.setdiff1d(ei, ew, assume_unique=True), Tw)
                 - _far_from(model, scene, np.setdiff1d(ew, ei, assume_unique=True), Ti))
-        if gain > best_gain:
-            best, best_gain = i, gain
+        s = done[i][0] + gain / max(len(ew), 1)
+        if gain > 2 and s > best_s:
+            best, best_s = i, s
     return best
 
 
