@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 import time
 
 import numpy as np
+
+from cellctl.commands import fail
 
 log = logging.getLogger("cellctl.recognize")
 
@@ -33,10 +34,7 @@ def add_arguments(p) -> None:
 
 
 def _fail(args, msg: str, code: int = 2) -> int:
-    print(f"cellctl recognize: {msg}", file=sys.stderr)
-    if args.json:
-        print(json.dumps({"error": msg}))
-    return code
+    return fail("recognize", msg, code, as_json=args.json)
 
 
 def _n_tables(model) -> int:
