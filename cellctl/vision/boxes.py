@@ -1733,6 +1733,58 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     return err, max(0.03, spacing)
 
 
+def _rim_width(view, face_c, n_out, lat, half_w, up, face_h):
+    """Width (m) of the upper rim of one front face seen from above (camera above its upper
+    edge): the frontmost points at the rim's height (within 3 sigma, at least 12 mm) in 6 mm bins
+    sideways, where they lie within 2 cm behind the face plane (the face's top strip and the
+    first samples of its top), followed from the face centre each way up to the first of two
+    bins without them. Both ends must be bounds: within three bins beyond, a top at that height
+    standing in front (a neighbour's) or a lower surface seen behind the face plane (a drop),
+    and nothing higher. None when undecided (camera not above, a run reaching the window of
+    8 cm beyond the face's sides, a higher surface or no depth beyond an end). ``face_c``,
+    ``n_out``, ``lat``, ``up``: camera frame; ``half_w``, ``face_h``: metres."""
+    h_top = float(face_c @ up) + face_h / 2
+    if h_top >= -0.05:
+        return None
+    P, ph = _view_heights(view, up)
+    tol = max(0.012, 3 * _sigma(float(face_c[2])))
+    win = half_w + 0.08
+    # the points beside the face (lateral window), then split by height: at the rim, above, below
+    s_all = P @ lat - float(face_c @ lat)
+    w = np.flatnonzero(np.abs(s_all) < win)
+    s, b, h = s_all[w], float(face_c @ n_out) - P[w] @ n_out, ph[w] - h_top
+    bw = 0.006
+    nb = int(math.ceil(2 * win / bw))
+    k = np.clip(((s + win) / bw).astype(int), 0, nb - 1)
+    at = np.abs(h) < tol
+    # per bin the points at that height on the face's rim (within 2 cm behind its plane) and
+    # in front of it (a neighbour's top); three or more each, so range noise does not make a
+    # surface set back 3 cm look like the rim
+    n_rim = np.bincount(k[at & (b > -0.008) & (b < 0.02)], minlength=nb)
+    n_fwd = np.bincount(k[at & (b < -0.015) & (b > -0.5)], minlength=nb)
+    fwd = n_fwd >= 3
+    rim = (n_rim >= 3) & ~fwd
+    high = np.bincount(k[(h >= tol) & (b > -0.5) & (b < 0.3)], minlength=nb)
+    low = np.bincount(k[(h <= -tol) & (b > 0.03) & (b < 2.5)], minlength=nb)
+    c0 = int((win) / bw)
+    if not rim[c0]:
+        return None
+    ends = []
+    for step in (-1, 1):
+        i = c0
+        while 0 <= i + step < nb and (rim[i + step] > 0 or (0 <= i + 2 * step < nb and rim[i + 2 * step] > 0)):
+            i += step
+        if not (0 <= i + 3 * step < nb):
+            return None                       # the rim runs on past the window
+        beyond = [i + step, i + 2 * step, i + 3 * step]
+        if any(high[j] > 0 for j in beyond):
+            return None                       # a higher surface may hide the rest
+        if not any(fwd[j] or low[j] > 0 for j in beyond):
+            return None                       # no depth there (a dropout): undecided
+        ends.append(i)
+    return (ends[1] - ends[0] + 1) * bw
+
+
 def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
     """Front walls whose face orientation is open: a seamless row of faces of one kind whose
     extent is also a whole number of the other kind's faces is tested against that tiling by
@@ -1916,6 +1968,13 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
                 y_ax = r["f1"]
                 x_ax = np.cross(y_ax, z_ax)
             center = r["center"] - zb * depth_off[tag] / 2
+            # a face with one side measured and the other not: its upper rim, seen from above,
+            # must not be clearly wider than the face (a wider carton whose other side is hidden
+            # by a neighbour in front)
+            if ("s-" in e) != ("s+" in e):
+                rw = _rim_width(view, r["center"], zb, r["f1"], a / 2, up, b)
+                if rw is not None and rw > a + max(0.015, 0.04 * a):
+                    continue
             fit = _front_depth_error(view, r["center"], zb, r["f1"], a / 2, up, depth_off[tag], b)
             if fit is not None and fit[0] > fit[1]:
                 # the top seen behind the face is not a whole number of box depths; when it is

@@ -104,3 +104,21 @@ def test_cartons_of_another_depth_are_refused_by_the_top_seen_behind_them(wrong_
     assert false == 0
     assert found == req
     assert max(yaw) < 2.0
+
+
+@pytest.fixture(scope="module")
+def wider_on_top(synth):
+    # a front view from above the stack: a wrong-size carton of the top layer whose face is wider
+    # than the requested one, one side measured, the other hidden by a carton standing in front
+    return synth.make_scene(np.random.default_rng(427), kind="wrong", view="front")
+
+
+def test_a_wider_face_with_a_hidden_side_is_refused_by_its_upper_rim(wider_on_top):
+    sc = wider_on_top
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    req, found, false, yaw = _match(dets, sc)
+    assert req >= 3
+    # the rim seen from above runs from the measured side to the neighbour's top in front,
+    # wider than the requested face: no box of the requested size is reported there
+    assert false == 0
+    assert found == req
