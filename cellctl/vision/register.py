@@ -970,6 +970,16 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     D = diameter(M)
     v = opt.voxel or D / opt.voxel_divisor
     keep_normals = M.has_normals() if model_has_normals is None else model_has_normals
+    # a scan used as model: the share of it one camera sees and its dense model at the usual fine
+    # voxel (D / 120; a coarser scene spacing makes it coarser, then it is made again) depend on
+    # the model only; with worker threads they are prepared beside the scene's preparation
+    early: dict = {}
+    if not keep_normals and opt.threads > 1:
+        early["view_full"] = _submit(opt.threads, Q.max_view_fraction, M)
+        if fine_model is None and opt.fine_voxel is None:
+            gkey = (_points_key(M), round(float(D / 120.0), 9), False)
+            if gkey not in _FINE_MODELS:
+                early["fine"] = (gkey, _submit(opt.threads, lambda: prepare_fine_model(M, D / 120.0, has_normals=False)))
     # coarse stage: downsample, remove big planes, features
     # the voxelised scene with its planes is kept for the free-space and explained-share
     # checks; the statistical filter runs on what is left once the planes are gone (fewer points)
@@ -1147,8 +1157,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     if opt.coarse in ("ransac", "ransac+fgr") and use_ppf:
         # the whole-scene RANSAC runs (Open3D, no Python lock held) beside the voting; with worker
         # threads the per-cluster runs follow on the same worker while the voting goes on (one
-        # RANSAC at a time: Open3D's random generator is global), each refined as soon as it
-        # exists; they are dropped unused when the whole-scene run confirms a voting pose
+        # RANSAC at a time: Open3D's random generator is global), refined once the voting is
+        # done; they are dropped unused when the whole-scene run confirms a voting pose
         def whole_runs():
             return [coarse_ransac(rf, sf, 1.5 * v, mutual=True, max_iterations=opt.ransac_iterations_with_ppf,
                                   confidence=opt.ransac_confidence, seed=opt.seed + k)
@@ -1170,10 +1180,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                 for j, c in enumerate(cluster_sets()[: opt.clusters_with_ppf]):
                     if ahead["stop"].is_set():
                         break
-                    h = cluster_run(j, c, opt.cluster_iterations_with_ppf)
-                    if not ahead["stop"].is_set():
-                        check(h)
-                    ahead["hyps"].append(h)
+                    ahead["hyps"].append(cluster_run(j, c, opt.cluster_iterations_with_ppf))
                 return ahead["hyps"]
 
             ahead["future"] = _pool().submit(whole_then_clusters)
@@ -1228,7 +1235,9 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             if confirmed:
                 ahead["stop"].set()
             else:
-                hyps.extend(ahead["future"].result())
+                for h in ahead["future"].result():
+                    hyps.append(h)
+                    check(h)
         elif n_clusters > 0 and not confirmed:
             for j, c in enumerate(cluster_sets()[:n_clusters]):
                 h = cluster_run(j, c, opt.cluster_iterations_with_ppf if use_ppf else n_iter // 2)
@@ -1340,7 +1349,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         if fkey not in _FINE_MODELS:
             if len(_FINE_MODELS) >= 8:
                 _FINE_MODELS.pop(next(iter(_FINE_MODELS)))
-            _FINE_MODELS[fkey] = prepare_fine_model(M, vf, has_normals=keep_normals)
+            _FINE_MODELS[fkey] = (early["fine"][1].result() if "fine" in early and early["fine"][0] == fkey
+                                  else prepare_fine_model(M, vf, has_normals=keep_normals))
         fine_model = _FINE_MODELS[fkey]
     Mf = fine_model
     mf_pts, mf_nrm = points_of(Mf), np.asarray(Mf.normals)
@@ -1352,7 +1362,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     if not keep_normals and len(crop.points) >= 10 and opt.final_spacing > 0:
         final_model = _submit(nth, _final_model, M, mf_pts, mf_nrm, len(crop.points) > 8000, opt)
     if not keep_normals:
-        view_full = _submit(nth, Q.max_view_fraction, M)
+        view_full = early.get("view_full") or _submit(nth, Q.max_view_fraction, M)
 
     # thinning keeps real scan points (no voxel centroids, so no smoothing bias); the first two
     # ICP levels use a sparser subset
