@@ -121,3 +121,21 @@ def test_flange_seen_from_its_flat_side_is_not_kept_upside_down(tmp_path):
     assert res.info["revolution_search"]["flipped"]
     assert res.quality["free_space_violation"] < 0.05
     assert res.quality["confidence"] >= 0.35
+
+
+def test_worker_threads_do_not_change_the_pose(tmp_path):
+    # the cluster RANSAC runs beside the voting, the early refinements and Open3D's two-thread
+    # normals / FPFH must give the same pose, bit for bit, as everything in the calling thread
+    import numpy as np
+
+    from cellctl.vision.register import LocateOptions, locate
+
+    mesh = Mo.l_bracket()
+    tpl = Mo.template_from_mesh(mesh, seed=0)
+    sc = Mo.synthetic_scene(mesh, seed=5001, template=tpl, noise_sigma=0.0005, outlier_fraction=0.01)
+    runs = [locate(tpl.to_o3d(), sc.points, options=LocateOptions(threads=n)) for n in (1, 2)]
+    assert runs[0].timings["confirmed"] == 0.0          # the cluster runs were made
+    assert np.array_equal(runs[0].T_scene_model, runs[1].T_scene_model)
+    assert runs[0].quality == runs[1].quality
+    ang, dist = pose_error(runs[1].T_scene_model, sc.T_camera_model)
+    assert ang < 2.0 and dist < 0.01 * tpl.diameter, (ang, dist)
