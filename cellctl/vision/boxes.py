@@ -1735,10 +1735,10 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
 
 def _rim_width(view, face_c, n_out, lat, half_w, up, face_h):
     """Width (m) of the upper rim of one front face seen from above (camera above its upper
-    edge): the frontmost points at the rim's height (within 3 sigma, at least 12 mm) in 6 mm bins
-    sideways, where they lie within 2 cm behind the face plane (the face's top strip and the
-    first samples of its top), followed from the face centre each way up to the first of two
-    bins without them. Both ends must be bounds: within three bins beyond, a top at that height
+    edge): the 6 mm bins sideways holding three or more points at the rim's height (within
+    3 sigma, at least 12 mm) within 2 cm behind the face plane (the face's top strip and the
+    first samples of its top) and fewer than three in front of it, followed from the face
+    centre each way up to the first of two bins without them. Both ends must be bounds: within three bins beyond, a top at that height
     standing in front (a neighbour's) or a lower surface seen behind the face plane (a drop),
     and nothing higher. None when undecided (camera not above, a run reaching the window of
     8 cm beyond the face's sides, a higher surface or no depth beyond an end). ``face_c``,
