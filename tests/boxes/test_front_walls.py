@@ -31,6 +31,12 @@ def _match(dets, scene):
     return len(required), found, false, yaw
 
 
+def _detect(sc):
+    """Detections on a synthetic front scene (the benchmark's call) and their _match figures."""
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    return dets, _match(dets, sc)
+
+
 @pytest.fixture(scope="module")
 def wrong_top(synth):
     # a front view of a stack whose top layer holds cartons of other sizes (same face height)
@@ -39,8 +45,7 @@ def wrong_top(synth):
 
 def test_boxes_below_wrong_size_cartons_are_found_and_the_wrong_ones_refused(wrong_top):
     sc = wrong_top
-    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
-    req, found, false, yaw = _match(dets, sc)
+    dets, (req, found, false, yaw) = _detect(sc)
     assert req >= 3
     # the row below a wrong-size face is not refused with it; the wrong-size cartons (their top,
     # seen behind the face, is no whole number of box depths) are not reported
@@ -57,8 +62,7 @@ def interlocked_wall(synth):
 
 def test_wall_row_orientation_from_the_depth_profile(interlocked_wall):
     sc = interlocked_wall
-    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
-    req, found, false, yaw = _match(dets, sc)
+    dets, (req, found, false, yaw) = _detect(sc)
     assert req >= 6
     assert found == req and false == 0
     # every face in its true orientation (a row of the other face kind gives 90 deg errors)
@@ -77,8 +81,7 @@ def flipped_row(synth):
 
 def test_a_row_tiled_again_with_the_other_face_keeps_no_face_of_the_first_tiling(flipped_row):
     sc = flipped_row
-    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
-    req, found, false, yaw = _match(dets, sc)
+    dets, (req, found, false, yaw) = _detect(sc)
     assert req >= 3
     # the first tiling's face in the row of the refused one (a bottom box read through its
     # width face, 15 cm off) is dropped with the row; the re-tiling's faces are the true ones
@@ -96,8 +99,7 @@ def wrong_depth_top(synth):
 
 def test_cartons_of_another_depth_are_refused_by_the_top_seen_behind_them(wrong_depth_top):
     sc = wrong_depth_top
-    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
-    req, found, false, yaw = _match(dets, sc)
+    dets, (req, found, false, yaw) = _detect(sc)
     assert req >= 3
     # their top, seen behind the upper edge, ends at the carton's own depth: the flying pixels
     # past its far edge (on the rays, sinking below the top) do not lengthen it
@@ -115,8 +117,7 @@ def wider_on_top(synth):
 
 def test_a_wider_face_with_a_hidden_side_is_refused_by_its_upper_rim(wider_on_top):
     sc = wider_on_top
-    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
-    req, found, false, yaw = _match(dets, sc)
+    dets, (req, found, false, yaw) = _detect(sc)
     assert req >= 3
     # the rim seen from above runs from the measured side to the neighbour's top in front,
     # wider than the requested face: no box of the requested size is reported there
