@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -789,6 +790,7 @@ def _revolution_centre(points, axis) -> np.ndarray:
 
 _FINE_MODELS: dict = {}
 _RESOLUTIONS: dict = {}
+_RESOLUTION_LOCK = threading.Lock()
 _MODEL_FEATURES: dict = {}
 
 
@@ -804,11 +806,13 @@ def _model_resolution(pcd) -> float:
     from cellctl.vision.preprocess import resolution
 
     key = _points_key(pcd)
-    if key not in _RESOLUTIONS:
-        if len(_RESOLUTIONS) >= 32:
-            _RESOLUTIONS.pop(next(iter(_RESOLUTIONS)))
-        _RESOLUTIONS[key] = resolution(pcd)
-    return _RESOLUTIONS[key]
+    with _RESOLUTION_LOCK:
+        # one computation per point set even when two worker threads ask at once
+        if key not in _RESOLUTIONS:
+            if len(_RESOLUTIONS) >= 32:
+                _RESOLUTIONS.pop(next(iter(_RESOLUTIONS)))
+            _RESOLUTIONS[key] = resolution(pcd)
+        return _RESOLUTIONS[key]
 
 
 def _near_surface(cloud, model_pts, T_model_cloud, distance: float):
@@ -853,10 +857,9 @@ def prepare_fine_model(model, fine_voxel: float, *, has_normals: bool):
     """The dense model used by the final ICP: thinned to ``fine_voxel`` (metres) with normals
     (the model's own when ``has_normals``, else estimated, unoriented)."""
     from cellctl.vision.features import uniform_keypoints
-    from cellctl.vision.preprocess import resolution
 
     M = as_pcd(model)
-    res = resolution(M)
+    res = _model_resolution(M)
     if res < 0.7 * fine_voxel:
         M = M.select_by_index(uniform_keypoints(M, fine_voxel).tolist())
         res = fine_voxel
@@ -917,17 +920,43 @@ def _locate(model, scene, *, model_has_normals, model_features, fine_model, opti
 
 def _locate_with_retry(model, scene, *, model_has_normals, model_features, fine_model, options,
                        model_view_features) -> LocateResult:
-    """``locate_once``, repeated at the finer voxel when the confidence stays low (see ``locate``)."""
+    """``locate_once``, repeated at the finer voxel when the confidence stays low (see ``locate``).
+    A scan used as model whose two whole-scene RANSAC runs at the usual voxel disagree (a small
+    overlap; the usual voxel then rarely gives a confident pose) is searched at the finer voxel
+    first: that result is kept when its own two runs agree and its confidence reaches
+    ``retry_below``; otherwise the usual search runs and the more confident result is kept, as
+    for any other retry."""
     from dataclasses import replace
 
+    import time
+
     opt = options
-    first = locate_once(model, scene, model_has_normals=model_has_normals, model_features=model_features,
-                        fine_model=fine_model, options=opt, model_view_features=model_view_features)
+    M = as_pcd(model)
+    scan = not (M.has_normals() if model_has_normals is None else model_has_normals)
+    can_retry = bool(opt.retry_divisor and opt.voxel is None and opt.retry_divisor != opt.voxel_divisor)
+    kw = dict(model_has_normals=model_has_normals, fine_model=fine_model)
+    finer = None
+    t_look = 0.0
+    if scan and can_retry and opt.confirm_fitness > 0:
+        t0 = time.perf_counter()
+        first = locate_once(M, scene, model_features=model_features, options=opt,
+                            model_view_features=model_view_features, confirmed_only=True, **kw)
+        t_look = time.perf_counter() - t0
+        if first is None:
+            finer = locate_once(M, scene, options=replace(opt, voxel_divisor=opt.retry_divisor), **kw)
+            finer.info["retried"] = True
+            finer.timings["first_look"] = t_look
+            finer.timings["total"] += t_look
+            if finer.timings.get("confirmed") and finer.quality["confidence"] >= opt.retry_below:
+                return finer
+            first = locate_once(M, scene, model_features=model_features, options=opt,
+                                model_view_features=model_view_features, **kw)
+    else:
+        first = locate_once(M, scene, model_features=model_features, options=opt,
+                            model_view_features=model_view_features, **kw)
     first.info["retried"] = False
-    if (opt.retry_divisor and opt.voxel is None and first.quality["confidence"] < opt.retry_below
-            and opt.retry_divisor != opt.voxel_divisor):
-        second = locate_once(model, scene, model_has_normals=model_has_normals, fine_model=fine_model,
-                             options=replace(opt, voxel_divisor=opt.retry_divisor))
+    if can_retry and first.quality["confidence"] < opt.retry_below:
+        second = finer or locate_once(M, scene, options=replace(opt, voxel_divisor=opt.retry_divisor), **kw)
         second.info["retried"] = True
         second.timings["first_attempt"] = first.timings["total"]
         second.timings["total"] += first.timings["total"]
@@ -935,15 +964,20 @@ def _locate_with_retry(model, scene, *, model_has_normals, model_features, fine_
             return second
         first.info["retried"] = True
         first.timings["total"] = second.timings["total"]
+    elif finer is not None:
+        first.timings["total"] += finer.timings["total"]
     return first
 
 
 def locate_once(model, scene, *, model_has_normals: bool | None = None, model_features: Features | None = None,
                 fine_model=None, options: LocateOptions | None = None,
-                model_view_features: Features | None = None) -> LocateResult:
+                model_view_features: Features | None = None,
+                confirmed_only: bool = False) -> LocateResult | None:
     """Find the rigid pose of ``model`` (PointCloud / N x 3, metres; a template from
     vision.models or a scan) in ``scene`` (PointCloud / N x 3, metres). The model may be a small
-    part of a cluttered scene, in any pose.
+    part of a cluttered scene, in any pose. ``confirmed_only``: for a scan used as model, return
+    None as soon as its two whole-scene RANSAC runs disagree (no confirmation; see
+    ``_locate_with_retry``).
 
     Steps: coarse voxel from the model diameter; the scene's large planes (wider than 1.5 model
     diameters: tables, floors, walls) removed for matching; normals + FPFH; several seeded RANSAC
@@ -1217,6 +1251,13 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                         and _mean_displacement(m_sample, hyps[0].T, hyps[1].T) <= 1.5 * v):
                     confirmed = True
                     break
+            if not confirmed and confirmed_only and not keep_normals:
+                # the dense model prepared meanwhile serves the finer search that follows
+                if "fine" in early and early["fine"][0] not in _FINE_MODELS:
+                    if len(_FINE_MODELS) >= 8:
+                        _FINE_MODELS.pop(next(iter(_FINE_MODELS)))
+                    _FINE_MODELS[early["fine"][0]] = early["fine"][1].result()
+                return None
             if not confirmed:
                 for h in hyps:
                     check(h)

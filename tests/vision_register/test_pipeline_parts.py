@@ -147,3 +147,26 @@ def test_ransac_and_fgr_align_bunny_scans_with_features():
     assert ang < 2.0 and dist < 0.005
     g = R.coarse_fgr(fa, fb, 1.5 * v)
     assert np.all(np.isfinite(g.T))
+
+
+def test_small_overlap_scan_pair_goes_to_the_finer_search(shared_bunny):
+    """bun090 -> bun000 (about a third of each scan overlaps): the usual voxel's two RANSAC runs
+    disagree, the finer search is made and its pose is within 1 deg / 1 mm of the Stanford
+    alignment; one and two worker threads give the same pose bit for bit."""
+    from cellctl.vision import io
+
+    # bun090 -> bun000 (Stanford bun.conf, same convention as T_BUN0_BUN4)
+    G = np.array([[-0.003101617, 0.000374929, 0.999995120, 0.000022076],
+                  [-0.001326438, 0.999999048, -0.000379044, -0.000033461],
+                  [-0.999994310, -0.001327608, -0.003101117, -0.000072088], [0, 0, 0, 1.0]])
+    m = io.read_cloud(shared_bunny / "bun090.ply").points
+    s = io.read_cloud(shared_bunny / "bun000.ply").points
+    with pp.open3d_threads(1):
+        assert R.locate_once(m, s, confirmed_only=True) is None
+    runs = [R.locate(m, s, options=R.LocateOptions(threads=n)) for n in (2, 1)]
+    r = runs[0]
+    ang, dist = pose_error(r.T_scene_model, G)
+    assert ang < 1.0 and dist < 1e-3, (ang, dist)
+    assert r.info["retried"] and r.info["voxel"] < r.info["diameter"] / 30
+    assert r.quality["confidence"] >= R.LocateOptions().retry_below
+    assert np.array_equal(r.T_scene_model, runs[1].T_scene_model)
