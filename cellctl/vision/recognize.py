@@ -102,7 +102,6 @@ class PreparedModel:
         signed = self.oriented if signed is None else bool(signed)
         ppf.prepare_votes(self.ppf_table(signed=signed))
         _icp_source(self)
-        _icp_source(self, coarse=True)
         _dense_target(self)
         _dense_tree(self)
         _model_axes(self)
@@ -554,17 +553,12 @@ def _hypotheses_shot(model: PreparedModel, scene: PreparedScene, params: Recogni
     return [(R, t, s, "shot") for R, t, s in groups]
 
 
-def _icp_source(model: PreparedModel, coarse: bool = False):
-    """The model's sampled points as an Open3D cloud, the source of the hypothesis ICP (built
-    once, shared by the ICP threads); ``coarse``: every second of them, for the coarse stage
-    (half the cost of its ~60 calls per CAD bin; the fine stage and the final ICP of the
-    accepted instances use every point)."""
-    key = "icp_src_coarse" if coarse else "icp_src"
-    src = model._cache.get(key)
+def _icp_source(model: PreparedModel):
+    """The model's sampled points as an Open3D cloud (built once, shared by the ICP threads)."""
+    src = model._cache.get("icp_src")
     if src is None:
         o3d = _o3d()
-        P = model.points[::2] if coarse else model.points
-        src = model._cache[key] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+        src = model._cache["icp_src"] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
     return src
 
 
@@ -586,12 +580,11 @@ def _icp_target(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
 
 def _icp_stage(model: PreparedModel, tgt, T: np.ndarray, stage: int):
     """One stage of the hypothesis ICP (point-to-plane, Tukey kernel): (T, fitness), fitness the
-    share of the ICP source points (every second model point in the coarse stage 0) with a
-    target point within the stage's distance."""
+    share of the model points with a target point within the stage's distance."""
     reg = _o3d().pipelines.registration
     dist, it = _ICP_STAGES[stage]
     est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=model.step))
-    res = reg.registration_icp(_icp_source(model, coarse=stage == 0), tgt, dist * model.step, T, est,
+    res = reg.registration_icp(_icp_source(model), tgt, dist * model.step, T, est,
                                reg.ICPConvergenceCriteria(max_iteration=it))
     return np.asarray(res.transformation), float(res.fitness)
 
@@ -702,15 +695,8 @@ def _dense_target(model: PreparedModel):
 
 def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
     """Final point-to-plane ICP of the fine scene around the instance onto the dense model's
-    surface facing the camera (the model's normals are known, so no scene normals are estimated),
-    twice: the second pass takes the scene points and camera-facing faces again at the refined
-    pose, so the result depends less on where the hypothesis ICP left the pose; returns
-    T_scene_model."""
-    return _refine_fine_pass(model, scene, _refine_fine_pass(model, scene, T))
-
-
-def _refine_fine_pass(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
-    """One pass of ``_refine_fine`` from ``T``."""
+    surface facing the camera (the model's normals are known, so no scene normals are estimated);
+    returns T_scene_model."""
     o3d = _o3d()
     c = T[:3, :3] @ model.centre + T[:3, 3]
     near = scene.fine_tree.query_ball_point(c, r=0.6 * model.diameter + 2 * model.step)
@@ -1008,7 +994,6 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     limit = max_instances if max_instances is not None else params.max_instances
     sel = _Selection(model, scene, params, limit)
     _icp_source(model)
-    _icp_source(model, coarse=True)
     _dense_target(model)
     _dense_tree(model)
     pool: list[_Candidate] = []
