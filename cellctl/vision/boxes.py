@@ -1785,6 +1785,59 @@ def _rim_width(view, face_c, n_out, lat, half_w, up, face_h):
     return (ends[1] - ends[0] + 1) * bw
 
 
+def _side_run(view, face_c, n_out, lat, half_w, face_h, up, side, reach):
+    """Width (m) of the strip of the face's own plane that runs on past one unmeasured side of a
+    front face (``side`` -1 / +1 along ``lat``) before the wall ends: per 6 mm bin sideways (the
+    pixels' rays cut with the face plane, middle 60 % of the face's height) a bin is on the
+    plane with three or more returns within max(8 mm, 3 sigma) of it; the run is followed from
+    the side outwards up to the first of two bins off it. The end must be a drop: in the three
+    bins beyond, no return in front of the plane and in two or more of them most pixels see
+    3 cm or more behind it or nothing. None when undecided or when the run reaches ``reach``
+    (m) past the side (room for another face). ``face_c``, ``n_out``, ``lat``, ``up``: camera
+    frame (unit vectors); ``half_w``, ``face_h``: metres."""
+    bw = 0.006
+    corners = np.array([face_c + lat * side * (half_w + dl) + up * dh
+                        for dl in (-0.02, reach + 4 * bw) for dh in (-0.3 * face_h, 0.3 * face_h)])
+    if np.any(corners[:, 2] <= 0):
+        return None
+    uu = view.fx * corners[:, 0] / corners[:, 2] + view.cx
+    vv = view.fy * corners[:, 1] / corners[:, 2] + view.cy
+    u0, u1 = int(max(0, np.floor(uu.min()))), int(min(view.w, np.ceil(uu.max()) + 1))
+    v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
+    if u1 - u0 < 3 or v1 - v0 < 3:
+        return None
+    rx = np.broadcast_to(view.rx[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
+    ry = np.broadcast_to(view.ry[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
+    z = view.zm[v0:v1, u0:u1].ravel()
+    nz = float(n_out @ face_c)
+    den = n_out[0] * rx + n_out[1] * ry + n_out[2]
+    ok = np.abs(den) > 1e-6
+    zp = np.where(ok, nz / np.where(ok, den, 1.0), 0.0)          # depth where the ray meets the plane
+    X = np.stack([rx * zp, ry * zp, zp], axis=1) - face_c
+    h = X @ up
+    d = side * (X @ lat) - half_w
+    sel = ok & (zp > 0) & (np.abs(h) < 0.3 * face_h) & (d >= 0) & (d < reach + 3 * bw)
+    d, z, zp = d[sel], z[sel], zp[sel]
+    b = z - zp
+    tol = max(0.008, 3 * _sigma(float(face_c[2])))
+    nb = int(math.ceil((reach + 3 * bw) / bw))
+    k = np.clip((d / bw).astype(int), 0, nb - 1)
+    valid = z > 0
+    on = np.bincount(k[valid & (np.abs(b) < tol)], minlength=nb) >= 3
+    free = np.bincount(k[~valid | (b > 0.03)], minlength=nb)
+    tot = np.bincount(k, minlength=nb)
+    front = np.bincount(k[valid & (b < -tol)], minlength=nb)
+    i = 0
+    while i < nb and (on[i] or (i + 1 < nb and on[i + 1])):
+        i += 1
+    if i * bw >= reach or i + 3 > nb:
+        return None
+    beyond = range(i, i + 3)
+    if any(front[j] > 0 for j in beyond) or sum(tot[j] > 0 and free[j] > 0.5 * tot[j] for j in beyond) < 2:
+        return None
+    return i * bw
+
+
 def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
     """Front walls whose face orientation is open: a seamless row of faces of one kind whose
     extent is also a whole number of the other kind's faces is tested against that tiling by
@@ -1870,6 +1923,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     rel = pts - o_pt
     s, t = rel @ e1, rel @ e2
     both = kind == "front" and len(_enum_faces(faces)) == 2
+    faces_all = faces
     flip = {}
     if both:
         tag = _front_orientation(view, pts, n, ly.c, up, e1, s, depth_off)
@@ -1975,6 +2029,17 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
                 rw = _rim_width(view, r["center"], zb, r["f1"], a / 2, up, b)
                 if rw is not None and rw > a + max(0.015, 0.04 * a):
                     continue
+            # a side not measured: the face's plane must not run on past it by a strip of up to
+            # 30 % of the face's width (and too narrow for another face) before the wall ends: a
+            # wider carton. A longer strip may be part of a neighbour whose seam is hidden.
+            reach = min(min(f[0] for _, f in _enum_faces(faces_all)) - 0.03, 0.3 * a)
+            wide = False
+            for key, sd in (("s-", -1), ("s+", 1)):
+                if key not in e and reach > max(0.02, 0.06 * a):
+                    run = _side_run(view, r["center"], zb, r["f1"], a / 2, b, up, sd, reach)
+                    wide = wide or (run is not None and run > max(0.02, 0.06 * a))
+            if wide:
+                continue
             fit = _front_depth_error(view, r["center"], zb, r["f1"], a / 2, up, depth_off[tag], b)
             if fit is not None and fit[0] > fit[1]:
                 # the top seen behind the face is not a whole number of box depths; when it is

@@ -123,3 +123,20 @@ def test_a_wider_face_with_a_hidden_side_is_refused_by_its_upper_rim(wider_on_to
     # wider than the requested face: no box of the requested size is reported there
     assert false == 0
     assert found == req
+
+
+@pytest.fixture(scope="module")
+def wider_row_end(synth):
+    # a front view of a stack whose top layer holds cartons 1.25 x as wide as requested, their
+    # free sides beyond the edge search of a requested face
+    return synth.make_scene(np.random.default_rng(415), kind="wrong", view="front")
+
+
+def test_a_face_whose_plane_runs_on_past_an_unmeasured_side_is_refused(wider_row_end):
+    sc = wider_row_end
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req >= 3
+    # the wall runs on 8 cm past the face's unmeasured side, then drops: a wider carton, no
+    # requested face; the requested cartons below are all found
+    assert false == 0
+    assert found == req
