@@ -1923,7 +1923,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     rel = pts - o_pt
     s, t = rel @ e1, rel @ e2
     both = kind == "front" and len(_enum_faces(faces)) == 2
-    faces_all = faces
+    min_face_w = min(f[0] for _, f in _enum_faces(faces))     # of every face option, before any is ruled out
     flip = {}
     if both:
         tag = _front_orientation(view, pts, n, ly.c, up, e1, s, depth_off)
@@ -2032,7 +2032,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             # a side not measured: the face's plane must not run on past it by a strip of up to
             # 30 % of the face's width (and too narrow for another face) before the wall ends: a
             # wider carton. A longer strip may be part of a neighbour whose seam is hidden.
-            reach = min(min(f[0] for _, f in _enum_faces(faces_all)) - 0.03, 0.3 * a)
+            reach = min(min_face_w - 0.03, 0.3 * a)
             wide = False
             for key, sd in (("s-", -1), ("s+", 1)):
                 if key not in e and reach > max(0.02, 0.06 * a):

@@ -643,6 +643,13 @@ def _dense_tree(model: PreparedModel) -> cKDTree:
     return t
 
 
+def _facing(points: np.ndarray, normals: np.ndarray, T: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
+    """Which model points (model frame, with their normals) face a camera at ``viewpoint`` (scene
+    frame, metres) when the model is placed at pose ``T``."""
+    eye = T[:3, :3].T @ (viewpoint - T[:3, 3])
+    return np.einsum("ij,ij->i", normals, eye - points) > 0.0
+
+
 def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float, T: np.ndarray):
     """Scene points (all_points indices) the placed model (``P`` = dense model at pose ``T``)
     explains, the unexplained ring around it, and which ring points continue the explained
@@ -663,8 +670,7 @@ def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float,
         # the camera sees only model faces turned towards it: a scene point within ``thr`` of
         # the model's back faces only (the floor beside or under the face a part rests on) is
         # not the model's surface, neither explained nor in the ring
-        eye = T[:3, :3].T @ (scene.viewpoint - T[:3, 3])
-        front = np.einsum("ij,ij->i", model.dense_normals, eye - model.dense) > 0.0
+        front = _facing(model.dense, model.dense_normals, T, scene.viewpoint)
         back = np.flatnonzero(close)[~front[jm[close]]]
         if len(back):
             _, jk = _dense_tree(model).query(q[near][back], k=8, distance_upper_bound=thr)
@@ -713,8 +719,7 @@ def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> n
     mp, mn = _dense_target(model)
     if scene.viewpoint is not None:
         # back faces cannot be seen: scene points must not be pulled onto them
-        eye = T[:3, :3].T @ (scene.viewpoint - T[:3, 3])
-        front = np.einsum("ij,ij->i", mn, eye - mp) > 0
+        front = _facing(mp, mn, T, scene.viewpoint)
         if front.sum() >= 20:
             mp, mn = mp[front], mn[front]
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mp))
@@ -1201,8 +1206,7 @@ def _explained_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -
                                      distance_upper_bound=0.5 * model.step)
     ok = jk < len(model.dense)
     if scene.viewpoint is not None:
-        eye = T[:3, :3].T @ (scene.viewpoint - T[:3, 3])
-        front = np.einsum("ij,ij->i", model.dense_normals, eye - model.dense) > 0.0
+        front = _facing(model.dense, model.dense_normals, T, scene.viewpoint)
         ok &= front[np.where(ok, jk, 0)]
     return cand[ok.any(1)]
 

@@ -388,6 +388,16 @@ def cluster_pose_votes(R, t, votes, centre, *, distance: float, angle_deg: float
     return out
 
 
+def _cached(cache: dict, key, make, limit: int = 8):
+    """``cache[key]``, made by ``make()`` on first use; the oldest entry goes when ``limit`` are held."""
+    if key not in cache:
+        value = make()
+        if len(cache) >= limit:
+            cache.pop(next(iter(cache)))
+        cache[key] = value
+    return cache[key]
+
+
 _PPF_TABLES: dict = {}
 
 
@@ -401,12 +411,12 @@ def ppf_table(model, voxel: float) -> PPFTable:
     M = as_pcd(model)
     P = points_of(M)
     key = (hashlib.sha1(np.ascontiguousarray(P).tobytes()).hexdigest(), round(float(voxel), 9))
-    if key not in _PPF_TABLES:
+
+    def make():
         sel = uniform_keypoints(P, voxel)
-        if len(_PPF_TABLES) >= 8:
-            _PPF_TABLES.pop(next(iter(_PPF_TABLES)))
-        _PPF_TABLES[key] = build_ppf_table(P[sel], np.asarray(M.normals)[sel], dist_step=voxel)
-    return _PPF_TABLES[key]
+        return build_ppf_table(P[sel], np.asarray(M.normals)[sel], dist_step=voxel)
+
+    return _cached(_PPF_TABLES, key, make)
 
 
 def coarse_ppf(model, scene: Features, voxel: float, diameter: float, *, top_k: int = 8,
@@ -808,11 +818,7 @@ def _model_resolution(pcd) -> float:
     key = _points_key(pcd)
     with _RESOLUTION_LOCK:
         # one computation per point set even when two worker threads ask at once
-        if key not in _RESOLUTIONS:
-            if len(_RESOLUTIONS) >= 32:
-                _RESOLUTIONS.pop(next(iter(_RESOLUTIONS)))
-            _RESOLUTIONS[key] = resolution(pcd)
-        return _RESOLUTIONS[key]
+        return _cached(_RESOLUTIONS, key, lambda: resolution(pcd), limit=32)
 
 
 def _near_surface(cloud, model_pts, T_model_cloud, distance: float):
@@ -1047,12 +1053,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         if mf is None:
             # kept in memory per model and voxel (the same model located again)
             mkey = (_points_key(M), round(float(v), 9), round(float(nr), 9), round(float(fr), 9), bool(keep_normals))
-            if mkey not in _MODEL_FEATURES:
-                if len(_MODEL_FEATURES) >= 8:
-                    _MODEL_FEATURES.pop(next(iter(_MODEL_FEATURES)))
-                _MODEL_FEATURES[mkey] = prepare_features(M, v, normal_radius=nr, feature_radius=fr,
-                                                         orient="keep" if keep_normals else "auto")
-            mf = _MODEL_FEATURES[mkey]
+            mf = _cached(_MODEL_FEATURES, mkey, lambda: prepare_features(
+                M, v, normal_radius=nr, feature_radius=fr, orient="keep" if keep_normals else "auto"))
         sf = prepare_features(Sd, v, normal_radius=nr, feature_radius=fr, orient="auto", viewpoint=vp,
                               downsample=False)
     # a scene sampled all round (many points hidden from the viewpoint) gets a second set of
@@ -1199,7 +1201,6 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                     for k in range(opt.hypotheses_with_ppf)]
 
         if nth > 1 and sf_alt is None and opt.clusters_with_ppf > 0:
-            import threading
             from concurrent.futures import Future
 
             whole = Future()
@@ -1253,10 +1254,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                     break
             if not confirmed and confirmed_only and not keep_normals:
                 # the dense model prepared meanwhile serves the finer search that follows
-                if "fine" in early and early["fine"][0] not in _FINE_MODELS:
-                    if len(_FINE_MODELS) >= 8:
-                        _FINE_MODELS.pop(next(iter(_FINE_MODELS)))
-                    _FINE_MODELS[early["fine"][0]] = early["fine"][1].result()
+                if "fine" in early:
+                    _cached(_FINE_MODELS, early["fine"][0], early["fine"][1].result)
                 return None
             if not confirmed:
                 for h in hyps:
@@ -1387,12 +1386,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     if fine_model is None:
         # kept in memory per model and fine voxel (the same model located again, or the retry)
         fkey = (_points_key(M), round(float(vf), 9), bool(keep_normals))
-        if fkey not in _FINE_MODELS:
-            if len(_FINE_MODELS) >= 8:
-                _FINE_MODELS.pop(next(iter(_FINE_MODELS)))
-            _FINE_MODELS[fkey] = (early["fine"][1].result() if "fine" in early and early["fine"][0] == fkey
-                                  else prepare_fine_model(M, vf, has_normals=keep_normals))
-        fine_model = _FINE_MODELS[fkey]
+        fine_model = _cached(_FINE_MODELS, fkey, early["fine"][1].result if "fine" in early and early["fine"][0] == fkey
+                             else lambda: prepare_fine_model(M, vf, has_normals=keep_normals))
     Mf = fine_model
     mf_pts, mf_nrm = points_of(Mf), np.asarray(Mf.normals)
     from cellctl.vision.features import uniform_keypoints
@@ -1561,8 +1556,11 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                 return Tt @ T_fm
 
             offs = np.arange(-span, span + 0.5 * step, step)
-            fit = _map(nth, lambda s_: round(inlier_frac(slid(s_), c_pts) + model_support(slid(s_))
-                                             - violation_frac(slid(s_)), 4), offs)
+            def slid_fit(s_):
+                T_ = slid(s_)
+                return round(inlier_frac(T_, c_pts) + model_support(T_) - violation_frac(T_), 4)
+
+            fit = _map(nth, slid_fit, offs)
             T_fm = slid(offs[int(np.argmax(fit))])
             for dist_f in (1.5 * v, 0.5 * v):
                 T_fm = refine_icp(crop_c, facing_target(T_fm), T_fm, dist_f, method=opt.icp_method,
