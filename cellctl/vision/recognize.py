@@ -1007,9 +1007,11 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     tried = _Marks()               # candidates given the fine ICP as rivals
     search = scene
     hyps = None                    # the previous round's hypotheses while its search set is unchanged
+    memo: dict = {}                # their ICP results (per hypothesis), valid while ``hyps`` is
     for rnd in range(max(1, params.rounds)):
         if hyps is None:
             hyps = []
+            memo = {}
             for m in params.methods:
                 th = time.perf_counter()
                 h = gen[m](model, search, params)
@@ -1017,7 +1019,7 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
                 hyps.extend(h)
         tv = time.perf_counter()
         todo = []
-        for R, t, _, method in hyps:
+        for key, (R, t, _, method) in enumerate(hyps):
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R, t
             c = R @ model.centre + t
@@ -1025,9 +1027,9 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
                 continue   # an instance accepted in an earlier round
             if rnd and _near_any(model, T, seen, 0.05, 5.0):
                 continue   # refined and verified in an earlier round already
-            todo.append((T, method))
+            todo.append((T, method, key))
         target = search if len(search.points) >= 10 else scene
-        for T, chk, method in _refine_hypotheses(model, scene, target, todo, params, seen):
+        for T, chk, method in _refine_hypotheses(model, scene, target, todo, params, seen, memo):
             if chk.base() >= params.min_score:
                 pool.append(_Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
         log.info("round %d: verified %d hypotheses in %.0f ms", rnd, len(hyps), 1000 * (time.perf_counter() - tv))
@@ -1072,11 +1074,14 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
 
 
 def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: PreparedScene, todo: list,
-                       params: RecognitionParams, seen: list) -> list:
-    """ICP and verification of the hypotheses ``todo`` ((T, method) each), on ``params.workers``
-    threads; returns (T, check, method) of those verified, in the order of ``todo``, and appends
-    every refined pose to ``seen``. A hypothesis that puts fewer than 15% of the model points
-    within 1.5 sampling steps of the scene is not refined.
+                       params: RecognitionParams, seen: list, memo: dict | None = None) -> list:
+    """ICP and verification of the hypotheses ``todo`` ((T, method, key) each), on
+    ``params.workers`` threads; returns (T, check, method) of those verified, in the order of
+    ``todo``, and appends every refined pose to ``seen``. A hypothesis that puts fewer than 15%
+    of the model points within 1.5 sampling steps of the scene is not refined. ``memo`` holds
+    the ICP stages' results per ``key`` (the same hypothesis, target and scene give the same
+    results: a round that reuses the previous round's hypotheses on the same search set takes
+    them from there instead of running them again).
 
     After the coarse ICP stage a hypothesis is dropped when it is hopeless or a repeat: fewer
     than ``0.5 * min_score * view_fraction`` of the model points have a search point within the
@@ -1088,9 +1093,19 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
         d, _ = scene.all_tree.query(model.points @ T[:3, :3].T + T[:3, 3], k=1, distance_upper_bound=1.5 * model.step)
         return np.mean(d < np.inf) >= 0.15
 
+    memo = {} if memo is None else memo
+
+    def cached(stage, fn):
+        def run(h):
+            k = (stage, h[-1])
+            if k not in memo:
+                memo[k] = fn(h)
+            return memo[k]
+        return run
+
     if not params.icp:
-        out = _map(lambda h: (h[0], _verify(model, scene, h[0], min_base=params.min_score), h[1])
-                   if on_scene(h[0]) else None, todo, params.workers)
+        out = _map(cached("verify", lambda h: (h[0], _verify(model, scene, h[0], min_base=params.min_score), h[1])
+                          if on_scene(h[0]) else None), todo, params.workers)
         out = [x for x in out if x is not None]
         seen.extend(T for T, _, _ in out)
         return out
@@ -1106,7 +1121,7 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
 
     min_fit = 0.5 * params.min_score * model.view_fraction
     fine_todo, poses = [], []
-    for res, (_, method) in zip(_map(coarse, todo, params.workers), todo):
+    for res, (_, method, key) in zip(_map(cached("coarse", coarse), todo, params.workers), todo):
         if res is None:
             continue
         T, fit, tgt = res
@@ -1114,16 +1129,16 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
         if fit is not None and (fit < min_fit or _near_any(model, T, poses, 0.02, 2.0)):
             continue
         poses.append(T)
-        fine_todo.append((T, tgt, method))
+        fine_todo.append((T, tgt, method, key))
 
     def fine(job):
-        T, tgt, method = job
+        T, tgt, method, _ = job
         if tgt is not None:
             for stage in range(1, len(_ICP_STAGES)):
                 T, _ = _icp_stage(model, tgt, T, stage)
         return T, _verify(model, scene, T, min_base=params.min_score), method
 
-    out = _map(fine, fine_todo, params.workers)
+    out = _map(cached("fine", fine), fine_todo, params.workers)
     seen.extend(T for T, _, _ in out)
     return out
 
