@@ -1982,8 +1982,13 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     centres, chains = _solve_centres(kept, meas, faces, R, front=(kind == "front"), size_tol=o["size_tol"]) if kept else ([], [])
     size_tol = o["size_tol"]
     bad = _bad_chains(kept, meas, faces, chains, size_tol)
+    # rows of a wall with both faces possible refused for their measured extent: the greedy
+    # tiling may have mixed the two faces in a row of one kind (retiled below, one face only)
+    bad_rows = []
     for i, (p, r, (s_c, t_c)) in enumerate(zip(kept, meas, centres)):
         if i in bad:
+            if both:
+                bad_rows.append((R.o + s_c * R.e1 + t_c * R.e2, faces[p["opt"]][0]))
             continue
         a, b, tag = faces[p["opt"]]
         e = r["edges"]
@@ -2072,6 +2077,38 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         row_new = [dd for dd in again if in_row(dd.info["face_centre"])]
         if row_new:
             out = [k for k in out if not in_row(k.info["face_centre"])] + row_new
+    elif bad_rows and not flip:
+        # a row refused by its extent, tiled with mixed faces: the wall is tiled again with
+        # each face alone. The faces one kind finds in a refused row (each passing every test
+        # again, the row extent too) replace that row's faces when they cover the width the
+        # refused faces covered (within a quarter of the narrower face: what unexplained plane
+        # area may leave) and the other kind's do not (a row both kinds tile, 1.2 m = 3 x 0.4 =
+        # 4 x 0.3 m, stays as it was). A wider carton tiled by mixed faces leaves a single kind
+        # short of that width.
+        half_h = 0.5 * faces[0][1]
+        rows = []                   # [centre, width covered by the refused faces]
+        for c, a in bad_rows:
+            for rw in rows:
+                if abs((c - rw[0]) @ up) < half_h:
+                    rw[1] += a
+                    break
+            else:
+                rows.append([c, a])
+        redo = []
+        for fk in faces:
+            if fk is not None:
+                forced = [f if f is not None and f[2] == fk[2] else None for f in faces]
+                redo.append((fk[0], _detect_on_layer(view, ly, forced, depth_off, d_face, up, kind, o, tol_fn, face_areas)))
+        for c, width in rows:
+            def in_row(fc, c=c):
+                return abs((fc - c) @ up) < half_h
+            fits = []
+            for a, again in redo:
+                row_new = [dd for dd in again if in_row(dd.info["face_centre"])]
+                if row_new and len(row_new) * a >= width - 0.25 * min_face_w:
+                    fits.append(row_new)
+            if len(fits) == 1:
+                out = [k for k in out if not in_row(k.info["face_centre"])] + fits[0]
     return out
 
 

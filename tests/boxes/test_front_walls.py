@@ -140,3 +140,15 @@ def test_a_face_whose_plane_runs_on_past_an_unmeasured_side_is_refused(wider_row
     # requested face; the requested cartons below are all found
     assert false == 0
     assert found == req
+
+
+def test_a_row_refused_for_mixed_faces_is_tiled_again_with_one_face(synth):
+    # generator front scene 861 (a column stack of 0.35 x 0.25 x 0.18 cartons, three rows of
+    # three length faces): the greedy tiling laid the top row as width + width + length + width
+    # faces, which its measured extent refused; tiled again with length faces only it is found
+    sc = synth.make_scene(np.random.default_rng(861), kind="stack", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req == 9
+    assert found == req
+    assert false == 0
+    assert max(yaw) < 2.0
