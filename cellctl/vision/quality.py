@@ -40,10 +40,11 @@ def fitness_rmse(model, scene, T_scene_model, distance: float) -> tuple[float, f
     return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2)))
 
 
-def overlap(model, scene, T_scene_model, distance: float) -> float:
+def overlap(model, scene, T_scene_model, distance: float, *, model_tree=None) -> float:
     """Of the scene points inside the model's bounding box (in the model frame, grown by
     ``distance``), the fraction lying within ``distance`` of a model point. Near 1 when what the
-    scene shows where the model sits is the model; low for a pose in clutter. 0 when the box is empty."""
+    scene shows where the model sits is the model; low for a pose in clutter. 0 when the box is
+    empty. ``model_tree``: a cKDTree of the model points when the caller has one."""
     from scipy.spatial import cKDTree
 
     m = points_of(model)
@@ -56,7 +57,7 @@ def overlap(model, scene, T_scene_model, distance: float) -> float:
     inside = np.all((s_m >= lo) & (s_m <= hi), axis=1)
     if not inside.any():
         return 0.0
-    d, _ = cKDTree(m).query(s_m[inside], distance_upper_bound=distance)
+    d, _ = (model_tree if model_tree is not None else cKDTree(m)).query(s_m[inside], distance_upper_bound=distance)
     return float(np.isfinite(d).mean())
 
 
@@ -259,7 +260,8 @@ SLIDE_MAX_RATIO = 0.9
 
 def assess(model, scene, T_scene_model, distance: float, *, candidates=(),
            model_is_complete: bool = True, min_distance: float | None = None,
-           slide_scene=None, diameter: float | None = None, full: float | None = None) -> dict:
+           slide_scene=None, diameter: float | None = None, full: float | None = None,
+           slide: float | None = None, model_tree=None) -> dict:
     """All quality figures of a pose as a plain dict: fitness, rmse (metres), overlap, confidence,
     ambiguous (bool), equivalent_poses (count of other poses fitting as well).
 
@@ -267,14 +269,16 @@ def assess(model, scene, T_scene_model, distance: float, *, candidates=(),
     the same way; the ambiguity test runs on them (see ``ambiguous``). With ``diameter`` (metres)
     the slide test runs on ``slide_scene`` (default ``scene``): a pose whose support survives a
     slide of ``SLIDE_SHIFT_REL`` x diameter (``slide`` >= ``SLIDE_MAX_RATIO``) gets confidence 0
-    and ``unconstrained`` True."""
+    and ``unconstrained`` True. ``slide``: that ratio when already computed (``slide_ratio`` of the
+    same model, scene, pose, distance and shift), so the caller can run it beside the rest;
+    ``model_tree``: a cKDTree of the model points (for the overlap)."""
     fit, rmse = fitness_rmse(model, scene, T_scene_model, distance)
-    ov = overlap(model, scene, T_scene_model, distance)
+    ov = overlap(model, scene, T_scene_model, distance, model_tree=model_tree)
     conf = confidence(fit, ov, model_is_complete=model_is_complete, rmse=rmse, distance=distance, full=full)
-    slide = None
     if diameter:
-        slide = slide_ratio(model, scene if slide_scene is None else slide_scene, T_scene_model, distance,
-                            SLIDE_SHIFT_REL * diameter)
+        if slide is None:
+            slide = slide_ratio(model, scene if slide_scene is None else slide_scene, T_scene_model, distance,
+                                SLIDE_SHIFT_REL * diameter)
         if slide >= SLIDE_MAX_RATIO:
             conf = 0.0
     md = min_distance if min_distance is not None else 10 * distance

@@ -24,6 +24,7 @@ Public API (stable):
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import threading
@@ -231,10 +232,14 @@ def _to_x(n: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(k * ang[:, None]).as_matrix()
 
 
+@functools.lru_cache(maxsize=8)
 def _angle_bin_lut(bins: int, size: int = 4096) -> np.ndarray:
-    """Angle bin (of arccos over [0, pi] in ``bins`` bins) for cosines quantised to ``size`` steps."""
+    """Angle bin (of arccos over [0, pi] in ``bins`` bins) for cosines quantised to ``size`` steps
+    (made once per bin count; read-only)."""
     c = (np.arange(size) + 0.5) / size * 2.0 - 1.0
-    return np.minimum((np.arccos(c) * (bins / math.pi)).astype(np.int32), bins - 1)
+    lut = np.minimum((np.arccos(c) * (bins / math.pi)).astype(np.int32), bins - 1)
+    lut.setflags(write=False)
+    return lut
 
 
 def _ppf_keys(d, n1, n2, dist_step, bins):
@@ -296,7 +301,12 @@ def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, m
     R_sy, R_sz = np.ascontiguousarray(R_s[:, 1]), np.ascontiguousarray(R_s[:, 2])
     R_m = _to_x(table.normals)
     ref_a = table.ref.astype(np.int64) * A
-    r2 = float(radius) ** 2
+    # a pair farther apart than the table's last distance bin has a key past the table (the key
+    # is distance-major), so it cannot vote: such pairs are not formed (the cut has a margin of
+    # 1e-9, the key test below still decides at the boundary)
+    B3 = table.angle_bins ** 3
+    r_cut = ((n_keys - 1) // B3 + 1) * table.dist_step * (1.0 + 1e-9)
+    r2 = min(float(radius), r_cut) ** 2
     X, Y, Z = (np.ascontiguousarray(S[:, k]) for k in range(3))
     outR, outt, outv = [], [], []
     for c0 in range(0, len(ref_idx), chunk):
@@ -327,8 +337,16 @@ def ppf_vote(table: PPFTable, scene_pts, scene_nrm, ref_idx, *, radius: float, m
         step_r = np.repeat(step, cnt)
         entry = np.repeat(table.lut_start[key] - first * step, cnt) + np.arange(int(first[-1] + cnt[-1])) * step_r
         # the difference is >= 0 after the modulo, so truncation is the floor; the value A (a
-        # difference rounded up to 2 pi) wraps to 0
-        ab = ((np.repeat(a_s, cnt) - table.alpha[entry]) % (2 * np.pi) * (A / (2 * np.pi))).astype(np.int64)
+        # difference rounded up to 2 pi) wraps to 0. Both angles lie in [-pi, pi] (up to the
+        # float32 rounding of the model's), so the modulo is one added 2 pi for a negative
+        # difference (the same value numpy's float modulo gives there); the rare difference
+        # outside [-2 pi, 2 pi) takes the modulo itself
+        x = np.repeat(a_s, cnt) - table.alpha[entry]
+        y = np.where(x < 0.0, x + 2 * np.pi, x)
+        if len(y) and (y.min() < 0.0 or y.max() >= 2 * np.pi):
+            odd = (y < 0.0) | (y >= 2 * np.pi)
+            y[odd] = x[odd] % (2 * np.pi)
+        ab = (y * (A / (2 * np.pi))).astype(np.int64)
         ab[ab >= A] -= A
         cell = np.repeat(loc * (M * A), cnt) + ref_a[entry] + ab
         n_rows = len(rows)
@@ -821,24 +839,26 @@ def _model_resolution(pcd) -> float:
         return _cached(_RESOLUTIONS, key, lambda: resolution(pcd), limit=32)
 
 
-def _near_surface(cloud, model_pts, T_model_cloud, distance: float):
+def _near_surface(cloud, model_pts, T_model_cloud, distance: float, tree=None):
     """The points of ``cloud`` lying within ``distance`` (metres) of a model point once mapped by
-    T_model_cloud (the whole cloud when fewer than 10 are)."""
+    T_model_cloud (the whole cloud when fewer than 10 are). ``tree``: a cKDTree of ``model_pts``
+    when the caller has one."""
     from scipy.spatial import cKDTree
 
     P = points_of(cloud)
     if len(P) == 0:
         return cloud
     q = P @ T_model_cloud[:3, :3].T + T_model_cloud[:3, 3]
-    d, _ = cKDTree(model_pts).query(q, distance_upper_bound=distance, workers=2)
+    d, _ = (tree if tree is not None else cKDTree(model_pts)).query(q, distance_upper_bound=distance, workers=2)
     idx = np.flatnonzero(np.isfinite(d))
     return cloud.select_by_index(idx.tolist()) if len(idx) >= 10 else cloud
 
 
-def _final_model(M, mf_pts, mf_nrm, thin: bool, opt) -> tuple:
+def _final_model(M, mf_pts, mf_nrm, thin: bool, opt, tree=None) -> tuple:
     """(model spacing in metres, the dense model of a scan's last ICP pass with normals): the
     model thinned to ``opt.final_spacing`` spacings when ``thin``; normals of the nearest
-    fine-model point (``final_normals="fine_model"``) or estimated on it."""
+    fine-model point (``final_normals="fine_model"``) or estimated on it. ``tree``: a cKDTree of
+    ``mf_pts`` when the caller has one."""
     from scipy.spatial import cKDTree
 
     from cellctl.vision.features import uniform_keypoints as _uk
@@ -850,7 +870,7 @@ def _final_model(M, mf_pts, mf_nrm, thin: bool, opt) -> tuple:
     if opt.final_normals == "fine_model":
         # normals of the nearest fine-model point (estimated there already, over a wider
         # neighbourhood): no second normal estimation on the dense model
-        _, jn = cKDTree(mf_pts).query(points_of(Mfull), workers=2)
+        _, jn = (tree if tree is not None else cKDTree(mf_pts)).query(points_of(Mfull), workers=2)
         Mfull = _o3d().geometry.PointCloud(Mfull)
         Mfull.normals = _o3d().utility.Vector3dVector(mf_nrm[jn])
     else:
@@ -1225,6 +1245,10 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         t_ppf = time.perf_counter()
         ppf_hyps = coarse_ppf(M, sf_alt or sf, v, D, top_k=opt.ppf_hypotheses, ref_step=opt.ppf_ref_step)
         tm["ppf"] = time.perf_counter() - t_ppf
+        # every hypothesis is refined and scored on its own: the voting poses start on the free
+        # worker now, while the whole-scene RANSAC run may still be going
+        for h in ppf_hyps:
+            check(h)
     if opt.coarse in ("ransac", "ransac+fgr"):
         n_runs = opt.hypotheses_with_ppf if use_ppf else opt.hypotheses
         n_clusters = opt.clusters_with_ppf if use_ppf else opt.clusters
@@ -1390,13 +1414,19 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
                              else lambda: prepare_fine_model(M, vf, has_normals=keep_normals))
     Mf = fine_model
     mf_pts, mf_nrm = points_of(Mf), np.asarray(Mf.normals)
+    from scipy.spatial import cKDTree
+
     from cellctl.vision.features import uniform_keypoints
+
+    # one KD-tree of the dense model serves every nearest-model-point query of the fine stage and
+    # the quality figures (read only, shared with the worker threads)
+    mf_tree = cKDTree(mf_pts)
 
     # a scan used as model: the dense model of the last ICP pass and the share of it one camera
     # sees (for the confidence) do not depend on the pose; prepared on a worker thread meanwhile
     final_model = view_full = None
     if not keep_normals and len(crop.points) >= 10 and opt.final_spacing > 0:
-        final_model = _submit(nth, _final_model, M, mf_pts, mf_nrm, len(crop.points) > 8000, opt)
+        final_model = _submit(nth, _final_model, M, mf_pts, mf_nrm, len(crop.points) > 8000, opt, mf_tree)
     if not keep_normals:
         view_full = early.get("view_full") or _submit(nth, Q.max_view_fraction, M)
 
@@ -1406,7 +1436,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     T_ms = np.linalg.inv(best.T)
     # the ICP sources: the scene points within twice the first level's pairing distance of the
     # model surface at the coarse pose (farther ones cannot pair; clutter in the crop is left out)
-    src_f = _near_surface(crop_f, mf_pts, T_ms, 3.0 * v) if len(near) else crop_f
+    src_f = _near_surface(crop_f, mf_pts, T_ms, 3.0 * v, mf_tree) if len(near) else crop_f
     crop_c = src_f.select_by_index(uniform_keypoints(src_f, 2.5 * vf).tolist()) if len(near) else crop
     tm["fine_setup"] = time.perf_counter() - t3
     t_lv = time.perf_counter()
@@ -1449,7 +1479,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         # would favour it); the refined candidates are ranked both ways: the share of scene
         # points the model explains plus the share of the model's camera-facing points the
         # scene supports (a tooth or notch turned onto a gap loses the second)
-        full_tree = cKDTree(mf_pts)
+        full_tree = mf_tree
         c_pts, f_pts = points_of(crop_c), points_of(src_f)
         f_tree = cKDTree(f_pts)
 
@@ -1588,7 +1618,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         d_final = max(2.0 * max(res_s, res_m), 0.5 * d_in)
         # only scene points near the model surface can pair in this last pass (clutter and the
         # part of the scan the model does not cover are left out before thinning)
-        src_full = _near_surface(crop, mf_pts, T_ms, 3.0 * d_final + vf)
+        src_full = _near_surface(crop, mf_pts, T_ms, 3.0 * d_final + vf, mf_tree)
         if opt.final_spacing > 1.0 and len(crop.points) > 8000:
             src_full = src_full.select_by_index(_uk(src_full, opt.final_spacing * res_s).tolist())
         tm["final_prep"] = time.perf_counter() - t_fp
@@ -1607,20 +1637,24 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         pending["free_space"] = _submit(nth, lambda: Q.free_space_violation(
             points_of(M), np.asarray(M.normals), S, T, 2.0 * d_in, pixel=max(2.0 * vf, 2.0 * res_s),
             viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0)))
+    # the slide test (the largest of the quality figures: six shifted copies of the dense model
+    # against the scene) needs only the final pose too; it runs on the other worker meanwhile
+    slide = _submit(nth, Q.slide_ratio, Mf, S, T, d_in, Q.SLIDE_SHIFT_REL * D)
     # RMSE of the scene points near the model to the model (one KD-tree query: the same digits
     # on every run, unlike a multi-threaded sum)
     rmse = math.inf
     if len(crop_f.points):
         from scipy.spatial import cKDTree
 
-        dd, _ = cKDTree(mf_pts).query(points_of(crop_f) @ T_ms[:3, :3].T + T_ms[:3, 3], distance_upper_bound=d_in)
+        dd, _ = mf_tree.query(points_of(crop_f) @ T_ms[:3, :3].T + T_ms[:3, 3], distance_upper_bound=d_in)
         dd = dd[np.isfinite(dd)]
         rmse = float(np.sqrt(np.mean(dd ** 2))) if len(dd) else math.inf
     crop = crop_f
     alts = [{"T": d[2].T, "fitness": d[0], "rmse": -d[1], "method": d[3]} for d in distinct[:5]]
     qual = Q.assess(Mf, crop if len(near) else S, T, d_in, candidates=candidates,
                     model_is_complete=keep_normals, min_distance=0.05 * D, slide_scene=S, diameter=D,
-                    full=None if keep_normals else float(np.clip(0.9 * view_full.result(), 0.45, 0.8)))
+                    full=None if keep_normals else float(np.clip(0.9 * view_full.result(), 0.45, 0.8)),
+                    slide=slide.result(), model_tree=mf_tree)
     tm["quality"] = time.perf_counter() - t4
     tm["total"] = time.perf_counter() - t0
     info = {"voxel": v, "fine_voxel": vf, "scene_spacing": res_s, "diameter": D, "planes_removed": planes_removed,
