@@ -80,6 +80,31 @@ def ours(model_path_or_tpl, scene_pts, lib, seed=0):
     return locate(model_path_or_tpl, scene_pts, options=LocateOptions(seed=seed))
 
 
+def warmup(lib, tmp):
+    """Both pipelines, untimed, on a scene outside the benchmark's sets (a view of the gear, which
+    is no benchmark part, so no benchmark model's library entry or in-memory table is made here),
+    once with the mesh model and once with a scan used as model: the process's one-time costs
+    (imports inside the pipelines, thread pools, first-use allocations) would otherwise fall on
+    whichever pipeline runs the first timed case, which is ours."""
+    import open3d as o3d
+
+    from cellctl.vision import models as Mo
+
+    mesh = Mo.gear()
+    mesh.compute_vertex_normals()
+    path = tmp / "warmup_gear.ply"
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    sc = Mo.synthetic_scene(mesh, seed=987654, noise_sigma=0.001, outlier_fraction=0.01)
+    scan = Mo.synthetic_scene(mesh, seed=987655, noise_sigma=0.001, outlier_fraction=0.0, clutter=0, table=False)
+    for model in (path, scan.points):
+        try:
+            ours(model, sc.points, lib)
+        except ValueError:
+            pass
+        tutorial_pipeline(np.asarray(o3d.io.read_triangle_mesh(str(path)).vertices) if model is path else model,
+                          sc.points)
+
+
 def scores(T, G, D, sym=None):
     """(rotation deg, translation m, success, strict success). ``sym``: None, ("axis", (axis, point))
     for a body of revolution, or ("discrete", [S, ...]) model-frame symmetry transforms; the errors
@@ -120,6 +145,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-warmup", action="store_true",
+                    help="skip the untimed warm-up (both pipelines once on a scene outside the benchmark's sets "
+                         "before the first timed case, so neither pays the process's one-time start-up costs)")
     ap.add_argument("--detail", action="store_true",
                     help="per case: our stage times and, for a failure, whether a correct pose was among "
                          "the scored hypotheses (ranked wrong) or not (never hypothesised)")
@@ -128,6 +156,8 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="cellctl-bench-"))
     lib = Mo.ModelLibrary(tmp / "cache")
     rows = []
+    if not a.no_warmup:
+        warmup(lib, tmp)
 
     def run_case(group, name, model, scene_pts, G, D, sym=None, model_path=None, sigma=None):
         t0 = time.perf_counter()
