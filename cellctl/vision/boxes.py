@@ -1897,6 +1897,7 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
 
 def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas):
     n = ly.n
+    faces_in = faces
     pts = view.points(ly.pix[:: max(1, len(ly.pix) // 20000)])
     pts = np.compress(pts[:, 2] > 0, pts, axis=0)
     if len(pts) < 20:
@@ -1925,11 +1926,13 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     both = kind == "front" and len(_enum_faces(faces)) == 2
     min_face_w = min(f[0] for _, f in _enum_faces(faces))     # of every face option, before any is ruled out
     flip = {}
-    if both:
+    decided = False
+    if both and not o.get("_no_orient"):
         tag = _front_orientation(view, pts, n, ly.c, up, e1, s, depth_off)
         if tag is not None:
             faces = [f if f[2] == tag else None for f in faces]
             both = False
+            decided = True
     if kind == "top":
         # dominant edge direction from a coarse raster of the seed points
         gc = max(g, 0.005)
@@ -1961,6 +1964,11 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             da, db = max(2 * shrink, 0.08 * a), max(2 * shrink, 0.08 * b)
             options.append((max(3, int(round((a - da) / g))), max(3, int(round((b - db) / g))), tag, fi, True))
     placements = _tile(R, options, dict(o, _front=(kind == "front")), face_areas)
+    if decided and not placements:
+        # the wall's orientation, judged from the whole top seen behind it, leaves no face to
+        # place (a partial layer: tops of several depths behind faces set back from each other):
+        # both faces are tried, each checked by the top behind itself
+        return _detect_on_layer(view, ly, faces_in, depth_off, d_face, up, kind, dict(o, _no_orient=True), tol_fn, face_areas)
     if both and placements:
         placements = _check_row_seams(R, placements, options, faces, flip, up, depth_off)
     out = []

@@ -152,3 +152,17 @@ def test_a_row_refused_for_mixed_faces_is_tiled_again_with_one_face(synth):
     assert found == req
     assert false == 0
     assert max(yaw) < 2.0
+
+
+def test_a_partial_top_row_at_several_depths_is_tiled_with_both_faces(synth):
+    # generator front scene 808 (partial interlocked layer on top: width faces set back from each
+    # other, one 0.35 m further back): the top seen behind the whole row fits the length faces'
+    # depth, which left no face to place; both faces are then tried, each checked by its own top
+    sc = synth.make_scene(np.random.default_rng(808), kind="partial", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    upper = [g for g in sc.boxes if g.requested and g.visible >= 0.6 and g.T[2, 3] > 0.3]
+    assert len(upper) == 3
+    upper_found = sum(any(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.09 for d in dets) for g in upper)
+    assert upper_found >= 2          # was 0
+    assert false == 0
+    assert max(yaw) < 2.0
