@@ -1029,9 +1029,11 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
                 continue   # refined and verified in an earlier round already
             todo.append((T, method, key))
         target = search if len(search.points) >= 10 else scene
+        n_pool = len(pool)
         for T, chk, method in _refine_hypotheses(model, scene, target, todo, params, seen, memo):
             if chk.base() >= params.min_score:
                 pool.append(_Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
+        found_more = len(pool) > n_pool   # this round's own search found candidates
         log.info("round %d: verified %d hypotheses in %.0f ms", rnd, len(hyps), 1000 * (time.perf_counter() - tv))
         before = _Marks()
         before.mark_all(sel.accepted)
@@ -1041,6 +1043,12 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         sel.prune(pool)
         new = [c for c in sel.accepted if id(c) not in before]
         if not new or len(sel.accepted) >= limit:
+            break
+        if rnd and not found_more:
+            # a later round whose own search on the unexplained points put no candidate in the
+            # pool (its new instances came from earlier rounds' candidates) is not followed by
+            # another search on a subset of those points (on the default, held-out and fresh
+            # bench bins such a search never added an instance: identical results)
             break
         # next round searches what the instances found so far leave unexplained
         placed = np.concatenate([model.dense @ a.T[:3, :3].T + a.T[:3, 3] for a in sel.accepted])
