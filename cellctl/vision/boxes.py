@@ -1895,6 +1895,66 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
     return [p for j, p in enumerate(placements) if j not in drop]
 
 
+def _row_extent(R, centres, face_h):
+    """Seen extent (m) of a wall row along the raster's x: the run of columns mostly on the
+    plane over the middle 70 % of the row's height, seams of up to 1.5 cm bridged, that holds
+    the middle of the face centres ``centres`` (camera frame)."""
+    g = R.g
+    xs = [(float((c - R.o) @ R.e1) - R.s0) / g for c in centres]
+    yc = (float((centres[0] - R.o) @ R.e2) - R.t0) / g
+    r0, r1 = max(0, int(round(yc - 0.35 * face_h / g))), max(0, int(round(yc + 0.35 * face_h / g)))
+    band = R.status[r0:r1]
+    if band.size == 0:
+        return 0.0
+    on = (band == R.ON).mean(axis=0) >= 0.5
+    x = int(np.clip(round(float(np.median(xs))), 0, R.nx - 1))
+    bridge = max(2, int(math.ceil(0.015 / g)))
+
+    def reach(step):
+        k, miss = x, 0
+        while 0 <= k + step < R.nx and miss <= bridge:
+            k += step
+            miss = 0 if on[k] else miss + 1
+        return k - step * miss
+
+    if not on[x]:
+        return 0.0
+    return (reach(1) - reach(-1) + 1) * g
+
+
+def _row_by_profile(R, fits, c, face_h):
+    """Two tilings of one wall row (each ``(face width, detections)``, faces of one kind):
+    the one whose seams fit the row's depth-residual profile clearly better (``_seam_fit_cost``,
+    the test of ``_check_row_seams``: under half the cost and 10 less), as a one-item list; []
+    when neither does."""
+    g = R.g
+    spans = []
+    for a, dets in fits:
+        sc = sorted(float((d.info["face_centre"] - R.o) @ R.e1) for d in dets)
+        spans.append((sc, a))
+    lo = min(sc[0] - a / 2 for sc, a in spans)
+    hi = max(sc[-1] + a / 2 for sc, a in spans)
+    x0, x1 = int(math.floor((lo - R.s0) / g)), int(math.ceil((hi - R.s0) / g))
+    yc = (float((c - R.o) @ R.e2) - R.t0) / g
+    r0, r1 = int(round(yc - 0.35 * face_h / g)), int(round(yc + 0.35 * face_h / g))
+    blk = R.dz[max(0, r0):max(0, r1), max(0, x0):max(0, x1)]
+    if blk.size == 0:
+        return []
+    cnt = np.isfinite(blk).sum(axis=0)
+    with np.errstate(invalid="ignore"):
+        prof = np.where(cnt >= 0.5 * blk.shape[0], np.nansum(blk, axis=0) / np.maximum(cnt, 1), np.nan)
+    costs = []
+    for sc, a in spans:
+        cuts = [int(round((0.5 * (u + v) - R.s0) / g)) - max(0, x0) for u, v in zip(sc[:-1], sc[1:])]
+        costs.append(_seam_fit_cost(prof, cuts))
+    if None in costs:
+        return []
+    k = int(np.argmin(costs))
+    if costs[k] <= min(costs[1 - k] - 10.0, 0.5 * costs[1 - k]):
+        return [fits[k]]
+    return []
+
+
 def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas):
     n = ly.n
     faces_in = faces
@@ -2090,33 +2150,41 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         # each face alone. The faces one kind finds in a refused row (each passing every test
         # again, the row extent too) replace that row's faces when they cover the width the
         # refused faces covered (within a quarter of the narrower face: what unexplained plane
-        # area may leave) and the other kind's do not (a row both kinds tile, 1.2 m = 3 x 0.4 =
-        # 4 x 0.3 m, stays as it was). A wider carton tiled by mixed faces leaves a single kind
-        # short of that width.
+        # area may leave) and the other kind's do not; a row both kinds tile (1.2 m = 3 x 0.4 =
+        # 4 x 0.3 m) is decided by its depth profile, one straight line per face
+        # (``_row_by_profile``), or stays as it was. A wider carton tiled by mixed faces leaves
+        # a single kind short of that width.
         half_h = 0.5 * faces[0][1]
-        rows = []                   # [centre, width covered by the refused faces]
+        rows = []                   # [centre, width covered by the refused faces, their centres]
         for c, a in bad_rows:
             for rw in rows:
                 if abs((c - rw[0]) @ up) < half_h:
                     rw[1] += a
+                    rw[2].append(c)
                     break
             else:
-                rows.append([c, a])
+                rows.append([c, a, [c]])
         redo = []
         for fk in faces:
             if fk is not None:
                 forced = [f if f is not None and f[2] == fk[2] else None for f in faces]
                 redo.append((fk[0], _detect_on_layer(view, ly, forced, depth_off, d_face, up, kind, o, tol_fn, face_areas)))
-        for c, width in rows:
+        for c, width, cs in rows:
+            # refused faces reaching into occluded or unseen cells cover more than the row: the
+            # width is at most the row's seen extent
+            width = min(width, _row_extent(R, cs, faces[0][1]))
+
             def in_row(fc, c=c):
                 return abs((fc - c) @ up) < half_h
             fits = []
             for a, again in redo:
                 row_new = [dd for dd in again if in_row(dd.info["face_centre"])]
                 if row_new and len(row_new) * a >= width - 0.25 * min_face_w:
-                    fits.append(row_new)
+                    fits.append((a, row_new))
+            if len(fits) == 2:
+                fits = _row_by_profile(R, fits, c, faces[0][1])
             if len(fits) == 1:
-                out = [k for k in out if not in_row(k.info["face_centre"])] + fits[0]
+                out = [k for k in out if not in_row(k.info["face_centre"])] + fits[0][1]
     return out
 
 

@@ -166,3 +166,16 @@ def test_a_partial_top_row_at_several_depths_is_tiled_with_both_faces(synth):
     assert upper_found >= 2          # was 0
     assert false == 0
     assert max(yaw) < 2.0
+
+
+def test_a_mixed_row_that_both_faces_tile_is_decided_by_its_depth_profile(synth):
+    # generator front scene 823 (interlocked 0.4 x 0.3 cartons): the bottom row of three length
+    # faces (1.2 m = 4 x 0.3 m) was tiled width + length + width + width and refused for its
+    # extent; both single-face tilings cover it, and the depth profile (one plane per carton)
+    # picks the length faces
+    sc = synth.make_scene(np.random.default_rng(823), kind="stray", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req == 7
+    assert found == req
+    assert false == 0
+    assert max(yaw) < 2.0
