@@ -2029,6 +2029,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         # place (a partial layer: tops of several depths behind faces set back from each other):
         # both faces are tried, each checked by the top behind itself
         return _detect_on_layer(view, ly, faces_in, depth_off, d_face, up, kind, dict(o, _no_orient=True), tol_fn, face_areas)
+    depth_refused = False
     if both and placements:
         placements = _check_row_seams(R, placements, options, faces, flip, up, depth_off)
     out = []
@@ -2121,6 +2122,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
                 alt = _front_depth_error(view, r["center"], zb, r["f1"], a / 2, up, depth_off[other], b) if both else None
                 if alt is not None and alt[0] <= 0.75 * alt[1] and fit[0] > 2 * fit[1]:
                     flip.setdefault(other, []).append((r["center"], r["f1"], 0.5 * max(depth_off.values())))
+                depth_refused = True
                 continue
         T = np.eye(4)
         T[:3, 0], T[:3, 1], T[:3, 2] = x_ax, y_ax, z_ax
@@ -2185,6 +2187,10 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
                 fits = _row_by_profile(R, fits, c, faces[0][1])
             if len(fits) == 1:
                 out = [k for k in out if not in_row(k.info["face_centre"])] + fits[0][1]
+    if decided and depth_refused and not out:
+        # every face of the decided orientation refused by the top behind itself: the wall-wide
+        # decision was wrong here; both faces are tried
+        return _detect_on_layer(view, ly, faces_in, depth_off, d_face, up, kind, dict(o, _no_orient=True), tol_fn, face_areas)
     return out
 
 

@@ -179,3 +179,15 @@ def test_a_mixed_row_that_both_faces_tile_is_decided_by_its_depth_profile(synth)
     assert found == req
     assert false == 0
     assert max(yaw) < 2.0
+
+
+def test_a_wall_orientation_that_every_face_contradicts_is_given_up(synth):
+    # generator front scene 815 (partial interlocked top layer of width faces): the top seen
+    # behind the whole top row fitted the length faces' depth; the one length face placed there
+    # was refused by the top behind itself, so both faces are tried and the width faces found
+    sc = synth.make_scene(np.random.default_rng(815), kind="partial", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req == 7
+    assert found == req
+    assert false == 0
+    assert max(yaw) < 2.0
