@@ -1608,9 +1608,11 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
     behind = c - Q @ n                       # distance behind the wall plane (m)
     lat = Q @ e1 - float(np.mean(pts @ e1)) + float(np.mean(s))
     keep = (behind > -0.01) & (behind < 2.5) & (lat >= s.min()) & (lat <= s.max())
-    bh = np.sort(np.compress(keep, behind))
+    bh = np.compress(keep, behind)
     if len(bh) < 30:
         return None
+    order = np.argsort(bh)
+    bh, bl = bh[order], np.compress(keep, lat)[order]
     # heights are relative to the camera: h_top < 0 when the camera is above the top; at a
     # grazing view the image rows sample the top surface every r^2 / (f dh) metres
     if h_top >= 0:
@@ -1619,7 +1621,16 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
     spacing = r_far * r_far / (view.fy * -h_top)
     if spacing > 0.1:
         return None
-    # the surface seen from the front edge backwards, up to the first gap wider than the sampling
+    # the surface seen from the front edge backwards, up to the first gap wider than the sampling;
+    # its far end must be seen across more than two pixel footprints sideways: returns in one or
+    # two image columns (seen past a layer above that stands set back on this top) do not carry
+    # the run on
+    w_min = 2.0 * zr / view.fx
+    for _ in range(8):
+        tail = bh > bh[-1] - 2 * spacing
+        if np.ptp(np.compress(tail, bl)) > w_min or tail.all():
+            break
+        bh, bl = bh[~tail], bl[~tail]
     gaps = np.flatnonzero(np.diff(bh) > max(0.06, 1.5 * spacing))
     if len(gaps) and bh[gaps[0]] < 0.05:
         return None                          # nothing attached to the front edge

@@ -191,3 +191,22 @@ def test_a_wall_orientation_that_every_face_contradicts_is_given_up(synth):
     assert found == req
     assert false == 0
     assert max(yaw) < 2.0
+
+
+def test_a_wall_top_run_carried_on_by_one_image_column_decides_no_orientation(synth):
+    # generator front scene 821 (interlocked 0.4 x 0.3 cartons, the middle row of width faces
+    # standing out under a set-back row of length faces): four returns in one image column
+    # carried the top seen behind the middle row from about 0.15 m to 0.28 m, the length faces'
+    # depth, and that row was tiled 3 x 0.4 m instead of 4 x 0.3 m
+    sc = synth.make_scene(np.random.default_rng(821), kind="interlock", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req == 10
+    assert found == req
+    assert false == 0
+    # the middle row (width faces): each box found with its own yaw
+    middle = [g for g in sc.boxes if g.visible >= 0.6 and 0.4 < g.T[2, 3] < 0.6]
+    assert len(middle) == 4
+    for g in middle:
+        d = min(dets, key=lambda d: np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
+        assert np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.02
+        assert abs(d.T[:3, 0] @ g.T[:3, 0]) > math.cos(math.radians(2.0))
