@@ -653,7 +653,10 @@ class LocateOptions:
     confidence of a complete model in a camera view to 0 (0 = no free-space factor);
     flip_violation: for a near-revolution model in a camera view, when more than that share of the
     final candidate's camera-facing points lies in front of the surface seen, its 180-deg flip about an
-    in-plane axis is searched too (0 = off); threads:
+    in-plane axis is searched too (0 = off); revolution_settle: the revolution search keeps the
+    current pose without trying other steps when every step more than 10 deg from it screens
+    below that share of the best step within 10 deg, and the flip test is not triggered (0 = always
+    try the steps); threads:
     worker threads for independent work (the PPF voting beside the whole-scene RANSAC run, the
     hypotheses' refinement and scoring, symmetry probes, revolution steps, quality figures);
     1 = all in the calling thread. The result does not depend on it."""
@@ -689,6 +692,7 @@ class LocateOptions:
     confirm_ppf_top: int = 3
     free_space_scale: float = 0.25
     flip_violation: float = 0.05
+    revolution_settle: float = 0.6
     threads: int = 2
     retry_below: float = 0.35
     retry_divisor: float | None = 40.0
@@ -1535,8 +1539,9 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             P[:3, 3] = c_m - Rp @ c_m
             return np.linalg.inv(P) @ base
 
-        def search(base, tag):
-            fr72 = _map(nth, lambda k: inlier_frac(step_T(5.0 * k, base), c_pts), range(72))
+        def search(base, tag, fr72=None):
+            if fr72 is None:
+                fr72 = _map(nth, lambda k: inlier_frac(step_T(5.0 * k, base), c_pts), range(72))
             steps = [(f72, k) for k, f72 in enumerate(fr72)]
             steps.sort(key=lambda t: (-round(t[0], 4), t[1]))
             # at least the 6 best distinct steps, up to 12 while they score within 85 % of the best
@@ -1558,53 +1563,69 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
 
             return _map(nth, try_step, [k for _, k in picked])
 
-        tries = search(T_ms, 0)
-        tries.sort(key=lambda t: (-t[0], -t[1], t[2]))
-        # flip test (camera views): when the winner would hide surfaces the camera saw (a flange
-        # kept upside down, its hub in front of the plate face seen), the pose turned 180 deg about
-        # an in-plane axis, slid along the axis to where it fits the scene best (the turn swaps
-        # the faces of a plate about a mid-plane that is not known) and pulled in by the coarse
-        # ICP levels, is searched the same way; the better candidate by the same criterion wins
-        flipped = flip_tested = False
-        if fine_depth is not None and opt.flip_violation > 0 and violation_frac(tries[0][3]) > opt.flip_violation:
-            flip_tested = True
-            u = np.cross(ax, [1.0, 0.0, 0.0])
-            if np.linalg.norm(u) < 0.1:
-                u = np.cross(ax, [0.0, 1.0, 0.0])
-            Rf = Rotation.from_rotvec(u / np.linalg.norm(u) * math.pi).as_matrix()
-            P = np.eye(4)
-            P[:3, :3] = Rf
-            P[:3, 3] = c_m - Rf @ c_m
-            T_fm = np.linalg.inv(P) @ tries[0][3]
-            h = mf_pts @ ax
-            span = float(h.max() - h.min())
-            step = max(vf, span / 30.0)
+        # the current pose's 72 steps are screened first; when no step more than 10 deg away
+        # from it screens within ``revolution_settle`` of the best near step (a part that is not
+        # rotationally symmetric about the axis, e.g. an L-bracket with two equal extents), no turn
+        # can win and the step tries are skipped; the flip test's trigger is checked first
+        fr0 = _map(nth, lambda k: inlier_frac(step_T(5.0 * k, T_ms), c_pts), range(72))
+        near0 = max(f for k, f in enumerate(fr0) if min(k, 72 - k) <= 2)
+        far0 = max(f for k, f in enumerate(fr0) if min(k, 72 - k) > 2)
+        settled = bool(opt.revolution_settle > 0 and near0 > 0 and far0 < opt.revolution_settle * near0
+                       and (fine_depth is None or opt.flip_violation <= 0
+                            or violation_frac(T_ms) <= opt.flip_violation))
+        if settled:
+            T_ms = refine_icp(src_f, facing_target(T_ms), T_ms, dist, method=opt.icp_method,
+                              kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
+            fine_sym = {"axis": ax.tolist(), "best_step_deg": 0, "flipped": False, "flip_tested": False,
+                        "equal_steps": 1, "settled": True, "far_ratio": round(far0 / near0, 4)}
+        else:
+            tries = search(T_ms, 0, fr0)
+            tries.sort(key=lambda t: (-t[0], -t[1], t[2]))
+            # flip test (camera views): when the winner would hide surfaces the camera saw (a flange
+            # kept upside down, its hub in front of the plate face seen), the pose turned 180 deg about
+            # an in-plane axis, slid along the axis to where it fits the scene best (the turn swaps
+            # the faces of a plate about a mid-plane that is not known) and pulled in by the coarse
+            # ICP levels, is searched the same way; the better candidate by the same criterion wins
+            flipped = flip_tested = False
+            if fine_depth is not None and opt.flip_violation > 0 and violation_frac(tries[0][3]) > opt.flip_violation:
+                flip_tested = True
+                u = np.cross(ax, [1.0, 0.0, 0.0])
+                if np.linalg.norm(u) < 0.1:
+                    u = np.cross(ax, [0.0, 1.0, 0.0])
+                Rf = Rotation.from_rotvec(u / np.linalg.norm(u) * math.pi).as_matrix()
+                P = np.eye(4)
+                P[:3, :3] = Rf
+                P[:3, 3] = c_m - Rf @ c_m
+                T_fm = np.linalg.inv(P) @ tries[0][3]
+                h = mf_pts @ ax
+                span = float(h.max() - h.min())
+                step = max(vf, span / 30.0)
 
-            def slid(s_):
-                Tt = np.eye(4)
-                Tt[:3, 3] = -s_ * ax
-                return Tt @ T_fm
+                def slid(s_):
+                    Tt = np.eye(4)
+                    Tt[:3, 3] = -s_ * ax
+                    return Tt @ T_fm
 
-            offs = np.arange(-span, span + 0.5 * step, step)
-            def slid_fit(s_):
-                T_ = slid(s_)
-                return round(inlier_frac(T_, c_pts) + model_support(T_) - violation_frac(T_), 4)
+                offs = np.arange(-span, span + 0.5 * step, step)
+                def slid_fit(s_):
+                    T_ = slid(s_)
+                    return round(inlier_frac(T_, c_pts) + model_support(T_) - violation_frac(T_), 4)
 
-            fit = _map(nth, slid_fit, offs)
-            T_fm = slid(offs[int(np.argmax(fit))])
-            for dist_f in (1.5 * v, 0.5 * v):
-                T_fm = refine_icp(crop_c, facing_target(T_fm), T_fm, dist_f, method=opt.icp_method,
-                                  kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
-            tries_f = search(T_fm, 1000)
-            tries = sorted(tries + tries_f, key=lambda t: (-t[0], -t[1], t[2]))
-            flipped = tries[0][2] >= 1000
-        T_ms = refine_icp(src_f, facing_target(tries[0][3]), tries[0][3], dist, method=opt.icp_method,
-                          kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
-        fine_sym = {"axis": ax.tolist(), "best_step_deg": 5 * (tries[0][2] % 1000), "flipped": flipped, "flip_tested": flip_tested,
-                    "equal_steps": sum(1 for t in tries if t[0] >= 0.99 * tries[0][0])}
-        if fine_sym["equal_steps"] > 1:
-            candidates = candidates + [(np.linalg.inv(t[3]), distinct[0][0]) for t in tries[1:]
-                                       if t[0] >= 0.99 * tries[0][0]]
+                fit = _map(nth, slid_fit, offs)
+                T_fm = slid(offs[int(np.argmax(fit))])
+                for dist_f in (1.5 * v, 0.5 * v):
+                    T_fm = refine_icp(crop_c, facing_target(T_fm), T_fm, dist_f, method=opt.icp_method,
+                                      kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
+                tries_f = search(T_fm, 1000)
+                tries = sorted(tries + tries_f, key=lambda t: (-t[0], -t[1], t[2]))
+                flipped = tries[0][2] >= 1000
+            T_ms = refine_icp(src_f, facing_target(tries[0][3]), tries[0][3], dist, method=opt.icp_method,
+                              kernel=opt.kernel, max_iterations=20, relative_rmse=1e-6).T
+            fine_sym = {"axis": ax.tolist(), "best_step_deg": 5 * (tries[0][2] % 1000), "flipped": flipped, "flip_tested": flip_tested,
+                        "equal_steps": sum(1 for t in tries if t[0] >= 0.99 * tries[0][0])}
+            if fine_sym["equal_steps"] > 1:
+                candidates = candidates + [(np.linalg.inv(t[3]), distinct[0][0]) for t in tries[1:]
+                                           if t[0] >= 0.99 * tries[0][0]]
     tm["fine_revolution"] = time.perf_counter() - t_rev
     if not keep_normals and len(crop.points) >= 10 and opt.final_spacing > 0:
         # a scan used as model: one last point-to-plane pass at full resolution on both sides

@@ -34,8 +34,8 @@ def test_each_view_posed_by_its_best_edge_and_a_flipped_loop_edge_left_out():
     edges = [edge(1, 0, 0.80), edge(2, 0, 0.61), edge(3, 0, 0.37, flipped), edge(2, 1, 0.77), edge(3, 2, 0.92)]
     poses = MV._spanning_tree_poses(4, edges)
     for k in range(4):
-        ang, dist = pose_error(poses[k], G[k])
-        assert ang < 1e-6 and dist < 1e-9, k
+        # compared entry by entry (an angle from arccos near 1 is only good to about 1e-6 deg)
+        assert np.max(np.abs(poses[k] - G[k])) < 1e-9, k
     pts = rng.uniform(-0.05, 0.05, (500, 3))
     bad = [e for e in edges if MV._loop_inconsistent(poses, e, [pts] * 4, 0.005)]
     assert [(e["source"], e["target"]) for e in bad] == [(3, 0)]

@@ -74,8 +74,29 @@ def test_gear_turned_by_a_tooth_pitch_is_told_apart_by_its_missing_tooth_and_key
     # 12 teeth, one left out, a key on the hub, 31-33 % visible, noise 1 mm: a turn by a whole
     # number of pitches fits almost as well; the revolution search screened against the model
     # side selected at the current pose and kept it (these views came out 120 and 150 deg off)
-    _, (ang, dist), D = _locate_part_view(tmp_path, seed, 0.001, mesh=Mo.gear())
+    res, (ang, dist), D = _locate_part_view(tmp_path, seed, 0.001, mesh=Mo.gear())
     assert ang < 2.0 and dist < 0.01 * D, (ang, dist)
+    # its pitch turns screen alike, so the step search is not cut short
+    assert not res.info["revolution_search"].get("settled")
+
+
+def test_l_bracket_revolution_search_settles_without_losing_accuracy(tmp_path):
+    # the bracket has two near-equal principal extents, so the fine stage searches turns about an
+    # axis; no turn more than 10 deg away screens within 60 % of the pose's own, so the step tries
+    # are skipped: the pose must be as good as the full search's
+    from cellctl.vision.register import LocateOptions, locate
+
+    mesh = Mo.l_bracket()
+    tpl = Mo.template_from_mesh(mesh, seed=0)
+    sc = Mo.synthetic_scene(mesh, seed=1003, template=tpl, noise_sigma=0.0005, outlier_fraction=0.01)
+    quick, full = (locate(tpl.to_o3d(), sc.points, options=LocateOptions(revolution_settle=r)) for r in (0.6, 0.0))
+    assert quick.info["revolution_search"]["settled"]
+    assert not full.info["revolution_search"].get("settled")
+    for res in (quick, full):
+        ang, dist = pose_error(res.T_scene_model, sc.T_camera_model)
+        assert ang < 0.3 and dist < 0.0005, (ang, dist)
+    ang, dist = pose_error(quick.T_scene_model, full.T_scene_model)
+    assert ang < 0.1 and dist < 0.0003, (ang, dist)
 
 
 def test_small_part_seen_close_is_not_marked_as_seen_through(tmp_path):
