@@ -2198,9 +2198,9 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
                 fits = _row_by_profile(R, fits, c, faces[0][1])
             if len(fits) == 1:
                 out = [k for k in out if not in_row(k.info["face_centre"])] + fits[0][1]
-    if decided and depth_refused and not out:
-        # every face of the decided orientation refused by the top behind itself: the wall-wide
-        # decision was wrong here; both faces are tried
+    if decided and (depth_refused or bad) and not out:
+        # every face of the decided orientation refused, by the top behind itself or by its
+        # row's measured extent: the wall-wide decision was wrong here; both faces are tried
         return _detect_on_layer(view, ly, faces_in, depth_off, d_face, up, kind, dict(o, _no_orient=True), tol_fn, face_areas)
     return out
 

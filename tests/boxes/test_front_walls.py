@@ -210,3 +210,15 @@ def test_a_wall_top_run_carried_on_by_one_image_column_decides_no_orientation(sy
         d = min(dets, key=lambda d: np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
         assert np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.02
         assert abs(d.T[:3, 0] @ g.T[:3, 0]) > math.cos(math.radians(2.0))
+
+
+def test_a_wall_orientation_whose_row_is_refused_for_its_extent_is_given_up(synth):
+    # generator front scene 220 (partial interlocked layer): the middle row of four width faces
+    # was tiled with the length faces the top behind the wall fitted, and its measured extent
+    # refused them all; both faces are then tried and the width faces found
+    sc = synth.make_scene(np.random.default_rng(220), kind="partial", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req == 10
+    assert found == req
+    assert false == 0
+    assert max(yaw) < 2.0
