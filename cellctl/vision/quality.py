@@ -179,18 +179,34 @@ def slide_ratio(model, scene, T_scene_model, distance: float, shift: float) -> f
 class DirectionDepth(NamedTuple):
     """The nearest depth the camera saw per viewing direction: directions binned into square cells
     of ``pix`` (tangent units, i.e. metres per metre of depth), ``keys`` the sorted cell keys,
-    ``zmin`` the nearest depth (metres) in each. Points are relative to the camera, z forward."""
+    ``zmin`` the nearest depth (metres) in each. Points are relative to the camera, z forward.
+    ``grid``: the same as a dense array over the cells' bounding rectangle (``origin`` its first
+    cell; nearest depth, inf where nothing was seen) when that rectangle is small enough, so a
+    lookup is one array index instead of a binary search."""
     pix: float
     keys: np.ndarray
     zmin: np.ndarray
+    grid: np.ndarray | None = None
+    origin: tuple = (0, 0)
 
     @classmethod
     def build(cls, a, pix: float) -> "DirectionDepth":
         """From points ``a`` (N x 3, camera-relative, z > 0) at cell size ``pix``."""
-        lin = _cell_key(cls.cells_of(a, pix))
+        cells = cls.cells_of(a, pix)
+        lin = _cell_key(cells)
         order = np.lexsort((a[:, 2], lin))
         u, first = np.unique(lin[order], return_index=True)
-        return cls(float(pix), u, a[order][first, 2])
+        zmin = a[order][first, 2]
+        grid, origin = None, (0, 0)
+        if len(cells):
+            lo, hi = cells.min(0), cells.max(0)
+            shape = hi - lo + 1
+            if int(shape[0]) * int(shape[1]) <= max(4 * len(u), 1 << 16):
+                grid = np.full((int(shape[0]), int(shape[1])), np.inf)
+                c = cells[order][first]
+                grid[c[:, 0] - lo[0], c[:, 1] - lo[1]] = zmin
+                origin = (int(lo[0]), int(lo[1]))
+        return cls(float(pix), u, zmin, grid, origin)
 
     @staticmethod
     def cells_of(q, pix: float):
@@ -200,6 +216,14 @@ class DirectionDepth(NamedTuple):
     def lookup(self, cells, dx: int = 0, dy: int = 0):
         """(seen, zmin) for ``cells`` shifted by (dx, dy): whether the camera saw anything in that
         direction, and the nearest depth there (meaningful where seen)."""
+        if self.grid is not None:
+            gx = cells[:, 0] + (dx - self.origin[0])
+            gy = cells[:, 1] + (dy - self.origin[1])
+            nx, ny = self.grid.shape
+            inside = (gx >= 0) & (gx < nx) & (gy >= 0) & (gy < ny)
+            z = self.grid[np.where(inside, gx, 0), np.where(inside, gy, 0)]
+            seen = inside & np.isfinite(z)
+            return seen, z
         lin = _cell_key(cells, dx, dy)
         j = np.clip(np.searchsorted(self.keys, lin), 0, len(self.keys) - 1)
         return self.keys[j] == lin, self.zmin[j]
