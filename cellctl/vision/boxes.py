@@ -1562,12 +1562,21 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
                 layers.pop(k)
         for ly in layers:
             dets.extend(_detect_on_layer(view, ly, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas))
-    # one box seen through two faces (front + top): keep the better one
+    # one box seen through two faces (front + top), or placed twice from two layer planes: the
+    # better one is kept. Two boxes cannot share space: a box whose volume lies more than a
+    # quarter inside a kept one is dropped (sampled on a 4 x 4 x 4 grid of its interior)
     dets.sort(key=lambda d: -d.score)
+    half = 0.5 * np.array([L, W, H])
+    g4 = (np.arange(4) + 0.5) / 4 - 0.5
+    grid = np.stack(np.meshgrid(g4, g4, g4, indexing="ij"), -1).reshape(-1, 3) * (2 * half)
     kept: list[BoxDetection] = []
     for dd in dets:
-        if all(np.linalg.norm(dd.T[:3, 3] - k.T[:3, 3]) > 0.5 * min(W, H) for k in kept):
-            kept.append(dd)
+        if not all(np.linalg.norm(dd.T[:3, 3] - k.T[:3, 3]) > 0.5 * min(W, H) for k in kept):
+            continue
+        X = grid @ dd.T[:3, :3].T + dd.T[:3, 3]
+        if any(np.mean(np.all(np.abs((X - k.T[:3, 3]) @ k.T[:3, :3]) <= half, axis=1)) > 0.25 for k in kept):
+            continue
+        kept.append(dd)
     for dd in kept:
         dd.size = np.array([L, W, H])
         if T_bc is not None:

@@ -222,3 +222,21 @@ def test_a_wall_orientation_whose_row_is_refused_for_its_extent_is_given_up(synt
     assert found == req
     assert false == 0
     assert max(yaw) < 2.0
+
+
+def test_two_detections_sharing_space_are_not_both_reported(synth):
+    # generator front scene 849 (interlocked 0.35 x 0.25 cartons): the bottom row was also tiled
+    # from the plane of the row above; a face 9.4 cm beside a detected one (more than the centre
+    # distance that merged duplicates) gave a box overlapping it by half its volume
+    sc = synth.make_scene(np.random.default_rng(849), kind="interlock", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert found == req == 7
+    assert false == 0
+    half = 0.5 * np.asarray(sc.box_size)
+    for i, a in enumerate(dets):
+        for b in dets[i + 1:]:
+            # no corner of one box lies deep (2 cm) inside another
+            ca = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+            X = ca @ a.T[:3, :3].T + a.T[:3, 3]
+            inside = np.all(np.abs((X - b.T[:3, 3]) @ b.T[:3, :3]) < half - 0.02, axis=1)
+            assert not inside.any()
