@@ -1858,7 +1858,29 @@ def _side_run(view, face_c, n_out, lat, half_w, face_h, up, side, reach):
     return i * bw
 
 
-def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
+def _thin_seams(view, R, r0, r1, x0, x1, alt, cur, win):
+    """True when raw-depth thin seams (``_View.thin_at``: pixels seeing deep into a gap of a few
+    mm) run down the raster columns of the cuts ``alt`` (relative to column x0; rows r0..r1 of a
+    wall row) and not down those of ``cur``: per cut, the largest fraction of thin pixels in a
+    column within ``win`` cells of it; at least half of the other cuts (and one or more) reach
+    25 %, none of these 5 %. None when undecided."""
+    r0, r1, x0, x1 = max(0, r0), max(0, r1), max(0, x0), max(0, x1)
+    if r1 <= r0 or x1 <= x0 or not alt or not cur:
+        return None
+    pix = (R.pix_v[r0:r1, x0:x1] * view.w + R.pix_u[r0:r1, x0:x1]).ravel()
+    ok = (R.status[r0:r1, x0:x1] != R.OUT).ravel()
+    frac = (view.thin_at(pix) & ok).reshape(r1 - r0, x1 - x0).mean(axis=0)
+
+    def peak(c):
+        return float(frac[max(0, c - win):c + win + 1].max()) if 0 <= c < len(frac) else 0.0
+
+    seen_alt = sum(peak(c) >= 0.25 for c in alt)
+    if seen_alt >= max(1, 0.5 * len(alt)) and all(peak(c) < 0.05 for c in cur):
+        return True
+    return None
+
+
+def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=None):
     """Front walls whose face orientation is open: a seamless row of faces of one kind whose
     extent is also a whole number of the other kind's faces is tested against that tiling by
     the depth profile along the row (``_seam_fit_cost``); when the other seams fit clearly
@@ -1905,7 +1927,11 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off):
         alt = [int(round(k * ext / m)) for k in range(1, m)]
         c_cur, c_alt = _seam_fit_cost(prof, cur), _seam_fit_cost(prof, alt)
         if c_cur is None or c_alt is None or c_alt > min(c_cur - 10.0, 0.5 * c_cur):
-            continue
+            # the profile does not decide: seams seen in the raw depth (pixels seeing deep into a
+            # gap of a few mm, which the median erases) along the other tiling's cuts and not
+            # along this one's do
+            if view is None or _thin_seams(view, R, r0, r1, x0, x1, alt, cur, tol_c) is not True:
+                continue
         for j in chain:
             p = placements[j]
             s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
@@ -2051,7 +2077,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         return _detect_on_layer(view, ly, faces_in, depth_off, d_face, up, kind, dict(o, _no_orient=True), tol_fn, face_areas)
     depth_refused = False
     if both and placements:
-        placements = _check_row_seams(R, placements, options, faces, flip, up, depth_off)
+        placements = _check_row_seams(R, placements, options, faces, flip, up, depth_off, view)
     out = []
     rects = []
     for p in placements:

@@ -240,3 +240,16 @@ def test_two_detections_sharing_space_are_not_both_reported(synth):
             X = ca @ a.T[:3, :3].T + a.T[:3, 3]
             inside = np.all(np.abs((X - b.T[:3, 3]) @ b.T[:3, :3]) < half - 0.02, axis=1)
             assert not inside.any()
+
+
+def test_a_row_orientation_from_the_thin_seams_seen_in_the_raw_depth(synth):
+    # generator front scene 551 (interlocked 0.4 x 0.3 cartons, camera 6 cm above the stack top):
+    # the middle row of four width faces (1.2 m = 3 x 0.4 m) is not decided by its depth profile,
+    # but two of the three seams between its cartons show as columns of pixels seeing deep into
+    # the gaps; the length tiling's cuts show none
+    sc = synth.make_scene(np.random.default_rng(551), kind="interlock", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req == 10
+    assert found == req
+    assert false == 0
+    assert max(yaw) < 2.0
