@@ -15,6 +15,7 @@ normals, support planes, voting, refinement and verification; the model's prepar
 (``prepare_model(...).warm()``) is done once per model, as for a user running many scenes, and not
 timed. ``--heldout``: scenes never used for tuning. ``--critical-path``: the critical-path estimate on
 ``--workers`` threads (CPU of the serial part plus the 2-thread schedule of the parallel work).
+``--count-work``: ICP calls, verifications and vote rounds per scene (independent of the load).
 Run: .venv/bin/python bench/recognize.py [--quick] [--out docs/recognition_bench.md]
 """
 from __future__ import annotations
@@ -126,6 +127,25 @@ def critical_path(model, pts, vp, rec=None, workers=2):
     return cpu, cpu - sum(a for a, _ in spans) + sum(b for _, b in spans)
 
 
+_WORK = (("_icp_stage", "icp"), ("_refine_fine", "icp"), ("_verify", "verify"), ("_hypotheses_ppf", "votes"))
+
+
+def count_work(rec):
+    """Wrap ``rec``'s ICP calls (hypothesis stages and the final ICP), verifications and PPF vote
+    rounds with counters; returns the counter dict (reset it per scene). The counts do not depend
+    on the machine's load, so they compare two revisions' work where timings scatter."""
+    cnt = {k: 0 for _, k in _WORK}
+    for name, key in _WORK:
+        orig = getattr(rec, name)
+
+        def wrapped(*a, _orig=orig, _key=key, **k):
+            cnt[_key] += 1
+            return _orig(*a, **k)
+
+        setattr(rec, name, wrapped)
+    return cnt
+
+
 def run_ransac(model, pts, vp, max_instances=15, min_fitness=0.3):
     """Open3D FPFH + RANSAC + ICP, repeated; the found instance's scene points are removed."""
     o3d = _o3d()
@@ -235,6 +255,9 @@ def main(argv=None) -> int:
     ap.add_argument("--critical-path", action="store_true",
                     help="also estimate each 'ours'/'base' scene's critical path on --workers threads (an extra "
                          "untimed run per scene, see critical_path) and print its median")
+    ap.add_argument("--count-work", action="store_true",
+                    help="count each 'ours'/'base' scene's ICP calls, verifications and vote rounds (printed per scene, "
+                         "summed per set): a load-independent measure of the work")
     ap.add_argument("--heldout", action="store_true",
                     help="held-out scenes (not used for tuning): bins of 4/7/10/12 parts from seeds 1000-1033, "
                          "milk under other random transforms")
@@ -274,12 +297,22 @@ def main(argv=None) -> int:
                                                 range(seed0["bunny"], seed0["bunny"] + nb))))
     wanted = args.sets.split(",")
     sets = [(n, g) for n, g in sets if any(w in n for w in wanted)]
-    rows, crit_rows = [], []
+    rows, crit_rows, work_rows = [], [], []
+    counters = {}
+    if args.count_work:
+        from cellctl.vision import recognize as ours_rec
+
+        counters["ours"] = count_work(ours_rec)
+        if base_rec is not None:
+            counters["base"] = count_work(base_rec)
     for set_name, gen in sets:
         agg = {m: {"tp_s": 0, "tp_l": 0, "want": 0, "found": 0, "correct": 0, "t": [], "cpu": [], "rot": [],
-                   "dist": [], "crit": []} for m in methods}
+                   "dist": [], "crit": [], "work": dict.fromkeys(("icp", "verify", "votes"), 0)} for m in methods}
         for case_name, model, pts, vp, truth, vis in gen():
             for m in methods:
+                cnt = counters.get(m)
+                if cnt is not None:
+                    cnt.update(dict.fromkeys(cnt, 0))
                 c0 = time.process_time()
                 if m == "ours":
                     found, dt = run_ours(model, pts, vp, workers=args.workers)
@@ -298,6 +331,11 @@ def main(argv=None) -> int:
                 cpu = time.process_time() - c0
                 r = match(found, truth, model.centre, model.diameter, vis)
                 a = agg[m]
+                work = ""
+                if cnt is not None:
+                    for k in a["work"]:
+                        a["work"][k] += cnt[k]
+                    work = f" icp {cnt['icp']} verify {cnt['verify']} votes {cnt['votes']}"
                 crit = ""
                 if args.critical_path and m in ("ours", "base"):
                     a["crit"].append(critical_path(model, pts, vp, rec=base_rec if m == "base" else None,
@@ -314,12 +352,14 @@ def main(argv=None) -> int:
                 a["dist"] += r["dist"]
                 print(f"{case_name:14s} {m:9s} n={len(truth):2d} found={r['n_found']:2d} "
                       f"strict={r['tp_strict']}/{r['n_want']} loose={r['tp_loose']}/{r['n_want']} fp={r['fp']} "
-                      f"{dt * 1000:.0f} ms (cpu {cpu * 1000:.0f} ms){crit} load {os.getloadavg()[0]:.1f}",
+                      f"{dt * 1000:.0f} ms (cpu {cpu * 1000:.0f} ms){crit}{work} load {os.getloadavg()[0]:.1f}",
                       file=sys.stderr, flush=True)
         for m in methods:
             a = agg[m]
             if a["crit"]:
                 crit_rows.append((set_name, m, a["crit"]))
+            if m in counters:
+                work_rows.append((set_name, m, a["work"]))
             rows.append((set_name, m, len(a["t"]), a["want"],
                          a["tp_s"] / max(a["want"], 1), a["tp_l"] / max(a["want"], 1),
                          a["correct"] / max(a["found"], 1) if a["found"] else float("nan"),
@@ -345,6 +385,9 @@ def main(argv=None) -> int:
     if args.critical_path:
         lines.append("\nmedian critical-path estimate (ms) on " + str(args.workers) + " threads: " + "; ".join(
             f"{set_name} {m} {float(np.median(c)) * 1000:.0f}" for set_name, m, c in crit_rows))
+    if work_rows:
+        lines.append("\nwork per set (ICP calls / verifications / vote rounds, summed over its scenes): " + "; ".join(
+            f"{set_name} {m} {w['icp']} / {w['verify']} / {w['votes']}" for set_name, m, w in work_rows))
     la = os.getloadavg()
     lines.append(f"\nload average at the end: {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (2 cores shared)")
     table = "\n".join(lines)
