@@ -1050,12 +1050,63 @@ def _tile(R: _Raster, options, opts, face_areas):
                 m_row = max(bw + 1, wy // 4)
                 ring = badd[max(0, y + m_row):y + wy - m_row, max(0, x - bw):x + wx + bw].sum()
                 if ring > 0.1 * 2 * (wy - 2 * m_row) * bw:
-                    continue
+                    p = _slide_onto_strip(p, placements, bad, on, m_row, bw, int(0.25 * m_min), kk)
+                    if p is None:
+                        continue
             keep.append(p)
         # kept on the raster for diagnostics (what was placed before the refusal)
         R.all_placements, R.unexplained = placements, bad
         placements = keep
     return placements
+
+
+def _slide_onto_strip(p, placements, bad, on, m_row, bw, k_max, kk):
+    """A front face refused for unexplained plane area beside it, when that area is a strip on
+    one side only, at most ``k_max`` cells wide (under a quarter of the narrowest face): the
+    greedy tiling placed the face that far off its carton (anchored on a neighbour itself a few
+    cells off). The face slides onto the strip when it then overlaps no other placement (beyond
+    ``bw`` cells) and leaves no strip of ``kk`` columns or more uncovered on its other side.
+    Returns the moved placement, or None (refused)."""
+    x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
+    h, w = bad.shape
+    r0, r1 = max(0, y + m_row), min(h, y + wy - m_row)
+    if r1 <= r0:
+        return None
+    col = bad[r0:r1].mean(axis=0) >= 0.5
+
+    def run(start, step):
+        k, n = start, 0
+        while 0 <= k < w and col[k] and n <= k_max:
+            k += step
+            n += 1
+        return n
+
+    left = max(run(x - 1 - d, -1) + d for d in range(bw + 1)) if x - 1 >= 0 else 0
+    right = max(run(x + wx + d, 1) + d for d in range(bw + 1)) if x + wx < w else 0
+    left = left if left > bw else 0
+    right = right if right > bw else 0
+    if (left > 0) == (right > 0) or max(left, right) > k_max:
+        return None
+    nx = x - left if left else x + right
+    for q in placements:
+        if q is p:
+            continue
+        ox = min(nx + wx, q["x"] + q["wx"]) - max(nx, q["x"])
+        oy = min(y + wy, q["y"] + q["wy"]) - max(y, q["y"])
+        if ox > bw and oy > bw:
+            return None
+    # the columns the face leaves must not become a strip of plane left unexplained
+    lo, hi = (nx + wx, x + wx) if left else (x, nx)
+    lo, hi = max(0, lo), min(w, hi)
+    if hi > lo:
+        free_on = on[r0:r1, lo:hi].copy()
+        for q in placements:
+            if q is not p:
+                free_on[max(0, q["y"] - r0):max(0, q["y"] + q["wy"] - r0),
+                        max(0, q["x"] - lo):max(0, q["x"] + q["wx"] - lo)] = False
+        if int((free_on.mean(axis=0) >= 0.5).sum()) >= kk:
+            return None
+    return dict(p, x=nx)
 
 
 # ----------------------------------------------------------------------------- refinement

@@ -253,3 +253,16 @@ def test_a_row_orientation_from_the_thin_seams_seen_in_the_raw_depth(synth):
     assert found == req
     assert false == 0
     assert max(yaw) < 2.0
+
+
+def test_a_face_placed_off_its_carton_slides_onto_the_strip_it_left(synth):
+    # generator front scene 210 (column stack of 0.6 x 0.4 x 0.3 cartons): the greedy tiling put
+    # the middle-left face 4.5 cm off its carton, and the plane strip it left at the stack's side
+    # refused it; the face now slides onto that strip and is found where its carton is
+    sc = synth.make_scene(np.random.default_rng(210), kind="stack", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert found == req == 6
+    assert false == 0
+    for g in sc.boxes:
+        if g.requested and g.visible >= 0.6:
+            assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for d in dets) < 0.01
