@@ -1034,6 +1034,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         ncs, clab = cv2.connectedComponents(solid, connectivity=4)
         bad_labels = set(np.unique(clab[bad & (clab > 0)]).tolist())
         region_wide = not opts.get("_front", False)
+        w_max = max(o[0] for o in options)
         badd = cv2.dilate(bad.astype(np.uint8), np.ones((2 * bw + 1, 2 * bw + 1), np.uint8)) > 0
         keep = []
         for p in placements:
@@ -1050,9 +1051,17 @@ def _tile(R: _Raster, options, opts, face_areas):
                 m_row = max(bw + 1, wy // 4)
                 ring = badd[max(0, y + m_row):y + wy - m_row, max(0, x - bw):x + wx + bw].sum()
                 if ring > 0.1 * 2 * (wy - 2 * m_row) * bw:
-                    p = _slide_onto_strip(p, placements, bad, on, m_row, bw, int(0.25 * m_min), kk)
-                    if p is None:
+                    q = _slide_onto_strip(p, placements, bad, on, m_row, bw, int(0.25 * m_min), kk)
+                    if q is None:
+                        # the face and the strip together as wide as the other face kind (a
+                        # width face put where a length face stands): that face there instead
+                        other = [o for o in options if not o[4] and o[2] != p["kind"] and o[1] == wy]
+                        if other:
+                            q = _slide_onto_strip(p, placements, bad, on, m_row, bw, w_max, kk,
+                                                  grow_to=other[0], tol=max(2, int(round(0.02 / R.g))))
+                    if q is None:
                         continue
+                    p = q
             keep.append(p)
         # kept on the raster for diagnostics (what was placed before the refusal)
         R.all_placements, R.unexplained = placements, bad
@@ -1060,13 +1069,16 @@ def _tile(R: _Raster, options, opts, face_areas):
     return placements
 
 
-def _slide_onto_strip(p, placements, bad, on, m_row, bw, k_max, kk):
+def _slide_onto_strip(p, placements, bad, on, m_row, bw, k_max, kk, grow_to=None, tol=0):
     """A front face refused for unexplained plane area beside it, when that area is a strip on
     one side only, at most ``k_max`` cells wide (under a quarter of the narrowest face): the
     greedy tiling placed the face that far off its carton (anchored on a neighbour itself a few
     cells off). The face slides onto the strip when it then overlaps no other placement (beyond
     ``bw`` cells) and leaves no strip of ``kk`` columns or more uncovered on its other side.
-    Returns the moved placement, or None (refused)."""
+    With ``grow_to`` (the other face kind's option) the face and the strip together must be as
+    wide as that face (within ``tol`` cells), which then takes the face's place. Returns the
+    moved placement, or None (refused)."""
+    orig = p
     x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
     h, w = bad.shape
     r0, r1 = max(0, y + m_row), min(h, y + wy - m_row)
@@ -1087,9 +1099,20 @@ def _slide_onto_strip(p, placements, bad, on, m_row, bw, k_max, kk):
     right = right if right > bw else 0
     if (left > 0) == (right > 0) or max(left, right) > k_max:
         return None
-    nx = x - left if left else x + right
+    if grow_to is not None:
+        # ``grow_to`` = the other face kind's option (wx, wy, tag, face index, shrunk): the face
+        # and the strip must be as wide as it (within ``tol`` cells); it replaces the face
+        wx2 = grow_to[0]
+        if abs(wx + max(left, right) - wx2) > tol:
+            return None
+        nx = x - (wx2 - wx) if left else x
+        p = dict(p, wx=wx2, opt=grow_to[3], kind=grow_to[2])
+        x, wx = nx, wx2
+        left = right = 0
+    else:
+        nx = x - left if left else x + right
     for q in placements:
-        if q is p:
+        if q is orig:
             continue
         ox = min(nx + wx, q["x"] + q["wx"]) - max(nx, q["x"])
         oy = min(y + wy, q["y"] + q["wy"]) - max(y, q["y"])
@@ -1101,7 +1124,7 @@ def _slide_onto_strip(p, placements, bad, on, m_row, bw, k_max, kk):
     if hi > lo:
         free_on = on[r0:r1, lo:hi].copy()
         for q in placements:
-            if q is not p:
+            if q is not orig:
                 free_on[max(0, q["y"] - r0):max(0, q["y"] + q["wy"] - r0),
                         max(0, q["x"] - lo):max(0, q["x"] + q["wx"] - lo)] = False
         if int((free_on.mean(axis=0) >= 0.5).sum()) >= kk:

@@ -266,3 +266,14 @@ def test_a_face_placed_off_its_carton_slides_onto_the_strip_it_left(synth):
     for g in sc.boxes:
         if g.requested and g.visible >= 0.6:
             assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for d in dets) < 0.01
+
+
+def test_a_width_face_and_the_strip_beside_it_become_the_length_face(synth):
+    # generator front scene 521 (column stack of 0.4 x 0.3 x 0.25 cartons): the greedy tiling put
+    # a width face (0.30 m) where a length face stands and left 12 cm of plane beside it; face and
+    # strip together are the length face, which takes its place
+    sc = synth.make_scene(np.random.default_rng(521), kind="stack", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert found == req == 9
+    assert false == 0
+    assert max(yaw) < 2.0
