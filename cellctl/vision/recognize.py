@@ -96,7 +96,7 @@ class PreparedModel:
 
     def warm(self, signed: bool | None = None) -> PreparedModel:
         """Build every per-model structure ``recognize`` uses (the PPF table with its bucket
-        index, the ICP and verification clouds and trees, the model axes and minimal box) now,
+        index, the ICP and verification clouds and trees, the model axes, minimal box and solid) now,
         so that each ``recognize`` call does scene work only. ``signed``: the table variant
         (None: signed for a mesh model, i.e. a scene with a known camera centre)."""
         signed = self.oriented if signed is None else bool(signed)
@@ -107,6 +107,7 @@ class PreparedModel:
         _model_axes(self)
         if self.oriented:
             _model_box(self)
+            _interior(self)
         return self
 
 
@@ -831,19 +832,38 @@ class _Selection:
         return len(sup) == 0 or bool(self.claimed_fine[sup].mean() > 0.3)
 
     def _pair_conflict(self, a: _Candidate, b: _Candidate) -> bool:
+        """Two candidates that cannot both be instances: the same place (centres within 15% of the
+        diameter), the same scene evidence (more than 30% of the smaller support shared), more
+        than half of one solid inside the other, or solids whose surfaces cut into each other
+        (``_cut_into``) unless each holds on the scene evidence the other does not share."""
         if np.linalg.norm(a.centre - b.centre) < 0.15 * self.model.diameter:
             return True
-        if self._overlap(a, b):
-            return True
         shared = np.intersect1d(a.chk.support, b.chk.support, assume_unique=True)
-        return len(shared) > 0.3 * min(len(a.chk.support), len(b.chk.support))
+        if len(shared) > 0.3 * min(len(a.chk.support), len(b.chk.support)):
+            return True
+        ov = self._overlap(a, b)
+        if ov == 2:
+            return True
+        return ov == 1 and not (self._holds(a, len(shared)) and self._holds(b, len(shared)))
 
-    def _overlap(self, a: _Candidate, b: _Candidate) -> bool:
-        """``_interpenetrate`` either way, cached per pair of poses."""
+    def _holds(self, c: _Candidate, shared: int) -> bool:
+        """``c`` passes ``min_score`` on its own evidence: its score without the clutter term,
+        scaled by the share of its supporting scene points that another candidate does not
+        explain too."""
+        n = len(c.chk.support)
+        return n > 0 and c.chk.base() * (1.0 - shared / n) >= self.params.min_score
+
+    def _overlap(self, a: _Candidate, b: _Candidate) -> int:
+        """0: apart; 1: surfaces cut into each other (``_cut_into`` either way); 2: more than
+        half of one solid inside the other (``_interpenetrate``); cached per pair of poses."""
         key = (id(a.T), id(b.T))
         hit = self._overlaps.get(key)
         if hit is None:
-            r = _interpenetrate(self.model, a.T, b.T) or _interpenetrate(self.model, b.T, a.T)
+            m = self.model
+            if _interpenetrate(m, a.T, b.T) or _interpenetrate(m, b.T, a.T):
+                r = 2
+            else:
+                r = int(_cut_into(m, a.T, b.T) or _cut_into(m, b.T, a.T))
             hit = self._overlaps[key] = self._overlaps[(key[1], key[0])] = (a.T, b.T, r)
         return hit[2]
 
@@ -936,12 +956,29 @@ class _Selection:
         return m
 
 
-def _interpenetrate(model: PreparedModel, T: np.ndarray, U: np.ndarray, frac: float = 0.05) -> bool:
-    """Two placed solids that cannot both exist: more than ``frac`` of the sampled model at pose
-    ``U`` lies deeper than one sampling step inside the model at pose ``T`` (inside: behind the
-    outward normal of the nearest model surface point; mesh models only). A part tiled from
-    several false instances of a smaller model overlaps itself this way; parts lying against
-    each other do not."""
+def _interpenetrate(model: PreparedModel, T: np.ndarray, U: np.ndarray, frac: float = 0.5) -> bool:
+    """Two placed solids that cannot both be instances: more than ``frac`` of the solid model at
+    pose ``U`` lies inside the solid model at pose ``T`` (``_volume_inside``; mesh models only).
+    A duplicate or a shifted copy of one part, or a part tiled from several false instances of a
+    smaller model, overlaps itself this way; parts lying against each other do not, nor do parts
+    whose surfaces only cut into each other a little (touching parts seen with noisy poses,
+    synthetic piles generated without a collision test: up to 41% of the volume between two true
+    instances at least half visible in the bench's generator)."""
+    if not model.oriented:
+        return False
+    if np.linalg.norm((T[:3, :3] - U[:3, :3]) @ model.centre + T[:3, 3] - U[:3, 3]) > model.diameter:
+        return False
+    return _volume_inside(model, T, U) > frac
+
+
+def _cut_into(model: PreparedModel, T: np.ndarray, U: np.ndarray, frac: float = 0.05) -> bool:
+    """The surface of the model at pose ``U`` cuts into the solid at pose ``T``: more than
+    ``frac`` of its samples lie deeper than one sampling step inside (behind the outward normal
+    of the nearest model surface point; mesh models only). True of a copy shifted a fraction of
+    its size into the other, but also of touching parts seen with noisy poses and of synthetic
+    piles generated without a collision test (5-16% between true bunnies in the bench's
+    generator), so ``_Selection`` takes it as a conflict only when the scene evidence does not
+    carry both instances."""
     if not model.oriented:
         return False
     if np.linalg.norm((T[:3, :3] - U[:3, :3]) @ model.centre + T[:3, 3] - U[:3, 3]) > model.diameter:
@@ -951,6 +988,59 @@ def _interpenetrate(model: PreparedModel, T: np.ndarray, U: np.ndarray, frac: fl
     d, j = _dense_tree(model).query(q, k=1)
     deep = (d > model.step) & (np.einsum("ij,ij->i", q - model.dense[j], model.dense_normals[j]) < 0.0)
     return bool(deep.mean() > frac)
+
+
+def _interior(model: PreparedModel):
+    """The solid of a mesh model on a grid of half sampling steps in the model frame (built once
+    per model): (occupancy bool grid, grid origin, cell size, centres of at most 1500 interior
+    cells spread over the solid). A cell centre is inside when the outward normals of its six
+    nearest dense model points all face away from it; where they disagree (near edges, or the
+    coincident faces of a model built as a union of closed parts) the point-cloud winding number
+    of the dense model decides (> 0.5 inside)."""
+    hit = model._cache.get("interior")
+    if hit is not None:
+        return hit
+    P, N = model.dense, model.dense_normals
+    s = model.step / 2
+    lo = P.min(0) - s
+    shape = tuple(int(v) for v in np.ceil((P.max(0) + s - lo) / s).astype(int))
+    ax = [lo[i] + s * (np.arange(shape[i]) + 0.5) for i in range(3)]
+    g = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
+    _, j = _dense_tree(model).query(g, k=6)
+    behind = np.einsum("ijk,ijk->ij", g[:, None, :] - P[j], N[j]) < 0.0
+    inside = behind.all(1)
+    amb = np.flatnonzero(behind.any(1) & ~inside)
+    if len(amb):
+        dk, _ = _dense_tree(model).query(P, k=9)
+        area = np.pi * dk[:, 8] ** 2 / 8.0           # surface area per dense point
+        c = np.einsum("ij,ij->i", P, N)
+        for i in range(0, len(amb), 1024):
+            q = g[amb[i:i + 1024]]
+            r2 = np.maximum((q * q).sum(1)[:, None] + (P * P).sum(1)[None, :] - 2.0 * q @ P.T, 1e-12)
+            w = ((c[None, :] - q @ N.T) * area / r2 ** 1.5).sum(1) / (4.0 * np.pi)
+            inside[amb[i:i + 1024]] = w > 0.5
+    occ = inside.reshape(shape)
+    cells = g[inside]
+    if len(cells) > 1500:
+        cells = cells[np.linspace(0, len(cells) - 1, 1500).round().astype(int)]
+    hit = model._cache["interior"] = (occ, lo, s, cells)
+    return hit
+
+
+def _volume_inside(model: PreparedModel, T: np.ndarray, U: np.ndarray) -> float:
+    """Share of the solid model at pose ``U`` that lies inside the solid model at pose ``T``
+    (mesh models; 0 for models without outward normals)."""
+    if not model.oriented:
+        return 0.0
+    occ, lo, s, cells = _interior(model)
+    if len(cells) == 0:
+        return 0.0
+    R = T[:3, :3].T @ U[:3, :3]
+    q = cells @ R.T + T[:3, :3].T @ (U[:3, 3] - T[:3, 3])
+    ijk = np.floor((q - lo) / s).astype(np.int64)
+    ok = ((ijk >= 0) & (ijk < np.asarray(occ.shape))).all(1)
+    ijk = ijk[ok]
+    return float(occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]].sum()) / len(cells)
 
 
 def _same_pose(model: PreparedModel, T: np.ndarray, U: np.ndarray, dist: float, angle_deg: float) -> bool:
