@@ -142,18 +142,6 @@ def test_a_face_whose_plane_runs_on_past_an_unmeasured_side_is_refused(wider_row
     assert found == req
 
 
-def test_a_row_refused_for_mixed_faces_is_tiled_again_with_one_face(synth):
-    # generator front scene 861 (a column stack of 0.35 x 0.25 x 0.18 cartons, three rows of
-    # three length faces): the greedy tiling laid the top row as width + width + length + width
-    # faces, which its measured extent refused; tiled again with length faces only it is found
-    sc = synth.make_scene(np.random.default_rng(861), kind="stack", view="front")
-    dets, (req, found, false, yaw) = _detect(sc)
-    assert req == 9
-    assert found == req
-    assert false == 0
-    assert max(yaw) < 2.0
-
-
 def test_a_partial_top_row_at_several_depths_is_tiled_with_both_faces(synth):
     # generator front scene 808 (partial interlocked layer on top: width faces set back from each
     # other, one 0.35 m further back): the top seen behind the whole row fits the length faces'
@@ -164,31 +152,6 @@ def test_a_partial_top_row_at_several_depths_is_tiled_with_both_faces(synth):
     assert len(upper) == 3
     upper_found = sum(any(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.09 for d in dets) for g in upper)
     assert upper_found >= 2          # was 0
-    assert false == 0
-    assert max(yaw) < 2.0
-
-
-def test_a_mixed_row_that_both_faces_tile_is_decided_by_its_depth_profile(synth):
-    # generator front scene 823 (interlocked 0.4 x 0.3 cartons): the bottom row of three length
-    # faces (1.2 m = 4 x 0.3 m) was tiled width + length + width + width and refused for its
-    # extent; both single-face tilings cover it, and the depth profile (one plane per carton)
-    # picks the length faces
-    sc = synth.make_scene(np.random.default_rng(823), kind="stray", view="front")
-    dets, (req, found, false, yaw) = _detect(sc)
-    assert req == 7
-    assert found == req
-    assert false == 0
-    assert max(yaw) < 2.0
-
-
-def test_a_wall_orientation_that_every_face_contradicts_is_given_up(synth):
-    # generator front scene 815 (partial interlocked top layer of width faces): the top seen
-    # behind the whole top row fitted the length faces' depth; the one length face placed there
-    # was refused by the top behind itself, so both faces are tried and the width faces found
-    sc = synth.make_scene(np.random.default_rng(815), kind="partial", view="front")
-    dets, (req, found, false, yaw) = _detect(sc)
-    assert req == 7
-    assert found == req
     assert false == 0
     assert max(yaw) < 2.0
 
@@ -212,18 +175,6 @@ def test_a_wall_top_run_carried_on_by_one_image_column_decides_no_orientation(sy
         assert abs(d.T[:3, 0] @ g.T[:3, 0]) > math.cos(math.radians(2.0))
 
 
-def test_a_wall_orientation_whose_row_is_refused_for_its_extent_is_given_up(synth):
-    # generator front scene 220 (partial interlocked layer): the middle row of four width faces
-    # was tiled with the length faces the top behind the wall fitted, and its measured extent
-    # refused them all; both faces are then tried and the width faces found
-    sc = synth.make_scene(np.random.default_rng(220), kind="partial", view="front")
-    dets, (req, found, false, yaw) = _detect(sc)
-    assert req == 10
-    assert found == req
-    assert false == 0
-    assert max(yaw) < 2.0
-
-
 def test_two_detections_sharing_space_are_not_both_reported(synth):
     # generator front scene 849 (interlocked 0.35 x 0.25 cartons): the bottom row was also tiled
     # from the plane of the row above; a face 9.4 cm beside a detected one (more than the centre
@@ -242,19 +193,6 @@ def test_two_detections_sharing_space_are_not_both_reported(synth):
             assert not inside.any()
 
 
-def test_a_row_orientation_from_the_thin_seams_seen_in_the_raw_depth(synth):
-    # generator front scene 551 (interlocked 0.4 x 0.3 cartons, camera 6 cm above the stack top):
-    # the middle row of four width faces (1.2 m = 3 x 0.4 m) is not decided by its depth profile,
-    # but two of the three seams between its cartons show as columns of pixels seeing deep into
-    # the gaps; the length tiling's cuts show none
-    sc = synth.make_scene(np.random.default_rng(551), kind="interlock", view="front")
-    dets, (req, found, false, yaw) = _detect(sc)
-    assert req == 10
-    assert found == req
-    assert false == 0
-    assert max(yaw) < 2.0
-
-
 def test_a_face_placed_off_its_carton_slides_onto_the_strip_it_left(synth):
     # generator front scene 210 (column stack of 0.6 x 0.4 x 0.3 cartons): the greedy tiling put
     # the middle-left face 4.5 cm off its carton, and the plane strip it left at the stack's side
@@ -268,12 +206,43 @@ def test_a_face_placed_off_its_carton_slides_onto_the_strip_it_left(synth):
             assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for d in dets) < 0.01
 
 
-def test_a_width_face_and_the_strip_beside_it_become_the_length_face(synth):
+# Generator front scenes that a greedy tiling got wrong: every required box found with its own
+# yaw and no false positive. Each entry: (what it checks, generator seed, kind, required boxes).
+WHOLE_WALL_CASES = [
+    # generator front scene 861 (a column stack of 0.35 x 0.25 x 0.18 cartons, three rows of
+    # three length faces): the greedy tiling laid the top row as width + width + length + width
+    # faces, which its measured extent refused; tiled again with length faces only it is found
+    pytest.param(861, "stack", 9, id="a_row_refused_for_mixed_faces_is_tiled_again_with_one_face"),
+    # generator front scene 823 (interlocked 0.4 x 0.3 cartons): the bottom row of three length
+    # faces (1.2 m = 4 x 0.3 m) was tiled width + length + width + width and refused for its
+    # extent; both single-face tilings cover it, and the depth profile (one plane per carton)
+    # picks the length faces
+    pytest.param(823, "stray", 7, id="a_mixed_row_that_both_faces_tile_is_decided_by_its_depth_profile"),
+    # generator front scene 815 (partial interlocked top layer of width faces): the top seen
+    # behind the whole top row fitted the length faces' depth; the one length face placed there
+    # was refused by the top behind itself, so both faces are tried and the width faces found
+    pytest.param(815, "partial", 7, id="a_wall_orientation_that_every_face_contradicts_is_given_up"),
+    # generator front scene 220 (partial interlocked layer): the middle row of four width faces
+    # was tiled with the length faces the top behind the wall fitted, and its measured extent
+    # refused them all; both faces are then tried and the width faces found
+    pytest.param(220, "partial", 10, id="a_wall_orientation_whose_row_is_refused_for_its_extent_is_given_up"),
+    # generator front scene 551 (interlocked 0.4 x 0.3 cartons, camera 6 cm above the stack top):
+    # the middle row of four width faces (1.2 m = 3 x 0.4 m) is not decided by its depth profile,
+    # but two of the three seams between its cartons show as columns of pixels seeing deep into
+    # the gaps; the length tiling's cuts show none
+    pytest.param(551, "interlock", 10, id="a_row_orientation_from_the_thin_seams_seen_in_the_raw_depth"),
     # generator front scene 521 (column stack of 0.4 x 0.3 x 0.25 cartons): the greedy tiling put
     # a width face (0.30 m) where a length face stands and left 12 cm of plane beside it; face and
     # strip together are the length face, which takes its place
-    sc = synth.make_scene(np.random.default_rng(521), kind="stack", view="front")
+    pytest.param(521, "stack", 9, id="a_width_face_and_the_strip_beside_it_become_the_length_face"),
+]
+
+
+@pytest.mark.parametrize("seed,kind,required", WHOLE_WALL_CASES)
+def test_a_wall_the_greedy_tiling_got_wrong_is_found_whole(synth, seed, kind, required):
+    sc = synth.make_scene(np.random.default_rng(seed), kind=kind, view="front")
     dets, (req, found, false, yaw) = _detect(sc)
-    assert found == req == 9
+    assert req == required
+    assert found == req
     assert false == 0
     assert max(yaw) < 2.0
