@@ -1001,7 +1001,7 @@ def _interior(model: PreparedModel):
     if hit is not None:
         return hit
     P, N = model.dense, model.dense_normals
-    s = model.step / 2
+    s = max(model.step / 2, model.diameter / 80)   # at most ~80 cells across (a small absolute sample_step)
     lo = P.min(0) - s
     shape = tuple(int(v) for v in np.ceil((P.max(0) + s - lo) / s).astype(int))
     ax = [lo[i] + s * (np.arange(shape[i]) + 0.5) for i in range(3)]
@@ -1014,11 +1014,12 @@ def _interior(model: PreparedModel):
         dk, _ = _dense_tree(model).query(P, k=9)
         area = np.pi * dk[:, 8] ** 2 / 8.0           # surface area per dense point
         c = np.einsum("ij,ij->i", P, N)
-        for i in range(0, len(amb), 1024):
-            q = g[amb[i:i + 1024]]
+        rows = max(64, 4_000_000 // len(P))          # bounded temporaries (~32 MB each)
+        for i in range(0, len(amb), rows):
+            q = g[amb[i:i + rows]]
             r2 = np.maximum((q * q).sum(1)[:, None] + (P * P).sum(1)[None, :] - 2.0 * q @ P.T, 1e-12)
             w = ((c[None, :] - q @ N.T) * area / r2 ** 1.5).sum(1) / (4.0 * np.pi)
-            inside[amb[i:i + 1024]] = w > 0.5
+            inside[amb[i:i + rows]] = w > 0.5
     occ = inside.reshape(shape)
     cells = g[inside]
     if len(cells) > 1500:
