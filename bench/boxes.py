@@ -116,6 +116,25 @@ def evaluate(dets, scene):
     return r
 
 
+def pc(a, q):
+    """Percentile ``q`` of ``a``; NaN when empty."""
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+def pooled(rs):
+    """``evaluate`` results of several scenes pooled: tp, fp, req, found, precision, recall and
+    the error arrays (centre in mm, yaw and tilt in degrees)."""
+    tp = sum(r["tp"] for r in rs)
+    fp = sum(r["fp"] for r in rs)
+    req = sum(r["req"] for r in rs)
+    found = sum(r["found"] for r in rs)
+    return {"tp": tp, "fp": fp, "req": req, "found": found,
+            "precision": tp / max(1, tp + fp), "recall": found / max(1, req),
+            "centre_mm": np.array([e for r in rs for e in r["centre"]]) * 1e3,
+            "yaw": np.array([e for r in rs for e in r["yaw"]]),
+            "tilt": np.array([e for r in rs for e in r["tilt"]])}
+
+
 def scene_plan(n_vga, n_sxga):
     kinds = ["stack", "touching", "interlock", "partial", "stray", "wrong", "empty"]
     plan = []
@@ -163,22 +182,14 @@ def main(argv=None):
               f"fp {res['baseline'][-1]['fp']}", file=sys.stderr)
 
     def summary(name):
-        rs = res[name]
-        tp = sum(r["tp"] for r in rs)
-        fp = sum(r["fp"] for r in rs)
-        req = sum(r["req"] for r in rs)
-        found = sum(r["found"] for r in rs)
-        ce = np.array([e for r in rs for e in r["centre"]]) * 1e3
-        yaw = np.array([e for r in rs for e in r["yaw"]])
-        tilt = np.array([e for r in rs for e in r["tilt"]])
-        def pc(a, q):
-            return float(np.percentile(a, q)) if len(a) else float("nan")
-        return {"precision": tp / max(1, tp + fp), "recall": found / max(1, req), "ce50": pc(ce, 50),
+        m = pooled(res[name])
+        ce, yaw, tilt = m["centre_mm"], m["yaw"], m["tilt"]
+        return {"precision": m["precision"], "recall": m["recall"], "ce50": pc(ce, 50),
                 "ce95": pc(ce, 95), "yaw95": pc(yaw, 95), "tilt95": pc(tilt, 95),
                 "t50": pc(times[name]["vga"], 50), "t95": pc(times[name]["vga"], 95),
                 "c50": pc(cpu[name]["vga"], 50), "t50x": pc(times[name]["sxga"], 50),
                 "c50x": pc(cpu[name]["sxga"], 50),
-                "empty_fp": empty_fp[name], "req": req, "dets": tp + fp}
+                "empty_fp": empty_fp[name], "req": m["req"], "dets": m["tp"] + m["fp"]}
 
     s = {n: summary(n) for n in res}
     rows = [("precision", "precision", "{:.1%}"), ("recall (>= 60 % visible)", "recall", "{:.1%}"),
@@ -208,14 +219,10 @@ def main(argv=None):
         cv = [t for t, (k, v, c) in zip(cpu_seq, plan) if v == view and c == "vga"]
         if not rs:
             continue
-        tp, fp = sum(r["tp"] for r in rs), sum(r["fp"] for r in rs)
-        req, found = sum(r["req"] for r in rs), sum(r["found"] for r in rs)
-        ce = np.array([e for r in rs for e in r["centre"]]) * 1e3
-        yw = np.array([e for r in rs for e in r["yaw"]])
-        tl = np.array([e for r in rs for e in r["tilt"]])
-        q = (lambda a: float(np.percentile(a, 95)) if len(a) else float("nan"))
-        print(f"| {view} | {len(rs)} | {req} | {tp / max(1, tp + fp):.1%} | {found / max(1, req):.1%} | "
-              f"{q(ce):.1f} | {q(yw):.2f} | {q(tl):.2f} | {float(np.median(cv)) if cv else float('nan'):.0f} |")
+        m = pooled(rs)
+        print(f"| {view} | {len(rs)} | {m['req']} | {m['precision']:.1%} | {m['recall']:.1%} | "
+              f"{pc(m['centre_mm'], 95):.1f} | {pc(m['yaw'], 95):.2f} | {pc(m['tilt'], 95):.2f} | "
+              f"{float(np.median(cv)) if cv else float('nan'):.0f} |")
     return 0
 
 

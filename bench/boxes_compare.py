@@ -115,15 +115,10 @@ def sig(dets):
 
 
 def summ(rs):
-    tp = sum(r["tp"] for r in rs)
-    fp = sum(r["fp"] for r in rs)
-    req = sum(r["req"] for r in rs)
-    found = sum(r["found"] for r in rs)
-    ce = np.array([e for r in rs for e in r["centre"]]) * 1e3
-    yaw = np.array([e for r in rs for e in r["yaw"]])
-    p95 = (lambda a: float(np.percentile(a, 95)) if len(a) else float("nan"))
-    return (f"prec {tp / max(1, tp + fp):.2%} ({tp}/{tp + fp}) rec {found / max(1, req):.2%} ({found}/{req}) "
-            f"fp {fp} ce95 {p95(ce):.2f} yaw95 {p95(yaw):.2f}")
+    m = bench.pooled(rs)
+    tp, fp = m["tp"], m["fp"]
+    return (f"prec {m['precision']:.2%} ({tp}/{tp + fp}) rec {m['recall']:.2%} ({m['found']}/{m['req']}) "
+            f"fp {fp} ce95 {bench.pc(m['centre_mm'], 95):.2f} yaw95 {bench.pc(m['yaw'], 95):.2f}")
 
 
 def main():

@@ -411,11 +411,25 @@ class _Raster:
         return self.s0 + x * self.g, self.t0 + y * self.g
 
 
+def _row_profile(R, r0, r1, x0, x1):
+    """A wall row's depth-residual profile over raster rows r0..r1 and columns x0..x1: per
+    column the mean residual where at least half the rows are seen, NaN elsewhere; None when the
+    block is empty."""
+    blk = R.dz[max(0, r0):max(0, r1), max(0, x0):max(0, x1)]
+    if blk.size == 0:
+        return None
+    cnt = np.isfinite(blk).sum(axis=0)
+    with np.errstate(invalid="ignore"):
+        return np.where(cnt >= 0.5 * blk.shape[0], np.nansum(blk, axis=0) / np.maximum(cnt, 1), np.nan)
+
+
 def _seam_fit_cost(prof, cuts):
     """Cost of explaining a wall row's depth-residual profile (per column, NaN = unseen) by one
     straight line per face between the seam columns ``cuts``: chi-square of the fits (noise from
     the profile's column-to-column differences) plus a BIC penalty of 2 ln(n) per face. Touching
     cartons are never exactly coplanar, so the true seams fit better than seams a face off."""
+    if prof is None:
+        return None
     x = np.flatnonzero(np.isfinite(prof))
     if len(x) < 20:
         return None
@@ -1993,10 +2007,7 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
             continue
         p0 = placements[chain[0]]
         r0, r1 = p0["y"] + int(0.15 * p0["wy"]), p0["y"] + int(0.85 * p0["wy"])
-        blk = R.dz[max(0, r0):max(0, r1), max(0, x0):max(0, x1)]
-        cnt = np.isfinite(blk).sum(axis=0)
-        with np.errstate(invalid="ignore"):
-            prof = np.where(cnt >= 0.5 * blk.shape[0], np.nansum(blk, axis=0) / np.maximum(cnt, 1), np.nan)
+        prof = _row_profile(R, r0, r1, x0, x1)
         cur = [placements[j]["x"] - x0 for j in chain[1:]]
         alt = [int(round(k * ext / m)) for k in range(1, m)]
         c_cur, c_alt = _seam_fit_cost(prof, cur), _seam_fit_cost(prof, alt)
@@ -2057,12 +2068,9 @@ def _row_by_profile(R, fits, c, face_h):
     x0, x1 = int(math.floor((lo - R.s0) / g)), int(math.ceil((hi - R.s0) / g))
     yc = (float((c - R.o) @ R.e2) - R.t0) / g
     r0, r1 = int(round(yc - 0.35 * face_h / g)), int(round(yc + 0.35 * face_h / g))
-    blk = R.dz[max(0, r0):max(0, r1), max(0, x0):max(0, x1)]
-    if blk.size == 0:
+    prof = _row_profile(R, r0, r1, x0, x1)
+    if prof is None:
         return []
-    cnt = np.isfinite(blk).sum(axis=0)
-    with np.errstate(invalid="ignore"):
-        prof = np.where(cnt >= 0.5 * blk.shape[0], np.nansum(blk, axis=0) / np.maximum(cnt, 1), np.nan)
     costs = []
     for sc, a in spans:
         cuts = [int(round((0.5 * (u + v) - R.s0) / g)) - max(0, x0) for u, v in zip(sc[:-1], sc[1:])]
