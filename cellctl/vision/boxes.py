@@ -72,6 +72,12 @@ def _sigma(z):
     return 0.001 + 0.0015 * z
 
 
+def _size_tol(size_tol, a):
+    """Tolerance (m) of a measured face side against the requested side ``a``: ``size_tol`` plus
+    4 %, the absolute part at most 15 % of the side (small boxes: 2 cm is a third of a 6 cm side)."""
+    return min(size_tol, 0.15 * a) + 0.04 * a
+
+
 def check_box_size(box_size) -> tuple[float, float, float]:
     """Validate (L, W, H) in metres, L >= W > 0, H > 0; raise ValueError otherwise."""
     try:
@@ -1408,7 +1414,7 @@ def _solve_centres(placements, meas, faces, R, front=False, size_tol=0.02):
             # tolerance is a carton of another size: its neighbours sit at its measured extent
             a = faces[placements[i]["opt"]][axis]
             e = meas[i]["edges"]
-            if lo_key in e and hi_key in e and abs(e[hi_key] - e[lo_key] - a) > size_tol + 0.04 * a:
+            if lo_key in e and hi_key in e and abs(e[hi_key] - e[lo_key] - a) > _size_tol(size_tol, a):
                 return e[hi_key] - e[lo_key]
             return a
         for i, j in adj:
@@ -1457,7 +1463,7 @@ def _bad_chains(placements, meas, faces, chains, size_tol):
                 d = a - (m["edges"][hi] - m["edges"][lo])
                 # a face refused by its own size (a carton of another size) tells nothing of
                 # the shortfall of the requested ones
-                if abs(d) <= size_tol + 0.04 * a:
+                if abs(d) <= _size_tol(size_tol, a):
                     short.append(float(np.clip(d, 0.0, 0.08 * a)))
     shrink = _median(np.array(short)) if short else 0.0
     bad = set()
@@ -1485,7 +1491,7 @@ def _bad_chains(placements, meas, faces, chains, size_tol):
             measured = sum(meas[i]["edges"][hi_key] - meas[i]["edges"][lo_key] for i, b in zip(row, both) if b)
             rest = sum(a for a, b in zip(sizes, both) if not b)
             n_rest = len(row) - sum(both)
-            tol = (0.5 if short else 1.0) * size_tol + 0.04 * max(sizes)
+            tol = (0.5 if short else 1.0) * min(size_tol, 0.15 * max(sizes)) + 0.04 * max(sizes)
             ext = e1[hi_key] - e0[lo_key] - measured - rest - (len(row) - 1) * max(gap, 0.0)
             # the row fits when its extent is the sum of the sizes, either nominal (cartons
             # true to size) or less the layer's shortfall (the shortfall itself may be
@@ -1603,7 +1609,7 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
         axis_angle = math.degrees(math.acos(np.clip(-up[2], -1, 1)))   # optical axis vs. straight down
         view_mode = o["view"]
         if view_mode == "auto":
-            view_mode = "top" if axis_angle < 50 else "both"
+            view_mode = "top" if axis_angle < 40 else "both"
         if view_mode in ("top", "both"):
             jobs.append(("top", up))
         if view_mode in ("front", "both"):
@@ -2149,7 +2155,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     shrink = o["shrink"]
     if shrink > 0:
         for fi, (a, b, tag) in _enum_faces(faces):
-            da, db = max(2 * shrink, 0.08 * a), max(2 * shrink, 0.08 * b)
+            da, db = min(max(2 * shrink, 0.08 * a), 0.15 * a), min(max(2 * shrink, 0.08 * b), 0.15 * b)
             options.append((max(3, int(round((a - da) / g))), max(3, int(round((b - db) / g))), tag, fi, True))
     placements = _tile(R, options, dict(o, _front=(kind == "front")), face_areas)
     if decided and not placements:
@@ -2190,9 +2196,9 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         a, b, tag = faces[p["opt"]]
         e = r["edges"]
         # measured edge lengths must agree with the requested size
-        if "s-" in e and "s+" in e and abs(e["s+"] - e["s-"] - a) > size_tol + 0.04 * a:
+        if "s-" in e and "s+" in e and abs(e["s+"] - e["s-"] - a) > _size_tol(size_tol, a):
             continue
-        if "t-" in e and "t+" in e and abs(e["t+"] - e["t-"] - b) > size_tol + 0.04 * b:
+        if "t-" in e and "t+" in e and abs(e["t+"] - e["t-"] - b) > _size_tol(size_tol, b):
             continue
         nb, cb, phi = r["n"], r["c"], r["phi"]
         c1 = R.o + s_c * R.e1 + t_c * R.e2
