@@ -1473,14 +1473,18 @@ def _bad_chains(placements, meas, faces, chains, size_tol):
         for i, j in adj:
             nxt.setdefault(i, []).append(j)
             prv.setdefault(j, []).append(i)
-        for start, succ in nxt.items():
-            if start in prv or len(succ) != 1:
-                continue
-            row = [start]
-            while row[-1] in nxt and len(nxt[row[-1]]) == 1 and len(prv.get(nxt[row[-1]][0], [])) == 1:
-                row.append(nxt[row[-1]][0])
-            if len(row) < 2 or row[-1] in nxt:
-                continue
+        # every row from a face with no neighbour before it to one with none after it; where a
+        # face touches two neighbours on one side (a face across two rows of the other kind)
+        # each path through it is a row of its own
+        paths = []
+        stack = [[i] for i in nxt if i not in prv]
+        while stack and len(paths) < 200:
+            row = stack.pop()
+            if row[-1] in nxt:
+                stack.extend(row + [j] for j in nxt[row[-1]] if j not in row)
+            else:
+                paths.append(row)
+        for row in paths:
             e0, e1 = meas[row[0]]["edges"], meas[row[-1]]["edges"]
             if lo_key not in e0 or hi_key not in e1:
                 continue

@@ -7,7 +7,7 @@ import numpy as np
 from cellctl.frame import Intrinsics
 from cellctl.vision.boxes import _fit_plane, detect_boxes, detect_boxes_in_cloud
 
-from conftest import data_dir
+from conftest import cli, data_dir
 
 
 def mesh_size(path):
@@ -108,28 +108,89 @@ def table_frame(P, lab):
     return T
 
 
-def test_mosd_upright_box_on_a_table():
+def mosd(name):
+    """PCL mOSD cloud: the file, the camera-frame points, per-point object labels (table 1, object k
+    as 10 k + part), T_table_camera and each object's labelled points in the table frame."""
     import open3d as o3d
 
-    path = data_dir("pcl-data/mOSD") / "learn0.pcd"
+    path = data_dir("pcl-data/mOSD") / f"{name}.pcd"
     pc = o3d.t.io.read_point_cloud(str(path))
     P = pc.point.positions.numpy().astype(np.float64)
     lab = pc.point.label.numpy().ravel()
     T = table_frame(P, lab)
     ok = np.isfinite(P).all(1)
-    # size of object 2 from its labelled points: top-face rectangle and height above the table
-    Q = P[ok & (lab // 10 == 2)] @ T[:3, :3].T + T[:3, 3]
-    H = float(np.percentile(Q[:, 2], 98))
-    top = Q[Q[:, 2] > H - 0.01]
-    (_, _), (a, b), _ = cv2.minAreaRect(top[:, :2].astype(np.float32))
-    size = (max(a, b), min(a, b), H)
-    idx = np.flatnonzero(ok)
-    dets = detect_boxes_in_cloud(P[ok], size, T_base_cloud=T, organized=(480, 640, idx))
-    # the box is found exactly once: one detection with the object's centre (seen through its
-    # front face: the Kinect looks at the table obliquely and the 6 cm top is barely seen)
-    centre = np.r_[0.5 * (Q[:, :2].min(0) + Q[:, :2].max(0)), H / 2]
-    near = [d for d in dets if np.linalg.norm(d.T[:3, 3] - centre) < 0.03]
-    assert len(near) == 1
-    d = near[0]
-    assert abs(d.T[2, 3] - H / 2) < 0.01 and d.T[2, 2] > 0.99
-    assert all(np.allclose(x.size, size) for x in dets)
+    objs = {int(k): P[ok & (lab // 10 == k)] @ T[:3, :3].T + T[:3, 3] for k in sorted(set(lab[ok] // 10) - {0})}
+    return path, T, objs
+
+
+def measured_box(Q, others):
+    """Size (L, W, H) and centre (table frame) of a box from its labelled points: the footprint
+    is the rectangle of its top (points within 1 cm of the top height), or of all its points
+    when the top is mostly hidden (a box lying on it); the height is the top above what it
+    stands on (the highest labelled surface of a lower object under its footprint, else the table)."""
+    top_z = float(np.percentile(Q[:, 2], 98))
+    top = Q[Q[:, 2] > top_z - 0.01]
+    rect = cv2.minAreaRect(top[:, :2].astype(np.float32))
+    rect_all = cv2.minAreaRect(Q[:, :2].astype(np.float32))
+    if rect[1][0] * rect[1][1] < 0.7 * rect_all[1][0] * rect_all[1][1]:
+        rect = rect_all
+    (cx, cy), (a, b), ang = rect
+    poly = cv2.boxPoints(((cx, cy), (a + 0.04, b + 0.04), ang))
+    bottom = 0.0
+    for K in others:
+        if np.median(K[:, 2]) < np.median(Q[:, 2]):
+            under = np.array([cv2.pointPolygonTest(poly, (float(x), float(y)), False) >= 0 for x, y in K[::5, :2]])
+            if under.sum() > 20:
+                bottom = max(bottom, float(np.percentile(K[::5][under, 2], 98)))
+    return (max(a, b), min(a, b), top_z - bottom), np.array([cx, cy, 0.5 * (top_z + bottom)])
+
+
+def detect_mosd(path, T, size, tmp_path):
+    """`cellctl detect-boxes --cloud PCD --cam-to-base T.json` (the CLI path: organized cloud,
+    detector, support check) -> list of (T_table_box, size)."""
+    extr = tmp_path / "table.json"
+    extr.write_text(json.dumps({"T_base_camera": T.tolist()}))
+    rc, out, err = cli("--cloud", path, "--box-size", *size, "--cam-to-base", extr, "--json")
+    assert rc == 0, err
+    return [(np.array(b["T"]), np.array(b["size"])) for b in json.loads(out)["boxes"]]
+
+
+def on_object(Tb, sz, objs):
+    """The object most of whose labelled points lie inside the detected box (1.5 cm margin), or None."""
+    half = np.asarray(sz) / 2 + 0.015
+    frac = {k: float(np.mean(np.all(np.abs((Q - Tb[:3, 3]) @ Tb[:3, :3]) <= half, axis=1))) for k, Q in objs.items()}
+    k = max(frac, key=frac.get)
+    return k if frac[k] > 0.5 else None
+
+
+def test_mosd_learn0_upright_box_on_a_table(tmp_path):
+    path, T, objs = mosd("learn0")
+    assert sorted(objs) == [2, 3]
+    # object 2, upright, in front: found exactly once, at the right height, through its front
+    # face (the Kinect looks at the table obliquely and the 6 cm top is barely seen)
+    size, centre = measured_box(objs[2], [objs[3]])
+    dets = detect_mosd(path, T, size, tmp_path)
+    assert [on_object(Tb, sz, objs) for Tb, sz in dets] == [2]
+    Tb, sz = dets[0]
+    assert np.linalg.norm(Tb[:3, 3] - centre) < 0.015
+    assert abs(Tb[2, 3] - size[2] / 2) < 0.01 and Tb[2, 2] > 0.99
+    assert np.allclose(sz, size, atol=1e-4)
+    # object 3 stands behind it, its front face two thirds hidden and half its top too (under
+    # the 60 % a face must show): no box of its size anywhere else
+    size3, _ = measured_box(objs[3], [objs[2]])
+    assert all(on_object(Tb, sz, objs) == 3 for Tb, sz in detect_mosd(path, T, size3, tmp_path))
+
+
+def test_mosd_test16_stacked_boxes(tmp_path):
+    """A flat box on the table, a narrow upright box standing on it (top hidden), a box lying on
+    that one: each found exactly once with its measured size, and no box of its size elsewhere
+    (the flat top is not tiled by the smaller top, the narrow front is not taken for a wider one)."""
+    path, T, objs = mosd("test16")
+    assert sorted(objs) == [2, 3, 4]
+    for k in objs:
+        size, centre = measured_box(objs[k], [Q for j, Q in objs.items() if j != k])
+        dets = detect_mosd(path, T, size, tmp_path)
+        assert [on_object(Tb, sz, objs) for Tb, sz in dets] == [k], (k, size)
+        Tb, sz = dets[0]
+        assert np.linalg.norm(Tb[:3, 3] - centre) < 0.015, (k, Tb[:3, 3], centre)
+        assert Tb[2, 2] > 0.99 and np.allclose(sz, size, atol=1e-4)
