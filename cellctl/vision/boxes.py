@@ -2186,8 +2186,11 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             kept.append(p)
     if not kept and not flip:
         return []
-    centres, chains = _solve_centres(kept, meas, faces, R, front=(kind == "front"), size_tol=o["size_tol"]) if kept else ([], [])
-    size_tol = o["size_tol"]
+    # the absolute part of the size tolerance is at most 9 pixel footprints at the layer's range
+    # (4.5 per measured edge): 2 cm from 1.4 m on at VGA, 1.2 cm for a Kinect at 0.7 m, where
+    # 2 cm let a row of two small faces pass 2.5 cm short
+    size_tol = min(o["size_tol"], 9.0 * fp)
+    centres, chains = _solve_centres(kept, meas, faces, R, front=(kind == "front"), size_tol=size_tol) if kept else ([], [])
     bad = _bad_chains(kept, meas, faces, chains, size_tol)
     # rows of a wall with both faces possible refused for their measured extent: the greedy
     # tiling may have mixed the two faces in a row of one kind (retiled below, one face only)
@@ -2268,7 +2271,10 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         score = float(np.clip(0.45 * p["vis"] + 0.35 * min(1.0, p["support"]) + 0.2 * r["fit"], 0, 1))
         out.append(BoxDetection(T=T, size=np.zeros(3), score=score, visible_fraction=float(min(1.0, p["vis"])),
                                 face=kind, info={"edges": r["n_edges"], "support": p["support"],
-                                                 "face_centre": r["center"]}))
+                                                 "face_centre": r["center"],
+                                                 # a front face seen from its lower to its upper
+                                                 # edge: the box height is measured
+                                                 "height_measured": kind == "front" and "t-" in e and "t+" in e}))
     if len(flip) == 1:
         # the wall tiled with the other face only. In a row where a face was refused the first
         # tiling was laid out with the refused orientation (its other faces placed against the

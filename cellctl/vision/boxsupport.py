@@ -271,6 +271,15 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         if isinstance(getattr(d, "info", None), dict):
             d.info["support"] = {name: (verdict, drop) for name, verdict, drop in v}
 
+    # a box whose front face was seen from its lower to its upper edge has its height measured
+    # (``info["height_measured"]``): it is no taller carton, so surfaces far below beside it (it
+    # stands on something hidden under it, narrower than itself) do not make it float, nor does
+    # its height above the floor
+    measured = [bool(getattr(d, "info", None) and d.info.get("height_measured")) for d in dets]
+    for i in range(len(dets)):
+        if measured[i]:
+            verdicts[i] = [x for x in verdicts[i] if x[1] != "floating"]
+            off_floor.pop(i, None)
     good = [any(x[1] in ("support", "consistent") for x in v) for v in verdicts]
     n_bad = [sum(x[1] in ("penetrates", "floating") for x in v) for v in verdicts]
     strong = [any(x[1] == "penetrates" for x in v) or nb >= o["min_floating_sides"]

@@ -155,3 +155,23 @@ def test_depalletize_perception_refuses_a_solid_pallet_top(synth):
         assert all(set(r) == {"T", "reason"} and ("floor" in r["reason"] or "layer" in r["reason"]) for r in refused)
         if want:
             assert abs(boxes[0].T[2, 3] - (0.144 + 0.125)) < 0.01
+
+
+@pytest.mark.parametrize("eye", [(0.1, -2.0, 1.1), (-0.2, -1.8, 0.9)])
+def test_box_on_a_narrow_post_seen_from_the_front(synth, eye):
+    """A carton resting on a post narrower than itself (0.43 m, no whole number of box heights):
+    beside it the floor is far below, but its front face is seen from its lower to its upper
+    edge, so its height is measured and it is kept. A taller carton on a post (0.23 m: no whole
+    number of box heights under the requested box's top either), whose lower edge the requested
+    face does not reach, is still refused."""
+    post = ((0.10, 0.10, 0.43), (0.0, 0.0, 0.215), 0)
+    depth, T_bc = render_scene(synth, [post, (SIZE, (0.0, 0.0, 0.43 + SIZE[2] / 2), 5)], eye=eye, target=(0, 0, 0.5))
+    dets = detect_boxes(depth, INTR, SIZE, T_base_camera=T_bc)
+    chk = verify_support(dets, depth, INTR, T_base_camera=T_bc, box_size=SIZE)
+    assert len(chk.kept) == 1 and not chk.rejected
+    assert np.linalg.norm(chk.kept[0].T[:3, 3] - [0.0, 0.0, 0.43 + SIZE[2] / 2]) < 0.01
+    tall = (SIZE[0], SIZE[1], 0.32)
+    post = ((0.10, 0.10, 0.23), (0.0, 0.0, 0.115), 0)
+    depth, T_bc = render_scene(synth, [post, (tall, (0.0, 0.0, 0.23 + tall[2] / 2), 5)], eye=eye, target=(0, 0, 0.5))
+    dets = detect_boxes(depth, INTR, SIZE, T_base_camera=T_bc)
+    assert verify_support(dets, depth, INTR, T_base_camera=T_bc, box_size=SIZE).kept == []
