@@ -317,6 +317,7 @@ class PreparedScene:
     all_points: np.ndarray = None     # whole scene at the model step (planes kept), for the clutter test
     all_normals: np.ndarray = None
     all_tree: cKDTree = None
+    backs: list = field(default_factory=list)   # back planes (unit normal towards the camera, offset): see _back_planes
 
 
 def _support_planes(A: np.ndarray, model: PreparedModel, params: RecognitionParams):
@@ -385,17 +386,18 @@ def _prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recognit
     ex = getattr(_POOL, "ex", None)
     if params.workers > 1 and ex is not None:
         job = ex.submit(_verification_set, fine_pts, vp, step)
-        A, AN, keep = _search_set(fine, model, params, vp)
+        A, AN, keep, planes = _search_set(fine, model, params, vp)
         zbuf, fine_tree = job.result()
     else:
-        A, AN, keep = _search_set(fine, model, params, vp)
+        A, AN, keep, planes = _search_set(fine, model, params, vp)
         zbuf, fine_tree = _verification_set(fine_pts, vp, step)
     S, N = A[keep], AN[keep]
     if len(S) < 10:
         S, N = A, AN
     return PreparedScene(points=S, normals=N, tree=cKDTree(S), fine=fine_pts, fine_tree=fine_tree,
                          viewpoint=vp if zbuf is not None else None, zbuf=zbuf,
-                         all_points=A, all_normals=AN, all_tree=cKDTree(A))
+                         all_points=A, all_normals=AN, all_tree=cKDTree(A),
+                         backs=_back_planes(planes, A, fine_pts, vp, step) if zbuf is not None else [])
 
 
 def _search_set(fine, model: PreparedModel, params: RecognitionParams, vp: np.ndarray):
@@ -413,8 +415,36 @@ def _search_set(fine, model: PreparedModel, params: RecognitionParams, vp: np.nd
         o3d.utility.set_max_threads(1)
     # remove support planes (floor, table, bin walls) from the search set: connected planar
     # patches wider than the model cannot be one of its faces
-    keep, _ = _support_planes(A, model, params)
-    return A, AN, keep
+    keep, planes = _support_planes(A, model, params)
+    return A, AN, keep, planes
+
+
+def _back_planes(planes: list, A: np.ndarray, fine_pts: np.ndarray, vp: np.ndarray, step: float) -> list:
+    """The support planes (``_support_planes``' (normal, patch indices into ``A``)) that bound
+    the scene at the back: seen from the camera at ``vp``, fewer than 0.2% of the fine scene's
+    points lie more than two sampling steps beyond the plane (a floor or table everything else
+    stands on; not the top of a bin wall, behind whose plane the bin floor and the parts lie).
+    Returns (unit normal towards the camera, offset d) with n . p + d = 0 on the plane."""
+    out = []
+    for n, idx in planes:
+        q = A[idx]
+        d = -float(np.median(q @ n))
+        if n @ vp + d < 0:            # orient the normal towards the camera
+            n, d = -n, -d
+        beyond = fine_pts @ n + d < -2.0 * step
+        if beyond.mean() < 0.002:
+            out.append((n, d))
+    return out
+
+
+def _through_back(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> bool:
+    """Whether the model placed at ``T`` reaches more than one sampling step beyond a back plane of
+    the scene (``_back_planes``): into the floor or table the scene shows everything standing
+    on, which no solid part can occupy."""
+    if not scene.backs:
+        return False
+    P = model.dense @ T[:3, :3].T + T[:3, 3]
+    return any(float((P @ n + d).min()) < -model.step for n, d in scene.backs)
 
 
 def _verification_set(fine_pts: np.ndarray, vp: np.ndarray, step: float):
@@ -1154,7 +1184,7 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         search = PreparedScene(points=search.points[rest], normals=search.normals[rest],
                                tree=cKDTree(search.points[rest]), fine=scene.fine, fine_tree=scene.fine_tree,
                                viewpoint=scene.viewpoint, zbuf=scene.zbuf, all_points=scene.all_points,
-                               all_normals=scene.all_normals, all_tree=scene.all_tree)
+                               all_normals=scene.all_normals, all_tree=scene.all_tree, backs=scene.backs)
     acc = sel.accepted
     if params.icp:
         for a in acc:
@@ -1416,7 +1446,18 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
                 chk = _verify(model, scene, T)
             done.append((chk.score(claimed), T, chk, alt.method))
         w = max(range(len(done)), key=lambda i: done[i][0])   # the first of equal scores
-        w = _break_tie(model, scene, done, w)
+        idx = list(range(len(done)))
+        if scene.backs and len(done) > 1:
+            # a pose reaching into the floor the scene stands on loses to a near-equal rival
+            # that does not (a tilted plate seen from its plain face, turned about the face
+            # normal: its boss then points into the floor); such rivals take no part in the tie
+            inside = [_through_back(model, scene, d[1]) for d in done]
+            out = [i for i in idx if not inside[i]]
+            if inside[w] and any(done[i][0] >= done[w][0] - _TIE for i in out):
+                w = max(out, key=lambda i: done[i][0])
+            if not inside[w]:
+                idx = out
+        w = idx[_break_tie(model, scene, [done[i] for i in idx], idx.index(w))]
         _, T, chk, method = done[w]
         return k, _Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3])
 

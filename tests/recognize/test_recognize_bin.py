@@ -87,3 +87,24 @@ def test_same_instances_for_any_number_of_workers(part):
     assert len(one) == len(two)
     for a, b in zip(one, two):
         assert np.array_equal(a.T_scene_model, b.T_scene_model) and a.score == b.score
+
+
+def test_bin_floor_is_the_only_back_plane(part):
+    """The support planes that bound the scene at the back (no scene point beyond them) are the
+    bin floor only: the tops of the bin walls are support planes too, but the floor and the parts
+    lie beyond theirs. A pose reaching more than a sampling step into the floor is implausible;
+    one resting on it is not."""
+    mesh, model = part
+    sc = random_bin(mesh, 5, seed=4, spread=0.7, shape=(240, 320), fx=286.0, noise=0.0008)
+    vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
+    scene = rec.prepare_scene(sc.points, model, viewpoint=vp)
+    assert scene.backs
+    floor_z = np.percentile(sc.points[:, 2], 99)      # the camera looks straight down at the floor
+    for n, d in scene.backs:                          # (the floor may come as more than one patch)
+        assert n @ [0.0, 0.0, -1.0] > 0.999 and abs(-d / n[2] - floor_z) < 0.005
+    assert not any(rec._through_back(model, scene, T) for T in sc.poses)
+    for depth, through in ((0.5, False), (2.0, True)):
+        T = sc.poses[0].copy()
+        low = float(((model.dense @ T[:3, :3].T + T[:3, 3]) @ n + d).min())   # its height over the floor
+        T[:3, 3] -= (low + depth * model.step) * n
+        assert rec._through_back(model, scene, T) == through, f"{depth} steps into the floor"
