@@ -497,6 +497,7 @@ def _tile(R: _Raster, options, opts, face_areas):
     foot = (not opts.get("_front", False)) and square
     if foot:
         I_occ = _integral(P(st == R.OCC))
+        I_occ_d = _integral(cv2.dilate(P(st == R.OCC), np.ones((5, 5), np.uint8)))
         I_on1 = _integral(P(on))
         xc = (-(R.o @ R.e1) - R.s0) / R.g + pad
         yc = (-(R.o @ R.e2) - R.t0) / R.g + pad
@@ -701,8 +702,12 @@ def _tile(R: _Raster, options, opts, face_areas):
         cnt = np.zeros(fr.shape, np.float32)
         side = []
         sbound = []
+        occ_side = []
         for si, (dy0, dx0, dy1, dx1) in enumerate(sides_off(wx, wy)):
             tot = (dy1 - dy0) * (dx1 - dx0)
+            if foot:
+                # an occluder within 4 cells beyond the side along 80 % of it
+                occ_side.append(_rs(I_occ_d, ya, yb, xa, xb, dy0, dx0, dy1, dx1) >= 0.8 * tot)
             ne = _rs(I_neut, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
             bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1).astype(np.float32)
             if I_seam is not None:
@@ -738,7 +743,17 @@ def _tile(R: _Raster, options, opts, face_areas):
         ok0 = np.zeros(shape, bool)
         if by1 > by0 and bx1 > bx0:
             ok0[sub] = fr <= max_free
-        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, (ya, yb, xa, xb), (by0, bx0), sbound)
+        # square cartons, overhead views: a face seen whole (95 %) between two boxes standing on
+        # the layer, one on each side of an axis (within 4 cells), fills that window exactly
+        # (the layer above stands on the seams of a square grid, turned or not): anchored on
+        # that axis. Not for oblong cartons: a window left by a missing upper box is one box
+        # wide, the boxes under it turned 90 deg and across it (tried: 5 false boxes in 60
+        # partial scenes)
+        occ_ax = None
+        if occ_side:
+            v95 = vis[sub] >= 0.95
+            occ_ax = (v95 & occ_side[0] & occ_side[1], v95 & occ_side[2] & occ_side[3])
+        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, (ya, yb, xa, xb), (by0, bx0), sbound, occ_ax)
         return static[oi]
 
     uncrossed_cache = {}
@@ -792,7 +807,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         ok = vis >= phase_vis[0]
         if not ok.any():
             return out_sc, vis, out_su
-        vis0, cntm0, side0, base0, ok_free, vis85, _, (by0, bx0), sbound = static_terms(oi)
+        vis0, cntm0, side0, base0, ok_free, vis85, _, (by0, bx0), sbound, occ_ax = static_terms(oi)
         # nothing placed yet: the taken terms are zero (skipped), and the crossed-seam test
         # waits for the support test (a layer where no position has the support needs none)
         none_taken = not tk_any[0]
@@ -847,7 +862,10 @@ def _tile(R: _Raster, options, opts, face_areas):
         for k, c in enumerate(counted_terms(oi) if partly else ()):
             bnd[k] = bnd[k] | c[swin]
         # the position must be anchored along both axes: an edge, a neighbour or a seam on one side
-        ok &= (bnd[0] | bnd[1]) & (bnd[2] | bnd[3])
+        if occ_ax is not None:
+            ok &= (bnd[0] | bnd[1] | occ_ax[0][swin]) & (bnd[2] | bnd[3] | occ_ax[1][swin])
+        else:
+            ok &= (bnd[0] | bnd[1]) & (bnd[2] | bnd[3])
         # a partly seen face needs bounds on three sides (else it may be a strip of pallet deck)
         n_bound = bnd[0].astype(np.int8) + bnd[1] + bnd[2] + bnd[3]
         ok &= vis85[win] | (n_bound >= 3)

@@ -33,3 +33,18 @@ def test_thin_seams_split_two_to_one_cartons(synth):
     # no face laid across two cartons (those lie 0.1 m off any box centre)
     for d in dets:
         assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for g in sc.boxes) < 0.01
+
+
+def test_square_cartons_in_the_window_between_two_upper_boxes(synth):
+    # square cartons, partial top layer in a checkerboard: two lower tops are seen whole, each
+    # between two upper boxes on opposite sides (one of them the far side, where the foot is
+    # hidden) and bounded by the layer's free edge on a third side; they fill their window exactly
+    sc = synth.make_scene(np.random.default_rng(151), kind="partial", view="top", camera="vga")
+    assert sc.box_size[0] == sc.box_size[1]
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    required = [g for g in sc.boxes if g.requested and g.visible >= 0.6]
+    assert len(required) == 8
+    errs = [min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for d in dets) for g in required]
+    assert max(errs) < 0.02, np.round(errs, 4)
+    for d in dets:
+        assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for g in sc.boxes) < 0.02
