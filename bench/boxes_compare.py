@@ -12,7 +12,8 @@ front view each, kinds cycling); fresh = 500-579 (kinds cycling, top/front alter
 all vga); partial = 100-159 partial top vga; fpartial = 600-659 partial top vga (fresh);
 wrongf = 400-429 wrong front; fwrongf = 700-729 wrong front (fresh); fmix = 800-869 all kinds,
 both views (fresh); nmix = 900-979 all kinds, both views; kmix = 1000-1079 all kinds, both
-views, and kpartial = 1100-1159 partial top vga (kept for a final check). Scenes are cached in
+views, and kpartial = 1100-1159 partial top vga (kept for a final check); lmix = 1300-1379 all
+kinds, both views (added unseen, run once as the final check of the kmix round). Scenes are cached in
 DIR/<set>.pkl (default: cellctl-boxes-compare in the temporary directory).
 Old = cellctl/vision/boxes.py + boxsupport.py from `git show REV:...`, loaded as temp modules.
 Counts by bench/boxes.evaluate after the support check, as the bench does.
@@ -83,6 +84,8 @@ def set_specs(name):
         return [(f"n{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(900, 980) for v in ("top", "front")]
     if name == "kmix":
         return [(f"k{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1000, 1080) for v in ("top", "front")]
+    if name == "lmix":
+        return [(f"l{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1300, 1380) for v in ("top", "front")]
     if name == "kpartial":
         return [(f"r{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(1100, 1160)]
     raise SystemExit(f"unknown set {name}")
