@@ -9,6 +9,8 @@ Public API (stable):
 - ``ambiguous(best, alternatives, *, ratio=0.97, min_angle_deg=5, min_distance=...) -> (bool, n)``
 - ``slide_ratio(model, scene, T_scene_model, distance, shift) -> float``
 - ``free_space_violation(model_points, model_normals, scene, T_scene_model, margin, *, pixel, viewpoint) -> float``
+- ``face_boundary(points, normals, step, offset) -> (points, normals, directions)``
+- ``boundary_continuation(boundary, scene, T_scene_model, distance, offset, *, viewpoint, prior) -> float``
 - ``assess(model, scene, T_scene_model, distance, *, candidates=(), model_is_complete=True) -> dict``
 
 Distances in metres.
@@ -275,6 +277,104 @@ def free_space_violation(model_points, model_normals, scene, T_scene_model, marg
     if not seen.any():
         return 0.0
     return float(np.sum(seen & (q[:, 2] < near - margin))) / float(seen.sum())
+
+
+def face_boundary(points, normals, step: float, offset: float):
+    """Points on the outline of a model's faces, for ``boundary_continuation``: (points, normals,
+    outward in-plane directions), each N x 3. A point is on a face's outline when the model points
+    within 3 ``step`` (metres) that share its face (normal within 25 deg, within half a step of its
+    tangent plane) lie on one side of it (their centroid more than 0.9 step off); the direction
+    points away from them. Kept only where the face's continuation ``offset`` metres beyond the
+    outline lies outside the solid and off its surface (outward normals assumed): a face ending
+    at a concave edge continues into the part itself, which says nothing about the scene."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points_of(points), dtype=float)
+    N = np.asarray(normals, dtype=float)
+    empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+    if len(P) < 10 or len(N) != len(P):
+        return empty
+    tree = cKDTree(P)
+    r = 3.0 * step
+    _, j = tree.query(P, k=min(64, len(P)), distance_upper_bound=r)
+    ok = j < len(P)
+    jj = np.where(ok, j, 0)
+    d = P[jj] - P[:, None, :]
+    along = np.einsum("nkd,nd->nk", d, N)
+    ok &= (np.einsum("nkd,nd->nk", N[jj], N) > math.cos(math.radians(25.0))) & (np.abs(along) < 0.5 * step)
+    cnt = ok.sum(1)
+    d = d - along[..., None] * N[:, None, :]
+    off = np.einsum("nk,nkd->nd", ok.astype(float), d) / np.maximum(cnt, 1)[:, None]
+    norm = np.linalg.norm(off, axis=1)
+    edge = (cnt >= 5) & (norm > 0.3 * r)
+    if not edge.any():
+        return empty
+    E = -off[edge] / norm[edge, None]
+    B, BN = P[edge], N[edge]
+    ext = B + offset * E
+    dd, k = tree.query(ext)
+    keep = (np.sum((ext - P[k]) * N[k], axis=1) > 0.0) & (dd > 0.5 * offset)
+    return B[keep], BN[keep], E[keep]
+
+
+def boundary_continuation(boundary, scene, T_scene_model, distance: float, offset: float, *,
+                          viewpoint=(0.0, 0.0, 0.0), prior: int = 20, planes=()) -> float:
+    """For a scene seen by one camera at ``viewpoint``: of the model's face-outline points
+    (``face_boundary``) facing the camera at the pose and seen (3 or more scene points within
+    ``distance`` metres), the share where the scene surface carries on past the outline in the
+    face's own plane: ``offset`` metres beyond it (outwards, in the face plane) the scene is as
+    dense as at the outline point (30 % of its count within ``distance``) and its local plane
+    (the scene points within ``offset``) has the face's normal (within 30 deg). A part seen on its
+    own ends where its faces end (the camera sees past its outline, or a surface at another
+    angle); a pose that lays the model flush into a larger surface, e.g. an L-bracket into the
+    corner of a box, leaves the box's faces running on past the bracket's outline. ``prior``: that
+    many outline points added to the count as not continued, so a few outline points (a smooth
+    part has few face edges) give a small share. ``planes``: [(unit normal, d), ...] of the
+    scene's support planes (tables, walls): a continuation lying within 2 ``distance`` of one is
+    not counted (a cylinder lying on a table meets it tangentially along its contact line). 0
+    when no outline point is seen."""
+    from scipy.spatial import cKDTree
+
+    B, BN, E = boundary
+    if len(B) == 0:
+        return 0.0
+    T = np.asarray(T_scene_model, dtype=float)
+    vp = np.asarray(viewpoint, dtype=float)
+    R, t = T[:3, :3], T[:3, 3]
+    q = B @ R.T + t
+    n = BN @ R.T
+    facing = np.sum(n * (vp - q), axis=1) > 0.0
+    q, n = q[facing], n[facing]
+    if len(q) == 0:
+        return 0.0
+    qp = q + offset * (E[facing] @ R.T)
+    S = points_of(scene)
+    lo, hi = q.min(0) - 2.0 * offset, q.max(0) + 2.0 * offset
+    S = S[np.all((S >= lo) & (S <= hi), axis=1)]
+    if len(S) < 10:
+        return 0.0
+    tree = cKDTree(S)
+    cq = tree.query_ball_point(q, distance, return_length=True)
+    cp = tree.query_ball_point(qp, distance, return_length=True)
+    seen = cq >= 3
+    on = np.zeros(len(qp), dtype=bool)
+    for pn, pd in planes:
+        on |= np.abs(qp @ np.asarray(pn, dtype=float) + float(pd)) <= 2.0 * distance
+    cand = np.flatnonzero(seen & (cp >= 0.3 * cq) & ~on)
+    cont = 0
+    if len(cand):
+        # the scene's local plane beyond the outline (PCA of its nearest points within offset)
+        _, j = tree.query(qp[cand], k=min(16, len(S)), distance_upper_bound=offset)
+        ok = j < len(S)
+        X = S[np.where(ok, j, 0)]
+        w = ok.astype(float)
+        m = np.einsum("nk,nkd->nd", w, X) / np.maximum(w.sum(1), 1.0)[:, None]
+        Y = (X - m[:, None, :]) * w[..., None]
+        C = np.einsum("nki,nkj->nij", Y, Y)
+        _, V = np.linalg.eigh(C)
+        agree = np.abs(np.sum(V[:, :, 0] * n[cand], axis=1)) >= math.cos(math.radians(30.0))
+        cont = int(np.sum(agree & (ok.sum(1) >= 6)))
+    return float(cont) / float(int(seen.sum()) + prior)
 
 
 # a pose whose fitness survives a slide of 10 % of the model diameter this well is not located

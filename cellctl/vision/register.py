@@ -651,6 +651,10 @@ class LocateOptions:
     pipeline notes; 0 = off; for a complete model the whole-scene RANSAC pose confirms when it
     lands on one of the ``confirm_ppf_top`` strongest voting poses); free_space_scale: free-space violation share that brings the
     confidence of a complete model in a camera view to 0 (0 = no free-space factor);
+    boundary_free / boundary_scale: of the model's camera-facing face-outline points, the share
+    where the scene runs on in the face's plane (``quality.boundary_continuation``) is tolerated
+    up to ``boundary_free``; above it the confidence of a complete model in a camera view falls
+    linearly, to 0 at ``boundary_free + boundary_scale`` (``boundary_scale`` 0 = no such factor);
     flip_violation: for a near-revolution model in a camera view, when more than that share of the
     final candidate's camera-facing points lies in front of the surface seen, its 180-deg flip about an
     in-plane axis is searched too (0 = off); revolution_settle: the revolution search keeps the
@@ -691,6 +695,8 @@ class LocateOptions:
     confirm_fitness: float = 0.5
     confirm_ppf_top: int = 3
     free_space_scale: float = 0.25
+    boundary_free: float = 0.05
+    boundary_scale: float = 0.10
     flip_violation: float = 0.05
     revolution_settle: float = 0.6
     threads: int = 2
@@ -945,58 +951,51 @@ def _locate(model, scene, *, model_has_normals, model_features, fine_model, opti
         res.quality["free_space_violation"] = viol
         res.quality["confidence"] = float(res.quality["confidence"] * max(0.0, 1.0 - viol / opt.free_space_scale))
         res.timings["free_space"] = time.perf_counter() - t0 - res.timings["total"]
+    # the same kind of model and view: a pose that lays the model flush into a larger surface
+    # (an L-bracket into a box corner) leaves that surface running on past the model's outline
+    pending = res.pending.pop("boundary", None)
+    if keep and opt.boundary_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
+        t_b = time.perf_counter()
+        cont = pending.result() if pending is not None else _boundary_share(
+            M, S, res.T_scene_model, res.inlier_distance, res.info["diameter"], opt, res.info["support_planes"])
+        res.quality["boundary_continuation"] = cont
+        res.quality["confidence"] = float(res.quality["confidence"] * min(1.0, max(
+            0.0, 1.0 - (cont - opt.boundary_free) / opt.boundary_scale)))
+        res.timings["boundary"] = time.perf_counter() - t_b
     return res
 
 
-def _locate_with_retry(model, scene, *, model_has_normals, model_features, fine_model, options,
-                       model_view_features) -> LocateResult:
-    """``locate_once``, repeated at the finer voxel when the confidence stays low (see ``locate``).
-    A scan used as model whose two whole-scene RANSAC runs at the usual voxel disagree (a small
-    overlap; the usual voxel then rarely gives a confident pose) is searched at the finer voxel
-    first: that result is kept when its own two runs agree and its confidence reaches
-    ``retry_below``; otherwise the usual search runs and the more confident result is kept, as
-    for any other retry."""
-    from dataclasses import replace
+_BOUNDARIES: dict = {}
+_BOUNDARY_LOCK = threading.Lock()
 
-    import time
 
-    opt = options
-    M = as_pcd(model)
-    scan = not (M.has_normals() if model_has_normals is None else model_has_normals)
-    can_retry = bool(opt.retry_divisor and opt.voxel is None and opt.retry_divisor != opt.voxel_divisor)
-    kw = dict(model_has_normals=model_has_normals, fine_model=fine_model)
-    finer = None
-    t_look = 0.0
-    if scan and can_retry and opt.confirm_fitness > 0:
-        t0 = time.perf_counter()
-        first = locate_once(M, scene, model_features=model_features, options=opt,
-                            model_view_features=model_view_features, confirmed_only=True, **kw)
-        t_look = time.perf_counter() - t0
-        if first is None:
-            finer = locate_once(M, scene, options=replace(opt, voxel_divisor=opt.retry_divisor), **kw)
-            finer.info["retried"] = True
-            finer.timings["first_look"] = t_look
-            finer.timings["total"] += t_look
-            if finer.timings.get("confirmed") and finer.quality["confidence"] >= opt.retry_below:
-                return finer
-            first = locate_once(M, scene, model_features=model_features, options=opt,
-                                model_view_features=model_view_features, **kw)
-    else:
-        first = locate_once(M, scene, model_features=model_features, options=opt,
-                            model_view_features=model_view_features, **kw)
-    first.info["retried"] = False
-    if can_retry and first.quality["confidence"] < opt.retry_below:
-        second = finer or locate_once(M, scene, options=replace(opt, voxel_divisor=opt.retry_divisor), **kw)
-        second.info["retried"] = True
-        second.timings["first_attempt"] = first.timings["total"]
-        second.timings["total"] += first.timings["total"]
-        if second.quality["confidence"] > first.quality["confidence"]:
-            return second
-        first.info["retried"] = True
-        first.timings["total"] = second.timings["total"]
-    elif finer is not None:
-        first.timings["total"] += finer.timings["total"]
-    return first
+def _model_boundary(M, D: float, offset: float):
+    """``quality.face_boundary`` of a complete model ``M`` on its samples thinned to D / 120, kept
+    in memory per model and ``offset`` (one computation even when two threads ask at once)."""
+    from cellctl.vision import quality as Q
+    from cellctl.vision.features import uniform_keypoints
+
+    step = D / 120.0
+
+    def make():
+        Ms = M.select_by_index(uniform_keypoints(M, step).tolist())
+        return Q.face_boundary(points_of(Ms), np.asarray(Ms.normals), step, offset)
+
+    key = (_points_key(M), round(float(step), 9), round(float(offset), 9))
+    with _BOUNDARY_LOCK:
+        return _cached(_BOUNDARIES, key, make)
+
+
+def _boundary_share(M, S, T, d_in: float, D: float, opt, planes=()) -> float:
+    """``quality.boundary_continuation`` of a complete model ``M`` at pose ``T`` in scene ``S``:
+    the model's face outlines (``_model_boundary``), the continuation looked for 3 inlier distances
+    (at least 4.5 x D / 120) beyond them; a continuation on one of the scene's removed ``planes``
+    does not count."""
+    from cellctl.vision import quality as Q
+
+    offset = max(3.0 * d_in, 4.5 * D / 120.0)
+    return Q.boundary_continuation(_model_boundary(M, D, offset), S, T, d_in, offset, planes=planes,
+                                   viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0))
 
 
 def locate_once(model, scene, *, model_has_normals: bool | None = None, model_features: Features | None = None,
@@ -1038,6 +1037,10 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     # voxel (D / 120; a coarser scene spacing makes it coarser, then it is made again) depend on
     # the model only; with worker threads they are prepared beside the scene's preparation
     early: dict = {}
+    if keep_normals and opt.threads > 1 and opt.boundary_scale > 0:
+        # a complete model's face outlines (for the boundary test at the end; the usual offset,
+        # the one a scene spacing finer than D / 120 gives) are found on a worker meanwhile
+        early["boundary"] = _submit(opt.threads, _model_boundary, M, D, 4.5 * D / 120.0)
     if not keep_normals and opt.threads > 1:
         early["view_full"] = _submit(opt.threads, Q.max_view_fraction, M)
         if fine_model is None and opt.fine_voxel is None:
@@ -1050,6 +1053,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     Sd = voxel_down(S, v)
     Sd_all = Sd
     planes_removed = 0
+    support_planes: list = []
     if opt.remove_planes and len(Sd.points) > 50:
         # planes are searched in a sparser copy (2 voxels; tables dominate the point count), then
         # every point of the scene within the inlier distance of a found plane is removed
@@ -1064,6 +1068,7 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         if planes and len(rest) >= 0.3 * len(voxel_down(M, v).points):
             Sd = Sd.select_by_index(rest.tolist())
             planes_removed = len(planes)
+            support_planes = [(np.asarray(pl.normal, dtype=float).tolist(), float(pl.d)) for pl in planes]
     Sd = remove_statistical_outliers(Sd, 16, 2.5)
     tm["scene_prep"] = time.perf_counter() - t0
     vp = opt.viewpoint if opt.viewpoint is not None else (0.0, 0.0, 0.0)
@@ -1658,6 +1663,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         pending["free_space"] = _submit(nth, lambda: Q.free_space_violation(
             points_of(M), np.asarray(M.normals), S, T, 2.0 * d_in, pixel=max(2.0 * vf, 2.0 * res_s),
             viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0)))
+    if keep_normals and opt.boundary_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
+        pending["boundary"] = _submit(nth, _boundary_share, M, S, T, d_in, D, opt, support_planes)
     # the slide test (the largest of the quality figures: six shifted copies of the dense model
     # against the scene) needs only the final pose too; it runs on the other worker meanwhile
     slide = _submit(nth, Q.slide_ratio, Mf, S, T, d_in, Q.SLIDE_SHIFT_REL * D)
@@ -1681,6 +1688,6 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
     info = {"voxel": v, "fine_voxel": vf, "scene_spacing": res_s, "diameter": D, "planes_removed": planes_removed,
             "scene_coarse_points": len(sf.pcd.points), "model_coarse_points": len(mf.pcd.points),
             "hypotheses": len(hyps), "coarse_method": distinct[0][3], "revolution_search": fine_sym,
-            "all_round_scene": sf_alt is not None}
+            "all_round_scene": sf_alt is not None, "support_planes": support_planes}
     return LocateResult(T_scene_model=T, fitness=qual["fitness"], rmse=rmse, inlier_distance=d_in, quality=qual,
                         alternatives=alts, timings=tm, info=info, pending=pending)
