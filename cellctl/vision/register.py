@@ -998,6 +998,57 @@ def _boundary_share(M, S, T, d_in: float, D: float, opt, planes=()) -> float:
                                    viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0))
 
 
+def _locate_with_retry(model, scene, *, model_has_normals, model_features, fine_model, options,
+                       model_view_features) -> LocateResult:
+    """``locate_once``, repeated at the finer voxel when the confidence stays low (see ``locate``).
+    A scan used as model whose two whole-scene RANSAC runs at the usual voxel disagree (a small
+    overlap; the usual voxel then rarely gives a confident pose) is searched at the finer voxel
+    first: that result is kept when its own two runs agree and its confidence reaches
+    ``retry_below``; otherwise the usual search runs and the more confident result is kept, as
+    for any other retry."""
+    from dataclasses import replace
+
+    import time
+
+    opt = options
+    M = as_pcd(model)
+    scan = not (M.has_normals() if model_has_normals is None else model_has_normals)
+    can_retry = bool(opt.retry_divisor and opt.voxel is None and opt.retry_divisor != opt.voxel_divisor)
+    kw = dict(model_has_normals=model_has_normals, fine_model=fine_model)
+    finer = None
+    t_look = 0.0
+    if scan and can_retry and opt.confirm_fitness > 0:
+        t0 = time.perf_counter()
+        first = locate_once(M, scene, model_features=model_features, options=opt,
+                            model_view_features=model_view_features, confirmed_only=True, **kw)
+        t_look = time.perf_counter() - t0
+        if first is None:
+            finer = locate_once(M, scene, options=replace(opt, voxel_divisor=opt.retry_divisor), **kw)
+            finer.info["retried"] = True
+            finer.timings["first_look"] = t_look
+            finer.timings["total"] += t_look
+            if finer.timings.get("confirmed") and finer.quality["confidence"] >= opt.retry_below:
+                return finer
+            first = locate_once(M, scene, model_features=model_features, options=opt,
+                                model_view_features=model_view_features, **kw)
+    else:
+        first = locate_once(M, scene, model_features=model_features, options=opt,
+                            model_view_features=model_view_features, **kw)
+    first.info["retried"] = False
+    if can_retry and first.quality["confidence"] < opt.retry_below:
+        second = finer or locate_once(M, scene, options=replace(opt, voxel_divisor=opt.retry_divisor), **kw)
+        second.info["retried"] = True
+        second.timings["first_attempt"] = first.timings["total"]
+        second.timings["total"] += first.timings["total"]
+        if second.quality["confidence"] > first.quality["confidence"]:
+            return second
+        first.info["retried"] = True
+        first.timings["total"] = second.timings["total"]
+    elif finer is not None:
+        first.timings["total"] += finer.timings["total"]
+    return first
+
+
 def locate_once(model, scene, *, model_has_normals: bool | None = None, model_features: Features | None = None,
                 fine_model=None, options: LocateOptions | None = None,
                 model_view_features: Features | None = None,
