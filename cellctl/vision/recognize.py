@@ -730,10 +730,33 @@ def _dense_target(model: PreparedModel):
     return tgt
 
 
+def _pose_memo(model: PreparedModel, scene: PreparedScene, name: str) -> dict | None:
+    """The memo of the per-pose step ``name`` for ``model`` on ``scene`` during one ``recognize``
+    call (None outside one, or for another model): the final ICP and the verification are pure
+    functions of the model, the scene and the pose, and the same pose comes back (a candidate
+    accepted again after a prune, the pool's original of an instance refined earlier, a rival
+    seen from two instances), so each pose is refined and verified once per call."""
+    m = scene.__dict__.get("_memo")
+    if m is None or m[0] is not model:
+        return None
+    return m[1].setdefault(name, {})
+
+
 def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
     """Final point-to-plane ICP of the fine scene around the instance onto the dense model's
     surface facing the camera (the model's normals are known, so no scene normals are estimated);
-    returns T_scene_model."""
+    returns T_scene_model (a pose refined before in this ``recognize`` call: the same result)."""
+    memo = _pose_memo(model, scene, "fine")
+    if memo is None:
+        return _refine_fine_pose(model, scene, T)
+    key = T.tobytes()
+    hit = memo.get(key)
+    if hit is None:
+        hit = memo[key] = _refine_fine_pose(model, scene, T)
+    return hit.copy()
+
+
+def _refine_fine_pose(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
     o3d = _o3d()
     c = T[:3, :3] @ model.centre + T[:3, 3]
     near = scene.fine_tree.query_ball_point(c, r=0.6 * model.diameter + 2 * model.step)
@@ -804,7 +827,28 @@ def _visible(model: PreparedModel, scene: PreparedScene, P: np.ndarray, T: np.nd
 def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_base: float = -np.inf) -> _Check:
     """Explained visible surface, free-space violations, clutter ring and supporting scene points
     of a pose. A pose whose score without the clutter term is below ``min_base`` (the caller
-    drops it) gets no clutter ring (empty ``explained`` / ``loose``)."""
+    drops it) gets no clutter ring (empty ``explained`` / ``loose``). A pose verified before in
+    this ``recognize`` call is not verified again (``_pose_memo``; the same check)."""
+    memo = _pose_memo(model, scene, "verify")
+    if memo is None:
+        return _verify_pose(model, scene, T, min_base)
+    key = T.tobytes()
+    hit = memo.get(key)
+    if hit is not None:
+        chk, full = hit
+        if chk.base() < min_base:
+            # what a call with this ``min_base`` returns: the terms without the ring
+            return chk if not full else _Check(chk.fitness, chk.vfrac, chk.evidence, chk.rmse, _EMPTY, _EMPTY,
+                                               _EMPTY, np.zeros(0, bool))
+        if full:
+            return chk
+    chk = _verify_pose(model, scene, T, min_base)
+    # with a ring unless the ring was skipped for ``min_base`` (fewer than 5 visible points: no ring ever)
+    memo[key] = (chk, chk.base() >= min_base or chk.evidence == 0.0)
+    return chk
+
+
+def _verify_pose(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_base: float = -np.inf) -> _Check:
     P = model.dense @ T[:3, :3].T + T[:3, 3]
     thr = 0.75 * model.step
     vis, zs, rr = _visible(model, scene, P, T)
@@ -850,7 +894,7 @@ class _Selection:
         self.claimed_fine = np.zeros(len(scene.fine), dtype=bool)
         self.claimed = np.zeros(len(scene.all_points), dtype=bool)
         self.accepted: list[_Candidate] = []
-        self._overlaps: dict = {}      # pose pair -> (poses kept alive, interpenetrate)
+        self._overlaps: dict = {}      # pose pair (bytes of both) -> _overlap's answer
 
     def conflicts(self, c: _Candidate, others) -> bool:
         """Same instance as one of ``others``: its explained points already 30% claimed, or its
@@ -885,17 +929,18 @@ class _Selection:
 
     def _overlap(self, a: _Candidate, b: _Candidate) -> int:
         """0: apart; 1: surfaces cut into each other (``_cut_into`` either way); 2: more than
-        half of one solid inside the other (``_interpenetrate``); cached per pair of poses."""
-        key = (id(a.T), id(b.T))
+        half of one solid inside the other (``_interpenetrate``); cached per pair of pose values
+        (a refined instance and the rival it came from, or a candidate and its copy, are one key)."""
+        key = (a.T.tobytes(), b.T.tobytes())
         hit = self._overlaps.get(key)
         if hit is None:
             m = self.model
             if _interpenetrate(m, a.T, b.T) or _interpenetrate(m, b.T, a.T):
-                r = 2
+                hit = 2
             else:
-                r = int(_cut_into(m, a.T, b.T) or _cut_into(m, b.T, a.T))
-            hit = self._overlaps[key] = self._overlaps[(key[1], key[0])] = (a.T, b.T, r)
-        return hit[2]
+                hit = int(_cut_into(m, a.T, b.T) or _cut_into(m, b.T, a.T))
+            self._overlaps[key] = self._overlaps[(key[1], key[0])] = hit
+        return hit
 
     def accept(self, c: _Candidate):
         self.accepted.append(c)
@@ -1116,6 +1161,15 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
     for m in params.methods:
         if m not in METHODS:
             raise ValueError(f"unknown recognition method {m!r}; known: {', '.join(METHODS)}")
+    scene.__dict__["_memo"] = (model, {})     # per-pose results of this call (_pose_memo)
+    try:
+        return _search(model, scene, params, max_instances, t0)
+    finally:
+        scene.__dict__.pop("_memo", None)
+
+
+def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParams, max_instances: int | None,
+            t0: float) -> list[Instance]:
     gen = {"ppf": _hypotheses_ppf, "fpfh": _hypotheses_fpfh, "shot": _hypotheses_shot}
     limit = max_instances if max_instances is not None else params.max_instances
     sel = _Selection(model, scene, params, limit)
