@@ -264,6 +264,16 @@ def estimate_viewpoint(points: np.ndarray, grid_index: np.ndarray, shape: tuple[
     return c[:3] / c[3] * sd + mu
 
 
+def _min3(img: np.ndarray) -> np.ndarray:
+    """3 x 3 minimum filter with +inf outside the image (``minimum_filter(img, size=3,
+    mode="constant", cval=np.inf)``, the same values: a minimum is exact), as two passes of
+    shifted ``np.minimum``: cheaper than scipy's filter on the small images of single poses."""
+    p = np.full((img.shape[0] + 2, img.shape[1] + 2), np.inf)
+    p[1:-1, 1:-1] = img
+    m = np.minimum(np.minimum(p[:-2], p[1:-1]), p[2:])
+    return np.minimum(np.minimum(m[:, :-2], m[:, 1:-1]), m[:, 2:])
+
+
 class _ZBuffer:
     """Angular range image of a point set seen from ``viewpoint`` (for visibility tests)."""
 
@@ -282,8 +292,8 @@ class _ZBuffer:
         b = np.arctan2(d[:, 1], np.hypot(d[:, 0], d[:, 2]))
         return np.floor(a / self.bin).astype(np.int64), np.floor(b / self.bin).astype(np.int64), r
 
-    def build(self, pts: np.ndarray, pad: int = 2):
-        iu, iv, r = self.coords(pts)
+    def build(self, pts: np.ndarray, pad: int = 2, coords=None):
+        iu, iv, r = self.coords(pts) if coords is None else coords
         self.u0, self.v0 = iu.min() - pad, iv.min() - pad
         self.shape = (int(iu.max() - self.u0 + pad + 1), int(iv.max() - self.v0 + pad + 1))
         if self.shape[0] * self.shape[1] > 9_000_000:
@@ -455,8 +465,9 @@ def _verification_set(fine_pts: np.ndarray, vp: np.ndarray, step: float):
     if np.linalg.norm(axis) > 1e-6:
         rng_med = float(np.median(np.linalg.norm(fine_pts - vp, axis=1)))
         try:
-            zb = _ZBuffer(vp, axis, 0.6 * step / max(rng_med, 1e-6)).build(fine_pts)
+            zb = _ZBuffer(vp, axis, 0.6 * step / max(rng_med, 1e-6))
             iu, iv, r = zb.coords(fine_pts)
+            zb.build(fine_pts, coords=(iu, iv, r))
             hidden = float(np.mean(r > zb.raw[iu - zb.u0, iv - zb.v0] + 3 * step))
             if hidden < 0.1:
                 zbuf = zb
@@ -674,6 +685,28 @@ def _dense_tree(model: PreparedModel) -> cKDTree:
     return t
 
 
+def _in_box(model: PreparedModel, q: np.ndarray, dist: float) -> np.ndarray:
+    """Which points ``q`` (model frame) lie within the dense model's axis-aligned box grown by
+    ``dist`` (and 1 um): the only points that can have a dense model point within ``dist``, so
+    the nearest-neighbour queries of the others, which find nothing, are skipped."""
+    box = model._cache.get("dense_box")
+    if box is None:
+        box = model._cache["dense_box"] = (model.dense.min(0), model.dense.max(0))
+    pad = dist + 1e-6
+    return ((q >= box[0] - pad) & (q <= box[1] + pad)).all(1)
+
+
+def _bounded_nn(model: PreparedModel, q: np.ndarray, dist: float):
+    """``_dense_tree(model).query(q, k=1, distance_upper_bound=dist)`` (the same arrays), the
+    points outside the grown box (``_in_box``) not queried."""
+    box = _in_box(model, q, dist)
+    d = np.full(len(q), np.inf)
+    j = np.full(len(q), len(model.dense), dtype=np.intp)
+    if box.any():
+        d[box], j[box] = _dense_tree(model).query(q[box], k=1, distance_upper_bound=dist)
+    return d, j
+
+
 def _facing(points: np.ndarray, normals: np.ndarray, T: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
     """Which model points (model frame, with their normals) face a camera at ``viewpoint`` (scene
     frame, metres) when the model is placed at pose ``T``."""
@@ -693,7 +726,7 @@ def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float,
         return _EMPTY, _EMPTY, np.zeros(0, bool)
     # distances to the placed model, computed in the model frame (one tree per model)
     q = (scene.all_points[cand] - T[:3, 3]) @ T[:3, :3]
-    dm, jm = _dense_tree(model).query(q, k=1, distance_upper_bound=2.0 * model.step)
+    dm, jm = _bounded_nn(model, q, 2.0 * model.step)
     near = dm < np.inf
     cand, dm, jm = cand[near], dm[near], jm[near]
     close = dm < thr
@@ -764,8 +797,7 @@ def _refine_fine_pose(model: PreparedModel, scene: PreparedScene, T: np.ndarray)
         return T
     near = np.sort(np.asarray(near, dtype=np.int64))
     # only scene points that can become correspondences (within two ICP distances of the model)
-    dm, _ = _dense_tree(model).query((scene.fine[near] - T[:3, 3]) @ T[:3, :3], k=1,
-                                     distance_upper_bound=1.0 * model.step)
+    dm, _ = _bounded_nn(model, (scene.fine[near] - T[:3, 3]) @ T[:3, :3], 1.0 * model.step)
     near = near[dm < np.inf]
     if len(near) < 20:
         return T
@@ -803,7 +835,7 @@ def _visible(model: PreparedModel, scene: PreparedScene, P: np.ndarray, T: np.nd
         iu, iv = iu - iu0, iv - iv0
         img = np.full((iu.max() + 2, iv.max() + 2), np.inf)
         np.minimum.at(img, (iu, iv), r)
-        img = minimum_filter(img, size=3, mode="constant", cval=np.inf)
+        img = _min3(img)
         # tolerance covers the range change across the splat on faces tilted up to ~70 deg
         vis = r <= img[iu, iv] + thr + 3.0 * model.step
         Nw = model.dense_normals @ T[:3, :3].T
