@@ -1869,7 +1869,7 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     return err, max(0.03, spacing)
 
 
-def _rim_width(view, face_c, n_out, lat, half_w, up, face_h):
+def _rim_width(view, face_c, n_out, lat, half_w, up, face_h, resume=0):
     """Width (m) of the upper rim of one front face seen from above (camera above its upper
     edge): the 6 mm bins sideways holding three or more points at the rim's height (within
     3 sigma, at least 12 mm) within 2 cm behind the face plane (the face's top strip and the
@@ -1877,8 +1877,12 @@ def _rim_width(view, face_c, n_out, lat, half_w, up, face_h):
     centre each way up to the first of two bins without them. Both ends must be bounds: within three bins beyond, a top at that height
     standing in front (a neighbour's) or a lower surface seen behind the face plane (a drop),
     and nothing higher. None when undecided (camera not above, a run reaching the window of
-    8 cm beyond the face's sides, a higher surface or no depth beyond an end). ``face_c``,
-    ``n_out``, ``lat``, ``up``: camera frame; ``half_w``, ``face_h``: metres."""
+    8 cm beyond the face's sides, a higher surface or no depth beyond an end). With ``resume``
+    > 0 an end whose rim resumes within that many bins beyond it, no neighbour's top in front
+    between, is an end only when the face's own plane (its upper half) is missing in one of
+    the bins between too (a seam seen into); else (None) it is a dropout across the rim, and
+    the lower surface seen past it may be the floor behind the stack. ``face_c``, ``n_out``, ``lat``, ``up``: camera frame;
+    ``half_w``, ``face_h``: metres."""
     h_top = float(face_c @ up) + face_h / 2
     if h_top >= -0.05:
         return None
@@ -1905,6 +1909,7 @@ def _rim_width(view, face_c, n_out, lat, half_w, up, face_h):
     c0 = int((win) / bw)
     if not rim[c0]:
         return None
+    n_face = None           # per bin the points on the face's plane in its upper half
     ends = []
     for step in (-1, 1):
         i = c0
@@ -1917,6 +1922,17 @@ def _rim_width(view, face_c, n_out, lat, half_w, up, face_h):
             return None                       # a higher surface may hide the rest
         if not any(fwd[j] or low[j] > 0 for j in beyond):
             return None                       # no depth there (a dropout): undecided
+        gap = []
+        for j in range(i + step, i + (resume + 1) * step, step):
+            if not 0 <= j < nb or fwd[j]:
+                break
+            if rim[j]:
+                if n_face is None:
+                    n_face = np.bincount(k[(h < -tol) & (h > -0.5 * face_h) & (np.abs(b) < tol)], minlength=nb)
+                if min(n_face[g] for g in gap) >= 3:
+                    return None               # the rim goes on past a dropout
+                break
+            gap.append(j)
         ends.append(i)
     return (ends[1] - ends[0] + 1) * bw
 
@@ -2258,9 +2274,20 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             # a face with one side measured and the other not: its upper rim, seen from above,
             # must not be clearly wider than the face (a wider carton whose other side is hidden
             # by a neighbour in front)
-            if ("s-" in e) != ("s+" in e):
+            one_side = ("s-" in e) != ("s+" in e)
+            if one_side:
                 rw = _rim_width(view, r["center"], zb, r["f1"], a / 2, up, b)
                 if rw is not None and rw > a + max(0.015, 0.04 * a):
+                    continue
+            # nor clearly narrower, with both its ends bounded (a neighbour's top in front, or a
+            # drop: a seam, not a dropout across the rim; nothing higher): a narrower carton's
+            # face stretched over the seam to its neighbour
+            if "s-" not in e or "s+" not in e:
+                if not one_side or (rw is not None and rw < a - max(0.03, 0.08 * a)):
+                    rw = _rim_width(view, r["center"], zb, r["f1"], a / 2, up, b, resume=6)
+                else:
+                    rw = None
+                if rw is not None and rw < a - max(0.03, 0.08 * a):
                     continue
             # a side not measured: the face's plane must not run on past it by a strip of up to
             # 30 % of the face's width (and too narrow for another face) before the wall ends: a

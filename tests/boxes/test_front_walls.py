@@ -246,3 +246,23 @@ def test_a_wall_the_greedy_tiling_got_wrong_is_found_whole(synth, seed, kind, re
     assert found == req
     assert false == 0
     assert max(yaw) < 2.0
+
+
+def test_narrower_carton_beside_a_coplanar_neighbour_is_not_reported(synth):
+    # a front view whose top layer holds only wrong-size cartons; a 0.24 m wide one stands 7 mm
+    # from a coplanar 0.375 m one: a 0.30 m face laid over both passed every side check (one side
+    # unmeasured); its upper rim, seen from above, is 0.234 m wide between a drop and the
+    # neighbour's top in front, so the face is refused
+    sc = synth.make_scene(np.random.default_rng(1027), kind="wrong", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert false == 0
+
+
+def test_a_dropout_across_a_rim_does_not_narrow_it(synth):
+    # a plain front stack of 0.3 m cartons, camera above the top: the rim of the upper left face
+    # has a 2.4 cm dropout beside its middle; the rim resumes past it over the intact face, so
+    # it bounds nothing and the face is kept
+    sc = synth.make_scene(np.random.default_rng(238), kind="stack", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req >= 6
+    assert found == req and false == 0
