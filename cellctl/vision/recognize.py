@@ -476,7 +476,8 @@ def _verification_set(fine_pts: np.ndarray, vp: np.ndarray, step: float):
                             "free-space test disabled", vp.round(3).tolist(), 100 * hidden)
         except ValueError as e:
             log.warning("visibility buffer not built: %s", e)
-    return zbuf, cKDTree(fine_pts)
+    # an unbalanced (sliding-midpoint) tree builds in ~60% of the time; its answers are the same
+    return zbuf, cKDTree(fine_pts, balanced_tree=False)
 
 
 def _hypotheses_ppf(model: PreparedModel, scene: PreparedScene, params: RecognitionParams):
@@ -1259,7 +1260,7 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
             break
         # next round searches what the instances found so far leave unexplained
         placed = np.concatenate([model.dense @ a.T[:3, :3].T + a.T[:3, 3] for a in sel.accepted])
-        ptree = cKDTree(placed)
+        ptree = cKDTree(placed, balanced_tree=False)   # only its distances are used
         d, _ = ptree.query(search.points, k=1)
         rest = d > 1.5 * model.step
         if rest.sum() < max(20, 0.1 * len(model.points)):
@@ -1304,9 +1305,17 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
     explained), or it converged to the pose of an earlier hypothesis of this round (within 2% of
     the diameter and 2 deg), so the fine stage and the verification run once per pose."""
     def on_scene(T):
-        # cheap pre-check before ICP: some model points must land on the scene
-        d, _ = scene.all_tree.query(model.points @ T[:3, :3].T + T[:3, 3], k=1, distance_upper_bound=1.5 * model.step)
-        return np.mean(d < np.inf) >= 0.15
+        # cheap pre-check before ICP: some model points must land on the scene (at least 15%:
+        # counted over a quarter of the points at a time, so a hypothesis on the scene passes
+        # after the first quarter or two; the same answer as counting them all)
+        Q = model.points @ T[:3, :3].T + T[:3, 3]
+        hits, part = 0, max(1, -(-len(Q) // 4))
+        for i in range(0, len(Q), part):
+            d, _ = scene.all_tree.query(Q[i:i + part], k=1, distance_upper_bound=1.5 * model.step)
+            hits += int(np.count_nonzero(d < np.inf))
+            if hits / len(Q) >= 0.15:      # np.mean(d < inf) >= 0.15 over all of them
+                return True
+        return False
 
     memo = {} if memo is None else memo
 

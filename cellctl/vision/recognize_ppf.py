@@ -189,6 +189,8 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     kept_off = np.concatenate([[0], np.cumsum(np.bincount(pi_all, minlength=len(ref_idx)))])
     out_R, out_t, out_v = [], [], []
     cstart, ccount, cweight, ref_a, alpha32 = _capped(model, max_bucket)
+    # both per-entry values in one record per entry: one gather per match instead of two
+    codes = _capped_records(model, max_bucket)
     a_scale = np.float32(A / (2 * np.pi))
     mod_a = (np.arange(-A, A + 1) % A).astype(np.int32)
     stats_total = [0]
@@ -216,13 +218,15 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
             entry = np.repeat((cstart[pos] - (np.cumsum(cnt) - cnt)).astype(np.int32), cnt)
             entry += np.arange(total, dtype=np.int32)
             x = np.repeat(a_s, cnt)
-            x -= alpha32[entry]
+            rec = codes[entry]
+            x -= rec["alpha"]
             x *= a_scale
             ab = np.floor(x, out=x).astype(np.int32)
             # ab is in [-A, A] (both angles in [-pi, pi]): ab % A by a lookup, cheaper than the division
             ab += A
             ab = mod_a.take(ab)
-            ab += ref_a[entry]
+            ab += rec["ref_a"]
+            del rec
             ab += np.repeat((loc * cells).astype(np.int32), cnt)
             wm = cweight[pos]
             w = np.repeat(wm, cnt) if (wm < 1.0).any() else None
@@ -257,6 +261,7 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
 def prepare_votes(model: PPFModel, max_bucket: int = 30) -> PPFModel:
     """Build the bucket index ``vote`` uses for ``model`` (done on the first vote otherwise)."""
     _capped(model, max_bucket)
+    _capped_records(model, max_bucket)
     return model
 
 
@@ -293,6 +298,18 @@ def _capped(model: PPFModel, max_bucket: int):
         cstart = (np.cumsum(cnt) - cnt).astype(np.int64)
         weight = 1.0 / np.maximum(count / np.maximum(cnt, 1), 1.0)
         cache[max_bucket] = (cstart, cnt, weight, lut["ref_a"][chosen], lut["alpha"][chosen])
+    return cache[max_bucket]
+
+
+def _capped_records(model: PPFModel, max_bucket: int) -> np.ndarray:
+    """``_capped``'s per-entry alpha (float32) and vote code (int32) as one record array (built
+    once per model and cap): the vote gathers both with one index pass."""
+    cache = model.__dict__.setdefault("_capped_rec", {})
+    if max_bucket not in cache:
+        _, _, _, ref_a, alpha32 = _capped(model, max_bucket)
+        rec = np.empty(len(ref_a), dtype=[("alpha", np.float32), ("ref_a", np.int32)])
+        rec["alpha"], rec["ref_a"] = alpha32, ref_a
+        cache[max_bucket] = rec
     return cache[max_bucket]
 
 
