@@ -9,6 +9,7 @@ Request params: {"model": path (.ply/.stl/.obj mesh or .pcd/.ply cloud), "units"
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -60,21 +61,58 @@ def validate_model_params(params: dict, config, allowed: set, task: str) -> dict
     return {"model": str(p), "units": units, "min_confidence": float(mc), "seed": seed}
 
 
-def locate_in_points(points: np.ndarray, model: str, *, units: str = "auto", seed: int = 0,
-                     cache_dir=None):
-    """Locate a model file in camera-frame points (N x 3, metres). Returns (LocateResult, template).
-    Raises io.CloudIOError for a bad model file, ValueError when no pose can be computed."""
+# prepared models (template, features, dense fine model, per-view features) kept in memory per
+# model file: a daemon locating the same workpiece again reads and prepares nothing
+_PREPARED: dict = {}
+_PREPARED_LIMIT = 8
+_PREPARED_LOCK = threading.Lock()
+
+
+def _prepared_model(model: str, units: str, cache_dir, opt):
+    """(template, FPFH features, fine model, per-view features) of a model file, kept in memory
+    keyed by the file's resolved path, modification time, size and inode (a rewritten file is
+    prepared again) and the settings they depend on."""
     from cellctl.vision.models import ModelLibrary
-    from cellctl.vision.register import LocateOptions, locate, prepare_fine_model
+    from cellctl.vision.register import prepare_fine_model
 
     lib = ModelLibrary(cache_dir)
+    try:
+        path = Path(model).resolve()
+        st = path.stat()
+        key = (str(path), st.st_mtime_ns, st.st_size, st.st_ino, units, str(lib.cache_dir),
+               float(opt.voxel_divisor), int(opt.view_features))
+    except OSError:
+        key = None                      # the library reports the unreadable file
+    with _PREPARED_LOCK:
+        hit = _PREPARED.get(key) if key is not None else None
+    if hit is not None:
+        return hit
     tpl = lib.template(model, units=units)
-    opt = LocateOptions(seed=seed)
     has_n = tpl.is_complete and len(tpl.normals) == len(tpl.points)
     feats = lib.features(tpl, tpl.diameter / opt.voxel_divisor) if has_n else None
     fine = prepare_fine_model(tpl.to_o3d(), max(tpl.diameter / 120.0, tpl.spacing), has_normals=True) if has_n else None
     views = (lib.view_features(tpl, tpl.diameter / opt.voxel_divisor, opt.view_features)
              if has_n and opt.view_features > 0 else None)
+    entry = (tpl, feats, fine, views)
+    with _PREPARED_LOCK:
+        if key is None:
+            return entry
+        if len(_PREPARED) >= _PREPARED_LIMIT:
+            _PREPARED.pop(next(iter(_PREPARED)))
+        _PREPARED[key] = entry
+    return entry
+
+
+def locate_in_points(points: np.ndarray, model: str, *, units: str = "auto", seed: int = 0,
+                     cache_dir=None):
+    """Locate a model file in camera-frame points (N x 3, metres). Returns (LocateResult, template).
+    Raises io.CloudIOError for a bad model file, ValueError when no pose can be computed. The
+    prepared model is kept in memory per file (see ``_prepared_model``)."""
+    from cellctl.vision.register import LocateOptions, locate
+
+    opt = LocateOptions(seed=seed)
+    tpl, feats, fine, views = _prepared_model(model, units, cache_dir, opt)
+    has_n = tpl.is_complete and len(tpl.normals) == len(tpl.points)
     res = locate(tpl.to_o3d(), np.asarray(points, dtype=np.float64), model_has_normals=has_n,
                  model_features=feats, fine_model=fine, options=opt, model_view_features=views)
     return res, tpl

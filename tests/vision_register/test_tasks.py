@@ -163,3 +163,25 @@ def test_pick_pin_refuses_a_pin_outside_the_workspace(pin_case, tmp_path, arm_an
     r = task.execute(ctx, task.perceive(ctx))
     assert not r.ok and "outside workspace" in r.reason
     assert steps == [] and np.allclose(robot.tcp_pose(), before, atol=1e-4)
+
+
+def test_prepared_model_is_kept_per_file_and_redone_when_the_file_changes(tmp_path):
+    # the task locates the same workpiece again without re-reading or re-preparing it; a model
+    # file rewritten in place (another part under the same name) is prepared again
+    from cellctl.tasks.locate import _prepared_model
+    from cellctl.vision.register import LocateOptions
+
+    path = tmp_path / "part.ply"
+    small = Mo._box(0.05, 0.03, 0.02, (0, 0, 0))
+    small.compute_vertex_normals()
+    o3d.io.write_triangle_mesh(str(path), small)
+    opt = LocateOptions()
+    first = _prepared_model(str(path), "m", tmp_path / "cache", opt)
+    again = _prepared_model(str(path), "m", tmp_path / "cache", opt)
+    assert all(a is b for a, b in zip(first, again))
+    large = Mo._box(0.10, 0.06, 0.04, (0, 0, 0))
+    large.compute_vertex_normals()
+    o3d.io.write_triangle_mesh(str(path), large)
+    other = _prepared_model(str(path), "m", tmp_path / "cache", opt)
+    assert other[0] is not first[0]
+    assert other[0].diameter == pytest.approx(2.0 * first[0].diameter, rel=0.02)
