@@ -1738,6 +1738,7 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
         return None
     order = np.argsort(bh)
     bh, bl = bh[order], np.compress(keep, lat)[order]
+    hb = np.compress(keep, np.compress(near, ph))[order]
     # heights are relative to the camera: h_top < 0 when the camera is above the top; at a
     # grazing view the image rows sample the top surface every r^2 / (f dh) metres
     if h_top >= 0:
@@ -1755,19 +1756,22 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
         tail = bh > bh[-1] - 2 * spacing
         if np.ptp(np.compress(tail, bl)) > w_min or tail.all():
             break
-        bh, bl = bh[~tail], bl[~tail]
+        bh, bl, hb = bh[~tail], bl[~tail], hb[~tail]
     gaps = np.flatnonzero(np.diff(bh) > max(0.06, 1.5 * spacing))
     if len(gaps) and bh[gaps[0]] < 0.05:
         return None                          # nothing attached to the front edge
-    D = float(bh[gaps[0]] if len(gaps) else bh[-1])
-    err = {}
-    for tag, depth in depth_off.items():
-        k = max(1, round(D / depth))
-        err[tag] = abs(D - k * depth - (k - 1) * 0.004)
-    tags = sorted(err, key=err.get)
-    if err[tags[0]] < 0.03 and err[tags[1]] > 0.06:
-        return tags[0]
-    return None
+    # the run's end, and the same without the flying pixels past the far edge (sinking below the
+    # top): the true end lies between, and the decision must hold for both
+    i_end = int(gaps[0]) if len(gaps) else len(bh) - 1
+    decision = set()
+    for D in {float(bh[i_end]), float(bh[_flying_tail(bh, hb, i_end)])}:
+        err = {}
+        for tag, depth in depth_off.items():
+            k = max(1, round(D / depth))
+            err[tag] = abs(D - k * depth - (k - 1) * 0.004)
+        tags = sorted(err, key=err.get)
+        decision.add(tags[0] if err[tags[0]] < 0.03 and err[tags[1]] > 0.06 else None)
+    return decision.pop() if len(decision) == 1 else None
 
 
 def _view_heights(view, up):

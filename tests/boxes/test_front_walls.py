@@ -266,3 +266,21 @@ def test_a_dropout_across_a_rim_does_not_narrow_it(synth):
     dets, (req, found, false, yaw) = _detect(sc)
     assert req >= 6
     assert found == req and false == 0
+
+
+def test_flying_pixels_past_the_top_do_not_decide_the_wall_face(synth):
+    # an interlocked front view whose upper row shows four width faces: the top behind it, two
+    # 0.35 m boxes deep (0.70 m), reads 0.78 m to the last return (flying pixels past its far
+    # edge), a whole number of 0.25 m depths, which made the row length faces only; without the
+    # flying pixels it fits neither clearly and both faces are tried
+    # (the lower row's left box comes out turned 90 deg, 7 cm off: see docs/boxes.md, round 10)
+    sc = synth.make_scene(np.random.default_rng(1061), kind="stray", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req >= 7
+    assert found == req and false == 0
+    upper = [g for g in sc.boxes if g.requested and g.visible >= 0.6 and g.T[2, 3] > 0.33]
+    assert len(upper) == 4
+    for g in upper:
+        d = min(dets, key=lambda d: np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
+        assert np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.01
+        assert abs(float(d.T[:3, 0] @ g.T[:3, 0])) > 0.999      # width face: x along the depth
