@@ -128,14 +128,25 @@ def critical_path(model, pts, vp, rec=None, workers=2):
 
 
 _WORK = (("_icp_stage", "icp"), ("_refine_fine", "icp"), ("_verify", "verify"), ("_hypotheses_ppf", "votes"))
+# the steps that compute a pose's final ICP / verification (a module without them computes every call)
+_RUN = (("_refine_fine_pose", "_refine_fine", "icp_run"), ("_icp_stage", None, "icp_run"),
+        ("_verify_pose", "_verify", "verify_run"))
 
 
 def count_work(rec):
     """Wrap ``rec``'s ICP calls (hypothesis stages and the final ICP), verifications and PPF vote
     rounds with counters; returns the counter dict (reset it per scene). The counts do not depend
-    on the machine's load, so they compare two revisions' work where timings scatter."""
+    on the machine's load, so they compare two revisions' work where timings scatter. ``icp_run``
+    / ``verify_run`` count the calls that computed (a call whose pose was refined or verified before
+    in the same ``recognize`` call takes the earlier result)."""
     cnt = {k: 0 for _, k in _WORK}
-    for name, key in _WORK:
+    cnt.update(icp_run=0, verify_run=0)
+    wrap = [(name, key) for name, key in _WORK]
+    for name, alt, key in _RUN:
+        wrap.append((name if hasattr(rec, name) else alt, key))
+    for name, key in wrap:
+        if name is None:
+            continue
         orig = getattr(rec, name)
 
         def wrapped(*a, _orig=orig, _key=key, **k):
@@ -307,7 +318,8 @@ def main(argv=None) -> int:
             counters["base"] = count_work(base_rec)
     for set_name, gen in sets:
         agg = {m: {"tp_s": 0, "tp_l": 0, "want": 0, "found": 0, "correct": 0, "t": [], "cpu": [], "rot": [],
-                   "dist": [], "crit": [], "work": dict.fromkeys(("icp", "verify", "votes"), 0)} for m in methods}
+                   "dist": [], "crit": [],
+                   "work": dict.fromkeys(("icp", "verify", "votes", "icp_run", "verify_run"), 0)} for m in methods}
         for case_name, model, pts, vp, truth, vis in gen():
             for m in methods:
                 cnt = counters.get(m)
@@ -335,7 +347,8 @@ def main(argv=None) -> int:
                 if cnt is not None:
                     for k in a["work"]:
                         a["work"][k] += cnt[k]
-                    work = f" icp {cnt['icp']} verify {cnt['verify']} votes {cnt['votes']}"
+                    work = (f" icp {cnt['icp']} verify {cnt['verify']} votes {cnt['votes']}"
+                            f" (computed: icp {cnt['icp_run']} verify {cnt['verify_run']})")
                 crit = ""
                 if args.critical_path and m in ("ours", "base"):
                     a["crit"].append(critical_path(model, pts, vp, rec=base_rec if m == "base" else None,
@@ -386,8 +399,10 @@ def main(argv=None) -> int:
         lines.append("\nmedian critical-path estimate (ms) on " + str(args.workers) + " threads: " + "; ".join(
             f"{set_name} {m} {float(np.median(c)) * 1000:.0f}" for set_name, m, c in crit_rows))
     if work_rows:
-        lines.append("\nwork per set (ICP calls / verifications / vote rounds, summed over its scenes): " + "; ".join(
-            f"{set_name} {m} {w['icp']} / {w['verify']} / {w['votes']}" for set_name, m, w in work_rows))
+        lines.append("\nwork per set (ICP calls / verifications / vote rounds, summed over its scenes; in brackets the "
+                     "ICP calls / verifications computed, not taken from the call's memo): " + "; ".join(
+            f"{set_name} {m} {w['icp']} / {w['verify']} / {w['votes']} ({w['icp_run']} / {w['verify_run']})"
+            for set_name, m, w in work_rows))
     la = os.getloadavg()
     lines.append(f"\nload average at the end: {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (2 cores shared)")
     table = "\n".join(lines)
