@@ -15,6 +15,7 @@ centre; the 4-hole flange up to 90 deg about its axis; strict rates are printed 
 Prints per-case rows, a summary with p50/p95 errors, success rates and the time ratio.
 
 Run: .venv/bin/python bench/register.py [--trials N] [--parts a,b] [--sigmas 0.5,1,2] [--no-real]
+     .venv/bin/python bench/register.py --absent 0:10   (parts absent from the scene: false detections)
 Data from ../shared/data (skipped with a message when absent).
 """
 from __future__ import annotations
@@ -105,6 +106,108 @@ def warmup(lib, tmp):
                           sc.points)
 
 
+def plate_part():
+    """A 100 x 70 x 6 mm plate with a rib along one edge and a boss (metres)."""
+    from cellctl.vision import models as Mo
+
+    b = Mo._box
+    return Mo._merge([b(0.10, 0.07, 0.006, (0, 0, 0)), b(0.10, 0.008, 0.02, (0, 0, 0.006)),
+                      b(0.02, 0.02, 0.012, (0.07, 0.04, 0.006))])
+
+
+def housing_part():
+    """An open box shell 90 x 70 x 50 mm, 5 mm walls, a boss on one wall (metres)."""
+    from cellctl.vision import models as Mo
+
+    b, t = Mo._box, 0.005
+    return Mo._merge([b(0.09, 0.07, t, (0, 0, 0)), b(t, 0.07, 0.05, (0, 0, 0)), b(t, 0.07, 0.05, (0.085, 0, 0)),
+                      b(0.09, t, 0.05, (0, 0, 0)), b(0.09, t, 0.05, (0, 0.065, 0)),
+                      b(0.02, 0.012, 0.02, (0.035, -0.012, 0.015))])
+
+
+def absent_scene(part_mesh, seed, *, kind="fit"):
+    """A camera view (points in the camera frame, metres) of a table and four clutter objects and
+    no part: kind "fit" makes the first one a box of about the part's bounding box (0.95-1.25 x
+    each side, sides permuted), so the part's faces can lie flush on its faces and corners;
+    "clutter" makes all four random boxes / a cylinder of 0.3-1.2 part diameters. Noise sigma
+    0.5 / 1 / 2 mm by seed, 1 % outliers."""
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.frame import Intrinsics
+    from cellctl.vision import models as Mo
+
+    intr = Intrinsics(640, 480, 570.0, 570.0, 319.5, 239.5)
+    rng = np.random.default_rng(seed)
+    ext = np.asarray(part_mesh.get_axis_aligned_bounding_box().get_extent())
+    D = float(np.linalg.norm(ext))
+    items = [(Mo._box(8 * D + 1.0, 8 * D + 1.0, 0.02, (-(4 * D + 0.5), -(4 * D + 0.5), -0.02)), np.eye(4))]
+    for k in range(4):
+        if kind == "fit" and k == 0:
+            e = np.maximum(np.sort(ext)[::-1][rng.permutation(3)] * rng.uniform(0.95, 1.25, 3), 0.02)
+            c = o3d.geometry.TriangleMesh.create_box(*e)
+            c.translate((-e[0] / 2, -e[1] / 2, 0))
+            r = 0.0 if rng.uniform() < 0.5 else D * rng.uniform(0.2, 0.6)
+        else:
+            s = D * rng.uniform(0.3, 1.2)
+            if k % 3 == 2:
+                c = o3d.geometry.TriangleMesh.create_cylinder(s / 3, s, resolution=32)
+                c.translate((0, 0, s / 2))
+            else:
+                e = (s, s * rng.uniform(0.5, 1), s * rng.uniform(0.4, 1))
+                c = o3d.geometry.TriangleMesh.create_box(*e)
+                c.translate((-e[0] / 2, -e[1] / 2, 0))
+            r = D * rng.uniform(0.7, 1.4)
+        a = rng.uniform(0, 2 * np.pi)
+        Tc = np.eye(4)
+        Tc[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)).as_matrix()
+        Tc[:3, 3] = [r * np.cos(a), r * np.sin(a), 0]
+        items.append((c, Tc))
+    elev, az = rng.uniform(np.radians(25), np.radians(80)), rng.uniform(0, 2 * np.pi)
+    dist = max(0.4, 3.0 * D) * rng.uniform(0.9, 1.3)
+    centre = np.array([0, 0, 0.03])
+    eye = centre + dist * np.array([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
+    T_wc = Mo._look_at(eye, centre + rng.normal(0, 0.1 * D, 3))
+    sigma = (0.0005, 0.001, 0.002)[seed % 3]
+    pts, _ = Mo.render_scan(items, np.linalg.inv(T_wc), intr, noise_sigma=sigma, outlier_fraction=0.01, seed=seed)
+    return pts
+
+
+def run_absent(lib, tmp, seeds, min_confidence=0.35, min_fitness=0.1) -> int:
+    """Parts sought in scenes without them (``absent_scene``, both kinds): every pose reported
+    with confidence >= ``min_confidence`` and fitness >= ``min_fitness`` (what `cellctl locate`
+    would print) is a false detection. Prints per case and per part; returns the count."""
+    import open3d as o3d
+
+    from cellctl.vision import models as Mo
+
+    parts = {"bracket": Mo.l_bracket(), "plate": plate_part(), "housing": housing_part(), "flange": Mo.flange()}
+    total = n = 0
+    for name, mesh in parts.items():
+        mesh.compute_vertex_normals()
+        path = tmp / f"absent_{name}.ply"
+        o3d.io.write_triangle_mesh(str(path), mesh)
+        found = 0
+        for kind in ("fit", "clutter"):
+            for s in seeds:
+                try:
+                    r = ours(path, absent_scene(mesh, s, kind=kind), lib)
+                    q = r.quality
+                    credible = q["confidence"] >= min_confidence and q["fitness"] >= min_fitness
+                    line = (f"confidence {q['confidence']:.3f} fitness {q['fitness']:.3f} free space "
+                            f"{q.get('free_space_violation', 0.0):.3f} boundary {q.get('boundary_continuation', 0.0):.3f}")
+                except ValueError as e:
+                    credible, line = False, f"no pose ({e})"
+                found += credible
+                n += 1
+                print(f"absent {name:8s} {kind:7s} seed {s:4d} {'FALSE DETECTION' if credible else 'refused        '} {line}",
+                      flush=True)
+        print(f"absent {name}: {found} of {2 * len(seeds)} scenes give a credible pose")
+        total += found
+    print(f"\nabsent parts: {total} of {n} scenes give a credible pose (exit 0 of `cellctl locate`)")
+    return total
+
+
 def scores(T, G, D, sym=None):
     """(rotation deg, translation m, success, strict success). ``sym``: None, ("axis", (axis, point))
     for a body of revolution, or ("discrete", [S, ...]) model-frame symmetry transforms; the errors
@@ -148,6 +251,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-warmup", action="store_true",
                     help="skip the untimed warm-up (both pipelines once on a scene outside the benchmark's sets "
                          "before the first timed case, so neither pays the process's one-time start-up costs)")
+    ap.add_argument("--absent", default=None, metavar="A:B",
+                    help="instead of the benchmark: parts (L-bracket, plate, housing, flange) sought in scenes "
+                         "without them, seeds A..B-1 of each scene kind (a box of about the part's size among "
+                         "clutter, or clutter only); counts the credible false poses (audit R2)")
     ap.add_argument("--detail", action="store_true",
                     help="per case: our stage times and, for a failure, whether a correct pose was among "
                          "the scored hypotheses (ranked wrong) or not (never hypothesised)")
@@ -156,6 +263,10 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="cellctl-bench-"))
     lib = Mo.ModelLibrary(tmp / "cache")
     rows = []
+    if a.absent:
+        lo, hi = (int(x) for x in a.absent.split(":"))
+        run_absent(lib, tmp, range(lo, hi))
+        return 0
     if not a.no_warmup:
         warmup(lib, tmp)
 

@@ -942,6 +942,12 @@ def _locate(model, scene, *, model_has_normals, model_features, fine_model, opti
     M = as_pcd(model)
     keep = M.has_normals() if model_has_normals is None else model_has_normals
     S = as_pcd(scene)
+    camera = opt.viewpoint is not None or orient_auto(S) == "viewpoint"
+    # the boundary-continuation share of the pose kept (a worker computes it beside the free space)
+    boundary = None
+    if keep and opt.boundary_scale > 0 and camera:
+        boundary = _submit(opt.threads, _boundary_share, M, S, res.T_scene_model, res.inlier_distance,
+                           res.info["diameter"], opt, res.info["support_planes"])
     pending = res.pending.pop("free_space", None)
     if keep and opt.free_space_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
         pix = max(2.0 * res.info["fine_voxel"], 2.0 * res.info.get("scene_spacing", 0.0))
@@ -953,11 +959,9 @@ def _locate(model, scene, *, model_has_normals, model_features, fine_model, opti
         res.timings["free_space"] = time.perf_counter() - t0 - res.timings["total"]
     # the same kind of model and view: a pose that lays the model flush into a larger surface
     # (an L-bracket into a box corner) leaves that surface running on past the model's outline
-    pending = res.pending.pop("boundary", None)
-    if keep and opt.boundary_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
+    if boundary is not None:
         t_b = time.perf_counter()
-        cont = pending.result() if pending is not None else _boundary_share(
-            M, S, res.T_scene_model, res.inlier_distance, res.info["diameter"], opt, res.info["support_planes"])
+        cont = boundary.result()
         res.quality["boundary_continuation"] = cont
         res.quality["confidence"] = float(res.quality["confidence"] * min(1.0, max(
             0.0, 1.0 - (cont - opt.boundary_free) / opt.boundary_scale)))
@@ -1714,8 +1718,6 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
         pending["free_space"] = _submit(nth, lambda: Q.free_space_violation(
             points_of(M), np.asarray(M.normals), S, T, 2.0 * d_in, pixel=max(2.0 * vf, 2.0 * res_s),
             viewpoint=opt.viewpoint if opt.viewpoint is not None else (0, 0, 0)))
-    if keep_normals and opt.boundary_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
-        pending["boundary"] = _submit(nth, _boundary_share, M, S, T, d_in, D, opt, support_planes)
     # the slide test (the largest of the quality figures: six shifted copies of the dense model
     # against the scene) needs only the final pose too; it runs on the other worker meanwhile
     slide = _submit(nth, Q.slide_ratio, Mf, S, T, d_in, Q.SLIDE_SHIFT_REL * D)
