@@ -89,6 +89,38 @@ def test_same_instances_for_any_number_of_workers(part):
         assert np.array_equal(a.T_scene_model, b.T_scene_model) and a.score == b.score
 
 
+
+def test_pose_memo_changes_no_instance(part, monkeypatch):
+    """A pose's final ICP and verification run once per ``recognize`` call (a pose that comes
+    back, e.g. a candidate accepted again after a prune, takes the earlier result): the instances
+    are those computed without the memo, pose for pose and score for score, and on this dense
+    pile poses do come back."""
+    mesh, model = part
+    sc = random_bin(mesh, 9, seed=9, spread=0.65, shape=(240, 320), fx=286.0, noise=0.0008)
+    vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
+    params = rec.RecognitionParams(workers=1)
+    calls = {"verify": 0, "computed": 0}
+    verify, verify_pose = rec._verify, rec._verify_pose
+
+    def counted(*a, **k):
+        calls["verify"] += 1
+        return verify(*a, **k)
+
+    def computed(*a, **k):
+        calls["computed"] += 1
+        return verify_pose(*a, **k)
+
+    monkeypatch.setattr(rec, "_verify", counted)
+    monkeypatch.setattr(rec, "_verify_pose", computed)
+    memo = rec.recognize(model, sc.points, viewpoint=vp, params=params)
+    assert memo, "nothing found"
+    assert calls["computed"] < calls["verify"], calls
+    monkeypatch.setattr(rec, "_pose_memo", lambda *a: None)
+    plain = rec.recognize(model, sc.points, viewpoint=vp, params=params)
+    assert len(memo) == len(plain)
+    for a, b in zip(memo, plain):
+        assert np.array_equal(a.T_scene_model, b.T_scene_model) and a.score == b.score and a.rmse == b.rmse
+
 def test_bin_floor_is_the_only_back_plane(part):
     """The support planes that bound the scene at the back (no scene point beyond them) are the
     bin floor only: the tops of the bin walls are support planes too, but the floor and the parts
