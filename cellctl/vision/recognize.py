@@ -328,6 +328,7 @@ class PreparedScene:
     all_normals: np.ndarray = None
     all_tree: cKDTree = None
     backs: list = field(default_factory=list)   # back planes (unit normal towards the camera, offset): see _back_planes
+    occupied: tuple | None = None   # cells near the fine scene (_near_cells), for the verification's queries
 
 
 def _support_planes(A: np.ndarray, model: PreparedModel, params: RecognitionParams):
@@ -397,14 +398,14 @@ def _prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recognit
     if params.workers > 1 and ex is not None:
         job = ex.submit(_verification_set, fine_pts, vp, step)
         A, AN, keep, planes = _search_set(fine, model, params, vp)
-        zbuf, fine_tree = job.result()
+        zbuf, fine_tree, occupied = job.result()
     else:
         A, AN, keep, planes = _search_set(fine, model, params, vp)
-        zbuf, fine_tree = _verification_set(fine_pts, vp, step)
+        zbuf, fine_tree, occupied = _verification_set(fine_pts, vp, step)
     S, N = A[keep], AN[keep]
     if len(S) < 10:
         S, N = A, AN
-    return PreparedScene(points=S, normals=N, tree=cKDTree(S), fine=fine_pts, fine_tree=fine_tree,
+    return PreparedScene(points=S, normals=N, tree=cKDTree(S), fine=fine_pts, fine_tree=fine_tree, occupied=occupied,
                          viewpoint=vp if zbuf is not None else None, zbuf=zbuf,
                          all_points=A, all_normals=AN, all_tree=cKDTree(A),
                          backs=_back_planes(planes, A, fine_pts, vp, step) if zbuf is not None else [])
@@ -457,9 +458,49 @@ def _through_back(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> 
     return any(float((P @ n + d).min()) < -model.step for n, d in scene.backs)
 
 
+def _near_cells(fine_pts: np.ndarray, dist: float, max_cells: int = 16_000_000):
+    """(grid, origin, cell) of the cells of edge ``1.01 * dist`` that hold a fine-scene point or
+    touch one that does (26-neighbourhood): a point within ``dist`` of a scene point lies in such
+    a cell (its coordinates differ by less than one cell from the scene point's, so its cell index
+    by at most one), so a point in no such cell has no scene point within ``dist``. None for a
+    scene wider than ``max_cells`` cells."""
+    if len(fine_pts) == 0:
+        return None
+    cell = 1.01 * dist
+    lo = fine_pts.min(0) - 2.0 * cell
+    ijk = np.floor((fine_pts - lo) / cell).astype(np.int64)
+    shape = ijk.max(0) + 3
+    if float(np.prod(shape.astype(float))) > max_cells:
+        return None
+    g = np.zeros(tuple(shape), dtype=bool)
+    g[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    for ax in range(3):                   # grow by one cell along each axis (26 neighbours)
+        a = g.copy()
+        lo_sl = [slice(None)] * 3
+        hi_sl = [slice(None)] * 3
+        lo_sl[ax], hi_sl[ax] = slice(0, -1), slice(1, None)
+        a[tuple(lo_sl)] |= g[tuple(hi_sl)]
+        a[tuple(hi_sl)] |= g[tuple(lo_sl)]
+        g = a
+    return g, lo, cell
+
+
+def _may_be_near(occupied, Q: np.ndarray) -> np.ndarray:
+    """Which points ``Q`` may have a fine-scene point within the distance ``occupied`` was built
+    for (``_near_cells``): False only where there is certainly none."""
+    g, lo, cell = occupied
+    ijk = np.floor((Q - lo) / cell).astype(np.int64)
+    ok = ((ijk >= 0) & (ijk < np.asarray(g.shape))).all(1)
+    out = np.zeros(len(Q), dtype=bool)
+    i = ijk[ok]
+    out[ok] = g[i[:, 0], i[:, 1], i[:, 2]]
+    return out
+
+
 def _verification_set(fine_pts: np.ndarray, vp: np.ndarray, step: float):
     """Visibility buffer of the fine scene seen from ``vp`` (None when the scene is not one view
-    from it) and the KD-tree of the fine scene."""
+    from it), the KD-tree of the fine scene and its cells near a point (``_near_cells``, at the
+    verification's inlier distance)."""
     zbuf = None
     axis = fine_pts.mean(0) - vp
     if np.linalg.norm(axis) > 1e-6:
@@ -477,7 +518,7 @@ def _verification_set(fine_pts: np.ndarray, vp: np.ndarray, step: float):
         except ValueError as e:
             log.warning("visibility buffer not built: %s", e)
     # an unbalanced (sliding-midpoint) tree builds in ~60% of the time; its answers are the same
-    return zbuf, cKDTree(fine_pts, balanced_tree=False)
+    return zbuf, cKDTree(fine_pts, balanced_tree=False), _near_cells(fine_pts, 0.75 * step)
 
 
 def _hypotheses_ppf(model: PreparedModel, scene: PreparedScene, params: RecognitionParams):
@@ -888,7 +929,16 @@ def _verify_pose(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_
     nvis = int(vis.sum())
     if nvis < 5:
         return _Check(0.0, 0.0, 0.0, 0.0, _EMPTY, _EMPTY, _EMPTY, np.zeros(0, bool))
-    d, nn = scene.fine_tree.query(P[vis], k=1, distance_upper_bound=thr)
+    Pv = P[vis]
+    if scene.occupied is not None and scene.occupied[2] >= 1.01 * thr:
+        # the model points with no fine-scene point in reach are not queried (the tree would
+        # return inf and the point count for them)
+        d, nn = np.full(len(Pv), np.inf), np.full(len(Pv), len(scene.fine), dtype=np.intp)
+        q = _may_be_near(scene.occupied, Pv)
+        if q.any():
+            d[q], nn[q] = scene.fine_tree.query(Pv[q], k=1, distance_upper_bound=thr)
+    else:
+        d, nn = scene.fine_tree.query(Pv, k=1, distance_upper_bound=thr)
     sup = d < thr
     viol = (~sup) & np.isfinite(zs[vis]) & (rr[vis] < zs[vis] - 2 * thr)
     # a pose that shows only a sliver of the model is weak evidence however well it fits

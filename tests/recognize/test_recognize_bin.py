@@ -140,3 +140,22 @@ def test_bin_floor_is_the_only_back_plane(part):
         low = float(((model.dense @ T[:3, :3].T + T[:3, 3]) @ n + d).min())   # its height over the floor
         T[:3, 3] -= (low + depth * model.step) * n
         assert rec._through_back(model, scene, T) == through, f"{depth} steps into the floor"
+
+
+def test_near_cells_keep_every_point_in_reach():
+    """The verification queries the fine scene only for model points in a cell near a scene point
+    (``_near_cells``): no point with a scene point within the distance is left out, also just
+    inside the distance along any direction; points far from the scene are left out."""
+    rng = np.random.default_rng(3)
+    scene = np.c_[rng.uniform(-0.2, 0.2, (20000, 2)), rng.normal(0.5, 0.001, 20000)]
+    scene[:5000, 2] += 0.1 * scene[:5000, 0]          # a tilted patch among the flat one
+    dist = 0.0036
+    occupied = rec._near_cells(scene, dist)
+    u = rng.normal(size=(20000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    q = scene[rng.integers(0, len(scene), 20000)] + u * dist * rng.uniform(0.9, 0.99999, (20000, 1))
+    q = np.r_[q, scene[:2000] + [0.0, 0.0, 0.05]]     # 5 cm off the surface
+    d, _ = cKDTree(scene).query(q, k=1, distance_upper_bound=dist)
+    near = rec._may_be_near(occupied, q)
+    assert near[d < dist].all()
+    assert not near[-2000:].any()
