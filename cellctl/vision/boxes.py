@@ -493,7 +493,7 @@ def _tile(R: _Raster, options, opts, face_areas):
     # camera sees, is a straight occlusion edge, and square cartons on a square grid (turned
     # or not) have their seams under it. Not for oblong cartons: an interlocked layer above
     # (turned 90 deg) has its feet across the seams below.
-    square = len({(o[0], o[1]) for o in options if not o[4]}) == 1
+    square = len({(o[0], o[1]) for o in options if not o[4]}) == 1 and not opts.get("_one_kind")
     foot = (not opts.get("_front", False)) and square
     if foot:
         I_occ = _integral(P(st == R.OCC))
@@ -2200,6 +2200,22 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             da, db = min(max(2 * shrink, 0.08 * a), 0.15 * a), min(max(2 * shrink, 0.08 * b), 0.15 * b)
             options.append((max(3, int(round((a - da) / g))), max(3, int(round((b - db) / g))), tag, fi, True))
     placements = _tile(R, options, dict(o, _front=(kind == "front")), face_areas)
+    if (kind == "top" and getattr(R, "unexplained", None) is not None and len({op[2] for op in options}) == 2
+            and len(placements) < len(R.all_placements) and len({q["kind"] for q in R.all_placements}) == 2):
+        # overhead: the greedy tiling mixed the two orientations and left plane area unexplained,
+        # which refused its seamless region. A tiling with one orientation alone that leaves none
+        # unexplained and places more faces replaces it (a layer of turned cartons whose inner
+        # seams are not seen, where one misplaced face leaves a strip)
+        first = (R.unexplained, R.all_placements)
+        best = None
+        for tg in sorted({op[2] for op in options}):
+            R.unexplained = None
+            alt = _tile(R, [op for op in options if op[2] == tg], dict(o, _front=False, _one_kind=True), face_areas)
+            if getattr(R, "unexplained", None) is None and len(alt) > len(placements) and (best is None or len(alt) > len(best)):
+                best = alt
+        R.unexplained, R.all_placements = first
+        if best is not None:
+            placements = best
     if decided and not placements:
         # the wall's orientation, judged from the whole top seen behind it, leaves no face to
         # place (a partial layer: tops of several depths behind faces set back from each other):

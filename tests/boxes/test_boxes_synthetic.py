@@ -71,6 +71,16 @@ def test_interlocked_layers_square_footprint(synth):
     check_scene(sc, dets)
 
 
+def test_a_layer_the_mixed_tiling_leaves_a_strip_in_is_tiled_in_one_orientation(synth):
+    # a fully seen top layer of eight turned 0.4 x 0.3 cartons, few inner seams seen: the greedy
+    # tiling put one length face among the width faces, left a 0.4 x 0.1 m strip unexplained and
+    # refused the whole layer; tiled with width faces alone it is explained
+    sc = synth.make_scene(np.random.default_rng(1376), kind="stray", view="top")
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    pairs = check_scene(sc, dets)
+    assert len(pairs) >= 8
+
+
 def test_partial_top_layer_reports_lower_layer_boxes(synth):
     rng = np.random.default_rng(5)
     sc = synth.make_scene(rng, kind="partial", size=(0.4, 0.3, 0.25))
