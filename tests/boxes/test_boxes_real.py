@@ -88,10 +88,11 @@ def test_neura_medium_boxes():
     # the fully seen medium carton (mask 0) is found exactly once
     assert sum(1 for h in hits if h == [0]) == 1
     assert all(np.allclose(d.size, size) for d in dets)
-    # small cartons are not reported as medium ones where both edges of the face are seen
+    # no medium box on the small cartons (the other capture's masks, same arrangement); medium
+    # mask 1 covers two of them (small_box_mask_0.png and _7.png: two cartons with a colour seam between)
     small_masks = neura("small_box")[4]
     on_small = [h for h in masks_hit(dets, T, intr, small_masks) if h]
-    assert len(on_small) <= 1
+    assert not on_small, on_small
 
 
 def table_frame(P, lab):
