@@ -7,7 +7,8 @@ CAD-like part, LM-O models and the Stanford bunny. Methods, run in the same proc
   ours+fpfh  the same with FPFH/geometric-consistency hypotheses added
   ransac     Open3D FPFH + RANSAC + ICP, repeated with removal of the found instance's points
   cv-ppf     OpenCV ppf_match_3d detector + ICP, its top-K poses with K = true instance count (an oracle)
-  base       a previous revision of recognize.py given by --baseline FILE (same scenes, same process)
+  base       a previous revision of recognize.py given by --baseline FILE (same scenes, same process,
+             its own prepared model; --baseline-ppf FILE gives it that revision's recognize_ppf.py)
 An instance is correct when its pose is within the strict (2 deg, 1% of diameter) or loose
 (5 deg, 5% of diameter) tolerance of an unmatched ground-truth instance; recall counts instances
 at least 50% visible. Timed (wall and CPU): one ``recognize`` call per scene, i.e. scene sampling,
@@ -222,7 +223,7 @@ def run_cv_ppf(model, pts, vp, k):
 
 
 # ---------------------------------------------------------------- scenes
-def milk_cases(n, rng):
+def milk_cases(n, rng, base_rec=None):
     from scipy.spatial.transform import Rotation
 
     from cellctl.vision import recognize as rec
@@ -231,6 +232,7 @@ def milk_cases(n, rng):
     m = read_cloud(SHARED / "pcl/milk.pcd")
     s = read_cloud(SHARED / "pcl/milk_cartoon_all_small_clorox.pcd")
     model = rec.prepare_model(m.points).warm()   # per-model work, once, not timed
+    base_model = base_rec.prepare_model(m.points).warm() if base_rec is not None else None
     for i in range(n):
         T = np.eye(4)
         if i:
@@ -238,18 +240,20 @@ def milk_cases(n, rng):
             T[:3, 3] = rng.uniform(-1, 1, 3)
         pts = s.points @ T[:3, :3].T + T[:3, 3]
         vp = rec.estimate_viewpoint(pts, s.grid_index, s.organized_shape)
-        yield "milk (real)", model, pts, vp, [T], np.ones(1)
+        yield "milk (real)", model, pts, vp, [T], np.ones(1), base_model
 
 
-def bin_cases(name, mesh, counts, seeds, shape=(480, 640), fx=572.4):
+def bin_cases(name, mesh, counts, seeds, shape=(480, 640), fx=572.4, base_rec=None):
     from cellctl.vision import recognize as rec
     from cellctl.vision.recognize_synth import random_bin
 
     model = rec.prepare_model(mesh=mesh).warm()   # per-model work, once, not timed
+    # the baseline module prepares its own model (its PPF tables may differ from ours)
+    base_model = base_rec.prepare_model(mesh=mesh).warm() if base_rec is not None else None
     for n, seed in zip(counts, seeds):
         sc = random_bin(mesh, n, seed=seed, spread=0.65, noise=0.0008, shape=shape, fx=fx)
         vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
-        yield f"{name} bin", model, sc.points, vp, sc.poses, sc.visible
+        yield f"{name} bin", model, sc.points, vp, sc.poses, sc.visible, base_model
 
 
 def main(argv=None) -> int:
@@ -260,7 +264,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="write the markdown table here too")
     ap.add_argument("--baseline", default=None, metavar="FILE",
                     help="a previous revision of cellctl/vision/recognize.py (e.g. from `git show REV:...`), "
-                         "run as method 'base' on the same scenes in this process")
+                         "run as method 'base' on the same scenes in this process, with a model it prepares itself")
+    ap.add_argument("--baseline-ppf", default=None, metavar="FILE",
+                    help="the same revision's cellctl/vision/recognize_ppf.py, for the --baseline module to use "
+                         "(without it the baseline votes with the working tree's recognize_ppf)")
     ap.add_argument("--workers", type=int, default=2, help="recognize's worker threads (default 2)")
     ap.add_argument("--o3d-threads", type=int, default=2, help="Open3D's threads (default 2)")
     ap.add_argument("--critical-path", action="store_true",
@@ -278,10 +285,27 @@ def main(argv=None) -> int:
     if args.baseline:
         import importlib.util
 
-        spec = importlib.util.spec_from_file_location("recognize_baseline", args.baseline)
-        base_rec = importlib.util.module_from_spec(spec)
-        sys.modules["recognize_baseline"] = base_rec
-        spec.loader.exec_module(base_rec)
+        import cellctl.vision as vision_pkg
+        import cellctl.vision.recognize_ppf as current_ppf
+
+        if args.baseline_ppf:
+            # the baseline's `from cellctl.vision import recognize_ppf` binds the old vote
+            pspec = importlib.util.spec_from_file_location("recognize_ppf_baseline", args.baseline_ppf)
+            base_ppf = importlib.util.module_from_spec(pspec)
+            sys.modules["recognize_ppf_baseline"] = base_ppf
+            pspec.loader.exec_module(base_ppf)
+            sys.modules["cellctl.vision.recognize_ppf"] = base_ppf
+            vision_pkg.recognize_ppf = base_ppf
+        try:
+            spec = importlib.util.spec_from_file_location("recognize_baseline", args.baseline)
+            base_rec = importlib.util.module_from_spec(spec)
+            sys.modules["recognize_baseline"] = base_rec
+            spec.loader.exec_module(base_rec)
+        finally:
+            sys.modules["cellctl.vision.recognize_ppf"] = current_ppf
+            vision_pkg.recognize_ppf = current_ppf
+        if args.baseline_ppf and getattr(base_rec, "ppf", None) is current_ppf:
+            raise SystemExit("--baseline-ppf: the baseline module did not take the given recognize_ppf")
     o3d = _o3d()
     o3d.utility.set_max_threads(max(1, args.o3d_threads))
     from cellctl.vision.io import read_mesh
@@ -295,17 +319,20 @@ def main(argv=None) -> int:
     # seeds per family: the default set, or the held-out one (cad 1000-, duck 1010-, driller 1020-, bunny 1030-)
     seed0 = {"cad": 1000, "duck": 1010, "driller": 1020, "bunny": 1030} if args.heldout else \
         {"cad": 100, "duck": 209, "driller": 208, "bunny": 300}
-    sets = [("milk (real)", lambda: milk_cases(nmilk, rng)),
-            ("cad part", lambda: bin_cases("cad part", cad_part(), counts, range(seed0["cad"], seed0["cad"] + nb)))]
+    bb = base_rec if "base" in methods else None
+    sets = [("milk (real)", lambda: milk_cases(nmilk, rng, base_rec=bb)),
+            ("cad part", lambda: bin_cases("cad part", cad_part(), counts, range(seed0["cad"], seed0["cad"] + nb),
+                                           base_rec=bb))]
     lmo = SHARED / "bop-lmo-sample/models_eval"
     for oid, nm, fam in ((9, "lmo duck", "duck"), (8, "lmo driller", "driller")):
         if (lmo / f"obj_{oid:06d}.ply").exists():
             sets.append((nm, lambda oid=oid, nm=nm, fam=fam: bin_cases(
-                nm, read_mesh(lmo / f"obj_{oid:06d}.ply", "mm"), counts, range(seed0[fam], seed0[fam] + nb))))
+                nm, read_mesh(lmo / f"obj_{oid:06d}.ply", "mm"), counts, range(seed0[fam], seed0[fam] + nb),
+                base_rec=bb)))
     bunny = SHARED / "stanford-bunny/bun_zipper_res2.ply"
     if bunny.exists():
         sets.append(("bunny", lambda: bin_cases("bunny", read_mesh(bunny, "m"), counts,
-                                                range(seed0["bunny"], seed0["bunny"] + nb))))
+                                                range(seed0["bunny"], seed0["bunny"] + nb), base_rec=bb)))
     wanted = args.sets.split(",")
     sets = [(n, g) for n, g in sets if any(w in n for w in wanted)]
     rows, crit_rows, work_rows = [], [], []
@@ -320,7 +347,7 @@ def main(argv=None) -> int:
         agg = {m: {"tp_s": 0, "tp_l": 0, "want": 0, "found": 0, "correct": 0, "t": [], "cpu": [], "rot": [],
                    "dist": [], "crit": [],
                    "work": dict.fromkeys(("icp", "verify", "votes", "icp_run", "verify_run"), 0)} for m in methods}
-        for case_name, model, pts, vp, truth, vis in gen():
+        for case_name, model, pts, vp, truth, vis, base_model in gen():
             for m in methods:
                 cnt = counters.get(m)
                 if cnt is not None:
@@ -331,7 +358,7 @@ def main(argv=None) -> int:
                 elif m == "base":
                     if base_rec is None:
                         raise SystemExit("method 'base' needs --baseline FILE")
-                    found, dt = run_ours(model, pts, vp, rec=base_rec, workers=args.workers)
+                    found, dt = run_ours(base_model, pts, vp, rec=base_rec, workers=args.workers)
                 elif m == "ours+fpfh":
                     found, dt = run_ours(model, pts, vp, methods=("ppf", "fpfh"))
                 elif m == "ransac":
@@ -351,7 +378,8 @@ def main(argv=None) -> int:
                             f" (computed: icp {cnt['icp_run']} verify {cnt['verify_run']})")
                 crit = ""
                 if args.critical_path and m in ("ours", "base"):
-                    a["crit"].append(critical_path(model, pts, vp, rec=base_rec if m == "base" else None,
+                    a["crit"].append(critical_path(base_model if m == "base" else model, pts, vp,
+                                                       rec=base_rec if m == "base" else None,
                                                    workers=args.workers)[1])
                     crit = f" critical path {a['crit'][-1] * 1000:.0f} ms"
                 a["cpu"].append(cpu)
