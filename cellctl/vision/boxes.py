@@ -72,10 +72,11 @@ def _sigma(z):
     return 0.001 + 0.0015 * z
 
 
-def _size_tol(size_tol, a):
+def _size_tol(size_tol, a, absolute=1.0):
     """Tolerance (m) of a measured face side against the requested side ``a``: ``size_tol`` plus
-    4 %, the absolute part at most 15 % of the side (small boxes: 2 cm is a third of a 6 cm side)."""
-    return min(size_tol, 0.15 * a) + 0.04 * a
+    4 %, the absolute part at most 15 % of the side (small boxes: 2 cm is a third of a 6 cm side)
+    and scaled by ``absolute``."""
+    return absolute * min(size_tol, 0.15 * a) + 0.04 * a
 
 
 def check_box_size(box_size) -> tuple[float, float, float]:
@@ -1513,7 +1514,7 @@ def _bad_chains(placements, meas, faces, chains, size_tol):
             measured = sum(meas[i]["edges"][hi_key] - meas[i]["edges"][lo_key] for i, b in zip(row, both) if b)
             rest = sum(a for a, b in zip(sizes, both) if not b)
             n_rest = len(row) - sum(both)
-            tol = (0.5 if short else 1.0) * min(size_tol, 0.15 * max(sizes)) + 0.04 * max(sizes)
+            tol = _size_tol(size_tol, max(sizes), 0.5 if short else 1.0)
             ext = e1[hi_key] - e0[lo_key] - measured - rest - (len(row) - 1) * max(gap, 0.0)
             # the row fits when its extent is the sum of the sizes, either nominal (cartons
             # true to size) or less the layer's shortfall (the shortfall itself may be

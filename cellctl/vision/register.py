@@ -949,7 +949,7 @@ def _locate(model, scene, *, model_has_normals, model_features, fine_model, opti
         boundary = _submit(opt.threads, _boundary_share, M, S, res.T_scene_model, res.inlier_distance,
                            res.info["diameter"], opt, res.info["support_planes"])
     pending = res.pending.pop("free_space", None)
-    if keep and opt.free_space_scale > 0 and (opt.viewpoint is not None or orient_auto(S) == "viewpoint"):
+    if keep and opt.free_space_scale > 0 and camera:
         pix = max(2.0 * res.info["fine_voxel"], 2.0 * res.info.get("scene_spacing", 0.0))
         viol = pending.result() if pending is not None else Q.free_space_violation(
             _pts(M), np.asarray(M.normals), S, res.T_scene_model, 2.0 * res.inlier_distance, pixel=pix,
