@@ -4,7 +4,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import re
 import sys
+import traceback
+
+# exit codes (README "Commands"): 0 done, 2 bad input or config, 3 no credible result;
+# 1 only for an internal error (a defect), reported in one line on stderr
+INTERNAL_ERROR = 1
 
 # sub-command -> module in cellctl.commands; each module has add_arguments(parser) and run(args) -> int
 COMMANDS = {
@@ -60,6 +67,25 @@ def main(argv: list[str] | None = None) -> int:
         return int(m.run(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # the reader of stdout went away (e.g. `| head`): nothing more to say, and no traceback
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 1
+    except Exception as e:  # a defect, not bad input: one line (the traceback with -v), exit 1
+        if args.verbose:
+            traceback.print_exc(file=sys.stderr)
+        print(f"cellctl {args.command}: internal error: {type(e).__name__}: {_one_line(e)}"
+              + ("" if args.verbose else " (run with -v for the traceback)"), file=sys.stderr)
+        return INTERNAL_ERROR
+
+
+def _one_line(e: BaseException) -> str:
+    """An exception's message on one line, without terminal colour codes (Open3D adds them)."""
+    msg = re.sub(r"\x1b\[[0-9;]*m", "", str(e))
+    return " ".join(msg.split())[:500]
 
 
 if __name__ == "__main__":

@@ -271,3 +271,173 @@ def fit_pinhole(xyz: np.ndarray, max_rms_px: float = 1.0) -> Intrinsics | None:
         out.append(sol)
     (fx, cx), (fy, cy) = out
     return Intrinsics(w, h, float(fx), float(fy), float(cx), float(cy))
+
+
+# ---------------------------------------------------------------- input checks
+_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+              "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_HEADER_MAX = 1 << 16
+
+
+def _data_lines(data: bytes) -> int:
+    """Lines holding something in an ASCII body (blank lines at the end not counted)."""
+    body = data.rstrip()
+    return body.count(b"\n") + 1 if body else 0
+
+
+def _check_ply(p: Path, size: int) -> None:
+    with open(p, "rb") as f:
+        head = f.read(_HEADER_MAX)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return                              # not a PLY header the check understands: the reader decides
+    nl = head.find(b"\n", end)
+    start = (nl + 1) if nl >= 0 else len(head)
+    fmt, elements = None, []                # elements: [name, count, row bytes (lists counted empty), has list]
+    for line in head[:end].decode("ascii", errors="replace").splitlines():
+        w = line.split()
+        if not w:
+            continue
+        if w[0] == "format" and len(w) >= 2:
+            fmt = w[1]
+        elif w[0] == "element" and len(w) >= 3:
+            try:
+                elements.append([w[1], int(w[2]), 0, False])
+            except ValueError:
+                raise FrameIOError(f"{p}: PLY header: bad element count {w[2]!r}") from None
+        elif w[0] == "property" and elements:
+            if len(w) >= 5 and w[1] == "list":
+                elements[-1][2] += _PLY_SIZES.get(w[2], 0)
+                elements[-1][3] = True
+            elif len(w) >= 3:
+                elements[-1][2] += _PLY_SIZES.get(w[1], 0)
+    if any(n < 0 for _, n, _, _ in elements):
+        raise FrameIOError(f"{p}: PLY header: negative element count")
+    nv = next((n for name, n, _, _ in elements if name == "vertex"), None)
+    if fmt == "ascii":
+        with open(p, "rb") as f:
+            f.seek(start)
+            lines = _data_lines(f.read())
+        need = sum(n for _, n, _, _ in elements)
+        if lines < need:
+            raise FrameIOError(f"{p}: truncated PLY: the header declares {need} data lines "
+                               f"({nv} vertices), the file has {lines}")
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        need = sum(n * row for _, n, row, _ in elements)    # a lower bound when lists are present
+        if size - start < need:
+            raise FrameIOError(f"{p}: truncated PLY: the header declares {nv} vertices "
+                               f"(at least {need} data bytes), the file has {size - start}")
+
+
+def _check_pcd(p: Path, size: int) -> None:
+    with open(p, "rb") as f:
+        head = f.read(_HEADER_MAX)
+    fields: dict[str, list[str]] = {}
+    pos = 0
+    data_mode = None
+    while pos < len(head):
+        nl = head.find(b"\n", pos)
+        if nl < 0:
+            return
+        w = head[pos:nl].decode("ascii", errors="replace").split()
+        pos = nl + 1
+        if not w or w[0].startswith("#"):
+            continue
+        fields[w[0].upper()] = w[1:]
+        if w[0].upper() == "DATA":
+            data_mode = (w[1].lower() if len(w) > 1 else "")
+            break
+    if data_mode is None:
+        return                              # no complete header: the reader reports it
+    try:
+        width = int(fields["WIDTH"][0])
+        height = int(fields.get("HEIGHT", ["1"])[0])
+        points = int(fields["POINTS"][0]) if "POINTS" in fields else width * height
+        sizes = [int(v) for v in fields.get("SIZE", [])]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+    except (KeyError, IndexError, ValueError):
+        raise FrameIOError(f"{p}: PCD header: WIDTH, HEIGHT, POINTS, SIZE and COUNT must be integers") from None
+    if width < 0 or height < 0 or points < 0:
+        raise FrameIOError(f"{p}: PCD header: negative WIDTH, HEIGHT or POINTS")
+    if width * height != points:
+        raise FrameIOError(f"{p}: PCD header: WIDTH x HEIGHT = {width} x {height} is not POINTS {points}")
+    row = sum(s * c for s, c in zip(sizes, counts))
+    if data_mode == "ascii":
+        with open(p, "rb") as f:
+            f.seek(pos)
+            lines = _data_lines(f.read())
+        if lines < points:
+            raise FrameIOError(f"{p}: truncated PCD: the header declares {points} points, the file has {lines} lines")
+    elif data_mode == "binary":
+        if size - pos < points * row:
+            raise FrameIOError(f"{p}: truncated PCD: the header declares {points} points ({points * row} bytes), "
+                               f"the file has {size - pos}")
+    elif data_mode == "binary_compressed":
+        with open(p, "rb") as f:
+            f.seek(pos)
+            sz = f.read(8)
+        if len(sz) < 8:
+            raise FrameIOError(f"{p}: truncated PCD: no compressed block")
+        comp = int(np.frombuffer(sz[:4], "<u4")[0])
+        if size - pos - 8 < comp:
+            raise FrameIOError(f"{p}: truncated PCD: the compressed block is {comp} bytes, "
+                               f"the file has {size - pos - 8}")
+
+
+def check_cloud_file(path) -> None:
+    """Refuse (FrameIOError) a PLY or PCD file whose body is shorter than its header declares, or a
+    PCD whose WIDTH x HEIGHT is not its POINTS. Other files, and headers this check does not
+    understand, are left to the reader."""
+    p = Path(path)
+    try:
+        if not p.is_file():
+            return
+        size = p.stat().st_size
+        suf = p.suffix.lower()
+        if suf == ".ply":
+            _check_ply(p, size)
+        elif suf == ".pcd":
+            _check_pcd(p, size)
+    except OSError as e:
+        raise FrameIOError(f"{p}: cannot read ({e.strerror or e})") from None
+
+
+def check_intrinsics(intr: Intrinsics, where: str = "intrinsics") -> Intrinsics:
+    """Refuse (FrameIOError) intrinsics no pinhole camera has: non-finite values, a principal point
+    farther than one image size outside the image, distortion that is not 4, 5, 8, 12 or 14 finite
+    numbers (an empty list means none)."""
+    vals = {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy}
+    bad = [k for k, v in vals.items() if not np.isfinite(v)]
+    if bad:
+        raise FrameIOError(f"{where}: {', '.join(bad)} must be finite numbers")
+    if not (-intr.width <= intr.cx <= 2 * intr.width and -intr.height <= intr.cy <= 2 * intr.height):
+        raise FrameIOError(f"{where}: principal point ({intr.cx:g}, {intr.cy:g}) is far outside the "
+                           f"{intr.width}x{intr.height} image")
+    if intr.dist is not None:
+        d = intr.dist
+        if len(d) not in (0, 4, 5, 8, 12, 14) or not all(np.isfinite(v) for v in d):
+            raise FrameIOError(f"{where}: dist must be 4, 5, 8, 12 or 14 finite numbers, got {list(d)}")
+    return intr
+
+
+def intrinsics_from_json(d, where: str = "intrinsics") -> Intrinsics:
+    """Intrinsics from a parsed JSON object, strictly: width and height whole positive numbers
+    (not booleans), fx, fy > 0, and the checks of ``check_intrinsics``. FrameIOError otherwise."""
+    if not isinstance(d, dict):
+        raise FrameIOError(f"{where}: expected a JSON object")
+    for k in ("width", "height"):
+        v = d.get(k)
+        if k in d and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v)
+                       or v != int(v)):
+            raise FrameIOError(f"{where}: {k} must be a whole number of pixels, got {v!r}")
+    for k in ("fx", "fy", "cx", "cy"):
+        if isinstance(d.get(k), bool):
+            raise FrameIOError(f"{where}: {k} must be a number, got {d[k]!r}")
+    dist = d.get("dist")
+    if dist is not None and not isinstance(dist, (list, tuple)):
+        raise FrameIOError(f"{where}: dist must be a list of numbers, got {dist!r}")
+    try:
+        intr = Intrinsics.from_json(d)
+    except (ValueError, TypeError) as e:
+        raise FrameIOError(f"{where}: {e}") from None
+    return check_intrinsics(intr, where)

@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import json
+import math
+import os
 import sys
+from pathlib import Path
 
 
 def fail(command: str, msg: str, code: int = 2, *, as_json: bool = False, **fields) -> int:
@@ -10,5 +13,68 @@ def fail(command: str, msg: str, code: int = 2, *, as_json: bool = False, **fiel
     ``{**fields, "error": msg}`` on stdout. Returns ``code`` (2 bad input, 3 no credible result)."""
     print(f"cellctl {command}: {msg}", file=sys.stderr)
     if as_json:
-        print(json.dumps({**fields, "error": msg}))
+        print(dumps(fields | {"error": msg}))
     return code
+
+
+def _finite_or_none(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    return obj
+
+
+def dumps(obj, **kw) -> str:
+    """``obj`` as standard JSON text: a NaN or infinite number (which json.dumps would write as the
+    non-standard NaN / Infinity that strict parsers refuse) becomes null."""
+    try:
+        return json.dumps(obj, allow_nan=False, **kw)
+    except ValueError:
+        return json.dumps(_finite_or_none(obj), allow_nan=False, **kw)
+
+
+def emit_json(obj) -> None:
+    """Print ``obj`` as the one JSON object of a --json run (standard JSON, see ``dumps``)."""
+    print(dumps(obj))
+
+
+def finite(value: float | None) -> bool:
+    """True for a finite number (argparse's float() accepts 'nan' and 'inf')."""
+    return value is not None and math.isfinite(value)
+
+
+def check_writable(path, *, directory: bool = False) -> str | None:
+    """Why ``path`` cannot be written as a file (or, ``directory``, made / used as a directory), or
+    None when it can. Nothing is created: the nearest existing ancestor must be a writable directory."""
+    p = Path(path)
+    if p.exists():
+        if directory and not p.is_dir():
+            return f"{p}: exists and is not a directory"
+        if not directory and p.is_dir():
+            return f"{p}: is a directory"
+        if not os.access(p, os.W_OK):
+            return f"{p}: not writable"
+        return None
+    q = p.parent
+    while not q.exists() and q != q.parent:
+        q = q.parent
+    if not q.is_dir():
+        return f"{p}: cannot be created ({q} is not a directory)"
+    if not os.access(q, os.W_OK | os.X_OK):
+        return f"{p}: cannot be created ({q} is not writable)"
+    return None
+
+
+def check_cloud_file(path) -> None:
+    """Refuse a truncated or inconsistent PLY / PCD file before it is read (the readers return the
+    points before a cut silently). Raises vision.io.CloudIOError; missing files are left to the reader."""
+    from cellctl.frameio import FrameIOError, check_cloud_file as _check
+    from cellctl.vision.io import CloudIOError
+
+    try:
+        _check(path)
+    except FrameIOError as e:
+        raise CloudIOError(str(e)) from None

@@ -32,7 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     h = sub.add_parser("handeye", help="solve hand-eye from a dataset directory")
     h.add_argument("--dataset", required=True, help="dataset directory (board.yaml + samples/, or franka layout)")
-    h.add_argument("--mode", required=True, choices=["eye-in-hand", "eye-to-hand"])
+    h.add_argument("--mode", required=True, choices=["eye-in-hand", "eye-to-hand"],
+                   help="eye-in-hand: camera on the tool (gives T_tool_camera); eye-to-hand: camera fixed in the "
+                        "cell (gives T_base_camera)")
     h.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     h.add_argument("--output", help="write the result YAML (for the daemon) here")
     h.add_argument("--camera-serial", help="camera serial stored with the result")
@@ -42,8 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--refine-intrinsics", choices=["auto", "yes", "no"], default="auto",
                    help="refine the intrinsics jointly (auto: only when calibrated from the images)")
     h.add_argument("--bootstrap", type=int, default=0, help="bootstrap resamplings for the uncertainty (0 = off)")
-    h.add_argument("--min-corners", type=int, default=6)
-    h.add_argument("--max-reprojection-px", type=float, default=1.5)
+    h.add_argument("--min-corners", type=int, default=6, help="reject a sample with fewer board corners found (default 6)")
+    h.add_argument("--max-reprojection-px", type=float, default=1.5,
+                   help="reject a sample whose board pose reprojects worse than this, px rms (default 1.5)")
     h.add_argument("--max-edge-width-px", type=float, default=5.0, help="motion-blur limit (edge width, px)")
     h.add_argument("--max-view-angle-deg", type=float, default=70.0, help="edge-on limit")
     h.add_argument("--max-residual-deg", type=float, default=2.0,
@@ -59,19 +62,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="warn when the 1-sigma translation uncertainty exceeds this, mm")
 
     pl = sub.add_parser("plan", help="plan robot poses around the board")
-    pl.add_argument("--mode", required=True, choices=["eye-in-hand", "eye-to-hand"])
+    pl.add_argument("--mode", required=True, choices=["eye-in-hand", "eye-to-hand"],
+                    help="camera on the tool (eye-in-hand) or fixed in the cell (eye-to-hand)")
     pl.add_argument("--config", help="cell config for the workspace limits (embedded sim.yaml by default)")
-    pl.add_argument("--count", type=int, default=15)
+    pl.add_argument("--count", type=int, default=15, help="number of poses (default 15, at least 3)")
     pl.add_argument("--board", help="board.yaml (for the board centre)")
     pl.add_argument("--board-pose", help="eye-in-hand: approximate T_base_target (x,y,z,rx,ry,rz or 4x4 JSON)")
     pl.add_argument("--camera-mount", help="eye-in-hand: approximate T_tool_camera")
     pl.add_argument("--camera-pose", help="eye-to-hand: approximate T_base_camera")
     pl.add_argument("--board-mount", help="eye-to-hand: approximate T_tool_target")
     pl.add_argument("--distance", type=float, nargs=2, default=[0.35, 0.6], metavar=("MIN", "MAX"), help="m")
-    pl.add_argument("--max-tilt-deg", type=float, default=35.0)
-    pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--max-tilt-deg", type=float, default=35.0,
+                    help="largest tilt of the view axis from the board normal, deg (default 35)")
+    pl.add_argument("--seed", type=int, default=0, help="random seed of the pose choice")
     pl.add_argument("--output", help="write the poses JSON here (also printed with --json)")
-    pl.add_argument("--json", action="store_true")
+    pl.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     c = sub.add_parser("collect", help="move through planned poses and capture board images")
     c.add_argument("--config", help="cell config (embedded sim.yaml by default)")
@@ -81,26 +86,54 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--out", required=True, help="dataset directory to write")
     c.add_argument("--speed", type=float, default=0.1, help="m/s")
     c.add_argument("--settle", type=float, default=0.3, help="s to wait before capturing")
-    c.add_argument("--json", action="store_true")
+    c.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     v = sub.add_parser("verify", help="compare a calibration's predictions with observed board poses")
     v.add_argument("--calibration", required=True, help="result YAML from 'calibrate handeye --output'")
     v.add_argument("--dataset", help="dataset of new poses (offline check)")
     v.add_argument("--config", help="cell config: move and capture online (with --poses)")
-    v.add_argument("--camera")
+    v.add_argument("--camera", help="camera name in the config (the only/first one by default)")
     v.add_argument("--poses", help="poses JSON for the online check")
     v.add_argument("--board", help="board.yaml for the online check")
     v.add_argument("--out", help="where the online check writes its images (a temp dir by default)")
     v.add_argument("--max-translation-mm", type=float, default=2.0, help="fail (exit 3) above this rms")
     v.add_argument("--max-rotation-deg", type=float, default=0.5, help="fail (exit 3) above this rms")
-    v.add_argument("--json", action="store_true")
+    v.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
 def _emit(obj: dict, as_json: bool, text: str) -> None:
     if as_json:
-        print(json.dumps(obj))
+        from cellctl.commands import emit_json
+
+        emit_json(obj)
     else:
         print(text)
+
+
+def _one_line(e) -> str:
+    """A message on one line (YAML parser errors span several, with a caret drawing)."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip() and set(ln.strip()) != {"^"}]
+    return "; ".join(lines)
+
+
+def _bad_handeye_options(args) -> str | None:
+    """Why the numeric options of `calibrate handeye` cannot be used, or None."""
+    import math
+
+    if args.min_corners < 4:
+        return "--min-corners must be at least 4 (a board pose needs 4 corners)"
+    if args.bootstrap < 0:
+        return "--bootstrap must be >= 0"
+    for name in ("robot_sigma_mm", "robot_sigma_deg"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v >= 0):
+            return f"--{name.replace('_', '-')} must be a finite number >= 0"
+    for name in ("max_reprojection_px", "max_edge_width_px", "max_view_angle_deg", "max_residual_deg",
+                 "max_residual_mm", "max_residual_px_ratio", "warn_uncertainty_deg", "warn_uncertainty_mm"):
+        v = getattr(args, name)
+        if not v > 0:                    # NaN too; inf is a valid "no limit"
+            return f"--{name.replace('_', '-')} must be > 0"
+    return None
 
 
 def run(args) -> int:
@@ -147,10 +180,22 @@ def _handeye(args) -> int:
     from cellctl.calibration.store import result_from_handeye, save_calibration
     from cellctl.calibration.targets import QualityLimits, TargetError
 
+    from cellctl.commands import check_writable
+    from cellctl.frameio import FrameIOError, check_intrinsics
+
+    bad = _bad_handeye_options(args)
+    if bad is None and args.output:
+        bad = check_writable(args.output)
+        bad = f"--output {bad}" if bad else None
+    if bad:
+        print(f"cellctl calibrate handeye: {bad}", file=sys.stderr)
+        return 2
     try:
         ds = load_dataset(args.dataset)
-    except (DatasetError, TargetError) as e:
-        print(f"cellctl calibrate handeye: {e}", file=sys.stderr)
+        if ds.intrinsics is not None:
+            check_intrinsics(ds.intrinsics, f"{Path(args.dataset) / 'intrinsics.json'}")
+    except (DatasetError, TargetError, FrameIOError) as e:
+        print(f"cellctl calibrate handeye: {_one_line(e)}", file=sys.stderr)
         return 2
     limits = QualityLimits(args.min_corners, args.max_reprojection_px, args.max_edge_width_px, args.max_view_angle_deg)
     refine = {"auto": None, "yes": True, "no": False}[args.refine_intrinsics]
@@ -178,7 +223,12 @@ def _handeye(args) -> int:
         out["reference"] = ref
         log.warning("vs the author's result: %.3f deg, %.2f mm", ref["rotation_deg"], ref["translation_mm"])
     if args.output:
-        p = save_calibration(result_from_handeye(he, camera_serial=args.camera_serial, robot=args.robot), args.output)
+        try:
+            p = save_calibration(result_from_handeye(he, camera_serial=args.camera_serial, robot=args.robot),
+                                 args.output)
+        except OSError as e:
+            print(f"cellctl calibrate handeye: cannot write {args.output}: {e.strerror or e}", file=sys.stderr)
+            return 2
         out["output"] = str(p)
     xn = "T_tool_camera" if args.mode == "eye-in-hand" else "T_base_camera"
     lines = [f"{xn} ({he.method}, {he.samples_used} samples):"]

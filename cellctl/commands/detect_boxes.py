@@ -94,19 +94,13 @@ def read_depth_png(path) -> np.ndarray:
 
 
 def read_intrinsics(path):
-    from cellctl.frame import Intrinsics
+    from cellctl.frameio import FrameIOError, intrinsics_from_json
 
     d = _read_json(path, "intrinsics")
-    if not isinstance(d, dict):
-        raise BadInput(f"intrinsics {path}: expected a JSON object")
     try:
-        intr = Intrinsics.from_json(d)
-    except (ValueError, TypeError) as e:
-        raise BadInput(f"intrinsics {path}: {e}") from None
-    vals = (intr.fx, intr.fy, intr.cx, intr.cy)
-    if not all(np.isfinite(v) for v in vals) or intr.fx <= 0 or intr.fy <= 0:
-        raise BadInput(f"intrinsics {path}: fx, fy, cx, cy must be finite numbers with fx, fy > 0, got {vals}")
-    return intr
+        return intrinsics_from_json(d, f"intrinsics {path}")
+    except FrameIOError as e:
+        raise BadInput(str(e)) from None
 
 
 def run(args) -> int:
@@ -134,9 +128,11 @@ def _run(args) -> int:
     T_bc = read_extrinsics(args.cam_to_base) if args.cam_to_base else None
     opts = {"view": args.view}
     if args.cloud:
+        from cellctl.commands import check_cloud_file
         from cellctl.vision.io import CloudIOError, read_cloud
 
         try:
+            check_cloud_file(args.cloud)
             cloud = read_cloud(args.cloud)
         except CloudIOError as e:
             raise BadInput(str(e)) from None
@@ -178,7 +174,9 @@ def _run(args) -> int:
     out = {"boxes": [d.to_json() for d in dets], "time_ms": round(dt, 2)}
     log.info("%d boxes in %.1f ms", len(dets), dt)
     if args.json:
-        print(json.dumps(out))
+        from cellctl.commands import emit_json
+
+        emit_json(out)
     else:
         for d in dets:
             p = d.T[:3, 3]

@@ -1,10 +1,11 @@
 """`cellctl locate`: pose of a model (cloud or CAD mesh) in a scene cloud, as one JSON object."""
 from __future__ import annotations
 
-import json
 import logging
 import sys
 import time
+
+import numpy as np
 
 log = logging.getLogger("cellctl.locate")
 
@@ -26,9 +27,13 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    from cellctl.commands import emit_json
     from cellctl.vision.io import CloudIOError
 
     t0 = time.perf_counter()
+    if not 0.0 <= args.min_confidence <= 1.0:      # also refuses NaN
+        print("cellctl locate: --min-confidence must be within 0..1", file=sys.stderr)
+        return 2
     try:
         result, info = locate_files(args.model, args.scene, units=args.units, seed=args.seed,
                                     cache_dir=args.cache_dir)
@@ -52,7 +57,7 @@ def run(args) -> int:
     out = {"T_scene_model": [[float(x) for x in row] for row in result.T_scene_model],
            "fitness": float(q["fitness"]), "rmse": float(result.rmse), "time_ms": round(ms, 1)}
     if args.json:
-        print(json.dumps(out))
+        emit_json(out)
     else:
         print(f"T_scene_model = {out['T_scene_model']}\nfitness {out['fitness']:.3f}  rmse {out['rmse'] * 1000:.2f} mm"
               f"  confidence {q['confidence']:.2f}  time {ms:.0f} ms")
@@ -62,10 +67,13 @@ def run(args) -> int:
 def locate_files(model_path, scene_path, *, units: str = "auto", seed: int = 0, cache_dir=None):
     """Read a model and a scene file and locate the model. Returns (LocateResult, info dict).
     Raises io.CloudIOError for bad input, ValueError when no pose can be computed."""
+    from cellctl.commands import check_cloud_file
     from cellctl.vision.io import CloudIOError, quiet_stdout, read_cloud
     from cellctl.vision.models import ModelLibrary
     from cellctl.vision.register import LocateOptions, locate, prepare_fine_model
 
+    check_cloud_file(model_path)
+    check_cloud_file(scene_path)
     lib = ModelLibrary(cache_dir)
     tpl = lib.template(model_path, units=units)
     scene = read_cloud(scene_path, units=units)
@@ -84,6 +92,9 @@ def locate_files(model_path, scene_path, *, units: str = "auto", seed: int = 0, 
         raise CloudIOError(f"{model_path}: model has fewer than 10 points")
     if len(scene) < 10:
         raise CloudIOError(f"{scene_path}: scene has fewer than 10 points")
+    for what, path, P in (("model", model_path, tpl.points), ("scene", scene_path, scene.points)):
+        if float(np.ptp(np.asarray(P, dtype=float), axis=0).max()) <= 0.0:
+            raise CloudIOError(f"{path}: {what} has zero extent (all points at one place)")
     opt = LocateOptions(seed=seed)
     D = tpl.diameter
     v = D / opt.voxel_divisor

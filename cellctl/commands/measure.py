@@ -1,10 +1,9 @@
 """`cellctl measure`: minimal-volume oriented bounding box of a cloud (dimensions, centre, axes)."""
 from __future__ import annotations
 
-import json
 import time
 
-from cellctl.commands import fail
+from cellctl.commands import check_cloud_file, emit_json, fail, finite
 
 
 def add_arguments(p) -> None:
@@ -24,9 +23,10 @@ def run(args) -> int:
     from cellctl.vision.measure import minimal_box
 
     t0 = time.perf_counter()
-    if args.largest_cluster is not None and not args.largest_cluster > 0:
+    if args.largest_cluster is not None and not (finite(args.largest_cluster) and args.largest_cluster > 0):
         return _fail(args, "--largest-cluster must be > 0 (metres)")
     try:
+        check_cloud_file(args.cloud)
         with vio.quiet_stdout():
             cloud = vio.read_cloud(args.cloud, args.units)
     except vio.CloudIOError as e:
@@ -48,7 +48,7 @@ def run(args) -> int:
            "pca": {"dimensions": pca.dimensions.round(9).tolist(), "volume": round(pca.volume, 12)},
            "time_ms": round(1000 * (time.perf_counter() - t0), 1)}
     if args.json:
-        print(json.dumps(out))
+        emit_json(out)
     else:
         d = box.dimensions * 1000
         print(f"box {d[0]:.1f} x {d[1]:.1f} x {d[2]:.1f} mm ({box.method}), volume {box.volume * 1e6:.1f} cm3, "

@@ -1,7 +1,6 @@
 """`cellctl merge-views`: register several scans of one object and merge them into one model cloud."""
 from __future__ import annotations
 
-import json
 import logging
 import sys
 import time
@@ -22,7 +21,7 @@ def add_arguments(p) -> None:
                    help="voxel of the merged cloud, metres (default: voxel / 4; 0 keeps every point)")
     p.add_argument("--min-fitness", type=float, default=0.3,
                    help="pairs below this fitness are not used as pose-graph edges")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="RANSAC seed (identical inputs and seed, identical model)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -35,8 +34,25 @@ def run(args) -> int:
     if not str(args.out).lower().endswith((".ply", ".pcd")):
         print("cellctl merge-views: --out must end in .ply or .pcd", file=sys.stderr)
         return 2
+    from cellctl.commands import check_cloud_file, check_writable, emit_json, finite
+
+    for name in ("voxel", "out_voxel"):
+        v = getattr(args, name)
+        if v is not None and not (finite(v) and v >= 0):
+            print(f"cellctl merge-views: --{name.replace('_', '-')} must be a finite number >= 0 (metres)",
+                  file=sys.stderr)
+            return 2
+    if not 0.0 <= args.min_fitness <= 1.0:
+        print("cellctl merge-views: --min-fitness must be within 0..1", file=sys.stderr)
+        return 2
+    why = check_writable(args.out)
+    if why:
+        print(f"cellctl merge-views: --out {why}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     try:
+        for v in args.views:
+            check_cloud_file(v)
         views = [read_cloud(v, units=args.units) for v in args.views]
     except CloudIOError as e:
         print(f"cellctl merge-views: {e}", file=sys.stderr)
@@ -67,7 +83,7 @@ def run(args) -> int:
         cloud = scaled
     try:
         write_cloud(args.out, cloud)
-    except CloudIOError as e:
+    except (CloudIOError, OSError) as e:
         print(f"cellctl merge-views: {e}", file=sys.stderr)
         return 2
     ms = (time.perf_counter() - t0) * 1000
@@ -75,7 +91,7 @@ def run(args) -> int:
            "T_model_view": [[[float(x) for x in r] for r in T] for T in res["poses"]],
            "edges": res["edges"], "time_ms": round(ms, 1)}
     if args.json:
-        print(json.dumps(out))
+        emit_json(out)
     else:
         print(f"wrote {out['points']} points ({unit}) from {len(views)} views to {args.out} ({ms:.0f} ms)")
         for e in res["edges"]:

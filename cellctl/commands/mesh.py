@@ -1,11 +1,10 @@
 """`cellctl mesh`: surface reconstruction of a cloud and export to PLY / STL / OBJ / DXF."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
-from cellctl.commands import fail
+from cellctl.commands import check_cloud_file, check_writable, emit_json, fail, finite
 
 
 def add_arguments(p) -> None:
@@ -35,9 +34,13 @@ def run(args) -> int:
         return _fail(args, f"--out must end in one of {', '.join(MESH_FORMATS)}")
     if not 1 <= args.depth <= 14:
         return _fail(args, "--depth must be within 1..14")
-    if args.hole_size is not None and args.hole_size < 0:
+    if args.hole_size is not None and not (finite(args.hole_size) and args.hole_size >= 0):
         return _fail(args, "--hole-size must be >= 0 (metres)")
+    why = check_writable(out)
+    if why:
+        return _fail(args, f"--out {why}")
     try:
+        check_cloud_file(args.cloud)
         with vio.quiet_stdout():
             cloud = vio.read_cloud(args.cloud, args.units)
     except vio.CloudIOError as e:
@@ -48,14 +51,16 @@ def run(args) -> int:
                                hole_size=args.hole_size)
             out.parent.mkdir(parents=True, exist_ok=True)
             write_mesh(out, mesh, dxf_units=args.dxf_units)
-    except (ValueError, OSError) as e:
+    except OSError as e:
+        return _fail(args, f"cannot write {out}: {e.strerror or e}")
+    except ValueError as e:
         return _fail(args, str(e))
     res = {"out": str(out), "vertices": len(mesh.vertices), "triangles": len(mesh.triangles),
            "boundary_edges": boundary_edges(mesh), "watertight": bool(mesh.is_watertight()),
            "area": round(float(mesh.get_surface_area()), 9), "method": args.method,
            "time_ms": round(1000 * (time.perf_counter() - t0), 1)}
     if args.json:
-        print(json.dumps(res))
+        emit_json(res)
     else:
         print(f"{res['triangles']} triangles, {res['vertices']} vertices -> {out}")
     return 0

@@ -1,13 +1,12 @@
 """`cellctl recognize`: every instance of a model in a cluttered scene cloud, with pose and confidence."""
 from __future__ import annotations
 
-import json
 import logging
 import time
 
 import numpy as np
 
-from cellctl.commands import fail
+from cellctl.commands import check_cloud_file, emit_json, fail, finite
 
 log = logging.getLogger("cellctl.recognize")
 
@@ -68,7 +67,7 @@ def run(args) -> int:
         return _fail(args, "--max-instances must be >= 1")
     if args.min_score is not None and not 0.0 <= args.min_score <= 1.0:
         return _fail(args, "--min-score must be in [0, 1]")
-    if args.sample is not None and not args.sample > 0:
+    if args.sample is not None and not (finite(args.sample) and args.sample > 0):
         return _fail(args, "--sample must be > 0 (metres)")
     methods = tuple(m.strip() for m in args.method.split(",") if m.strip())
     bad = [m for m in methods if m not in rec.METHODS]
@@ -83,11 +82,15 @@ def run(args) -> int:
         except ValueError:
             return _fail(args, "--viewpoint must be x,y,z in metres")
     try:
+        check_cloud_file(args.model)
+        check_cloud_file(args.scene)
         with vio.quiet_stdout():
             cloud, mesh = vio.read_model(args.model, args.model_units or args.units)
             scene = vio.read_cloud(args.scene, args.scene_units or args.units)
     except vio.CloudIOError as e:
         return _fail(args, str(e))
+    if len(scene) and float(np.ptp(scene.points, axis=0).max()) <= 0.0:
+        return _fail(args, f"{args.scene}: scene has zero extent (all points at one place)")
     params = rec.RecognitionParams(methods=methods, max_instances=args.max_instances)
     if args.min_score is not None:
         params.min_score = args.min_score
@@ -128,7 +131,7 @@ def run(args) -> int:
                          for i in instances],
            "time_ms": round(ms, 1)}
     if args.json:
-        print(json.dumps(out))
+        emit_json(out)
     else:
         print(f"{len(instances)} instance(s) in {ms:.0f} ms")
         for k, i in enumerate(instances):

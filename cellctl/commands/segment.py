@@ -1,11 +1,10 @@
 """`cellctl segment`: split a scene into object clusters (planes removed, touching objects split)."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
-from cellctl.commands import fail
+from cellctl.commands import check_cloud_file, check_writable, dumps, emit_json, fail, finite
 
 
 def add_arguments(p) -> None:
@@ -65,18 +64,22 @@ def run(args) -> int:
 
     t0 = time.perf_counter()
     for name in ("voxel", "tolerance", "plane_distance"):
-        if not getattr(args, name) > 0:
+        if not (finite(getattr(args, name)) and getattr(args, name) > 0):
             return _fail(args, f"--{name.replace('_', '-')} must be > 0 (metres)")
     if args.planes < 0 or args.min_points < 1:
         return _fail(args, "--planes must be >= 0 and --min-points >= 1")
+    if args.viewpoint is not None and not all(finite(v) for v in args.viewpoint):
+        return _fail(args, "--viewpoint must be three finite numbers (metres)")
+    why = check_writable(args.out, directory=True)
+    if why:
+        return _fail(args, f"--out {why}")
     try:
+        check_cloud_file(args.scene)
         with vio.quiet_stdout():
             cloud = vio.read_cloud(args.scene, args.units)
     except vio.CloudIOError as e:
         return _fail(args, str(e))
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        return _fail(args, f"{out}: exists and is not a directory")
     params = SegmentationParams(voxel=args.voxel, tolerance=args.tolerance, plane_distance=args.plane_distance,
                                 max_planes=args.planes, min_points=args.min_points, split=not args.no_split,
                                 viewpoint=_viewpoint(args, cloud))
@@ -85,22 +88,28 @@ def run(args) -> int:
             segs, _labels, planes = segment_scene(cloud.points, params)
     except ValueError as e:
         return _fail(args, str(e))
-    out.mkdir(parents=True, exist_ok=True)
     clusters = []
-    with vio.quiet_stdout():
-        for k, s in enumerate(segs):
-            f = out / f"cluster_{k:03d}.ply"
-            cols = cloud.colors[s.indices] if cloud.colors is not None else None
-            vio.write_cloud(f, cloud.points[s.indices], colors=cols)
-            clusters.append({"file": str(f), **s.to_json()})
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with vio.quiet_stdout():
+            for k, s in enumerate(segs):
+                f = out / f"cluster_{k:03d}.ply"
+                cols = cloud.colors[s.indices] if cloud.colors is not None else None
+                vio.write_cloud(f, cloud.points[s.indices], colors=cols)
+                clusters.append({"file": str(f), **s.to_json()})
+    except (OSError, vio.CloudIOError) as e:
+        return _fail(args, f"cannot write to {out}: {getattr(e, 'strerror', None) or e}")
     summary = {"clusters": clusters,
                "planes": [{"normal": pl.normal.round(6).tolist(), "d": round(pl.d, 6),
                            "points": int(len(pl.inliers))} for pl in planes],
                "viewpoint": list(params.viewpoint) if params.viewpoint is not None else None,
                "time_ms": round(1000 * (time.perf_counter() - t0), 1)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    try:
+        (out / "summary.json").write_text(dumps(summary, indent=1))
+    except OSError as e:
+        return _fail(args, f"cannot write {out / 'summary.json'}: {e.strerror or e}")
     if args.json:
-        print(json.dumps(summary))
+        emit_json(summary)
     else:
         print(f"{len(clusters)} cluster(s), {len(planes)} plane(s) removed -> {out}")
         for c in clusters:

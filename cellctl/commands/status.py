@@ -10,7 +10,7 @@ def add_arguments(p):
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint of the cell (default tcp/127.0.0.1:7447)")
     p.add_argument("--control", choices=["reset", "pause", "resume"], help="send an operator command first")
-    p.add_argument("--timeout", type=float, default=5.0)
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the cell's answer (default 5)")
 
 
 def run(args) -> int:
