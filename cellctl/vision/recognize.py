@@ -696,6 +696,8 @@ class _Check:
     explained: np.ndarray         # all_points indices explained (claimed once accepted)
     loose: np.ndarray             # all_points indices of the ring around the model, not explained
     smooth: np.ndarray            # per loose point: continues the explained surface smoothly
+    hidden: float = 0.0           # share of the visible model points unsupported behind the observed surface
+    seen_evidence: float = 0.0    # ``evidence`` of the visible model points less the hidden ones
 
     def clutter(self, claimed: np.ndarray | None = None) -> float:
         """Share of the ring that continues the explained surface smoothly, ignoring ``claimed``
@@ -714,6 +716,17 @@ class _Check:
 
     def score(self, claimed: np.ndarray | None = None) -> float:
         return max(0.0, self.fitness - 4.0 * self.vfrac - 1.5 * self.clutter(claimed)) * self.evidence
+
+    def seen_gain(self) -> float:
+        """What the score would gain with the model points hidden behind other scene surface
+        left out (the camera could not see them; a part whose features face the camera behind a
+        neighbour loses fitness there that its rival turned about the face normal, its features
+        tucked behind itself, does not): fitness and violations over the other visible points,
+        the sliver scale-down by their number."""
+        if self.hidden >= 1.0:
+            return -self.base()
+        f = (self.fitness - 4.0 * self.vfrac) / (1.0 - self.hidden)
+        return max(0.0, f) * self.seen_evidence - self.base()
 
 
 _EMPTY = np.zeros(0, np.int64)
@@ -913,7 +926,7 @@ def _verify(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_base:
         if chk.base() < min_base:
             # what a call with this ``min_base`` returns: the terms without the ring
             return chk if not full else _Check(chk.fitness, chk.vfrac, chk.evidence, chk.rmse, _EMPTY, _EMPTY,
-                                               _EMPTY, np.zeros(0, bool))
+                                               _EMPTY, np.zeros(0, bool), chk.hidden, chk.seen_evidence)
         if full:
             return chk
     chk = _verify_pose(model, scene, T, min_base)
@@ -941,16 +954,19 @@ def _verify_pose(model: PreparedModel, scene: PreparedScene, T: np.ndarray, min_
         d, nn = scene.fine_tree.query(Pv, k=1, distance_upper_bound=thr)
     sup = d < thr
     viol = (~sup) & np.isfinite(zs[vis]) & (rr[vis] < zs[vis] - 2 * thr)
+    n_hidden = int(np.count_nonzero((~sup) & np.isfinite(zs[vis]) & (rr[vis] > zs[vis] + 2 * thr)))
+    hidden = n_hidden / nvis
     # a pose that shows only a sliver of the model is weak evidence however well it fits
     evidence = min(1.0, nvis / (0.5 * model.view_fraction * len(P)))
+    seen_ev = min(1.0, (nvis - n_hidden) / (0.5 * model.view_fraction * len(P)))
     rmse = float(np.sqrt(np.mean(d[sup] ** 2))) if sup.any() else 0.0
     fitness, vfrac = float(sup.mean()), float(viol.mean())
     if max(0.0, fitness - 4.0 * vfrac) * evidence < min_base:
-        return _Check(fitness, vfrac, evidence, rmse, _EMPTY, _EMPTY, _EMPTY, np.zeros(0, bool))
+        return _Check(fitness, vfrac, evidence, rmse, _EMPTY, _EMPTY, _EMPTY, np.zeros(0, bool), hidden, seen_ev)
     explained, loose, smooth = _ring(model, scene, P, thr, T)
     hit = np.zeros(len(scene.fine), dtype=bool)
     hit[nn[sup]] = True
-    chk = _Check(fitness, vfrac, evidence, rmse, np.flatnonzero(hit), explained, loose, smooth)
+    chk = _Check(fitness, vfrac, evidence, rmse, np.flatnonzero(hit), explained, loose, smooth, hidden, seen_ev)
     if log.isEnabledFor(logging.DEBUG):
         log.debug("verify: fitness %.3f violations %.3f clutter %.3f evidence %.3f -> %.3f",
                   chk.fitness, chk.vfrac, chk.clutter(), evidence, chk.score())
@@ -1263,6 +1279,7 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
     refined = _Marks()             # accepted candidates already given the fine ICP
     seen: list[np.ndarray] = []    # every pose refined so far
     tried = _Marks()               # candidates given the fine ICP as rivals
+    rivals: dict = {}              # per decided instance (id -> (instance, its refined rivals))
     search = scene
     hyps = None                    # the previous round's hypotheses while its search set is unchanged
     memo: dict = {}                # their ICP results (per hypothesis), valid while ``hyps`` is
@@ -1297,7 +1314,7 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
         before.mark_all(sel.accepted)
         sel.run(pool)
         if params.icp:
-            _decide_rivals(model, scene, sel, pool, refined, tried, params.workers)
+            _decide_rivals(model, scene, sel, pool, refined, tried, params.workers, rivals)
         sel.prune(pool)
         new = [c for c in sel.accepted if id(c) not in before]
         if not new or len(sel.accepted) >= limit:
@@ -1331,6 +1348,8 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
                 a.centre = a.T[:3, :3] @ model.centre + a.T[:3, 3]
     # final scores with the other instances' surface explained
     sel.reclaim()
+    if params.icp:
+        _final_rivals(model, scene, sel, pool, rivals)
     scores = sel.prune(pool)
     out = [Instance(a.T, s, a.chk.fitness, a.chk.rmse, a.method, len(a.chk.support), a.chk.vfrac)
            for a, s in zip(acc, scores)]
@@ -1452,20 +1471,37 @@ def _model_box(model: PreparedModel):
 
 def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> list[_Candidate]:
     """Half turns of a complete model about its principal axes that explain the scene about as
-    well as ``c`` (a part seen from an almost symmetric side), refined by ICP, as rivals."""
+    well as ``c`` (a part seen from an almost symmetric side), refined by ICP, as rivals. Near-equal
+    means within 0.03 of ``c`` as scored, or with the model points hidden behind other scene
+    surface left out (``_Check.seen_gain``)."""
     axes, mid = _model_box(model)
+    floor = c.chk.base() - 0.03
+    seen_floor = c.chk.base() + c.chk.seen_gain() - 0.03
+
+    def near_equal(chk):
+        return chk.base() >= floor or chk.base() + chk.seen_gain() >= seen_floor
+
     out = []
     for a in axes:
         F = np.eye(4)
         F[:3, :3] = 2.0 * np.outer(a, a) - np.eye(3)      # rotation by pi about a through mid
         F[:3, 3] = mid - F[:3, :3] @ mid
         T = c.T @ F
-        if _verify(model, scene, T, min_base=np.inf).base() < c.chk.base() - 0.1:
+        b0 = _verify(model, scene, T, min_base=np.inf).base()
+        if b0 < c.chk.base() - 0.1:
             continue
-        T = _icp(model, scene, T)
-        chk = _verify(model, scene, T, min_base=c.chk.base() - 0.03)
-        if chk.base() >= c.chk.base() - 0.03:    # near-equal: decided after the fine refinement
-            out.append(_Candidate(T, c.method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
+        T1 = _icp(model, scene, T)
+        chk = _verify(model, scene, T1, min_base=floor)
+        if near_equal(chk):     # decided after the fine refinement
+            out.append(_Candidate(T1, c.method, chk, T1[:3, :3] @ model.centre + T1[:3, 3]))
+        if chk.base() < b0:
+            # the hypothesis ICP (search set, planes removed) slid the turn off, its hidden side
+            # pulled by neighbouring surfaces: the fine ICP of the dense model's camera-facing
+            # surface on the scene around the turn may hold it where it is (a rival too)
+            T2 = _refine_fine(model, scene, T)
+            chk2 = _verify(model, scene, T2, min_base=floor)
+            if chk2.base() > chk.base() and near_equal(chk2):
+                out.append(_Candidate(T2, c.method, chk2, T2[:3, :3] @ model.centre + T2[:3, 3]))
     return out
 
 
@@ -1518,22 +1554,36 @@ def _break_tie(model: PreparedModel, scene: PreparedScene, done: list, w: int) -
     altogether (farther than one sampling step: a sliver of a hidden feature showing past an
     edge, not the noise-level differences along the outline), net of the converse, as a share of
     the best pose's explained points; a rival whose score plus that share beats the best score
-    wins when the net count exceeds 2 points."""
+    wins when the net count exceeds 2 points (the largest margin of those that do).
+
+    Scored with the model points hidden behind other scene surface left out of every pose
+    (``_Check.seen_gain``: the camera could not see them; a part whose features face the camera
+    behind a neighbour loses fitness there that its turn, the features tucked behind itself,
+    does not), a rival within ``_TIE`` whose evidence is one-sided (more than 2 scene points
+    off the best pose's surface, at most 2 the other way) wins on the same margin."""
     Tw = done[w][1]
-    ties = [i for i in range(len(done)) if i != w and done[i][0] >= done[w][0] - _TIE
+    seen = [d[0] + d[2].seen_gain() for d in done]
+    ties = [i for i in range(len(done)) if i != w
+            and max(done[i][0] - done[w][0], seen[i] - seen[w]) >= -_TIE
             and not _same_pose(model, done[i][1], Tw, 0.01, 1.0)]
     if not ties:
         return w
     ew = _explained_fine(model, scene, Tw)
-    best, best_s = w, done[w][0]
+    best, best_m = w, 0.0
     for i in ties:
         Ti = done[i][1]
         ei = _explained_fine(model, scene, Ti)
-        gain = (_far_from(model, scene, np.setdiff1d(ei, ew, assume_unique=True), Tw)
-                - _far_from(model, scene, np.setdiff1d(ew, ei, assume_unique=True), Ti))
-        s = done[i][0] + gain / max(len(ew), 1)
-        if gain > 2 and s > best_s:
-            best, best_s = i, s
+        plus = _far_from(model, scene, np.setdiff1d(ei, ew, assume_unique=True), Tw)
+        minus = _far_from(model, scene, np.setdiff1d(ew, ei, assume_unique=True), Ti)
+        gain = plus - minus
+        if gain <= 2:
+            continue
+        lead = done[i][0] - done[w][0]
+        if minus <= 2:
+            lead = max(lead, seen[i] - seen[w])
+        m = lead + gain / max(len(ew), 1)
+        if m > best_m:
+            best, best_m = i, m
     return best
 
 
@@ -1550,11 +1600,13 @@ class _Marks(dict):
 
 
 def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
-                   refined: _Marks, tried: _Marks, workers: int = 1):
+                   refined: _Marks, tried: _Marks, workers: int = 1, rivals: dict | None = None):
     """Near-equal alternatives of the accepted instances (a flip of an almost symmetric part, a
     pose slid along a face) are re-decided after the fine refinement: the pose with the best
     score in the instance's context (taken before any of them moves) is kept. Each alternative
-    is refined once, each instance once; the instances are decided on ``workers`` threads."""
+    is refined once, each instance once; the instances are decided on ``workers`` threads.
+    ``rivals`` keeps, per decided instance (by ``id``, with the instance), its refined rivals."""
+    rivals = {} if rivals is None else rivals
     jobs = []
     # pool candidates compatible with every accepted instance (``context``'s default), once
     free = [c for c in pool if c not in sel.accepted and not sel.conflicts(c, sel.accepted)]
@@ -1590,24 +1642,63 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
                 T = _refine_fine(model, scene, alt.T)
                 chk = _verify(model, scene, T)
             done.append((chk.score(claimed), T, chk, alt.method))
-        w = max(range(len(done)), key=lambda i: done[i][0])   # the first of equal scores
-        idx = list(range(len(done)))
-        if scene.backs and len(done) > 1:
-            # a pose reaching into the floor the scene stands on loses to a near-equal rival
-            # that does not (a tilted plate seen from its plain face, turned about the face
-            # normal: its boss then points into the floor); such rivals take no part in the tie
-            inside = [_through_back(model, scene, d[1]) for d in done]
-            out = [i for i in idx if not inside[i]]
-            if inside[w] and any(done[i][0] >= done[w][0] - _TIE for i in out):
-                w = max(out, key=lambda i: done[i][0])
-            if not inside[w]:
-                idx = out
-        w = idx[_break_tie(model, scene, [done[i] for i in idx], idx.index(w))]
-        _, T, chk, method = done[w]
-        return k, _Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3])
+        _, T, chk, method = done[_choose_rival(model, scene, done)]
+        return k, _Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]), done
 
-    for k, win in _map(decide, jobs, workers):
+    for k, win, done in _map(decide, jobs, workers):
+        prev = rivals.get(id(sel.accepted[k]))
+        if prev is not None and prev[0] is sel.accepted[k]:
+            # rivals decided in an earlier round stay rivals of the instance
+            done = done + [d for d in prev[1] if not any(_same_pose(model, d[1], e[1], 0.01, 1.0) for e in done)]
         sel.accepted[k] = win
         refined.mark(win)
         tried.mark(win)
+        rivals[id(win)] = (win, done)
     sel.reclaim()   # the claims follow the refined poses
+
+
+def _choose_rival(model: PreparedModel, scene: PreparedScene, done: list) -> int:
+    """Index of the pose kept among one instance's refined rivals ``done`` ((score, T, check,
+    method) each, scored in the instance's context): the best score, a pose through a back plane
+    losing to a near-equal one that is not, then the tie-break on the scene points explained."""
+    w = max(range(len(done)), key=lambda i: done[i][0])   # the first of equal scores
+    idx = list(range(len(done)))
+    if scene.backs and len(done) > 1:
+        # a pose reaching into the floor the scene stands on loses to a near-equal rival
+        # that does not (a tilted plate seen from its plain face, turned about the face
+        # normal: its boss then points into the floor); such rivals take no part in the tie
+        inside = [_through_back(model, scene, d[1]) for d in done]
+        out = [i for i in idx if not inside[i]]
+        if inside[w] and any(done[i][0] >= done[w][0] - _TIE for i in out):
+            w = max(out, key=lambda i: done[i][0])
+        if not inside[w]:
+            idx = out
+    return idx[_break_tie(model, scene, [done[i] for i in idx], idx.index(w))]
+
+
+def _final_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
+                  rivals: dict) -> None:
+    """Each instance's rivals decided again in the final context (every other instance found):
+    an instance decided in an early round was scored among neighbours not yet found, whose
+    surface then counted as clutter for one rival more than for another. A rival that would
+    conflict with another instance is not taken."""
+    free = [c for c in pool if c not in sel.accepted and not sel.conflicts(c, sel.accepted)]
+    changed = False
+    for k in range(len(sel.accepted)):
+        a = sel.accepted[k]
+        entry = rivals.get(id(a))
+        if entry is None or entry[0] is not a or len(entry[1]) < 2:
+            continue
+        claimed = sel.context(k, pool, free)
+        done = [(chk.score(claimed), T, chk, method) for _, T, chk, method in entry[1]]
+        _, T, chk, method = done[_choose_rival(model, scene, done)]
+        if _same_pose(model, T, a.T, 0.01, 1.0):
+            continue
+        win = _Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3])
+        if any(sel._pair_conflict(win, b) for j, b in enumerate(sel.accepted) if j != k):
+            continue
+        sel.accepted[k] = win
+        rivals[id(win)] = (win, entry[1])
+        changed = True
+    if changed:
+        sel.reclaim()

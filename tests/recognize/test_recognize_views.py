@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cellctl.vision import recognize as rec
-from cellctl.vision.recognize_synth import cad_part, render
+from cellctl.vision.recognize_synth import cad_part, random_bin, render
 
 K = np.array([[572.4, 0, 320], [0, 572.4, 240], [0, 0, 1]])
 
@@ -68,3 +68,38 @@ def test_plain_face_view_not_half_turned(part, tilt_deg):
     assert len(found) == 1, f"{len(found)} instances"
     dc, dr = _errors(part, found[0].T_scene_model, T_true)
     assert dc < 0.01 and dr < 2.0, f"centre error {dc:.3f} d, rotation error {dr:.1f} deg"
+
+
+def _bin_pose_near(seed: int, n: int, g: int, model):
+    """Recognize the bench-style bin ``seed`` (``n`` CAD parts, 640 x 480, 0.8 mm noise); returns
+    the rotation error (deg) of the instance nearest part ``g`` (within 0.1 diameters), or None."""
+    sc = random_bin(cad_part(), n, seed=seed, spread=0.65, noise=0.0008, shape=(480, 640), fx=572.4)
+    vp = rec.estimate_viewpoint(sc.points, sc.grid_index, sc.shape)
+    found = rec.recognize(model, sc.points, params=rec.RecognitionParams(max_instances=15), viewpoint=vp)
+    best = None
+    for inst in found:
+        dc, dr = _errors(model, inst.T_scene_model, sc.poses[g])
+        if dc < 0.1 and (best is None or dc < best[0]):
+            best = (dc, dr)
+    return None if best is None else best[1]
+
+
+@pytest.mark.parametrize("seed,n,g", [(3006, 7, 1), (5000, 4, 3)])
+def test_boss_hidden_by_neighbour_not_half_turned(part, seed, n, g):
+    """Plates whose boss faces the camera but is partly hidden behind a neighbour: the hidden
+    boss points cost the true pose fitness that its half turn about the face normal (boss tucked
+    behind the plate) does not lose, while only the true pose accounts for the 31 / 47 scene
+    points of the boss seen past the neighbour. The true pose is reported (the turn was before:
+    on seed 3006 the tie-break weighed the hidden points; on seed 5000 the hypothesis ICP slid
+    the true rival off, and the rivals were decided before the neighbours were found)."""
+    err = _bin_pose_near(seed, n, g, part)
+    assert err is not None and err < 2.0, f"part {g}: rotation error {err}"
+
+
+def test_two_sided_evidence_keeps_the_better_fit(part):
+    """A plate whose turn about the face normal accounts for 39 scene points off the true pose's
+    surface while the true pose accounts for 27 off the turn's: with the hidden points left out
+    both fit alike, and the net 12 points are no reason to leave the better-scored true pose
+    (taken as such, the turn was reported)."""
+    err = _bin_pose_near(5007, 9, 2, part)
+    assert err is not None and err < 2.0, f"rotation error {err}"
