@@ -75,13 +75,14 @@ def _layer_grid(a, b, gap, rng, n_max=None):
 
 
 def make_stack(rng, size, *, layers=2, interlock=True, partial=0.0, gap=None, jitter=True,
-               wrong=None):
+               wrong=None, overlapping=False):
     """Box poses on the pallet (base frame = floor, pallet centred at the origin).
 
-    ``wrong``: None, or a list of sizes some top-layer boxes are replaced by.
-    Returns a list of (T, size, requested)."""
+    ``wrong``: None, or a list of sizes some top-layer boxes are replaced by. ``overlapping``:
+    leave interpenetrating cartons as drawn (the layouts before the ``separate`` fix; only for
+    tests pinned to those scenes). Returns a list of (T, size, requested)."""
     L, W, H = size
-    out = []
+    out, gaps = [], []
     z = PALLET[2]
     for k in range(layers):
         rot = interlock and (k % 2 == 1)
@@ -108,7 +109,91 @@ def make_stack(rng, size, *, layers=2, interlock=True, partial=0.0, gap=None, ji
             T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
             T[:3, 3] = [x, y, z + h / 2]
             out.append((T, sz, req))
+            gaps.append(g)
         z += H
+    if not overlapping:
+        separate(out, gaps)
+    return out
+
+
+def _footprint(T, size):
+    """Corners (4 x 2) of a z-yawed box's footprint."""
+    hx, hy = 0.5 * size[0], 0.5 * size[1]
+    loc = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    return loc @ T[:2, :2].T + T[:2, 3]
+
+
+def _penetration(A, B):
+    """Penetration depth of two convex polygons (separating axis test) and the unit axis
+    (pointing from A towards B) along which moving them apart by that depth separates them."""
+    best, axis = math.inf, None
+    for P in (A, B):
+        E = np.roll(P, -1, 0) - P
+        for n in np.stack([E[:, 1], -E[:, 0]], 1):
+            n = n / np.linalg.norm(n)
+            pa, pb = A @ n, B @ n
+            o = min(pa.max(), pb.max()) - max(pa.min(), pb.min())
+            if o <= 0:
+                return 0.0, None
+            if o < best:
+                best, axis = o, n
+    if (B.mean(0) - A.mean(0)) @ axis < 0:
+        axis = -axis
+    return best, axis
+
+
+def separate(boxes, gaps=None, clearance=1e-5, max_iter=500):
+    """Move interpenetrating cartons of a layer apart, in place (no random numbers drawn).
+
+    The per-box jitter (1 deg yaw, 2 mm shift) of cartons placed with gaps under a few mm, and
+    wrong-size cartons longer than the grid cell (1.25 L), would interpenetrate their neighbours;
+    no real pallet can hold that. Each overlapping pair of cartons whose heights overlap is pushed
+    apart symmetrically along the separating axis of least penetration until it stands the
+    layer's gap apart (``gaps[i]``, the gap drawn for box i's layer; at least ``clearance``), and
+    again until no pair overlaps: rows spread outwards. Pairs that do not overlap are not moved,
+    so scenes without an overlap are unchanged. ``boxes``: list of (T, size, requested), z up."""
+    for _ in range(max_iter):
+        moved = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                (Ti, si, _), (Tj, sj, _) = boxes[i], boxes[j]
+                dz = min(Ti[2, 3] + si[2] / 2, Tj[2, 3] + sj[2] / 2) - max(Ti[2, 3] - si[2] / 2, Tj[2, 3] - sj[2] / 2)
+                if dz <= clearance:
+                    continue
+                d, n = _penetration(_footprint(Ti, si), _footprint(Tj, sj))
+                if d <= 0:
+                    continue
+                sep = max(clearance, gaps[i] if gaps else 0.0, gaps[j] if gaps else 0.0)
+                step = 0.5 * (d + sep)
+                Ti[:2, 3] -= step * n
+                Tj[:2, 3] += step * n
+                moved = True
+        if not moved:
+            return boxes
+    raise RuntimeError("cartons could not be separated")
+
+
+def solid_overlaps(meshes, tol=1e-6):
+    """Pairs (i, j, depth m) of ``meshes`` that interpenetrate by more than ``tol``. Every solid of
+    a scene (floor slab, pallet boards and blocks, cartons, the stray cylinder) is a prism along z:
+    its xy outline (convex hull of the vertices) between its lowest and highest vertex."""
+    from scipy.spatial import ConvexHull
+
+    pr = []
+    for m in meshes:
+        V = np.asarray(m.vertices)
+        P = V[:, :2]
+        pr.append((P[ConvexHull(P).vertices], V[:, 2].min(), V[:, 2].max()))
+    out = []
+    for i in range(len(pr)):
+        for j in range(i + 1, len(pr)):
+            (A, a0, a1), (B, b0, b1) = pr[i], pr[j]
+            dz = min(a1, b1) - max(a0, b0)
+            if dz <= tol:
+                continue
+            d = min(dz, _penetration(A, B)[0])
+            if d > tol:
+                out.append((i, j, float(d)))
     return out
 
 
@@ -177,14 +262,17 @@ def tof_noise(depth, rng, *, dropout=0.01, flying=0.5):
     return z.astype(np.float32)
 
 
-def make_scene(rng, *, kind="stack", view="top", camera="vga", size=None, noise=True):
-    """One random scene. kind: stack | interlock | partial | empty | wrong | touching | stray."""
+def make_scene(rng, *, kind="stack", view="top", camera="vga", size=None, noise=True, overlapping=False):
+    """One random scene. kind: stack | interlock | partial | empty | wrong | touching | stray.
+    ``overlapping=True`` gives the scene as generated before cartons were kept apart (see
+    ``separate``): physically impossible, kept only for tests pinned to those scenes."""
     size = tuple(size or CARTONS[int(rng.integers(len(CARTONS)))])
     w, h, f = CAMERAS[camera]
     intr = Intrinsics(w, h, f, f, (w - 1) / 2 + rng.uniform(-5, 5), (h - 1) / 2 + rng.uniform(-5, 5))
     layers = int(rng.integers(1, 4))
     args = dict(layers=layers, interlock=kind in ("interlock", "partial", "stray"),
-                partial=0.4 if kind == "partial" else 0.0, gap=0.0 if kind == "touching" else None)
+                partial=0.4 if kind == "partial" else 0.0, gap=0.0 if kind == "touching" else None,
+                overlapping=overlapping)
     if kind == "wrong":
         L, W, H = size
         args["wrong"] = [(L * 1.25, W, H), (L, W * 0.8, H), (L * 0.8, W * 0.8, H)]

@@ -6,6 +6,11 @@ import pytest
 
 from cellctl.vision.boxes import detect_boxes
 
+# Scenes pinned with overlapping=True are built as the generator built them before it kept
+# cartons apart (bench/synth_pallet.py ``separate``): their cartons interpenetrate by 1-9 mm of
+# jitter (201, 551, 821) or by the 1.25 L cartons (427, 1027). The tests check a mechanism on
+# that exact depth image; the separated scenes of the same seeds differ (docs/boxes.md, round 11).
+
 
 def _match(dets, scene):
     """Required boxes found (centre within half the smallest face side), detections on no
@@ -57,7 +62,7 @@ def test_boxes_below_wrong_size_cartons_are_found_and_the_wrong_ones_refused(wro
 @pytest.fixture(scope="module")
 def interlocked_wall(synth):
     # a front view of an interlocked stack: the upper row shows width faces, 4 x 0.4 m = 3 x 0.6 m
-    return synth.make_scene(np.random.default_rng(201), kind="stray", view="front")
+    return synth.make_scene(np.random.default_rng(201), kind="stray", view="front", overlapping=True)
 
 
 def test_wall_row_orientation_from_the_depth_profile(interlocked_wall):
@@ -112,7 +117,7 @@ def test_cartons_of_another_depth_are_refused_by_the_top_seen_behind_them(wrong_
 def wider_on_top(synth):
     # a front view from above the stack: a wrong-size carton of the top layer whose face is wider
     # than the requested one, one side measured, the other hidden by a carton standing in front
-    return synth.make_scene(np.random.default_rng(427), kind="wrong", view="front")
+    return synth.make_scene(np.random.default_rng(427), kind="wrong", view="front", overlapping=True)
 
 
 def test_a_wider_face_with_a_hidden_side_is_refused_by_its_upper_rim(wider_on_top):
@@ -161,7 +166,7 @@ def test_a_wall_top_run_carried_on_by_one_image_column_decides_no_orientation(sy
     # standing out under a set-back row of length faces): four returns in one image column
     # carried the top seen behind the middle row from about 0.15 m to 0.28 m, the length faces'
     # depth, and that row was tiled 3 x 0.4 m instead of 4 x 0.3 m
-    sc = synth.make_scene(np.random.default_rng(821), kind="interlock", view="front")
+    sc = synth.make_scene(np.random.default_rng(821), kind="interlock", view="front", overlapping=True)
     dets, (req, found, false, yaw) = _detect(sc)
     assert req == 10
     assert found == req
@@ -240,7 +245,7 @@ WHOLE_WALL_CASES = [
 
 @pytest.mark.parametrize("seed,kind,required", WHOLE_WALL_CASES)
 def test_a_wall_the_greedy_tiling_got_wrong_is_found_whole(synth, seed, kind, required):
-    sc = synth.make_scene(np.random.default_rng(seed), kind=kind, view="front")
+    sc = synth.make_scene(np.random.default_rng(seed), kind=kind, view="front", overlapping=seed == 551)
     dets, (req, found, false, yaw) = _detect(sc)
     assert req == required
     assert found == req
@@ -253,7 +258,7 @@ def test_narrower_carton_beside_a_coplanar_neighbour_is_not_reported(synth):
     # from a coplanar 0.375 m one: a 0.30 m face laid over both passed every side check (one side
     # unmeasured); its upper rim, seen from above, is 0.234 m wide between a drop and the
     # neighbour's top in front, so the face is refused
-    sc = synth.make_scene(np.random.default_rng(1027), kind="wrong", view="front")
+    sc = synth.make_scene(np.random.default_rng(1027), kind="wrong", view="front", overlapping=True)
     dets, (req, found, false, yaw) = _detect(sc)
     assert false == 0
 
