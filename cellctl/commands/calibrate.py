@@ -264,6 +264,21 @@ def _plan(args) -> int:
     from cellctl.calibration.targets import TargetError, load_board
     from cellctl.geometry import T_to_json
 
+    import math
+
+    from cellctl.commands import check_writable
+
+    lo, hi = args.distance
+    bad = None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        bad = "--distance MIN MAX needs 0 < MIN <= MAX (metres)"
+    elif not 0 < args.max_tilt_deg < 90:          # NaN too
+        bad = "--max-tilt-deg must be within 0..90"
+    elif args.output and check_writable(args.output):
+        bad = f"--output {check_writable(args.output)}"
+    if bad:
+        print(f"cellctl calibrate plan: {bad}", file=sys.stderr)
+        return 2
     cfg = _load_cfg(args.config)
     if cfg is None:
         return 2
@@ -283,7 +298,11 @@ def _plan(args) -> int:
         return 2
     out = {"mode": args.mode, "poses": [T_to_json(T) for T in poses], "diversity": rotation_diversity(poses)}
     if args.output:
-        Path(args.output).write_text(json.dumps(out, indent=1))
+        try:
+            Path(args.output).write_text(json.dumps(out, indent=1))
+        except OSError as e:
+            print(f"cellctl calibrate plan: cannot write {args.output}: {e.strerror or e}", file=sys.stderr)
+            return 2
     d = out["diversity"]
     _emit(out, args.json, f"{len(poses)} poses; rotation-axis spread {', '.join(f'{s:.1f}' for s in d['axis_spread_deg'])} deg"
           + (f"; written to {args.output}" if args.output else ""))
@@ -328,6 +347,7 @@ def _run_collect(cfg, camera_name, poses, board, out, speed, settle) -> list[str
 
 def _collect(args) -> int:
     from cellctl.calibration.targets import TargetError, load_board
+    from cellctl.commands import check_writable
     from cellctl.errors import DeviceError
 
     cfg = _load_cfg(args.config)
@@ -337,8 +357,16 @@ def _collect(args) -> int:
         board = load_board(args.board)
         poses = _read_poses(args.poses)
         _drivers(cfg, args.camera)   # checks names before anything moves
-    except (TargetError, ValueError, OSError, KeyError) as e:
+    except OSError as e:
+        print(f"cellctl calibrate collect: cannot read {getattr(e, 'filename', None) or args.poses}: "
+              f"{e.strerror or e}", file=sys.stderr)
+        return 2
+    except (TargetError, ValueError, KeyError) as e:
         print(f"cellctl calibrate collect: {e}", file=sys.stderr)
+        return 2
+    why = check_writable(args.out, directory=True)
+    if why:
+        print(f"cellctl calibrate collect: --out {why}", file=sys.stderr)
         return 2
     try:
         names = _run_collect(cfg, args.camera, poses, board, args.out, args.speed, args.settle)

@@ -134,6 +134,8 @@ def test_complete_clouds_pass_the_file_check(tmp_path):
     (["calibrate", "handeye", "--dataset", "d", "--mode", "eye-in-hand", "--bootstrap", "-1"], "--bootstrap"),
     (["calibrate", "handeye", "--dataset", "d", "--mode", "eye-in-hand", "--min-corners", "0"], "--min-corners"),
     (["calibrate", "handeye", "--dataset", "d", "--mode", "eye-in-hand", "--robot-sigma-mm", "nan"], "--robot-sigma-mm"),
+    (["calibrate", "plan", "--mode", "eye-in-hand", "--distance", "0.6", "0.3"], "--distance"),
+    (["calibrate", "plan", "--mode", "eye-in-hand", "--max-tilt-deg", "nan"], "--max-tilt-deg"),
 ])
 def test_non_finite_or_out_of_range_options_are_bad_input(capsys, tmp_path, monkeypatch, argv, what):
     monkeypatch.chdir(tmp_path)                      # the files need not exist: options are checked first
@@ -148,7 +150,8 @@ def test_non_finite_or_out_of_range_options_are_bad_input(capsys, tmp_path, monk
     ["mesh", "{cloud}", "--out", "{dir}"],
     ["merge-views", "{cloud}", "{cloud}", "--out", "{file}/m.ply"],
     ["calibrate", "handeye", "--dataset", "{dir}", "--mode", "eye-in-hand", "--output", "{file}/c.yaml"],
-], ids=["segment", "mesh-under-file", "mesh-on-dir", "merge-views", "handeye"])
+    ["calibrate", "plan", "--mode", "eye-in-hand", "--output", "{file}/p.json"],
+], ids=["segment", "mesh-under-file", "mesh-on-dir", "merge-views", "handeye", "plan"])
 def test_unwritable_output_is_bad_input_before_any_work(capsys, tmp_path, argv):
     f = tmp_path / "plain.txt"
     f.write_text("x")
