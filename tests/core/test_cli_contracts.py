@@ -228,3 +228,25 @@ def test_entry_point_unknown_option_and_help():
     assert r.returncode == 0
     for opt in ("--depth", "--intrinsics", "--box-size", "--color", "--cam-to-base", "--cloud", "--json"):
         assert opt in r.stdout
+
+
+@pytest.mark.parametrize("decimals, scale, rc", [(4, 1.0, 0), (2, 1.0, 2), (6, 1.5, 2)])
+def test_cam_to_base_rounded_rotation_is_taken_a_scaled_one_is_not(capsys, tmp_path, depth, decimals, scale, rc):
+    from scipy.spatial.transform import Rotation
+
+    # a rotation whose 4-decimal rounding is orthonormal only to > 1e-4 (geometry.T_from_json's tolerance)
+    R = Rotation.from_euler("xyz", [148.3, -56.3, 82.1], degrees=True).as_matrix()
+    T = np.eye(4)
+    T[:3, :3] = np.round(R, decimals) * scale
+    T[:3, 3] = [0.1, 0.2, 2.5]
+    e = tmp_path / "extr.json"
+    e.write_text(json.dumps({"T_base_camera": T.tolist()}))
+    i = tmp_path / "intr.json"
+    i.write_text(json.dumps(INTR))
+    got, out, err = run_cli(capsys, "detect-boxes", "--depth", depth, "--intrinsics", i, "--cam-to-base", e,
+                            "--box-size", 0.4, 0.3, 0.25, "--json")
+    assert got == rc
+    if rc == 0:
+        assert "nearest rotation" in err and _strict(out)["boxes"] == []
+    else:
+        assert "rotation" in err and out == ""
