@@ -53,7 +53,7 @@ def add_arguments(p):
 
 def _read_json(path, what):
     try:
-        return json.loads(Path(path).read_text())
+        return json.loads(Path(path).read_text(encoding="utf-8-sig"))     # a BOM (Windows tools) is fine
     except OSError as e:
         raise BadInput(f"{what} {path}: cannot read ({e.strerror or e})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
