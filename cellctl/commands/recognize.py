@@ -32,6 +32,20 @@ def add_arguments(p) -> None:
                    help="camera centre x,y,z in scene metres (default: from the pixel grid, else the origin)")
 
 
+# a scene whose points fall into fewer cells of the model's fine sampling step than this cannot hold
+# an instance (recognition needs 10 scene points after sampling)
+MIN_SCENE_CELLS = 10
+
+
+def _scene_cells(P: np.ndarray, cell: float) -> int:
+    """Occupied cells of side ``cell`` (counted for scenes under 20 cells across or of under 1000
+    points; the others get a number above MIN_SCENE_CELLS without the count)."""
+    if len(P) >= 1000 and float(np.ptp(P, axis=0).max()) >= 20 * cell:
+        return MIN_SCENE_CELLS + 1
+    keys = np.floor((P - P.min(0)) / cell).astype(np.int64)
+    return int(len(np.unique(keys, axis=0)))
+
+
 def _fail(args, msg: str, code: int = 2) -> int:
     return fail("recognize", msg, code, as_json=args.json)
 
@@ -116,7 +130,14 @@ def run(args) -> int:
                 model = rec.prepare_model(mesh=mesh, params=params)
             elif model is None:
                 model = rec.prepare_model(cloud.points, cloud.normals, params=params)
-            instances = rec.recognize(model, scene.points, params=params, viewpoint=viewpoint)
+            cells = _scene_cells(scene.points, model.step / 2)
+            if cells < MIN_SCENE_CELLS:
+                log.warning("the scene (%.3g m across) spans %d cells of the model's %.3g m sampling step: "
+                            "too small to hold an instance (units?); none reported",
+                            float(np.ptp(scene.points, axis=0).max()), cells, model.step / 2)
+                instances = []
+            else:
+                instances = rec.recognize(model, scene.points, params=params, viewpoint=viewpoint)
     except ValueError as e:
         return _fail(args, str(e))
     ms = 1000.0 * (time.perf_counter() - t0)

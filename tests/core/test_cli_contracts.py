@@ -165,16 +165,32 @@ def test_unwritable_output_is_bad_input_before_any_work(capsys, tmp_path, argv):
     assert sorted(tmp_path.rglob("*")) == before
 
 
-def test_all_points_at_one_place_is_bad_input(capsys, tmp_path):
+def _box_model(tmp_path):
     import open3d as o3d
 
     model = tmp_path / "m.stl"
     mesh = o3d.geometry.TriangleMesh.create_box(0.06, 0.04, 0.03)
     mesh.compute_triangle_normals()
     o3d.io.write_triangle_mesh(str(model), mesh)
+    return model
+
+
+def test_all_points_at_one_place_is_bad_input(capsys, tmp_path):
     scene = _ply(tmp_path / "s.ply", np.tile([[0.1, 0.2, 1.0]], (200, 1)))
-    rc, _, err = run_cli(capsys, "recognize", "--model", model, "--scene", scene, "--json", "--no-cache")
+    rc, _, err = run_cli(capsys, "recognize", "--model", _box_model(tmp_path), "--scene", scene, "--json",
+                         "--no-cache")
     assert rc == 2 and "zero extent" in err
+
+
+@pytest.mark.parametrize("n", [12, 500])
+def test_scene_smaller_than_the_sampling_step_holds_no_instance(capsys, caplog, tmp_path, n):
+    """A 20 um scene (or one read as millimetres by mistake) for a 6 cm part: exit 0, no instance,
+    a warning (was an IndexError in the scene preparation)."""
+    P = np.random.default_rng(1).uniform(-1e-5, 1e-5, (n, 3)) + [0, 0, 1]
+    scene = _ply(tmp_path / "s.ply", P)
+    rc, out, err = run_cli(capsys, "recognize", "--model", _box_model(tmp_path), "--scene", scene, "--json",
+                           "--no-cache")
+    assert rc == 0 and _strict(out)["instances"] == [] and "too small to hold an instance" in caplog.text
 
 
 def test_internal_error_is_one_line_exit_1(capsys, monkeypatch):
