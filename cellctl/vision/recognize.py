@@ -1681,7 +1681,7 @@ def _final_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, p
     """Each instance's rivals decided again in the final context (every other instance found):
     an instance decided in an early round was scored among neighbours not yet found, whose
     surface then counted as clutter for one rival more than for another. A rival that would
-    conflict with another instance is not taken."""
+    conflict with another instance, or score below ``min_score``, is not taken."""
     free = [c for c in pool if c not in sel.accepted and not sel.conflicts(c, sel.accepted)]
     changed = False
     for k in range(len(sel.accepted)):
@@ -1691,9 +1691,9 @@ def _final_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, p
             continue
         claimed = sel.context(k, pool, free)
         done = [(chk.score(claimed), T, chk, method) for _, T, chk, method in entry[1]]
-        _, T, chk, method = done[_choose_rival(model, scene, done)]
-        if _same_pose(model, T, a.T, 0.01, 1.0):
-            continue
+        score, T, chk, method = done[_choose_rival(model, scene, done)]
+        if score < sel.params.min_score or _same_pose(model, T, a.T, 0.01, 1.0):
+            continue   # (a rival below ``min_score`` would drop the instance in the final prune)
         win = _Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3])
         if any(sel._pair_conflict(win, b) for j, b in enumerate(sel.accepted) if j != k):
             continue
