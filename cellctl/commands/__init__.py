@@ -78,3 +78,16 @@ def check_cloud_file(path) -> None:
         _check(path)
     except FrameIOError as e:
         raise CloudIOError(str(e)) from None
+
+
+def occupied_cells(P, cell: float, enough: int) -> int:
+    """Cells of side ``cell`` that the points ``P`` (N x 3) occupy: a scene in fewer cells of a
+    method's sampling step than it needs cannot hold the part. Counted for clouds under 1000 points
+    or under 20 cells across; for the others ``enough + 1`` is returned without counting."""
+    import numpy as np
+
+    P = np.asarray(P, dtype=float).reshape(-1, 3)
+    if len(P) >= 1000 and float(np.ptp(P, axis=0).max()) >= 20 * cell:
+        return enough + 1
+    keys = np.floor((P - P.min(0)) / cell).astype(np.int64)
+    return int(len(np.unique(keys, axis=0)))

@@ -12,6 +12,8 @@ log = logging.getLogger("cellctl.locate")
 # a pose is credible when this much of the evidence agrees (see vision.quality.confidence)
 MIN_CONFIDENCE = 0.35
 MIN_FITNESS = 0.1
+# a scene in fewer cells of the registration voxel than this cannot hold the model: exit 3
+MIN_SCENE_CELLS = 10
 
 
 def add_arguments(p) -> None:
@@ -67,7 +69,7 @@ def run(args) -> int:
 def locate_files(model_path, scene_path, *, units: str = "auto", seed: int = 0, cache_dir=None):
     """Read a model and a scene file and locate the model. Returns (LocateResult, info dict).
     Raises io.CloudIOError for bad input, ValueError when no pose can be computed."""
-    from cellctl.commands import check_cloud_file
+    from cellctl.commands import check_cloud_file, occupied_cells
     from cellctl.vision.io import CloudIOError, quiet_stdout, read_cloud
     from cellctl.vision.models import ModelLibrary
     from cellctl.vision.register import LocateOptions, locate, prepare_fine_model
@@ -98,6 +100,10 @@ def locate_files(model_path, scene_path, *, units: str = "auto", seed: int = 0, 
     opt = LocateOptions(seed=seed)
     D = tpl.diameter
     v = D / opt.voxel_divisor
+    cells = occupied_cells(scene.points, v, MIN_SCENE_CELLS)
+    if cells < MIN_SCENE_CELLS:
+        raise ValueError(f"the scene ({float(np.ptp(scene.points, axis=0).max()):.3g} m across) spans {cells} cells "
+                         f"of the {v:.3g} m registration voxel: too small to hold the model (units?)")
     with quiet_stdout():
         has_n = tpl.is_complete and len(tpl.normals) == len(tpl.points)
         feats = lib.features(tpl, v) if has_n else None

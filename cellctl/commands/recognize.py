@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from cellctl.commands import check_cloud_file, emit_json, fail, finite
+from cellctl.commands import check_cloud_file, emit_json, fail, finite, occupied_cells
 
 log = logging.getLogger("cellctl.recognize")
 
@@ -35,15 +35,6 @@ def add_arguments(p) -> None:
 # a scene whose points fall into fewer cells of the model's fine sampling step than this cannot hold
 # an instance (recognition needs 10 scene points after sampling)
 MIN_SCENE_CELLS = 10
-
-
-def _scene_cells(P: np.ndarray, cell: float) -> int:
-    """Occupied cells of side ``cell`` (counted for scenes under 20 cells across or of under 1000
-    points; the others get a number above MIN_SCENE_CELLS without the count)."""
-    if len(P) >= 1000 and float(np.ptp(P, axis=0).max()) >= 20 * cell:
-        return MIN_SCENE_CELLS + 1
-    keys = np.floor((P - P.min(0)) / cell).astype(np.int64)
-    return int(len(np.unique(keys, axis=0)))
 
 
 def _fail(args, msg: str, code: int = 2) -> int:
@@ -130,7 +121,7 @@ def run(args) -> int:
                 model = rec.prepare_model(mesh=mesh, params=params)
             elif model is None:
                 model = rec.prepare_model(cloud.points, cloud.normals, params=params)
-            cells = _scene_cells(scene.points, model.step / 2)
+            cells = occupied_cells(scene.points, model.step / 2, MIN_SCENE_CELLS)
             if cells < MIN_SCENE_CELLS:
                 log.warning("the scene (%.3g m across) spans %d cells of the model's %.3g m sampling step: "
                             "too small to hold an instance (units?); none reported",

@@ -266,3 +266,12 @@ def test_cam_to_base_rounded_rotation_is_taken_a_scaled_one_is_not(capsys, tmp_p
         assert "nearest rotation" in err and _strict(out)["boxes"] == []
     else:
         assert "rotation" in err and out == ""
+
+
+def test_locate_scene_smaller_than_the_voxel_is_no_credible_pose(capsys, tmp_path):
+    """Exit 3 with the reason, nothing on stdout (was an Open3D FPFH error: no normals)."""
+    P = np.random.default_rng(2).uniform(-1e-5, 1e-5, (500, 3)) + [0, 0, 1]
+    scene = _ply(tmp_path / "s.ply", P)
+    rc, out, err = run_cli(capsys, "locate", "--model", _box_model(tmp_path), "--scene", scene, "--json",
+                           "--cache-dir", tmp_path / "cache")
+    assert rc == 3 and out == "" and "too small to hold the model" in err
