@@ -1,6 +1,7 @@
 """`cellctl segment`: split a scene into object clusters (planes removed, touching objects split)."""
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
@@ -97,6 +98,10 @@ def run(args) -> int:
                 cols = cloud.colors[s.indices] if cloud.colors is not None else None
                 vio.write_cloud(f, cloud.points[s.indices], colors=cols)
                 clusters.append({"file": str(f), **s.to_json()})
+        # cluster files of an earlier run into the same directory that this run did not rewrite
+        for f in out.glob("cluster_*.ply"):
+            if re.fullmatch(r"cluster_\d{3,}\.ply", f.name) and int(f.stem[8:]) >= len(segs):
+                f.unlink()
     except (OSError, vio.CloudIOError) as e:
         return _fail(args, f"cannot write to {out}: {getattr(e, 'strerror', None) or e}")
     summary = {"clusters": clusters,

@@ -275,3 +275,20 @@ def test_locate_scene_smaller_than_the_voxel_is_no_credible_pose(capsys, tmp_pat
     rc, out, err = run_cli(capsys, "locate", "--model", _box_model(tmp_path), "--scene", scene, "--json",
                            "--cache-dir", tmp_path / "cache")
     assert rc == 3 and out == "" and "too small to hold the model" in err
+
+
+def test_segment_into_a_used_directory_leaves_only_this_runs_clusters(capsys, tmp_path):
+    out = tmp_path / "seg"
+    out.mkdir()
+    for k in range(5):
+        (out / f"cluster_{k:03d}.ply").write_text("stale")
+    (out / "notes.txt").write_text("kept")
+    rng = np.random.default_rng(3)
+    blob = rng.normal(0, 0.01, (600, 3)) + [0, 0, 1]
+    rc, stdout, _ = run_cli(capsys, "segment", _ply(tmp_path / "s.ply", blob), "--out", out, "--json",
+                            "--planes", 0, "--no-split")
+    files = sorted(p.name for p in out.iterdir())
+    n = len(_strict(stdout)["clusters"])
+    assert rc == 0 and n >= 1
+    assert files == sorted([f"cluster_{k:03d}.ply" for k in range(n)] + ["notes.txt", "summary.json"])
+    assert all((out / f"cluster_{k:03d}.ply").read_bytes().startswith(b"ply") for k in range(n))
