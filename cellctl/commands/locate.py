@@ -36,6 +36,9 @@ def run(args) -> int:
     if not 0.0 <= args.min_confidence <= 1.0:      # also refuses NaN
         print("cellctl locate: --min-confidence must be within 0..1", file=sys.stderr)
         return 2
+    if not 0 <= args.seed < 2 ** 31:
+        print("cellctl locate: --seed must be within 0..2147483647", file=sys.stderr)
+        return 2
     try:
         result, info = locate_files(args.model, args.scene, units=args.units, seed=args.seed,
                                     cache_dir=args.cache_dir)

@@ -42,6 +42,9 @@ def run(args) -> int:
             print(f"cellctl merge-views: --{name.replace('_', '-')} must be a finite number >= 0 (metres)",
                   file=sys.stderr)
             return 2
+    if not 0 <= args.seed < 2 ** 31:
+        print("cellctl merge-views: --seed must be within 0..2147483647", file=sys.stderr)
+        return 2
     if not 0.0 <= args.min_fitness <= 1.0:
         print("cellctl merge-views: --min-fitness must be within 0..1", file=sys.stderr)
         return 2

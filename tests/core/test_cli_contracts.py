@@ -124,6 +124,8 @@ def test_complete_clouds_pass_the_file_check(tmp_path):
 @pytest.mark.parametrize("argv, what", [
     (["locate", "--model", "m.stl", "--scene", "s.ply", "--min-confidence", "nan"], "--min-confidence"),
     (["locate", "--model", "m.stl", "--scene", "s.ply", "--min-confidence", "2"], "--min-confidence"),
+    (["locate", "--model", "m.stl", "--scene", "s.ply", "--seed", "-1"], "--seed"),
+    (["merge-views", "a.ply", "b.ply", "--out", "o.ply", "--seed", "-1"], "--seed"),
     (["recognize", "--model", "m.stl", "--scene", "s.ply", "--sample", "inf"], "--sample"),
     (["recognize", "--model", "m.stl", "--scene", "s.ply", "--max-instances", "0"], "--max-instances"),
     (["segment", "s.ply", "--out", "o", "--voxel", "inf"], "--voxel"),
