@@ -77,8 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # a defect, not bad input: one line (the traceback with -v), exit 1
         if args.verbose:
             traceback.print_exc(file=sys.stderr)
-        print(f"cellctl {args.command}: internal error: {type(e).__name__}: {_one_line(e)}"
-              + ("" if args.verbose else " (run with -v for the traceback)"), file=sys.stderr)
+        hint = "" if args.verbose else f" (`cellctl -v {args.command} ...` prints the traceback)"
+        print(f"cellctl {args.command}: internal error: {type(e).__name__}: {_one_line(e)}{hint}", file=sys.stderr)
         return INTERNAL_ERROR
 
 

@@ -44,7 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--refine-intrinsics", choices=["auto", "yes", "no"], default="auto",
                    help="refine the intrinsics jointly (auto: only when calibrated from the images)")
     h.add_argument("--bootstrap", type=int, default=0, help="bootstrap resamplings for the uncertainty (0 = off)")
-    h.add_argument("--min-corners", type=int, default=6, help="reject a sample with fewer board corners found (default 6)")
+    h.add_argument("--min-corners", type=int, default=6,
+                   help="reject a sample with fewer board corners found (default 6)")
     h.add_argument("--max-reprojection-px", type=float, default=1.5,
                    help="reject a sample whose board pose reprojects worse than this, px rms (default 1.5)")
     h.add_argument("--max-edge-width-px", type=float, default=5.0, help="motion-blur limit (edge width, px)")

@@ -135,7 +135,8 @@ def test_complete_clouds_pass_the_file_check(tmp_path):
     (["merge-views", "a.ply", "b.ply", "--out", "o.ply", "--voxel", "nan"], "--voxel"),
     (["calibrate", "handeye", "--dataset", "d", "--mode", "eye-in-hand", "--bootstrap", "-1"], "--bootstrap"),
     (["calibrate", "handeye", "--dataset", "d", "--mode", "eye-in-hand", "--min-corners", "0"], "--min-corners"),
-    (["calibrate", "handeye", "--dataset", "d", "--mode", "eye-in-hand", "--robot-sigma-mm", "nan"], "--robot-sigma-mm"),
+    (["calibrate", "handeye", "--dataset", "d", "--mode", "eye-in-hand", "--robot-sigma-mm", "nan"],
+     "--robot-sigma-mm"),
     (["calibrate", "plan", "--mode", "eye-in-hand", "--distance", "0.6", "0.3"], "--distance"),
     (["calibrate", "plan", "--mode", "eye-in-hand", "--max-tilt-deg", "nan"], "--max-tilt-deg"),
 ])
@@ -206,7 +207,7 @@ def test_internal_error_is_one_line_exit_1(capsys, monkeypatch):
     assert rc == cli.INTERNAL_ERROR == 1 and out == ""
     assert err.strip().splitlines() == [
         "cellctl measure: internal error: RuntimeError: [Open3D Error] broken second line "
-        "(run with -v for the traceback)"]
+        "(`cellctl -v measure ...` prints the traceback)"]
     rc = cli.main(["-v", "measure", "x.ply"])
     assert rc == 1 and "Traceback" in capsys.readouterr().err
 
