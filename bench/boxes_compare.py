@@ -15,7 +15,8 @@ both views (fresh); nmix = 900-979 all kinds, both views; kmix = 1000-1079 all k
 views, and kpartial = 1100-1159 partial top vga (kept for a final check); lmix = 1300-1379 all
 kinds, both views (added unseen, run once as the final check of the kmix round); mmix =
 1400-1479 all kinds, both views (added unseen for the last change of that round); nmix2 =
-1500-1579 all kinds, both views (added unseen in round 11, built as kmix). Scenes are cached in
+1500-1579 all kinds, both views (added unseen in round 11, built as kmix); gwrongf = 1600-1659
+wrong front (fresh, added unseen to check round 11's row-pitch test). Scenes are cached in
 DIR/<set>.pkl (default: cellctl-boxes-compare in the temporary directory).
 Old = cellctl/vision/boxes.py + boxsupport.py from `git show REV:...`, loaded as temp modules.
 Counts by bench/boxes.evaluate after the support check, as the bench does.
@@ -92,6 +93,8 @@ def set_specs(name):
         return [(f"o{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1400, 1480) for v in ("top", "front")]
     if name == "nmix2":
         return [(f"u{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1500, 1580) for v in ("top", "front")]
+    if name == "gwrongf":
+        return [(f"v{s}", s, dict(kind="wrong", view="front")) for s in range(1600, 1660)]
     if name == "kpartial":
         return [(f"r{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(1100, 1160)]
     raise SystemExit(f"unknown set {name}")

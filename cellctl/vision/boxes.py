@@ -2075,6 +2075,56 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
     return [p for j, p in enumerate(placements) if j not in drop]
 
 
+def _refuse_other_pitch(R, placements, widths):
+    """Front walls: a seamless row of three or more touching faces of one kind is dropped when
+    its depth profile is clearly better explained (``_seam_fit_cost``, under half the cost and 10
+    less, the test of ``_check_row_seams``) by one carton fewer or one more of equal width over
+    the same extent: a row of wider or narrower cartons whose total happens to be a whole number
+    of requested faces (4 x 0.375 m = 5 x 0.30 m), each carton's face plane its own. A pitch
+    within 3 cm of one or two requested face widths is no other carton: its cuts are those of
+    the requested box's other face (``_check_row_seams``'s question) or every other one of them
+    (fmix m821f: a row of four width faces tiled with three length faces, whose cuts a 0.6 m
+    pitch fits better). ``widths``: the requested box's L and W (m)."""
+    g = R.g
+    tol_c = max(3, int(round(0.03 / g)))
+    drop = set()
+    used = set()
+    order = sorted(range(len(placements)), key=lambda i: (placements[i]["y"], placements[i]["x"]))
+    for i in order:
+        if i in used:
+            continue
+        chain = [i]
+        used.add(i)
+        while True:
+            p = placements[chain[-1]]
+            nxt = [j for j in range(len(placements)) if j not in used
+                   and abs(placements[j]["y"] - p["y"]) <= tol_c and abs(placements[j]["x"] - (p["x"] + p["wx"])) <= tol_c]
+            if not nxt:
+                break
+            chain.append(nxt[0])
+            used.add(nxt[0])
+        n = len(chain)
+        if n < 3 or len({placements[j]["kind"] for j in chain}) != 1:
+            continue
+        x0 = placements[chain[0]]["x"]
+        x1 = placements[chain[-1]]["x"] + placements[chain[-1]]["wx"]
+        ext = x1 - x0
+        p0 = placements[chain[0]]
+        r0, r1 = p0["y"] + int(0.15 * p0["wy"]), p0["y"] + int(0.85 * p0["wy"])
+        prof = _row_profile(R, r0, r1, x0, x1)
+        c_cur = _seam_fit_cost(prof, [placements[j]["x"] - x0 for j in chain[1:]])
+        if c_cur is None:
+            continue
+        for m in (n - 1, n + 1):
+            if any(abs(ext * g / m - k * w) < 0.03 for w in widths for k in (1, 2)):
+                continue
+            c_alt = _seam_fit_cost(prof, [int(round(k * ext / m)) for k in range(1, m)])
+            if c_alt is not None and c_alt <= min(c_cur - 10.0, 0.5 * c_cur):
+                drop.update(chain)
+                break
+    return [p for j, p in enumerate(placements) if j not in drop]
+
+
 def _row_extent(R, centres, face_h):
     """Seen extent (m) of a wall row along the raster's x: the run of columns mostly on the
     plane over the middle 70 % of the row's height, seams of up to 1.5 cm bridged, that holds
@@ -2225,6 +2275,8 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
     depth_refused = False
     if both and placements:
         placements = _check_row_seams(R, placements, options, faces, flip, up, depth_off, view)
+    if kind == "front" and placements:
+        placements = _refuse_other_pitch(R, placements, {f[0] for f in faces_in if f} | set(depth_off.values()))
     out = []
     rects = []
     for p in placements:

@@ -289,3 +289,15 @@ def test_flying_pixels_past_the_top_do_not_decide_the_wall_face(synth):
         d = min(dets, key=lambda d: np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
         assert np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.01
         assert abs(float(d.T[:3, 0] @ g.T[:3, 0])) > 0.999      # width face: x along the depth
+
+
+def test_a_row_of_wider_cartons_whose_extent_fits_requested_faces_is_refused(synth):
+    # generator front scene 1335 (0.3 x 0.3 x 0.2 requested; the top layer holds four 0.375 m
+    # wide cartons, 4 x 0.375 m = 5 x 0.30 m): the five requested faces tiled over the row passed
+    # every face test, each side a seam; its depth profile fits four cartons (one plane each)
+    # far better than five, so the row is no requested one. The requested cartons below are found
+    sc = synth.make_scene(np.random.default_rng(1335), kind="wrong", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req >= 3
+    assert false == 0
+    assert found == req
