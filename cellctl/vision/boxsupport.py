@@ -156,7 +156,9 @@ def _side_verdicts(Ploc, Hw, size, opts, tol, ground, supports_at_bottom):
             while i - 1 >= 0 and c3[i - 1] > c3[i]:
                 i -= 1
             centre = 0.5 * (edges[i] + edges[i + 1])
-            lv = np.abs(zl - centre) <= 0.015
+            # the points c3[i] counted (bins i-1..i+1): never empty, also when every point lies
+            # on one bin edge (a noise-free, exactly level surface)
+            lv = (zl >= edges[max(i - 1, 0)]) & (zl <= edges[min(i + 2, len(edges) - 1)])
             z_s = float(np.median(np.compress(lv, zl)))
             zw_s = float(np.median(np.compress(lv, np.compress(low, zw))))
             d = zt - z_s
