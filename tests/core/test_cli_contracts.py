@@ -82,9 +82,10 @@ def test_detect_boxes_refuses_intrinsics_no_camera_has(capsys, tmp_path, depth, 
     assert what in err and str(p) in err and len(err.strip().splitlines()) == 1
 
 
-def test_detect_boxes_depth_without_valid_pixel_is_a_valid_answer(capsys, tmp_path, depth):
+@pytest.mark.parametrize("bom", [b"", b"\xef\xbb\xbf"], ids=["plain", "utf8-bom"])
+def test_detect_boxes_depth_without_valid_pixel_is_a_valid_answer(capsys, tmp_path, depth, bom):
     p = tmp_path / "intr.json"
-    p.write_text(json.dumps(INTR))
+    p.write_bytes(bom + json.dumps(INTR).encode())
     rc, out, _ = run_cli(capsys, "detect-boxes", "--depth", depth, "--intrinsics", p,
                          "--box-size", 0.4, 0.3, 0.25, "--json")
     o = _strict(out)
