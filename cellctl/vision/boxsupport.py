@@ -103,8 +103,9 @@ def _ground_height(h, frac):
     i = int(idx[0])
     while i + 1 < len(c3) and c3[i + 1] >= c3[i]:
         i += 1
-    centre = 0.5 * (edges[i] + edges[i + 1])
-    sel = np.abs(h - centre) <= 0.015
+    # the points c3[i] counted (bins i-1..i+1): never empty, also when every point lies on one
+    # bin edge (a noise-free, exactly level floor)
+    sel = (h >= edges[max(i - 1, 0)]) & (h <= edges[min(i + 2, len(edges) - 1)])
     return float(np.median(h[sel]))
 
 
