@@ -112,6 +112,9 @@ def caliper_box(points: np.ndarray, max_faces: int = 400) -> OrientedBox:
     return _box_from_frame(P, best, "calipers")
 
 
+_HULL_CAP = 500
+
+
 def minimal_box(points: np.ndarray, *, tolerance: float = 1e-6) -> tuple[OrientedBox, OrientedBox]:
     """Minimal-volume oriented box of N x 3 points (metres) and the PCA box for comparison.
 
@@ -129,7 +132,17 @@ def minimal_box(points: np.ndarray, *, tolerance: float = 1e-6) -> tuple[Oriente
         cands.append(caliper_box(P))
     except Exception as e:  # flat or collinear clouds have no 3D hull
         log.info("calipers box failed: %s", e)
-    v3 = o3d.utility.Vector3dVector(P)
+    # Open3D's minimal boxes grow about quadratically with the hull's vertex count (10 s each for
+    # 3000 points on a sphere, all on the hull): past _HULL_CAP vertices they choose the
+    # orientation from a fixed subset of the hull; the box's extent is then taken over every point
+    Po = P
+    try:
+        hv = ConvexHull(P).vertices
+        if len(hv) > _HULL_CAP:
+            Po = P[np.sort(np.random.default_rng(0).choice(hv, _HULL_CAP, replace=False))]
+    except Exception:
+        pass
+    v3 = o3d.utility.Vector3dVector(Po)
     try:
         ob = o3d.geometry.OrientedBoundingBox.create_from_points_minimal(v3)
         cands.append(_box_from_frame(P, np.asarray(ob.R), "open3d_minimal"))
@@ -137,7 +150,7 @@ def minimal_box(points: np.ndarray, *, tolerance: float = 1e-6) -> tuple[Oriente
         log.info("open3d minimal box failed: %s", e)
     try:
         tb = o3d.t.geometry.OrientedBoundingBox.create_from_points(
-            o3d.core.Tensor(P), method=o3d.t.geometry.MINIMAL_JYLANKI)
+            o3d.core.Tensor(Po), method=o3d.t.geometry.MINIMAL_JYLANKI)
         cands.append(_box_from_frame(P, tb.rotation.numpy().astype(np.float64), "jylanki"))
     except Exception as e:
         log.info("Jylanki box not available: %s", e)
