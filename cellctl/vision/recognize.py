@@ -1339,6 +1339,15 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
                                tree=cKDTree(search.points[rest]), fine=scene.fine, fine_tree=scene.fine_tree,
                                viewpoint=scene.viewpoint, zbuf=scene.zbuf, all_points=scene.all_points,
                                all_normals=scene.all_normals, all_tree=scene.all_tree, backs=scene.backs)
+    if params.icp and "ppf" in params.methods and len(sel.accepted) < limit:
+        # pool candidates blocked by the surface of a neighbour the search missed, decided
+        # again together with the candidates found for that surface
+        extra, pairs = _clutter_hypotheses(model, scene, sel, pool, params, seen)
+        if pairs:
+            pool.extend(extra)
+            sel.run(pairs)
+            _decide_rivals(model, scene, sel, pool, refined, tried, params.workers, rivals)
+            sel.prune(pool)
     acc = sel.accepted
     if params.icp:
         for a in acc:
@@ -1674,6 +1683,70 @@ def _choose_rival(model: PreparedModel, scene: PreparedScene, done: list) -> int
         if not inside[w]:
             idx = out
     return idx[_break_tie(model, scene, [done[i] for i in idx], idx.index(w))]
+
+
+def _clutter_hypotheses(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
+                        params: RecognitionParams, seen: list, max_blocked: int = 4,
+                        max_refs: int = 40) -> tuple[list, list]:
+    """Candidates for the unexplained surface that blocks pool candidates. A candidate that passes
+    without the clutter term but not with it (its ring continues smoothly into scene surface that
+    no instance explains) may lie against a neighbour the search missed: each part's surface
+    counts as clutter for the other, and the tentative acceptance of ``_Selection.run`` needs both
+    in the pool. PPF votes from the search-set points on that surface (at most ``max_refs`` per
+    blocked candidate, the ``max_blocked`` best), refined and verified like a round's hypotheses.
+    Returns (the new candidates: base >= min_score, not a pose of the pool; the candidates to
+    decide again: the blocked ones whose blocking surface a new candidate explains at least half
+    of, with the new candidates, or none)."""
+    ms = params.min_score
+    free = [c for c in pool if c not in sel.accepted and not sel.conflicts(c, sel.accepted)]
+    blocked = []
+    for c in sorted(free, key=lambda c: -c.chk.base()):
+        if c.chk.base() < ms or c.chk.score(sel.claimed) >= ms:
+            continue
+        if any(np.linalg.norm(c.centre - b.centre) < 0.15 * model.diameter for b in blocked):
+            continue
+        blocked.append(c)
+        if len(blocked) >= max_blocked:
+            break
+    if not blocked:
+        return [], []
+    table = model.ppf_table(signed=model.oriented and scene.viewpoint is not None)
+    refs, blocking = [], []
+    for c in blocked:
+        lz = c.chk.loose[c.chk.smooth & ~sel.claimed[c.chk.loose]]
+        blocking.append(lz)
+        if len(lz) < 5:
+            continue
+        d, _ = cKDTree(scene.all_points[lz]).query(scene.points, k=1, distance_upper_bound=model.step)
+        r = np.flatnonzero(d < model.step)
+        if len(r) > max_refs:
+            r = r[np.linspace(0, len(r) - 1, max_refs).astype(int)]
+        refs.append(r)
+    if not refs:
+        return [], []
+    refs = np.unique(np.concatenate(refs))
+    R, t, v = ppf.vote(table, scene.points, scene.normals, refs, tree=scene.tree, peaks_per_ref=1)
+    if len(v) == 0:
+        return [], []
+    cl = ppf.cluster_poses(R, t, v, model.centre, dist_thresh=0.1 * model.diameter,
+                           angle_thresh=np.radians(25), max_clusters=4 * params.max_hypotheses)
+    todo = []
+    for key, (Ri, ti, _) in enumerate(_diverse(cl, model, params.max_hypotheses)):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Ri, ti
+        if _near_any(model, T, seen, 0.05, 5.0):
+            continue
+        todo.append((T, "ppf", ("clutter", key)))
+    out = []
+    for T, chk, method in _refine_hypotheses(model, scene, scene, todo, params, seen):
+        if chk.base() >= ms and not any(_same_pose(model, T, c.T, 0.02, 2.0) for c in pool + out):
+            out.append(_Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]))
+    # the blocked candidates whose blocking surface a new candidate explains (at least half of it)
+    pairs = []
+    for c, lz in zip(blocked, blocking):
+        if len(lz) >= 5 and any(np.isin(lz, e.chk.explained).mean() >= 0.5 for e in out):
+            pairs.append(c)
+    return out, (pairs + out if pairs else [])
 
 
 def _final_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
