@@ -16,7 +16,9 @@ views, and kpartial = 1100-1159 partial top vga (kept for a final check); lmix =
 kinds, both views (added unseen, run once as the final check of the kmix round); mmix =
 1400-1479 all kinds, both views (added unseen for the last change of that round); nmix2 =
 1500-1579 all kinds, both views (added unseen in round 11, built as kmix); gwrongf = 1600-1659
-wrong front (fresh, added unseen to check round 11's row-pitch test). Scenes are cached in
+wrong front (fresh, added unseen to check round 11's row-pitch test); pmix = 1700-1779 all
+kinds, both views, and hwrongf = 1800-1859 wrong front (added unseen in round 12, built as kmix
+and gwrongf, for the final check of the top-depth test at coarse sampling). Scenes are cached in
 DIR/<set>.pkl (default: cellctl-boxes-compare in the temporary directory).
 Old = cellctl/vision/boxes.py + boxsupport.py from `git show REV:...`, loaded as temp modules.
 Counts by bench/boxes.evaluate after the support check, as the bench does.
@@ -95,6 +97,10 @@ def set_specs(name):
         return [(f"u{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1500, 1580) for v in ("top", "front")]
     if name == "gwrongf":
         return [(f"v{s}", s, dict(kind="wrong", view="front")) for s in range(1600, 1660)]
+    if name == "pmix":
+        return [(f"q{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1700, 1780) for v in ("top", "front")]
+    if name == "hwrongf":
+        return [(f"w{s}", s, dict(kind="wrong", view="front")) for s in range(1800, 1860)]
     if name == "kpartial":
         return [(f"r{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(1100, 1160)]
     raise SystemExit(f"unknown set {name}")

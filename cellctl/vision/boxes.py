@@ -1855,7 +1855,13 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
             break
     i_end = _flying_tail(bh, hk, i_end)
     spacing = float(sp[i_end])
-    if spacing > 0.04:
+    # a top sampled more coarsely than every 6 cm tells nothing. From 4 to 6 cm (VGA: a camera
+    # 13-19 cm above the upper edge at 2 m) the run still measures a top 8 cm short of its box
+    # (a carton of the requested face but 0.8 of its depth) beyond one and a half samples; the
+    # gap test above may then run on over a seam, so any surface rising above the top along the
+    # run (not only at its end) withholds the judgement there, and the tolerance is 1.5 samples
+    coarse = spacing > 0.04
+    if spacing > 0.06:
         return None
     D = float(bh[i_end]) + 0.5 * spacing
     if D < 0.05:
@@ -1867,11 +1873,11 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
         Qh = np.compress(hi, P, axis=0)
         bhh = (face_c - Qh) @ n_out
         sh = np.abs((Qh - face_c) @ lat)
-        if np.count_nonzero((bhh > D - 0.03) & (bhh < D + 0.1) & (sh < 0.6 * half_w)) >= 20:
+        if np.count_nonzero((bhh > (0.03 if coarse else D - 0.03)) & (bhh < D + 0.1) & (sh < 0.6 * half_w)) >= 20:
             return None
     k = max(1, round(D / depth))
     err = abs(D - k * depth - (k - 1) * 0.004)
-    return err, max(0.03, spacing)
+    return err, (1.5 * spacing if coarse else max(0.03, spacing))
 
 
 def _rim_width(view, face_c, n_out, lat, half_w, up, face_h, resume=0):
