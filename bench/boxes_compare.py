@@ -18,7 +18,9 @@ kinds, both views (added unseen, run once as the final check of the kmix round);
 1500-1579 all kinds, both views (added unseen in round 11, built as kmix); gwrongf = 1600-1659
 wrong front (fresh, added unseen to check round 11's row-pitch test); pmix = 1700-1779 all
 kinds, both views, and hwrongf = 1800-1859 wrong front (added unseen in round 12, built as kmix
-and gwrongf, for the final check of the top-depth test at coarse sampling). Scenes are cached in
+and gwrongf, for the final check of the top-depth test at coarse sampling); rmix = 1900-1979
+all kinds, both views, and iwrongf = 2000-2059 wrong front (added unseen in round 12 for the
+final check of that test's rising-surface window, after pmix / hwrongf had been looked at). Scenes are cached in
 DIR/<set>.pkl (default: cellctl-boxes-compare in the temporary directory).
 Old = cellctl/vision/boxes.py + boxsupport.py from `git show REV:...`, loaded as temp modules.
 Counts by bench/boxes.evaluate after the support check, as the bench does.
@@ -101,6 +103,10 @@ def set_specs(name):
         return [(f"q{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1700, 1780) for v in ("top", "front")]
     if name == "hwrongf":
         return [(f"w{s}", s, dict(kind="wrong", view="front")) for s in range(1800, 1860)]
+    if name == "rmix":
+        return [(f"j{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1900, 1980) for v in ("top", "front")]
+    if name == "iwrongf":
+        return [(f"i{s}", s, dict(kind="wrong", view="front")) for s in range(2000, 2060)]
     if name == "kpartial":
         return [(f"r{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(1100, 1160)]
     raise SystemExit(f"unknown set {name}")

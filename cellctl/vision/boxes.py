@@ -1873,7 +1873,7 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
         Qh = np.compress(hi, P, axis=0)
         bhh = (face_c - Qh) @ n_out
         sh = np.abs((Qh - face_c) @ lat)
-        if np.count_nonzero((bhh > (0.03 if coarse else D - 0.03)) & (bhh < D + 0.1) & (sh < 0.6 * half_w)) >= 20:
+        if np.count_nonzero((bhh > (-0.01 if coarse else D - 0.03)) & (bhh < D + 0.1) & (sh < 0.6 * half_w)) >= 20:
             return None
     k = max(1, round(D / depth))
     err = abs(D - k * depth - (k - 1) * 0.004)
