@@ -2023,17 +2023,10 @@ def _thin_seams(view, R, r0, r1, x0, x1, alt, cur, win):
     return None
 
 
-def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=None):
-    """Front walls whose face orientation is open: a seamless row of faces of one kind whose
-    extent is also a whole number of the other kind's faces is tested against that tiling by
-    the depth profile along the row (``_seam_fit_cost``); when the other seams fit clearly
-    better, the row's faces are dropped and the other face is tried there (``flip``)."""
-    g = R.g
-    tol_c = max(3, int(round(0.03 / g)))
-    width = {o[2]: o[0] for o in options if not o[4]}
-    if len(width) < 2:
-        return placements
-    drop = set()
+def _touching_rows(placements, tol_c):
+    """Chains of wall placements that touch end to end along a row (same row within ``tol_c``
+    cells, each starting within ``tol_c`` of the previous one's end), from the top left; every
+    placement is in exactly one chain (lists of indices)."""
     used = set()
     order = sorted(range(len(placements)), key=lambda i: (placements[i]["y"], placements[i]["x"]))
     for i in order:
@@ -2049,6 +2042,21 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
                 break
             chain.append(nxt[0])
             used.add(nxt[0])
+        yield chain
+
+
+def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=None):
+    """Front walls whose face orientation is open: a seamless row of faces of one kind whose
+    extent is also a whole number of the other kind's faces is tested against that tiling by
+    the depth profile along the row (``_seam_fit_cost``); when the other seams fit clearly
+    better, the row's faces are dropped and the other face is tried there (``flip``)."""
+    g = R.g
+    tol_c = max(3, int(round(0.03 / g)))
+    width = {o[2]: o[0] for o in options if not o[4]}
+    if len(width) < 2:
+        return placements
+    drop = set()
+    for chain in _touching_rows(placements, tol_c):
         tags = {placements[j]["kind"] for j in chain}
         if len(tags) != 1:
             continue
@@ -2094,21 +2102,7 @@ def _refuse_other_pitch(R, placements, widths):
     g = R.g
     tol_c = max(3, int(round(0.03 / g)))
     drop = set()
-    used = set()
-    order = sorted(range(len(placements)), key=lambda i: (placements[i]["y"], placements[i]["x"]))
-    for i in order:
-        if i in used:
-            continue
-        chain = [i]
-        used.add(i)
-        while True:
-            p = placements[chain[-1]]
-            nxt = [j for j in range(len(placements)) if j not in used
-                   and abs(placements[j]["y"] - p["y"]) <= tol_c and abs(placements[j]["x"] - (p["x"] + p["wx"])) <= tol_c]
-            if not nxt:
-                break
-            chain.append(nxt[0])
-            used.add(nxt[0])
+    for chain in _touching_rows(placements, tol_c):
         n = len(chain)
         if n < 3 or len({placements[j]["kind"] for j in chain}) != 1:
             continue
