@@ -1687,7 +1687,7 @@ def _choose_rival(model: PreparedModel, scene: PreparedScene, done: list) -> int
 
 def _clutter_hypotheses(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
                         params: RecognitionParams, seen: list, max_blocked: int = 4,
-                        max_refs: int = 40) -> tuple[list, list]:
+                        max_refs: int = 40, max_hyps: int = 8) -> tuple[list, list]:
     """Candidates for the unexplained surface that blocks pool candidates. A candidate that passes
     without the clutter term but not with it (its ring continues smoothly into scene surface that
     no instance explains) may lie against a neighbour the search missed: each part's surface
@@ -1731,7 +1731,7 @@ def _clutter_hypotheses(model: PreparedModel, scene: PreparedScene, sel: _Select
     cl = ppf.cluster_poses(R, t, v, model.centre, dist_thresh=0.1 * model.diameter,
                            angle_thresh=np.radians(25), max_clusters=4 * params.max_hypotheses)
     todo = []
-    for key, (Ri, ti, _) in enumerate(_diverse(cl, model, params.max_hypotheses)):
+    for key, (Ri, ti, _) in enumerate(_diverse(cl, model, max_hyps)):
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = Ri, ti
         if _near_any(model, T, seen, 0.05, 5.0):
