@@ -75,26 +75,47 @@ def baseline_detect(depth, intr, box_size, *, T_base_camera):
     return out
 
 
+MATCH_DEG = 10.0     # a detection matches a box only when its yaw and tilt are this close
+
+
+def _angles(g, d, square):
+    """(yaw, tilt) error in degrees of detection pose ``d`` against box pose ``g``; yaw about the
+    detection's z, modulo the footprint's symmetry (180 deg, or 90 for a square footprint)."""
+    zg, zd = g[:3, 2], d[:3, 2]
+    tilt = math.degrees(math.acos(float(np.clip(zg @ zd, -1, 1))))
+    xg = g[:3, 0] - (g[:3, 0] @ zd) * zd
+    xg /= np.linalg.norm(xg)
+    xd = d[:3, 0]
+    a = math.degrees(math.atan2(float(np.cross(xg, xd) @ zd), float(xg @ xd)))
+    period = 90.0 if square else 180.0
+    return abs((a + period / 2) % period - period / 2), tilt
+
+
 def evaluate(dets, scene):
-    """Match detections to ground truth -> dict of counts and error lists."""
+    """Match detections to ground truth -> dict of counts and error lists. A detection matches a
+    box when its centre is within half the box's smallest seen side and its yaw and tilt are
+    within MATCH_DEG (a box found turned 90 deg is a false box and a miss)."""
     L, W, H = scene.box_size
     thr = 0.5 * (min(W, H) if scene.view == "front" else min(L, W))
+    square = abs(L - W) < 1e-9
     gts = scene.boxes
     pairs = []
     for i, d in enumerate(dets):
         for j, g in enumerate(gts):
             e = float(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
             if e < thr:
-                pairs.append((e, i, j))
+                yaw, tilt = _angles(g.T, d.T, square)
+                if yaw <= MATCH_DEG and tilt <= MATCH_DEG:
+                    pairs.append((e, i, j, yaw, tilt))
     pairs.sort()
     used_d, used_g = set(), set()
     r = {"tp": 0, "fp": 0, "req": 0, "found": 0, "centre": [], "yaw": [], "tilt": []}
-    for e, i, j in pairs:
+    for e, i, j, yaw, tilt in pairs:
         if i in used_d or j in used_g:
             continue
         used_d.add(i)
         used_g.add(j)
-        g, d = gts[j], dets[i]
+        g = gts[j]
         if not g.requested:
             r["fp"] += 1
             continue
@@ -102,15 +123,8 @@ def evaluate(dets, scene):
         if g.visible >= 0.6:
             r["found"] += 1
         r["centre"].append(e)
-        zg, zd = g.T[:3, 2], d.T[:3, 2]
-        r["tilt"].append(math.degrees(math.acos(float(np.clip(zg @ zd, -1, 1)))))
-        xg = g.T[:3, 0] - (g.T[:3, 0] @ zd) * zd
-        xg /= np.linalg.norm(xg)
-        xd = d.T[:3, 0]
-        a = math.degrees(math.atan2(float(np.cross(xg, xd) @ zd), float(xg @ xd)))
-        period = 90.0 if abs(L - W) < 1e-9 else 180.0
-        a = abs((a + period / 2) % period - period / 2)
-        r["yaw"].append(a)
+        r["tilt"].append(tilt)
+        r["yaw"].append(yaw)
     r["fp"] += len(dets) - len(used_d)
     r["req"] = sum(1 for g in gts if g.requested and g.visible >= 0.6)
     return r
