@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.errors import PerceptionFailed
 from cellctl.tasks.base import Perception, StepResult, TaskContext
 
 log = logging.getLogger(__name__)
@@ -76,7 +77,10 @@ def recognize_in_frame(ctx: TaskContext, p: dict):
     t0 = time.perf_counter()
     model = load_model(p["model"], p["units"], params)
     pts = np.asarray(frame.points, dtype=np.float64)
-    found = rec.recognize(model, pts, params=params, viewpoint=(0.0, 0.0, 0.0))
+    try:
+        found = rec.recognize(model, pts, params=params, viewpoint=(0.0, 0.0, 0.0))
+    except ValueError as e:      # a scene without enough valid points (an empty or blocked view)
+        raise PerceptionFailed(f"scene unusable: {e}") from None
     ms = 1000 * (time.perf_counter() - t0)
     T_bc = ctx.T_base_camera
     out = []

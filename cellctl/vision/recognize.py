@@ -392,6 +392,9 @@ def _prepare_scene(points: np.ndarray, model: PreparedModel, *, params: Recognit
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     fine = voxel_down(pcd, step / 2)
     fine_pts = np.asarray(fine.points)
+    if len(fine_pts) < 10:
+        raise ValueError(f"scene covers {len(fine_pts)} cells of {step / 2 * 1e3:.3g} mm (half the model's "
+                         f"sampling step); need at least 10")
     # the verification structures (visibility buffer, tree of the fine scene) on a second thread
     # while Open3D samples, estimates normals and fits planes (numpy and scipy release the GIL)
     ex = getattr(_POOL, "ex", None)

@@ -185,3 +185,25 @@ def test_pick_executes_and_journals_each_motion(cell, arm_and_gripper):
     res2 = task2.execute(ctx, task2.perceive(ctx))
     assert not res2.ok and "no part" in res2.reason
     assert robot.tcp_pose()[2, 3] > T_grasp[2, 3] + 0.05
+
+
+def test_recognize_task_on_an_unusable_view_fails_the_task_not_the_cell(cell, tmp_path):
+    # a blocked or empty view (a few points, or all of them in one spot) is a failed task with a
+    # reason (PerceptionFailed), not an internal error that would fault the cell
+    from cellctl.errors import PerceptionFailed
+    from cellctl.vision.io import write_cloud
+
+    _cam, model, _sc = cell
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    write_cloud(frames / "000.pcd", np.full((50, 3), [0.1, 0.0, 0.8]) + 1e-6 * np.arange(150).reshape(50, 3))
+    cam = ReplayCamera("cam", ReplayConfig(type="replay", path=str(frames)))
+    cam.configure()
+    cam.activate()
+    try:
+        Task = task_class("recognize")
+        ctx = _ctx(cam, Task.validate_params({"model": model}, Config()), [])
+        with pytest.raises(PerceptionFailed, match="scene unusable"):
+            Task(ctx).perceive(ctx)
+    finally:
+        cam.shutdown()
