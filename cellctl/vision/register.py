@@ -1125,6 +1125,8 @@ def locate_once(model, scene, *, model_has_normals: bool | None = None, model_fe
             planes_removed = len(planes)
             support_planes = [(np.asarray(pl.normal, dtype=float).tolist(), float(pl.d)) for pl in planes]
     Sd = remove_statistical_outliers(Sd, 16, 2.5)
+    if len(Sd.points) < 10:     # e.g. every point in one spot: no normals, no features
+        raise ValueError(f"scene has {len(Sd.points)} points at the {v * 1e3:.3g} mm sampling step; need at least 10")
     tm["scene_prep"] = time.perf_counter() - t0
     vp = opt.viewpoint if opt.viewpoint is not None else (0.0, 0.0, 0.0)
     fr, nr = opt.feature_radius_voxels * v, opt.normal_radius_voxels * v

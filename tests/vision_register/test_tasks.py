@@ -99,6 +99,19 @@ def test_locate_without_the_part_fails_the_perception(pin_case, tmp_path):
     assert not p.ok and "credible" in p.reason and items == []
 
 
+def test_locate_on_a_view_collapsed_to_one_spot_fails_the_perception(pin_case, tmp_path):
+    # a blocked view whose points all lie within a fraction of a millimetre: a failed perception
+    # with a reason, not an internal error (no normals, no features) that would fault the cell
+    model, _sc, T_base_camera, _ = pin_case
+    cfg = _config(tmp_path)
+    params = LocateTask.validate_params({"model": str(model)}, cfg)
+    P = np.full((500, 3), [0.1, 0.0, 0.8]) + 1e-7 * np.random.default_rng(0).normal(size=(500, 3))
+    frame = Frame(points=P.astype(np.float32), stamp=time.time(), camera_id="cam")
+    ctx, _, items = _ctx(cfg, params, frame, T_base_camera)
+    p = LocateTask(ctx).perceive(ctx)
+    assert not p.ok and "need at least 10" in p.reason and items == []
+
+
 @pytest.fixture
 def arm_and_gripper():
     from cellctl.drivers.gripper.robotiq_rtu import RobotiqGripper
