@@ -2001,12 +2001,13 @@ def _side_run(view, face_c, n_out, lat, half_w, face_h, up, side, reach):
     return i * bw
 
 
-def _thin_seams(view, R, r0, r1, x0, x1, alt, cur, win):
+def _thin_seams(view, R, r0, r1, x0, x1, alt, cur, win, min_seen=0):
     """True when raw-depth thin seams (``_View.thin_at``: pixels seeing deep into a gap of a few
     mm) run down the raster columns of the cuts ``alt`` (relative to column x0; rows r0..r1 of a
     wall row) and not down those of ``cur``: per cut, the largest fraction of thin pixels in a
     column within ``win`` cells of it; at least half of the other cuts (and one or more) reach
-    25 %, none of these 5 %. None when undecided."""
+    25 %, none of these 5 %; with ``min_seen`` > 0, that many of the other cuts suffice. None
+    when undecided."""
     r0, r1, x0, x1 = max(0, r0), max(0, r1), max(0, x0), max(0, x1)
     if r1 <= r0 or x1 <= x0 or not alt or not cur:
         return None
@@ -2018,7 +2019,8 @@ def _thin_seams(view, R, r0, r1, x0, x1, alt, cur, win):
         return float(frac[max(0, c - win):c + win + 1].max()) if 0 <= c < len(frac) else 0.0
 
     seen_alt = sum(peak(c) >= 0.25 for c in alt)
-    if seen_alt >= max(1, 0.5 * len(alt)) and all(peak(c) < 0.05 for c in cur):
+    need = min_seen if min_seen > 0 else max(1, 0.5 * len(alt))
+    if seen_alt >= need and all(peak(c) < 0.05 for c in cur):
         return True
     return None
 
@@ -2043,6 +2045,9 @@ def _touching_rows(placements, tol_c):
             chain.append(nxt[0])
             used.add(nxt[0])
         yield chain
+
+
+_SEAM_GAIN = 20.0     # profile gain, in the other tiling's cost per seen column, that backs one seen seam
 
 
 def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=None):
@@ -2077,8 +2082,18 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
         if c_cur is None or c_alt is None or c_alt > min(c_cur - 10.0, 0.5 * c_cur):
             # the profile does not decide: seams seen in the raw depth (pixels seeing deep into a
             # gap of a few mm, which the median erases) along the other tiling's cuts and not
-            # along this one's do
-            if view is None or _thin_seams(view, R, r0, r1, x0, x1, alt, cur, tol_c) is not True:
+            # along this one's do. Half the other cuts seen decide alone; one seen decides with
+            # the profile's gain: cartons that are not flat inflate both costs alike (the noise
+            # comes from neighbouring columns), so the gain is counted in units of the other
+            # tiling's cost per seen column, and 20 of them back a single seen seam (a row of
+            # four 0.30 m width faces taken for three 0.40 m faces, its far seams seen obliquely)
+            if view is None:
+                continue
+            weak = 0
+            if c_cur is not None and c_alt is not None and c_alt < c_cur:
+                n_seen = int(np.isfinite(prof).sum())
+                weak = 1 if (c_cur - c_alt) * n_seen >= _SEAM_GAIN * c_alt else 0
+            if _thin_seams(view, R, r0, r1, x0, x1, alt, cur, tol_c, min_seen=weak) is not True:
                 continue
         for j in chain:
             p = placements[j]
