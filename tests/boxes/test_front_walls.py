@@ -240,6 +240,11 @@ WHOLE_WALL_CASES = [
     # a width face (0.30 m) where a length face stands and left 12 cm of plane beside it; face and
     # strip together are the length face, which takes its place
     pytest.param(521, "stack", 9, id="a_width_face_and_the_strip_beside_it_become_the_length_face"),
+    # generator front scene 814 (interlocked 0.4 x 0.3 cartons, camera level with the top): the
+    # top row of four width faces was tiled with three length faces; its depth profile fits the
+    # width cuts better but not by half, and only the near seam (the camera is off to that side)
+    # shows pixels seeing deep into the gap: profile gain and that seam together flip the row
+    pytest.param(814, "interlock", 7, id="a_row_orientation_from_one_thin_seam_and_the_profile_gain"),
 ]
 
 
