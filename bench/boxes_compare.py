@@ -22,7 +22,8 @@ and gwrongf, for the final check of the top-depth test at coarse sampling); rmix
 all kinds, both views, and iwrongf = 2000-2059 wrong front (added unseen in round 12 for the
 final check of that test's rising-surface window, after pmix / hwrongf had been looked at);
 smix = 2100-2179 all kinds, both views (added unseen in round 13, built as kmix, for the final
-check of that round's change). Scenes are cached in
+check of that round's change); tmix = 2200-2279 all kinds, both views (added unseen in round 13
+for the final check of the row-chain change, after smix had been run). Scenes are cached in
 DIR/<set>.pkl (default: cellctl-boxes-compare in the temporary directory).
 Old = cellctl/vision/boxes.py + boxsupport.py from `git show REV:...`, loaded as temp modules.
 Counts by bench/boxes.evaluate after the support check, as the bench does.
@@ -111,6 +112,8 @@ def set_specs(name):
         return [(f"i{s}", s, dict(kind="wrong", view="front")) for s in range(2000, 2060)]
     if name == "smix":
         return [(f"z{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(2100, 2180) for v in ("top", "front")]
+    if name == "tmix":
+        return [(f"y{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(2200, 2280) for v in ("top", "front")]
     if name == "kpartial":
         return [(f"r{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(1100, 1160)]
     raise SystemExit(f"unknown set {name}")
