@@ -2027,10 +2027,12 @@ def _thin_seams(view, R, r0, r1, x0, x1, alt, cur, win, min_seen=0):
 
 def _touching_rows(placements, tol_c):
     """Chains of wall placements that touch end to end along a row (same row within ``tol_c``
-    cells, each starting within ``tol_c`` of the previous one's end), from the top left; every
-    placement is in exactly one chain (lists of indices)."""
+    cells, each starting within ``tol_c`` of the previous one's end), each from its leftmost face;
+    every placement is in exactly one chain (lists of indices)."""
     used = set()
-    order = sorted(range(len(placements)), key=lambda i: (placements[i]["y"], placements[i]["x"]))
+    # leftmost first: every chain starts at its row's first face (sorted by row first, a face
+    # one cell higher than its left neighbour started the chain and cut the row in two)
+    order = sorted(range(len(placements)), key=lambda i: (placements[i]["x"], placements[i]["y"]))
     for i in order:
         if i in used:
             continue
