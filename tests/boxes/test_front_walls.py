@@ -245,6 +245,10 @@ WHOLE_WALL_CASES = [
     # width cuts better but not by half, and only the near seam (the camera is off to that side)
     # shows pixels seeing deep into the gap: profile gain and that seam together flip the row
     pytest.param(814, "interlock", 7, id="a_row_orientation_from_one_thin_seam_and_the_profile_gain"),
+    # generator front scene 1346 (interlocked 0.6 x 0.4 cartons): a row of three width faces
+    # tiled with two length faces whose first face sits one raster cell lower than the second:
+    # the row must be tested whole (a chain from its leftmost face), not as two pieces
+    pytest.param(1346, "interlock", 7, id="a_row_whose_faces_sit_a_cell_apart_in_height_is_tested_whole"),
 ]
 
 
