@@ -72,50 +72,33 @@ def load_rev(rev):
     return mods
 
 
+# sets of every kind (KINDS by seed), a top and a front view of each seed: label prefix, seeds
+MIXED = {"held": ("h", 200, 240), "fmix": ("m", 800, 870), "nmix": ("n", 900, 980), "kmix": ("k", 1000, 1080),
+         "lmix": ("l", 1300, 1380), "mmix": ("o", 1400, 1480), "nmix2": ("u", 1500, 1580),
+         "pmix": ("q", 1700, 1780), "rmix": ("j", 1900, 1980), "smix": ("z", 2100, 2180),
+         "tmix": ("y", 2200, 2280)}
+# wrong-size cartons, front views
+WRONG_FRONT = {"wrongf": ("w", 400, 430), "fwrongf": ("x", 700, 730), "gwrongf": ("v", 1600, 1660),
+               "hwrongf": ("w", 1800, 1860), "iwrongf": ("i", 2000, 2060)}
+# partial top layers, overhead, 640x480
+PARTIAL = {"partial": ("p", 100, 160), "fpartial": ("q", 600, 660), "kpartial": ("r", 1100, 1160)}
+
+
 def set_specs(name):
-    """list of (label, callable producing a Scene)."""
+    """list of (label, seed, make_scene keywords)."""
     if name in ("0", "1", "2", "3"):
         return None  # sequential rng: generated together
-    if name == "held":
-        return [(f"h{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(200, 240) for v in ("top", "front")]
     if name == "fresh":
         return [(f"f{s}", s, dict(kind=KINDS[(s - 500) % 7], view=("top", "front")[((s - 500) // 7) % 2])) for s in range(500, 580)]
-    if name == "fmix":
-        return [(f"m{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(800, 870) for v in ("top", "front")]
-    if name == "partial":
-        return [(f"p{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(100, 160)]
-    if name == "fpartial":
-        return [(f"q{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(600, 660)]
-    if name == "wrongf":
-        return [(f"w{s}", s, dict(kind="wrong", view="front")) for s in range(400, 430)]
-    if name == "fwrongf":
-        return [(f"x{s}", s, dict(kind="wrong", view="front")) for s in range(700, 730)]
-    if name == "nmix":
-        return [(f"n{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(900, 980) for v in ("top", "front")]
-    if name == "kmix":
-        return [(f"k{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1000, 1080) for v in ("top", "front")]
-    if name == "lmix":
-        return [(f"l{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1300, 1380) for v in ("top", "front")]
-    if name == "mmix":
-        return [(f"o{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1400, 1480) for v in ("top", "front")]
-    if name == "nmix2":
-        return [(f"u{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1500, 1580) for v in ("top", "front")]
-    if name == "gwrongf":
-        return [(f"v{s}", s, dict(kind="wrong", view="front")) for s in range(1600, 1660)]
-    if name == "pmix":
-        return [(f"q{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1700, 1780) for v in ("top", "front")]
-    if name == "hwrongf":
-        return [(f"w{s}", s, dict(kind="wrong", view="front")) for s in range(1800, 1860)]
-    if name == "rmix":
-        return [(f"j{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(1900, 1980) for v in ("top", "front")]
-    if name == "iwrongf":
-        return [(f"i{s}", s, dict(kind="wrong", view="front")) for s in range(2000, 2060)]
-    if name == "smix":
-        return [(f"z{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(2100, 2180) for v in ("top", "front")]
-    if name == "tmix":
-        return [(f"y{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(2200, 2280) for v in ("top", "front")]
-    if name == "kpartial":
-        return [(f"r{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(1100, 1160)]
+    if name in MIXED:
+        c, a, b = MIXED[name]
+        return [(f"{c}{s}{v[0]}", s, dict(kind=KINDS[s % 7], view=v)) for s in range(a, b) for v in ("top", "front")]
+    if name in WRONG_FRONT:
+        c, a, b = WRONG_FRONT[name]
+        return [(f"{c}{s}", s, dict(kind="wrong", view="front")) for s in range(a, b)]
+    if name in PARTIAL:
+        c, a, b = PARTIAL[name]
+        return [(f"{c}{s}", s, dict(kind="partial", view="top", camera="vga")) for s in range(a, b)]
     raise SystemExit(f"unknown set {name}")
 
 
