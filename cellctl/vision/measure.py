@@ -84,10 +84,11 @@ def _min_rect_2d(Q: np.ndarray):
     return float(ang[j]), float(area[j])
 
 
-def caliper_box(points: np.ndarray, max_faces: int = 400) -> OrientedBox:
-    """Smallest box having one face parallel to a convex-hull face (rotating calipers per face)."""
+def caliper_box(points: np.ndarray, max_faces: int = 400, hull=None) -> OrientedBox:
+    """Smallest box having one face parallel to a convex-hull face (rotating calipers per face).
+    ``hull``: the points' scipy ConvexHull when the caller has it already."""
     P = np.asarray(points, dtype=np.float64)
-    hull = ConvexHull(P)
+    hull = ConvexHull(P) if hull is None else hull
     H = P[hull.vertices]
     normals = hull.equations[:, :3]
     # unique face directions, the largest faces first when there are many
@@ -128,20 +129,18 @@ def minimal_box(points: np.ndarray, *, tolerance: float = 1e-6) -> tuple[Oriente
         raise ValueError(f"need at least 4 finite points, got {len(P)}")
     pca = pca_box(P)
     cands = [pca]
+    hull = None
     try:
-        cands.append(caliper_box(P))
+        hull = ConvexHull(P)
+        cands.append(caliper_box(P, hull=hull))
     except Exception as e:  # flat or collinear clouds have no 3D hull
         log.info("calipers box failed: %s", e)
     # Open3D's minimal boxes grow about quadratically with the hull's vertex count (10 s each for
     # 3000 points on a sphere, all on the hull): past _HULL_CAP vertices they choose the
     # orientation from a fixed subset of the hull; the box's extent is then taken over every point
     Po = P
-    try:
-        hv = ConvexHull(P).vertices
-        if len(hv) > _HULL_CAP:
-            Po = P[np.sort(np.random.default_rng(0).choice(hv, _HULL_CAP, replace=False))]
-    except Exception:
-        pass
+    if hull is not None and len(hull.vertices) > _HULL_CAP:
+        Po = P[np.sort(np.random.default_rng(0).choice(hull.vertices, _HULL_CAP, replace=False))]
     v3 = o3d.utility.Vector3dVector(Po)
     try:
         ob = o3d.geometry.OrientedBoundingBox.create_from_points_minimal(v3)
