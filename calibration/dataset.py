@@ -76,12 +76,12 @@ def _read_json(p: Path) -> dict:
 def _pose_from(d: dict, where: Path) -> np.ndarray:
     try:
         if "T_base_tool" in d:
-            return T_from_json(d["T_base_tool"])
+            return T_from_json(d["T_base_tool"], rounded=True, where=str(where))
         if "O_T_EE" in d:
             v = np.asarray(d["O_T_EE"], dtype=float).reshape(-1)
             if v.size != 16:
                 raise ValueError("O_T_EE must hold 16 numbers")
-            return T_from_json(v.reshape(4, 4))
+            return T_from_json(v.reshape(4, 4), rounded=True, where=str(where))
     except (ValueError, TypeError) as e:
         raise DatasetError(f"{where}: bad robot pose: {e}") from None
     raise DatasetError(f"{where}: no robot pose (T_base_tool)")

@@ -33,8 +33,7 @@ Matrix4 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4
 
 def _check_rigid(T: list[list[float]]) -> list[list[float]]:
     from cellctl.geometry import T_from_json
-    T_from_json(T)
-    return T
+    return T_from_json(T, rounded=True, where="config transform").tolist()
 
 
 # ---------------------------------------------------------------- cell, bus, journal
@@ -413,9 +412,10 @@ class SimBoardConfig(Strict):
             raise ValueError("give exactly one of T_base_board (fixed) or T_tool_board (carried by the tool)")
         if self.marker_length >= self.square_length:
             raise ValueError("marker_length must be smaller than square_length")
-        for T in (self.T_base_board, self.T_tool_board):
-            if T is not None:
-                _check_rigid(T)
+        if self.T_base_board is not None:
+            self.T_base_board = _check_rigid(self.T_base_board)
+        if self.T_tool_board is not None:
+            self.T_tool_board = _check_rigid(self.T_tool_board)
         return self
 
 

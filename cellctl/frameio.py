@@ -132,7 +132,7 @@ def read_extrinsics(path: Path, key: str = "T_base_camera") -> np.ndarray:
         d = json.loads(Path(path).read_text())
         if not isinstance(d, dict) or key not in d:
             raise ValueError(f"no key {key!r}")
-        return np.asarray(T_from_json(d[key]), dtype=float)
+        return np.asarray(T_from_json(d[key], rounded=True, where=str(path)), dtype=float)
     except FileNotFoundError:
         raise FrameIOError(f"{path}: no such file") from None
     except (ValueError, TypeError) as e:
@@ -403,41 +403,18 @@ def check_cloud_file(path) -> None:
 
 
 def check_intrinsics(intr: Intrinsics, where: str = "intrinsics") -> Intrinsics:
-    """Refuse (FrameIOError) intrinsics no pinhole camera has: non-finite values, a principal point
-    farther than one image size outside the image, distortion that is not 4, 5, 8, 12 or 14 finite
-    numbers (an empty list means none)."""
-    vals = {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy}
-    bad = [k for k, v in vals.items() if not np.isfinite(v)]
-    if bad:
-        raise FrameIOError(f"{where}: {', '.join(bad)} must be finite numbers")
-    if not (-intr.width <= intr.cx <= 2 * intr.width and -intr.height <= intr.cy <= 2 * intr.height):
-        raise FrameIOError(f"{where}: principal point ({intr.cx:g}, {intr.cy:g}) is far outside the "
-                           f"{intr.width}x{intr.height} image")
-    if intr.dist is not None:
-        d = intr.dist
-        if len(d) not in (0, 4, 5, 8, 12, 14) or not all(np.isfinite(v) for v in d):
-            raise FrameIOError(f"{where}: dist must be 4, 5, 8, 12 or 14 finite numbers, got {list(d)}")
-    return intr
+    """``Intrinsics.check`` with FrameIOError naming ``where``."""
+    try:
+        return intr.check()
+    except ValueError as e:
+        raise FrameIOError(f"{where}: {e}") from None
 
 
 def intrinsics_from_json(d, where: str = "intrinsics") -> Intrinsics:
-    """Intrinsics from a parsed JSON object, strictly: width and height whole positive numbers
-    (not booleans), fx, fy > 0, and the checks of ``check_intrinsics``. FrameIOError otherwise."""
+    """``Intrinsics.from_json`` (strict) with FrameIOError naming ``where``."""
     if not isinstance(d, dict):
         raise FrameIOError(f"{where}: expected a JSON object")
-    for k in ("width", "height"):
-        v = d.get(k)
-        if k in d and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v)
-                       or v != int(v)):
-            raise FrameIOError(f"{where}: {k} must be a whole number of pixels, got {v!r}")
-    for k in ("fx", "fy", "cx", "cy"):
-        if isinstance(d.get(k), bool):
-            raise FrameIOError(f"{where}: {k} must be a number, got {d[k]!r}")
-    dist = d.get("dist")
-    if dist is not None and not isinstance(dist, (list, tuple)):
-        raise FrameIOError(f"{where}: dist must be a list of numbers, got {dist!r}")
     try:
-        intr = Intrinsics.from_json(d)
+        return Intrinsics.from_json(d)
     except (ValueError, TypeError) as e:
         raise FrameIOError(f"{where}: {e}") from None
-    return check_intrinsics(intr, where)

@@ -5,11 +5,14 @@ radians inside; millimetres and degrees only at driver and file boundaries.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+log = logging.getLogger(__name__)
 
 
 def make_T(R: np.ndarray | None = None, t=None) -> np.ndarray:
@@ -79,8 +82,23 @@ def rotation_angle(R_a, R_b=None) -> float:
     return float(math.acos(max(-1.0, min(1.0, c))))
 
 
-def T_from_json(obj) -> np.ndarray:
-    """4x4 row-major nested list -> array, validated."""
+# A rotation written with 4 decimals is orthonormal only to about 3e-4: T_from_json(rounded=True)
+# takes such a matrix (files written by other tools) and uses the nearest rotation; 2 decimals or
+# a scaled matrix stay refused.
+ROUNDED_ORTH_TOL = 1e-3
+
+
+def orth_error(R) -> float:
+    """Largest entry of |R^T R - I| (0 for an exact rotation)."""
+    R = np.asarray(R, dtype=float)
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def T_from_json(obj, *, rounded: bool = False, where: str = "transform") -> np.ndarray:
+    """4x4 row-major nested list -> array, validated (ValueError): finite, last row 0 0 0 1, the
+    rotation part a proper rotation to 1e-4. With ``rounded`` (a transform read from a file that
+    another tool wrote with few decimals) a rotation orthonormal to ROUNDED_ORTH_TOL is replaced by
+    the nearest rotation, with a warning on the ``cellctl.geometry`` logger."""
     T = np.asarray(obj, dtype=float)
     if T.shape != (4, 4):
         raise ValueError(f"transform must be 4x4, got shape {T.shape}")
@@ -89,9 +107,17 @@ def T_from_json(obj) -> np.ndarray:
     if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
         raise ValueError("transform's last row must be [0, 0, 0, 1]")
     R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise ValueError("transform's rotation part is not a proper rotation")
-    return T
+    if np.linalg.det(R) > 0 and np.allclose(R.T @ R, np.eye(3), atol=1e-4):
+        return T
+    if rounded and np.linalg.det(R) > 0 and orth_error(R) <= ROUNDED_ORTH_TOL:
+        U, _, Vt = np.linalg.svd(R)
+        out = T.copy()
+        out[:3, :3] = U @ Vt
+        log.warning("%s: the rotation is orthonormal only to %.1e (rounded numbers?); using the nearest rotation",
+                    where, orth_error(R))
+        return out
+    raise ValueError("transform's rotation part is not a proper rotation"
+                     + (f" (orthonormal only to {orth_error(R):.1e}, det {np.linalg.det(R):.3f})" if rounded else ""))
 
 
 def T_to_json(T) -> list[list[float]]:

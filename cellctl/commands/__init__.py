@@ -69,15 +69,11 @@ def check_writable(path, *, directory: bool = False) -> str | None:
 
 
 def check_cloud_file(path) -> None:
-    """Refuse a truncated or inconsistent PLY / PCD file before it is read (the readers return the
-    points before a cut silently). Raises vision.io.CloudIOError; missing files are left to the reader."""
-    from cellctl.frameio import FrameIOError, check_cloud_file as _check
-    from cellctl.vision.io import CloudIOError
+    """Refuse a truncated or inconsistent PLY / PCD file before any work (``vision.io.check_file``:
+    CloudIOError); missing files are left to the reader."""
+    from cellctl.vision.io import check_file
 
-    try:
-        _check(path)
-    except FrameIOError as e:
-        raise CloudIOError(str(e)) from None
+    check_file(path)
 
 
 def occupied_cells(P, cell: float, enough: int) -> int:

@@ -20,7 +20,7 @@ def _pose_arg(s: str) -> np.ndarray:
         s = p.read_text()
     s = s.strip()
     if s.startswith("["):
-        return T_from_json(json.loads(s))
+        return T_from_json(json.loads(s), rounded=True, where="pose")
     v = [float(x) for x in s.split(",")]
     if len(v) != 6:
         raise ValueError("pose must be x,y,z,rx,ry,rz (m, rad) or a 4x4 JSON")
@@ -317,7 +317,7 @@ def _read_poses(path) -> list[np.ndarray]:
     poses = d["poses"] if isinstance(d, dict) else d
     if not poses:
         raise ValueError("no poses in the file")
-    return [T_from_json(T) for T in poses]
+    return [T_from_json(T, rounded=True, where=f"{path} pose {i}") for i, T in enumerate(poses)]
 
 
 def _drivers(cfg, camera_name):

@@ -74,41 +74,9 @@ def read_extrinsics(path) -> np.ndarray:
     else:
         obj = d[key]
     try:
-        return T_from_json(obj)
+        return T_from_json(obj, rounded=True, where=f"extrinsics {path}")
     except (ValueError, TypeError) as e:
-        T = _rounded_rigid(obj)
-        if T is None:
-            raise BadInput(f"extrinsics {path}: {e}") from None
-        print(f"cellctl detect-boxes: warning: extrinsics {path}: the rotation is orthonormal only to "
-              f"{_orth_error(np.asarray(obj, float)):.1e} (rounded numbers?); using the nearest rotation",
-              file=sys.stderr)
-        return T
-
-
-# a rotation written with 4 decimals is orthonormal to about 3e-4 (geometry.T_from_json wants 1e-4)
-ROUNDED_ORTH_TOL = 1e-3
-
-
-def _orth_error(T) -> float:
-    R = T[:3, :3]
-    return float(np.abs(R.T @ R - np.eye(3)).max())
-
-
-def _rounded_rigid(obj) -> np.ndarray | None:
-    """A 4x4 rigid transform whose rotation was rounded (orthonormal to ROUNDED_ORTH_TOL, det > 0,
-    last row 0 0 0 1), with the rotation replaced by the nearest one; None for anything else."""
-    try:
-        T = np.asarray(obj, dtype=float)
-    except (ValueError, TypeError):
-        return None
-    if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
-        return None
-    if _orth_error(T) > ROUNDED_ORTH_TOL or np.linalg.det(T[:3, :3]) <= 0:
-        return None
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = T.copy()
-    out[:3, :3] = U @ Vt
-    return out
+        raise BadInput(f"extrinsics {path}: {e}") from None
 
 
 def read_depth_png(path) -> np.ndarray:

@@ -5,6 +5,7 @@ Public API (stable, imported by other vision modules):
 - ``CloudIOError`` — bad input (unreadable, unsupported, empty, all-NaN); CLIs map it to exit 2.
 - ``Cloud`` — points (N x 3 float64, metres) plus optional normals / colors, the unit decision,
   and for organized clouds (PCD HEIGHT > 1) the grid shape and each point's grid index.
+- ``check_file(path)`` — refuses a PLY / PCD body shorter than its header (read_cloud / read_mesh run it).
 - ``read_cloud(path, units="auto") -> Cloud`` — .pcd / .ply (vertices of a mesh PLY too) / .xyz.
 - ``read_mesh(path, units="auto") -> open3d.geometry.TriangleMesh`` — .ply / .stl / .obj, metres.
 - ``read_model(path, units="auto") -> (Cloud | None, TriangleMesh | None)`` — a mesh when the file
@@ -136,6 +137,19 @@ def _check_path(path, suffixes) -> Path:
     if p.stat().st_size == 0:
         raise CloudIOError(f"{p}: empty file")
     return p
+
+
+def check_file(path) -> None:
+    """Refuse (CloudIOError) a PLY or PCD file whose body is shorter than its header declares, or a
+    PCD whose WIDTH x HEIGHT is not its POINTS: Open3D returns the points before a cut without an
+    error. Other files, missing ones and headers the check does not understand are left to the
+    reader. ``read_cloud`` and ``read_mesh`` run it."""
+    from cellctl.frameio import FrameIOError, check_cloud_file
+
+    try:
+        check_cloud_file(path)
+    except FrameIOError as e:
+        raise CloudIOError(str(e)) from None
 
 
 def _pcd_header(p: Path) -> dict:
@@ -279,9 +293,10 @@ def read_cloud(path, units: str = "auto") -> Cloud:
     NaN / infinite points are dropped (organized PCD keeps the grid shape and the index of each
     kept point). A mesh PLY gives its vertices. ``units``: "m", "mm" or "auto" (decided from the
     extents and logged at INFO on the ``cellctl.vision.io`` logger; also in ``Cloud.unit_reason``).
-    Raises CloudIOError for a missing/unreadable/empty/all-NaN file."""
+    Raises CloudIOError for a missing/unreadable/truncated/empty/all-NaN file."""
     o3d = _o3d()
     p = _check_path(path, CLOUD_SUFFIXES)
+    check_file(p)
     organized = None
     if p.suffix.lower() == ".pcd":
         hdr = _pcd_header(p)
@@ -341,6 +356,7 @@ def read_mesh(path, units: str = "auto"):
 def _read_mesh(path, units):
     o3d = _o3d()
     p = _check_path(path, MESH_SUFFIXES)
+    check_file(p)
     try:
         with quiet_stdout():
             mesh = o3d.io.read_triangle_mesh(str(p))

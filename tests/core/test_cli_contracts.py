@@ -251,7 +251,7 @@ def test_entry_point_unknown_option_and_help():
 
 
 @pytest.mark.parametrize("decimals, scale, rc", [(4, 1.0, 0), (2, 1.0, 2), (6, 1.5, 2)])
-def test_cam_to_base_rounded_rotation_is_taken_a_scaled_one_is_not(capsys, tmp_path, depth, decimals, scale, rc):
+def test_cam_to_base_rounded_rotation_is_taken_a_scaled_one_is_not(capsys, caplog, tmp_path, depth, decimals, scale, rc):
     from scipy.spatial.transform import Rotation
 
     # a rotation whose 4-decimal rounding is orthonormal only to > 1e-4 (geometry.T_from_json's tolerance)
@@ -267,7 +267,8 @@ def test_cam_to_base_rounded_rotation_is_taken_a_scaled_one_is_not(capsys, tmp_p
                             "--box-size", 0.4, 0.3, 0.25, "--json")
     assert got == rc
     if rc == 0:
-        assert "nearest rotation" in err and _strict(out)["boxes"] == []
+        # the warning goes to the log (stderr in a shell; pytest's log capture here)
+        assert "nearest rotation" in err + caplog.text and _strict(out)["boxes"] == []
     else:
         assert "rotation" in err and out == ""
 

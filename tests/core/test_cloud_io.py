@@ -83,5 +83,5 @@ def test_truncated_double_file_is_bad_input(tmp_path):
     path = tmp_path / "short.pcd"
     _write_pcd(path, np.ones((100, 3)), "binary")
     path.write_bytes(path.read_bytes()[:-80])
-    with pytest.raises(vio.CloudIOError, match="shorter"):
+    with pytest.raises(vio.CloudIOError, match="truncated|shorter"):
         vio.read_cloud(path)
