@@ -51,9 +51,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# a comma-separated number list that starts with a minus sign ("-0.2,-0.5,0.7"): argparse would
+# take it for an option, so it is attached to the option before it ("--viewpoint=-0.2,-0.5,0.7")
+_NEGATIVE_LIST = re.compile(r"^-\.?[0-9][^,]*(,[^,]*)+$")
+
+
+def _attach_negative_lists(argv: list[str]) -> list[str]:
+    out: list[str] = []
+    for a in argv:
+        if out and out[-1].startswith("--") and "=" not in out[-1] and _NEGATIVE_LIST.match(a):
+            out[-1] = f"{out[-1]}={a}"
+        else:
+            out.append(a)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_attach_negative_lists(list(sys.argv[1:] if argv is None else argv)))
     logging.basicConfig(stream=sys.stderr, level=logging.WARNING - 10 * min(args.verbose, 2),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not args.command:

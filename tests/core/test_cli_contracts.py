@@ -297,3 +297,15 @@ def test_segment_into_a_used_directory_leaves_only_this_runs_clusters(capsys, tm
     assert rc == 0 and n >= 1
     assert files == sorted([f"cluster_{k:03d}.ply" for k in range(n)] + ["notes.txt", "summary.json"])
     assert all((out / f"cluster_{k:03d}.ply").read_bytes().startswith(b"ply") for k in range(n))
+
+
+def test_negative_comma_lists_are_option_values(capsys, tmp_path):
+    """`--viewpoint -0.2,-0.5,0.7` (the first value negative) is the option's value, not an
+    unknown option: it reaches the command's own check (here a NaN makes it bad input)."""
+    scene = _ply(tmp_path / "s.ply", PTS)
+    rc, out, err = run_cli(capsys, "recognize", "--model", _box_model(tmp_path), "--scene", scene,
+                           "--viewpoint", "-0.2,-0.5,nan", "--json", "--no-cache")
+    assert rc == 2 and "--viewpoint must be x,y,z" in err and "expected one argument" not in err
+    rc, out, err = run_cli(capsys, "recognize", "--model", _box_model(tmp_path), "--scene", scene,
+                           "--viewpoint", "-0.2,-0.5,0.7", "--json", "--no-cache")
+    assert rc in (0, 3) and "expected one argument" not in err
