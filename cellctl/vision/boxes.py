@@ -475,6 +475,10 @@ def _rs(I, ya, yb, xa, xb, dy0, dx0, dy1, dx1):
     return out
 
 
+_CUT_FRAC = 0.25     # overhead: share of a top's width a seen cut of the other orientation needs
+_CUT_TOL = 4         # cells either side of that cut's nominal position
+
+
 def _tile(R: _Raster, options, opts, face_areas):
     """Greedy placement of face rectangles (cells) on the raster -> list of placements."""
     st = R.status
@@ -901,6 +905,10 @@ def _tile(R: _Raster, options, opts, face_areas):
     Ihorz = np.concatenate([np.zeros((H, 1), np.int32), np.cumsum(fr2, 1)], 1)
     # colour seams across the raster's columns / rows (cumulative sums along the line)
     seam_cross = None
+    # overhead views: the nominal face's short and long side (cells) per face, for the cut of
+    # the other orientation (``crossed``)
+    turned_cut = not opts.get("_front", False)
+    cut_nom = {op[3]: (min(op[0], op[1]), max(op[0], op[1])) for op in options if not op[4]}
     if I_sx is not None:
         seam_cross = (I_sx[:, 1:] - I_sx[:, :-1], I_sy[1:, :] - I_sy[:-1, :])
 
@@ -921,6 +929,34 @@ def _tile(R: _Raster, options, opts, face_areas):
         cs = np.zeros((nyy + L, nxx), np.int32)
         np.cumsum(rowsum > 0.5 * wx, axis=0, out=cs[1:])
         cross_r = (cs[L:] - cs[:nyy]) > 0
+        if turned_cut and wx != wy:
+            # overhead, oblong top: a line of free cells across its length at one short side's
+            # distance from either end (of the nominal face: a smaller variant's ends lie up to
+            # its shortfall inside the carton's; within _CUT_TOL cells), over _CUT_FRAC of its
+            # width, is the cut of the other orientation: a face laid across a carton and a
+            # strip of its neighbour (a lower layer seen between the boxes of the layer above,
+            # its seam seen over a part of its length only)
+            lx = wx > wy
+            n_l, n_w = (wx, wy) if lx else (wy, wx)
+            w_nom, l_nom = cut_nom[options[oi][3]]
+            short = max(0, l_nom - n_l)
+            need = _CUT_FRAC * n_w
+            for lo, hi in ((w_nom - _CUT_TOL - short, w_nom + _CUT_TOL),
+                           (n_l - w_nom - _CUT_TOL, n_l - w_nom + _CUT_TOL + short)):
+                lo, hi = max(lo, m), min(hi, n_l - m - 1)
+                if hi < lo:
+                    continue
+                Lw = hi - lo + 1
+                if lx:
+                    lsum = Ivert[ya + wy:yb + wy, xa + lo:xb + hi] - Ivert[ya:yb, xa + lo:xb + hi]
+                    cs = np.zeros((nyy, nxx + Lw), np.int32)
+                    np.cumsum(lsum >= need, axis=1, out=cs[:, 1:])
+                    cross_c |= (cs[:, Lw:] - cs[:, :nxx]) > 0
+                else:
+                    lsum = Ihorz[ya + lo:yb + hi, xa + wx:xb + wx] - Ihorz[ya + lo:yb + hi, xa:xb]
+                    cs = np.zeros((nyy + Lw, nxx), np.int32)
+                    np.cumsum(lsum >= need, axis=0, out=cs[1:])
+                    cross_r |= (cs[Lw:] - cs[:nyy]) > 0
         if seam_cross is not None and options[oi][0] != options[oi][1]:
             # a colour seam straight across an oblong top, away from its ends: two cartons side
             # by side, the face laid across them (a seam along the length may be tape)

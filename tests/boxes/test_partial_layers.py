@@ -48,3 +48,50 @@ def test_square_cartons_in_the_window_between_two_upper_boxes(synth):
     assert max(errs) < 0.02, np.round(errs, 4)
     for d in dets:
         assert min(np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) for g in sc.boxes) < 0.02
+
+
+def _found_and_false(dets, sc, max_deg=10.0):
+    """Required boxes found (centre within half the smaller footprint side and yaw within
+    ``max_deg``, modulo 180) and detections matching no box that way (e.g. turned 90 deg)."""
+    L, W, _ = sc.box_size
+    thr = 0.5 * min(L, W)
+
+    def yaw_err(d, g):
+        a = np.degrees(np.arctan2(d.T[1, 0], d.T[0, 0]) - np.arctan2(g.T[1, 0], g.T[0, 0]))
+        return abs((a + 90) % 180 - 90)
+
+    def ok(d, g):
+        return np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < thr and yaw_err(d, g) <= max_deg
+    required = [g for g in sc.boxes if g.requested and g.visible >= 0.6]
+    found = sum(any(ok(d, g) for d in dets) for g in required)
+    false = sum(not any(ok(d, g) for g in sc.boxes if g.requested) for d in dets)
+    return len(required), found, false
+
+
+def test_a_top_across_a_seen_cut_of_the_other_orientation_is_not_placed(synth):
+    # 0.35 x 0.25 cartons, interlocked, partial top layer: lower tops seen between the upper
+    # boxes. A turned face laid over the free corner of the lower layer covers a carton and a
+    # strip of its neighbour; the thin seam between them runs across the face's length one
+    # width from its end, seen over part of the face only (half of its width), which the
+    # crossed-seam test (over half the width) did not count. Without the cut test the scene has
+    # one turned (false) box
+    sc = synth.make_scene(np.random.default_rng(640), kind="partial", view="top", camera="vga")
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    req, found, false = _found_and_false(dets, sc)
+    assert req == 7
+    assert false == 0
+    assert found >= 6
+
+
+def test_lower_tops_along_a_free_edge_are_found_with_their_yaw(synth):
+    # same class (scene 808 of the mixed sets, overhead): the first tiling laid a turned face
+    # across the cut between two lower tops along the layer's free edge, and the cut is seen
+    # over a third of the face; refused, the three tops of that column are found with their yaw
+    # (before: 5 of 8 found, 2 turned). One turned face at the far corner, whose cut is not
+    # seen, stays
+    sc = synth.make_scene(np.random.default_rng(808), kind="partial", view="top")
+    dets = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    req, found, false = _found_and_false(dets, sc)
+    assert req == 8
+    assert found >= 7
+    assert false <= 1
