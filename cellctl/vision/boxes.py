@@ -1714,7 +1714,15 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
             if lower and (areas[k] > 1.2 or areas[k] > 0.3 * areas.sum()):
                 layers.pop(k)
         for ly in layers:
-            dets.extend(_detect_on_layer(view, ly, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas))
+            got = _detect_on_layer(view, ly, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas)
+            if kind == "front" and got:
+                # per front face: its layer, and its surface's offset from the layer plane less
+                # the layer's median offset (a plane fitted over rows standing a little apart
+                # leaves every face of it off by as much; that says nothing of one face)
+                med = _median(np.array([dd.info["layer"][1] for dd in got]))
+                for dd in got:
+                    dd.info["layer"] = (len(dets), dd.info["layer"][1] - med)
+            dets.extend(got)
     # one box seen through two faces (front + top), or placed twice from two layer planes: the
     # better one is kept. Two boxes cannot share space: a box whose volume lies more than a
     # quarter inside a kept one is dropped (sampled on a 4 x 4 x 4 grid of its interior)
@@ -1724,11 +1732,18 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     grid = np.stack(np.meshgrid(g4, g4, g4, indexing="ij"), -1).reshape(-1, 3) * (2 * half)
     kept: list[BoxDetection] = []
     for dd in dets:
-        if not all(np.linalg.norm(dd.T[:3, 3] - k.T[:3, 3]) > 0.5 * min(W, H) for k in kept):
-            continue
         X = grid @ dd.T[:3, :3].T + dd.T[:3, 3]
-        if any(np.mean(np.all(np.abs((X - k.T[:3, 3]) @ k.T[:3, :3]) <= half, axis=1)) > 0.25 for k in kept):
-            continue
+        clash = [k for k in kept if np.linalg.norm(dd.T[:3, 3] - k.T[:3, 3]) <= 0.5 * min(W, H)
+                 or np.mean(np.all(np.abs((X - k.T[:3, 3]) @ k.T[:3, :3]) <= half, axis=1)) > 0.25]
+        if clash:
+            # front faces placed from two wall planes: a face tiled on the raster of another
+            # row's plane (its surface off that plane, the layer's other faces on it) gives way to
+            # a face tiled on the plane its surface lies on (round 14: a width face of a lower row
+            # tiled on the plane of the row above, 2 cm in front, beside that row's length faces)
+            if dd.face == "front" and all(_off_plane(k, dd, 0.5 * tol_h) for k in clash):
+                kept = [k for k in kept if all(k is not c for c in clash)]
+            else:
+                continue
         kept.append(dd)
     for dd in kept:
         dd.size = np.array([L, W, H])
@@ -1739,6 +1754,16 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     ref_up = np.array([0.0, 0.0, 1.0]) if T_bc is not None else None
     kept.sort(key=lambda d: (-(d.T[:3, 3] @ ref_up) if ref_up is not None else d.T[2, 3], -d.score))
     return kept
+
+
+def _off_plane(k, dd, margin):
+    """Front faces ``k`` and ``dd`` come from different layer planes, and ``k``'s surface lies off
+    its plane (relative to the plane's other faces) by more than ``dd``'s off its own plus
+    ``margin``."""
+    if k.face != "front" or "layer" not in k.info or "layer" not in dd.info:
+        return False
+    (ck, ok_), (cd, od) = k.info["layer"], dd.info["layer"]
+    return ck != cd and abs(ok_) > abs(od) + margin
 
 
 def _enum_faces(faces):
@@ -2443,6 +2468,8 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         out.append(BoxDetection(T=T, size=np.zeros(3), score=score, visible_fraction=float(min(1.0, p["vis"])),
                                 face=kind, info={"edges": r["n_edges"], "support": p["support"],
                                                  "face_centre": r["center"],
+                                                 # the refitted face's offset from the layer plane
+                                                 "layer": (float(ly.c), float(n @ r["center"] - ly.c)),
                                                  # a front face seen from its lower to its upper
                                                  # edge: the box height is measured
                                                  "height_measured": kind == "front" and "t-" in e and "t+" in e}))

@@ -287,7 +287,7 @@ def test_flying_pixels_past_the_top_do_not_decide_the_wall_face(synth):
     # 0.35 m boxes deep (0.70 m), reads 0.78 m to the last return (flying pixels past its far
     # edge), a whole number of 0.25 m depths, which made the row length faces only; without the
     # flying pixels it fits neither clearly and both faces are tried
-    # (the lower row's left box comes out turned 90 deg, 7 cm off: see docs/boxes.md, round 10)
+    # (the lower row's left box came out turned 90 deg, 7 cm off, until round 14: see the next test)
     sc = synth.make_scene(np.random.default_rng(1061), kind="stray", view="front")
     dets, (req, found, false, yaw) = _detect(sc)
     assert req >= 7
@@ -298,6 +298,20 @@ def test_flying_pixels_past_the_top_do_not_decide_the_wall_face(synth):
         d = min(dets, key=lambda d: np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]))
         assert np.linalg.norm(d.T[:3, 3] - g.T[:3, 3]) < 0.01
         assert abs(float(d.T[:3, 0] @ g.T[:3, 0])) > 0.999      # width face: x along the depth
+
+
+def test_a_lower_face_tiled_on_the_plane_of_the_row_above_gives_way(synth):
+    # the same scene: the wall's two rows stand 2 cm apart in depth, each its own layer plane.
+    # The lower row's left carton was also tiled on the upper row's plane, as a width face (its
+    # surface 2 cm off that plane, whose other faces lie on it), and that face outscored the
+    # length face tiled on the lower row's own plane: the box was reported turned 90 deg. Now the
+    # face on its own plane is kept: every box found with its yaw, none turned
+    sc = synth.make_scene(np.random.default_rng(1061), kind="stray", view="front")
+    dets, (req, found, false, yaw) = _detect(sc)
+    assert req >= 7
+    assert found == req and false == 0
+    assert len(yaw) == len(dets)
+    assert max(yaw) < 10.0
 
 
 def test_a_row_of_wider_cartons_whose_extent_fits_requested_faces_is_refused(synth):
