@@ -105,13 +105,14 @@ class PreparedModel:
         _dense_target(self)
         _dense_tree(self)
         _model_axes(self)
+        _model_box(self)
+        _near_symmetries(self)
         if self.oriented:
-            _model_box(self)
             _interior(self)
         return self
 
 
-MODEL_CACHE_VERSION = 1
+MODEL_CACHE_VERSION = 2   # 2: the near-symmetries (_near_symmetries) are stored
 
 
 def save_model(model: PreparedModel, path) -> None:
@@ -124,6 +125,8 @@ def save_model(model: PreparedModel, path) -> None:
     arrays = {"points": model.points, "normals": model.normals, "dense": model.dense,
               "dense_normals": model.dense_normals, "centre": model.centre,
               "meta": np.array([model.diameter, model.step, model.view_fraction, float(model.oriented)])}
+    if "near_sym" in model._cache:
+        arrays["near_sym"] = model._cache["near_sym"]
     for signed in (False, True):
         t = model._cache.get(("ppf", signed))
         if t is not None:
@@ -145,6 +148,8 @@ def load_model(path) -> PreparedModel:
         model = PreparedModel(points=z["points"], normals=z["normals"], dense=z["dense"],
                               dense_normals=z["dense_normals"], diameter=diameter, step=step, centre=z["centre"],
                               oriented=bool(oriented), view_fraction=view_fraction)
+        if "near_sym" in z:
+            model._cache["near_sym"] = np.array(z["near_sym"], dtype=np.float64).reshape(-1, 4, 4)
         for signed in (False, True):
             p = f"ppf{int(signed)}_"
             if p + "keys" in z:
@@ -1517,6 +1522,153 @@ def _half_turns(model: PreparedModel, scene: PreparedScene, c: _Candidate) -> li
     return out
 
 
+def _axis_turn(a: np.ndarray, th: float) -> np.ndarray:
+    """Rotation by ``th`` (radians) about the unit axis ``a``."""
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * K @ K
+
+
+_SELF_FIT = 0.85      # share of the model surface a turn must map onto the surface to be a near-symmetry
+_SELF_GAP = 14.0      # degrees: near-symmetric turns kept at least this far apart (and from the identity)
+
+
+def _near_symmetries(model: PreparedModel) -> np.ndarray:
+    """Turns of the model that map its surface (nearly) onto itself, K x 4 x 4 in the model frame:
+    a gear turned by one tooth or flipped, a nut by a sixth turn, a shaft rolled about its axis
+    (its only asymmetric feature, a key or a hole, decides). Turns about each edge direction of
+    the minimal box through its centre, alone and composed with the half turn about the next
+    edge, on a 2-degree grid; a turn counts when ``_SELF_FIT`` of a sample of the dense model
+    lands within half a sampling step of the model surface. Of those, the best fitting ones (least
+    mean distance) at least ``_SELF_GAP`` degrees from the identity and from each other are kept
+    and made exact by the model's ICP onto itself (a continuous symmetry gives grid turns about
+    that far apart; the fine ICP of the instance closes the rest). Cached on the model (and in
+    ``save_model``'s file)."""
+    hit = model._cache.get("near_sym")
+    if hit is not None:
+        return hit
+    axes, mid = _model_box(model)
+    tree = _dense_tree(model)
+    rng = np.random.default_rng(0)
+    Q = model.dense[rng.choice(len(model.dense), min(400, len(model.dense)), replace=False)] - mid
+    cands, fits = [], []
+    ths = np.radians(np.arange(0.0, 360.0, 2.0))
+    for i, a in enumerate(axes):
+        b = axes[(i + 1) % 3]
+        F = 2.0 * np.outer(b, b) - np.eye(3)
+        for flip in (False, True):
+            for th in ths:
+                R = _axis_turn(a, th)
+                if flip:
+                    R = R @ F
+                d, _ = tree.query(Q @ R.T + mid, k=1, distance_upper_bound=0.5 * model.step)
+                if float(np.mean(d < 0.5 * model.step)) >= _SELF_FIT:
+                    cands.append(R)
+                    # ranked by the mean distance (capped): the centre of a peak, not its rim
+                    fits.append(float(np.minimum(d, 0.5 * model.step).mean()))
+    kept = [np.eye(3)]
+    cos_gap = np.cos(np.radians(_SELF_GAP))
+    for k in np.argsort(np.asarray(fits), kind="stable"):
+        R = cands[k]
+        if all((np.trace(U.T @ R) - 1.0) / 2.0 < cos_gap for U in kept):
+            kept.append(R)
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.dense))
+    tgt.normals = o3d.utility.Vector3dVector(model.dense_normals)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.dense))
+    out = np.zeros((len(kept) - 1, 4, 4))
+    for k, R in enumerate(kept[1:]):
+        F = np.eye(4)
+        F[:3, :3], F[:3, 3] = R, mid - R @ mid
+        # the grid turn made exact: the model's point-to-plane ICP onto itself from it
+        res = reg.registration_icp(src, tgt, 0.5 * model.step, F, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(max_iteration=30))
+        G = np.asarray(res.transformation)
+        # kept when it moved the turn by less than the grid's spacing (a turn of a continuous
+        # symmetry, a shaft's roll, slides on towards the feature; the grid turn is kept)
+        near = (np.trace(G[:3, :3].T @ R) - 1.0) / 2.0 > np.cos(np.radians(2.0))
+        out[k] = G if near and np.linalg.norm(G[:3, :3] @ mid + G[:3, 3] - mid) < model.step else F
+    # two grid turns the ICP took to the same turn are one
+    keep: list[int] = []
+    for k in range(len(out)):
+        if all((np.trace(out[j][:3, :3].T @ out[k][:3, :3]) - 1.0) / 2.0 < cos_gap for j in keep) \
+                and (np.trace(out[k][:3, :3]) - 1.0) / 2.0 < cos_gap:
+            keep.append(k)
+    out = out[keep]
+    model._cache["near_sym"] = out
+    return out
+
+
+def _symmetry_cost(model: PreparedModel, scene: PreparedScene, poses: list) -> np.ndarray:
+    """Per pose of ``poses`` (one instance turned by near-symmetries of the model), the sum over
+    the fine-scene points around the instance of their squared point-to-plane distance to the
+    placed model's surface, capped at one sampling step. The poses share the symmetric bulk of
+    the surface, so the points there cost each pose about the same, noise included; the sums
+    differ by what the symmetry-breaking features (a hole, a keyway, a key) explain: the scene
+    seen into a hole where a wrong pose has material, material where it has the hole."""
+    c = poses[0][:3, :3] @ model.centre + poses[0][:3, 3]
+    idx = np.asarray(scene.fine_tree.query_ball_point(c, r=_model_radius(model) + model.step), dtype=np.int64)
+    out = np.zeros(len(poses))
+    if len(idx) == 0:
+        return out
+    Q = scene.fine[idx]
+    cap = model.step
+    tree = _dense_tree(model)
+    for k, T in enumerate(poses):
+        q = (Q - T[:3, 3]) @ T[:3, :3]
+        d, j = tree.query(q, k=1, distance_upper_bound=cap)
+        ok = j < len(model.dense)
+        e = np.full(len(q), cap)
+        e[ok] = np.minimum(np.abs(np.einsum("ij,ij->i", q[ok] - model.dense[j[ok]], model.dense_normals[j[ok]])), cap)
+        out[k] = float((e * e).sum()) / (cap * cap)
+    return out
+
+
+_SYM_MARGIN = 1.5   # symmetry cost (points at the cap) a near-symmetric turn must save to be kept instead
+
+
+def _symmetric_turn(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
+    """The instance at ``T`` turned by the near-symmetry of the model whose pose the scene
+    supports best (``_symmetry_cost`` lower by more than ``_SYM_MARGIN``), refined and verified:
+    (T, check), or None when no turn is that much better."""
+    S = _near_symmetries(model)
+    if len(S) == 0:
+        return None
+    cost = _symmetry_cost(model, scene, [T] + [T @ F for F in S])
+    k = int(np.argmin(cost))
+    if k == 0 or cost[0] - cost[k] <= _SYM_MARGIN:
+        return None
+    T1 = _refine_fine(model, scene, T @ S[k - 1])
+    return T1, _verify(model, scene, T1)
+
+
+def _is_turn(model: PreparedModel, T: np.ndarray, U: np.ndarray) -> bool:
+    """Whether pose ``U`` is pose ``T`` turned by one of the model's near-symmetries (within 5
+    degrees and 5% of the diameter)."""
+    for F in _near_symmetries(model):
+        if _same_pose(model, T @ F, U, 0.05, 5.0):
+            return True
+    return False
+
+
+def _prefer_symmetric(model: PreparedModel, scene: PreparedScene, done: list, w: int, idx: list) -> int:
+    """Among the rivals ``idx`` within ``_TIE`` of the kept pose ``done[w]`` that are its turns by a
+    near-symmetry of the model, the one the symmetry-breaking features support (``_symmetry_cost``
+    lower than the kept pose's by more than ``_SYM_MARGIN``; the lowest) is kept instead."""
+    if len(done) < 2 or len(_near_symmetries(model)) == 0:
+        return w
+    Tw = done[w][1]
+    turns = [i for i in idx if i != w and done[i][0] >= done[w][0] - _TIE
+             and _is_turn(model, Tw, done[i][1])]
+    if not turns:
+        return w
+    cost = _symmetry_cost(model, scene, [Tw] + [done[i][1] for i in turns])
+    k = int(np.argmin(cost))
+    if k == 0 or cost[0] - cost[k] <= _SYM_MARGIN:
+        return w
+    return turns[k - 1]
+
+
 _TIE = 0.05   # scores of one instance's rival poses this close are decided by the scene points they explain
 
 
@@ -1634,8 +1786,8 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
         alts = sorted(alts, key=lambda c: -c.chk.score(claimed))[:3]
         tried.mark_all(alts)
         jobs.append((k, best, claimed, alts, id(best) not in refined))
-    if model.oriented:
-        _model_box(model)
+    _model_box(model)
+    _near_symmetries(model)
     _model_axes(model)
 
     def decide(job):
@@ -1654,7 +1806,14 @@ def _decide_rivals(model: PreparedModel, scene: PreparedScene, sel: _Selection, 
                 T = _refine_fine(model, scene, alt.T)
                 chk = _verify(model, scene, T)
             done.append((chk.score(claimed), T, chk, alt.method))
-        _, T, chk, method = done[_choose_rival(model, scene, done)]
+        w = _choose_rival(model, scene, done)
+        if fresh and len(_near_symmetries(model)):
+            # the near-symmetric turn of the kept pose that its symmetry-breaking features support
+            turned = _symmetric_turn(model, scene, done[w][1])
+            if turned is not None:
+                done.append((turned[1].score(claimed), turned[0], turned[1], done[w][3]))
+                w = _choose_rival(model, scene, done)
+        _, T, chk, method = done[w]
         return k, _Candidate(T, method, chk, T[:3, :3] @ model.centre + T[:3, 3]), done
 
     for k, win, done in _map(decide, jobs, workers):
@@ -1685,7 +1844,8 @@ def _choose_rival(model: PreparedModel, scene: PreparedScene, done: list) -> int
             w = max(out, key=lambda i: done[i][0])
         if not inside[w]:
             idx = out
-    return idx[_break_tie(model, scene, [done[i] for i in idx], idx.index(w))]
+    w = idx[_break_tie(model, scene, [done[i] for i in idx], idx.index(w))]
+    return _prefer_symmetric(model, scene, done, w, idx)
 
 
 def _clutter_hypotheses(model: PreparedModel, scene: PreparedScene, sel: _Selection, pool: list[_Candidate],
