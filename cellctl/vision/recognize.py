@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import minimum_filter
+from scipy.ndimage import maximum_filter, minimum_filter
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cellctl.vision import recognize_ppf as ppf
@@ -517,7 +517,12 @@ def _verification_set(fine_pts: np.ndarray, vp: np.ndarray, step: float):
             zb = _ZBuffer(vp, axis, 0.6 * step / max(rng_med, 1e-6))
             iu, iv, r = zb.coords(fine_pts)
             zb.build(fine_pts, coords=(iu, iv, r))
-            hidden = float(np.mean(r > zb.raw[iu - zb.u0, iv - zb.v0] + 3 * step))
+            # hidden: behind the nearest point of its own bin and of each of the 8 bins around it
+            # (a bin straddling a depth edge, or a steep face within one bin, holds points far
+            # behind its nearest in a true single view; the bins beside it show that far side)
+            near = np.where(np.isfinite(zb.raw), zb.raw, -np.inf)
+            far = maximum_filter(near, size=3, mode="constant", cval=-np.inf)
+            hidden = float(np.mean(r > far[iu - zb.u0, iv - zb.v0] + 3 * step))
             if hidden < 0.1:
                 zbuf = zb
             else:
