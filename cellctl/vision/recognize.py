@@ -112,7 +112,7 @@ class PreparedModel:
         return self
 
 
-MODEL_CACHE_VERSION = 2   # 2: the near-symmetries (_near_symmetries) are stored
+MODEL_CACHE_VERSION = 3   # 2: the near-symmetries (_near_symmetries) are stored; 3: the solid (_interior)
 
 
 def save_model(model: PreparedModel, path) -> None:
@@ -127,6 +127,10 @@ def save_model(model: PreparedModel, path) -> None:
               "meta": np.array([model.diameter, model.step, model.view_fraction, float(model.oriented)])}
     if "near_sym" in model._cache:
         arrays["near_sym"] = model._cache["near_sym"]
+    if "interior" in model._cache:
+        occ, lo, cell, cells = model._cache["interior"]
+        arrays.update({"interior_occ": occ, "interior_lo": lo, "interior_cell": np.array([cell]),
+                       "interior_cells": cells})
     for signed in (False, True):
         t = model._cache.get(("ppf", signed))
         if t is not None:
@@ -150,6 +154,9 @@ def load_model(path) -> PreparedModel:
                               oriented=bool(oriented), view_fraction=view_fraction)
         if "near_sym" in z:
             model._cache["near_sym"] = np.array(z["near_sym"], dtype=np.float64).reshape(-1, 4, 4)
+        if "interior_occ" in z:
+            model._cache["interior"] = (np.array(z["interior_occ"], dtype=bool), np.array(z["interior_lo"]),
+                                        float(z["interior_cell"][0]), np.array(z["interior_cells"]))
         for signed in (False, True):
             p = f"ppf{int(signed)}_"
             if p + "keys" in z:

@@ -88,3 +88,18 @@ def test_hole_decides_the_turn(plate, seed):
             assert k not in right, "one plate reported twice"
             right.add(k)
     assert want <= right, f"plates {sorted(want - right)} found turned or missed (visible {sc.visible.round(2)})"
+
+
+def test_model_file_keeps_turns_and_solid(plate, tmp_path):
+    """The near-symmetric turns and the solid are stored in the prepared model's file (the CLI's
+    cache), so a call with a cached model does not build them again: the same arrays come back."""
+    _, model = plate
+    model.warm()
+    f = tmp_path / "plate.npz"
+    rec.save_model(model, f)
+    back = rec.load_model(f)
+    assert np.array_equal(back._cache["near_sym"], rec._near_symmetries(model))
+    occ, lo, cell, cells = rec._interior(model)
+    occ2, lo2, cell2, cells2 = back._cache["interior"]
+    assert occ2.dtype == bool and np.array_equal(occ2, occ) and np.array_equal(lo2, lo)
+    assert cell2 == cell and np.array_equal(cells2, cells)
