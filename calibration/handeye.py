@@ -18,7 +18,8 @@ from cellctl.geometry import T_to_json, inv_T, rotation_angle
 from .dataset import Dataset, DatasetError, read_images
 from .intrinsics import MIN_VIEWS_K3, calibrate_intrinsics
 from .refine import RefineResult, refine_handeye
-from .targets import BoardObservation, Detector, QualityLimits, drop_outlier_corners, observe, resolve_dictionary
+from .targets import (BoardObservation, Detector, QualityLimits, drop_outlier_corners, observe, reselect_corners,
+                      resolve_dictionary)
 
 log = logging.getLogger(__name__)
 
@@ -251,9 +252,10 @@ def calibrate_handeye(dataset: Dataset, mode: str, *, limits: QualityLimits | No
             raise CalibrationFailed(f"intrinsics: {e}") from None
         if refine_intrinsics is None:
             refine_intrinsics = True
+    dets, windows = reselect_corners(dets, images, intr)
     dets, dropped = drop_outlier_corners(dets, intr)
     if calibrated:
-        if any(dropped):               # calibrate again without the corners no board pose explains
+        if any(dropped) or any(windows):   # calibrate again on the corners kept (and re-refined)
             try:
                 intr, rms = calibrate_intrinsics(dets, (w, h))
             except ValueError as e:

@@ -308,6 +308,45 @@ def board_pose(det: Detection, intr: Intrinsics) -> tuple[np.ndarray, float]:
     return T, rms
 
 
+# half-windows (px) of the second sub-pixel refinement tried on every view (0 = as detected)
+REFINE_HALF_WINDOWS = (3, 5)
+# a re-refined set replaces the corners only when a rigid board explains it this much better (rms
+# ratio): a biased detection shows as a large drop, noise-level differences are left alone
+RESELECT_GAIN = 0.7
+
+
+def reselect_corners(detections: list[Detection | None], images, intr: Intrinsics, *,
+                     half_windows=REFINE_HALF_WINDOWS) -> tuple[list[Detection | None], list[int]]:
+    """Per view, the corners as the detector gave them or refined again by ``cv2.cornerSubPix``
+    with each half-window in ``half_windows``, whichever set a rigid board explains best (lowest
+    PnP reprojection rms with ``intr``). The detector's own refinement window depends on the
+    board's layout in the image and can lock onto marker edges (0.15 px rms off on some blurred
+    views, 0.04 px after a 5 px re-refinement), while on others a wider window is what picks up
+    the marker edges; the board model tells which. Returns (detections, the half-window chosen
+    per view, 0 = as detected)."""
+    out = list(detections)
+    chosen = [0] * len(out)
+    for i, (d, im) in enumerate(zip(detections, images)):
+        if d is None or d.count < 6:
+            continue
+        try:
+            best_rms = board_pose(d, intr)[1]
+        except (ValueError, cv2.error):
+            continue
+        gray = to_gray(im)
+        for w in half_windows:
+            c = cv2.cornerSubPix(gray, d.image_points.astype(np.float32).reshape(-1, 1, 2).copy(), (w, w), (-1, -1),
+                                 (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)).reshape(-1, 2)
+            alt = Detection(d.ids, c.astype(np.float64), d.object_points, d.markers)
+            try:
+                rms = board_pose(alt, intr)[1]
+            except (ValueError, cv2.error):
+                continue
+            if rms < RESELECT_GAIN * best_rms:
+                best_rms, out[i], chosen[i] = rms, alt, w
+    return out, chosen
+
+
 def drop_outlier_corners(detections: list[Detection | None], intr: Intrinsics, *, k: float = 5.0,
                          floor_px: float = 0.1, min_keep: int = 6) -> tuple[list[Detection | None], list[int]]:
     """Drop corners that their own view's board pose does not explain.
@@ -390,7 +429,11 @@ def observe(image: np.ndarray, det: Detection | None, intr: Intrinsics, spec: Bo
         reasons.append(f"too few corners ({det.count} < {max(limits.min_corners, 4)})")
         if det.count < 4:
             return BoardObservation(det, np.eye(4), float("nan"), float("nan"), None, reasons)
-    T, rms = board_pose(det, intr)
+    try:
+        T, rms = board_pose(det, intr)
+    except (ValueError, cv2.error) as e:           # the sample is bad, not the dataset
+        reasons.append(f"no board pose from its corners ({e})")
+        return BoardObservation(det, np.eye(4), float("nan"), float("nan"), None, reasons)
     # angle between the board normal and the line of sight to the board centre
     c = T[:3, :3] @ spec.center() + T[:3, 3]
     cosang = abs(float(T[:3, 2] @ c) / max(np.linalg.norm(c), 1e-9))
