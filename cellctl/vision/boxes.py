@@ -2142,6 +2142,107 @@ def _refuse_other_pitch(R, placements, widths):
     return [p for j, p in enumerate(placements) if j not in drop]
 
 
+def _groove_seams(R, length=0.1, width=0.008, nsig=4.0):
+    """Seams from the depth alone, overhead views: touching cartons (no gap, or one too narrow
+    to see into) meet in a shallow groove of their rounded or chamfered top edges, a few mm deep,
+    which single pixels do not resolve from the noise but a line of them does. The on-plane
+    depth residual of the raster (``R.dz``, behind the plane positive) is averaged along each
+    raster axis over ``length`` (m); a cell whose average lies, across the line, above the mean
+    of the averages ``width`` (m) either side by more than ``nsig`` robust deviations (MAD of that
+    measure over the layer) and is a local maximum there is a groove cell. Returns the groove
+    cells (a raster mask) or None."""
+    dz = R.dz
+    m = np.isfinite(dz)
+    if m.sum() < 200:
+        return None
+    wgt = m.astype(np.float32)
+    val = np.where(m, dz, 0).astype(np.float32)
+    n_len = max(5, int(round(length / R.g)) | 1)
+    k = max(2, int(math.ceil(width / R.g)) + 1)
+    grooves = np.zeros(dz.shape, bool)
+    for axis in (0, 1):
+        ks = (n_len, 1) if axis == 0 else (1, n_len)
+        sv = cv2.boxFilter(val, -1, ks, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        sw = cv2.boxFilter(wgt, -1, ks, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a = np.where(sw > 0.8 * n_len, sv / sw, np.nan)
+        ap = np.pad(a, [(k, k), (0, 0)] if axis == 0 else [(0, 0), (k, k)], constant_values=np.nan)
+
+        def sh(d):
+            return ap[k + d:k + d + a.shape[0], :] if axis == 0 else ap[:, k + d:k + d + a.shape[1]]
+        ridge = a - 0.5 * (sh(k) + sh(-k))
+        fin = np.isfinite(ridge)
+        if fin.sum() < 100:
+            continue
+        r = ridge[fin]
+        mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        with np.errstate(invalid="ignore"):
+            grooves |= fin & (np.nan_to_num(ridge) > nsig * mad) & (a >= sh(1)) & (a >= sh(-1))
+    return grooves if grooves.any() else None
+
+
+def _groove_crossed(grooves, p, frac=0.5):
+    """Whether groove cells run straight across placement ``p``'s interior: a raster column
+    (row) at least 15 % of the face's width (height) and 3 cells inside its sides, with groove
+    cells (one cell either side) over ``frac`` of its height (width): a seam through the face."""
+    x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
+    blk = grooves[max(0, y):y + wy, max(0, x):x + wx].astype(np.uint8)
+    if blk.size == 0:
+        return False
+    mx, my = max(3, int(0.15 * wx)), max(3, int(0.15 * wy))
+    col = cv2.dilate(blk, np.ones((1, 3), np.uint8)).sum(axis=0)[mx:wx - mx]
+    row = cv2.dilate(blk, np.ones((3, 1), np.uint8)).sum(axis=1)[my:wy - my]
+    return bool((col >= frac * wy).any() or (row >= frac * wx).any())
+
+
+def _retile_on_grooves(R, options, o, face_areas, placements):
+    """Overhead views: the layer tiled again with the depth grooves between touching cartons as
+    seams (``_groove_seams``, added to the colour seams), when the tiling without them is
+    contradicted or incomplete: its seamless region was refused for plane area left unexplained,
+    a groove line runs straight across one of its faces (faces laid half a carton off), or it
+    leaves plane area of more than a face uncovered (nothing anchored the faces where the true
+    seams are, e.g. a layer running out of the image). As in the first tiling, when the new one
+    mixes both orientations and leaves area unexplained, each orientation alone is tried. The
+    new tiling is taken when it leaves no area unexplained and places more faces (as many: with
+    fewer crossed by a groove); else the first one stands. Returns the placements."""
+    refused = getattr(R, "unexplained", None) is not None
+    on = R.status == R.ON
+    covered = np.zeros(on.shape, bool)
+    for p in placements:
+        covered[max(0, p["y"]):p["y"] + p["wy"], max(0, p["x"]):p["x"] + p["wx"]] = True
+    a_min = min(op[0] * op[1] for op in options)
+    open_area = int((on & ~covered).sum()) > a_min
+    if not (refused or open_area or placements):
+        return placements
+    grooves = _groove_seams(R)
+    if grooves is None:
+        return placements
+    n_cross = sum(_groove_crossed(grooves, p) for p in placements)
+    if not (refused or open_area or n_cross):
+        return placements
+    first = (R.seam, getattr(R, "unexplained", None), getattr(R, "all_placements", None))
+    R.seam = grooves if R.seam is None else (R.seam | grooves)
+    R.unexplained = None
+    alt = _tile(R, options, dict(o, _front=False), face_areas)
+    kinds = sorted({op[2] for op in options})
+    if getattr(R, "unexplained", None) is not None and len(kinds) == 2:
+        best = None
+        for tg in kinds:
+            R.unexplained = None
+            one = _tile(R, [op for op in options if op[2] == tg], dict(o, _front=False, _one_kind=True), face_areas)
+            if getattr(R, "unexplained", None) is None and one and (best is None or len(one) > len(best)):
+                best = one
+        if best is not None:
+            alt = best
+            R.unexplained = None
+    if getattr(R, "unexplained", None) is None and alt:
+        c_alt = sum(_groove_crossed(grooves, p) for p in alt)
+        if len(alt) > len(placements) or (len(alt) == len(placements) and c_alt < n_cross):
+            return alt
+    R.seam, R.unexplained, R.all_placements = first
+    return placements
+
+
 def _row_extent(R, centres, face_h):
     """Seen extent (m) of a wall row along the raster's x: the run of columns mostly on the
     plane over the middle 70 % of the row's height, seams of up to 1.5 cm bridged, that holds
@@ -2284,6 +2385,8 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         R.unexplained, R.all_placements = first
         if best is not None:
             placements = best
+    if kind == "top" and not o.get("_no_grooves"):
+        placements = _retile_on_grooves(R, options, o, face_areas, placements)
     if decided and not placements:
         # the wall's orientation, judged from the whole top seen behind it, leaves no face to
         # place (a partial layer: tops of several depths behind faces set back from each other):
