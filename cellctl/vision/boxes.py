@@ -2200,11 +2200,12 @@ def _retile_on_grooves(R, options, o, face_areas, placements):
     seams (``_groove_seams``, added to the colour seams), when the tiling without them is
     contradicted or incomplete: its seamless region was refused for plane area left unexplained,
     a groove line runs straight across one of its faces (faces laid half a carton off), or it
-    leaves plane area of more than a face uncovered (nothing anchored the faces where the true
-    seams are, e.g. a layer running out of the image). As in the first tiling, when the new one
-    mixes both orientations and leaves area unexplained, each orientation alone is tried. The
-    new tiling is taken when it leaves no area unexplained and places more faces (as many: with
-    fewer crossed by a groove); else the first one stands. Returns the placements."""
+    leaves plane area of more than a face uncovered with grooves in it (nothing anchored the
+    faces where the true seams are, e.g. a layer running out of the image). As in the first
+    tiling, when the new one mixes both orientations and leaves area unexplained, each
+    orientation alone is tried. The new tiling is taken when it leaves no area unexplained and
+    places more faces (as many: with fewer crossed by a groove); else the first one stands.
+    Returns the placements."""
     refused = getattr(R, "unexplained", None) is not None
     on = R.status == R.ON
     covered = np.zeros(on.shape, bool)
@@ -2217,6 +2218,14 @@ def _retile_on_grooves(R, options, o, face_areas, placements):
     grooves = _groove_seams(R)
     if grooves is None:
         return placements
+    # grooves away from the gaps seen into (free cells: the seams there are known already) are
+    # the new evidence; uncovered plane area, or a refused region, is tiled again only with at
+    # least a face side's length of them (in that area): else nothing new anchors faces there
+    # (most uncovered area is a lower layer's strip beside the boxes above)
+    side_min = min(min(op[0], op[1]) for op in options)
+    fresh = grooves & ~(cv2.dilate((R.status == R.FREE).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+    open_area = open_area and int((fresh & on & ~covered).sum()) >= side_min
+    refused = refused and int(fresh.sum()) >= side_min
     n_cross = sum(_groove_crossed(grooves, p) for p in placements)
     if not (refused or open_area or n_cross):
         return placements
