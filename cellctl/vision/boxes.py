@@ -1875,9 +1875,54 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
         sh = np.abs((Qh - face_c) @ lat)
         if np.count_nonzero((bhh > (-0.01 if coarse else D - 0.03)) & (bhh < D + 0.1) & (sh < 0.6 * half_w)) >= 20:
             return None
+    # a run ending in the dropouts of a grazing view goes on in the raw depth
+    D = _top_runs_on_raw(view, face_c, n_out, lat, half_w, up, h_top, tol, D, spacing)
     k = max(1, round(D / depth))
     err = abs(D - k * depth - (k - 1) * 0.004)
     return err, (1.5 * spacing if coarse else max(0.03, spacing))
+
+
+def _top_runs_on_raw(view, face_c, n_out, lat, half_w, up, h_top, tol, D, spacing):
+    """The depth (m) behind a front face of the top seen behind it, given ``D``, where its
+    median-filtered run (``_front_depth_error``) ends: seen at a grazing angle a ToF camera loses
+    most returns of a far top (more than half the pixels, scattered), the 3 x 3 median turns
+    such a stretch into no depth, and the run ends short of the top's true edge. When raw points
+    level with the top (within half the height tolerance ``tol``; flying pixels past a true
+    edge sink below it) lie beyond the run's end in the face's inner 60 % (over a stretch of 2
+    samples ``spacing``, at least 6 cm, from a quarter sample past the end), at least a fifth as
+    dense as over the run's last stretch of that length (and 4 points), over pixels more than
+    30 % dropouts (raw depth 0), the run is continued over those raw points up to the first gap
+    wider than that stretch, and its end (plus half a sample) is returned; else ``D``. No
+    return behind the stack gives no raw point."""
+    key = tuple(np.round(up, 12))
+    cache = getattr(view, "_heights_raw", None)
+    if cache is None or cache[0] != key:
+        z = view.z.ravel()
+        ok = z > 0
+        zk = np.compress(ok, z)
+        P = np.stack([np.compress(ok, view.rx.ravel()) * zk, np.compress(ok, view.ry.ravel()) * zk, zk], axis=1)
+        cache = view._heights_raw = (key, P, P @ up, np.flatnonzero(ok))
+    P, ph, idx = cache[1], cache[2], cache[3]
+    level = np.abs(ph - h_top) < 0.5 * tol
+    if level.sum() < 30:
+        return D
+    Q = np.compress(level, P, axis=0)
+    behind = (face_c - Q) @ n_out
+    inner = np.abs((Q - face_c) @ lat) < 0.6 * half_w
+    ext = max(2.0 * spacing, 0.06)
+    a0 = D + 0.25 * spacing
+    past = inner & (behind > a0) & (behind < a0 + ext)
+    n_past = int(past.sum())
+    if n_past < 4 or n_past < 0.2 * int((inner & (behind > D - ext) & (behind < D)).sum()):
+        return D
+    # the image pixels over that stretch: mostly dropouts (a top seen whole keeps its run)
+    v, u = np.divmod(np.compress(level, idx)[past], view.w)
+    if np.mean(view.z[int(v.min()):int(v.max()) + 1, int(u.min()):int(u.max()) + 1] <= 0) <= 0.3:
+        return D
+    b = np.sort(behind[inner & (behind > D - ext) & (behind < D + 2.5)])
+    gaps = np.flatnonzero(np.diff(b) > ext)
+    end = float(b[gaps[0]]) if len(gaps) else float(b[-1])
+    return max(D, end + 0.5 * spacing)
 
 
 def _rim_width(view, face_c, n_out, lat, half_w, up, face_h, resume=0):
