@@ -1936,9 +1936,54 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
         sh = np.abs((Qh - face_c) @ lat)
         if np.count_nonzero((bhh > (-0.01 if coarse else D - 0.03)) & (bhh < D + 0.1) & (sh < 0.6 * half_w)) >= 20:
             return None
+    # a run ending in the dropouts of a grazing view goes on in the raw depth
+    D = _top_runs_on_raw(view, face_c, n_out, lat, half_w, up, h_top, tol, D, spacing)
     k = max(1, round(D / depth))
     err = abs(D - k * depth - (k - 1) * 0.004)
     return err, (1.5 * spacing if coarse else max(0.03, spacing))
+
+
+def _top_runs_on_raw(view, face_c, n_out, lat, half_w, up, h_top, tol, D, spacing):
+    """The depth (m) behind a front face of the top seen behind it, given ``D``, where its
+    median-filtered run (``_front_depth_error``) ends: seen at a grazing angle a ToF camera loses
+    most returns of a far top (more than half the pixels, scattered), the 3 x 3 median turns
+    such a stretch into no depth, and the run ends short of the top's true edge. When raw points
+    level with the top (within half the height tolerance ``tol``; flying pixels past a true
+    edge sink below it) lie beyond the run's end in the face's inner 60 % (over a stretch of 2
+    samples ``spacing``, at least 6 cm, from a quarter sample past the end), at least a fifth as
+    dense as over the run's last stretch of that length (and 4 points), over pixels more than
+    30 % dropouts (raw depth 0), the run is continued over those raw points up to the first gap
+    wider than that stretch, and its end (plus half a sample) is returned; else ``D``. No
+    return behind the stack gives no raw point."""
+    key = tuple(np.round(up, 12))
+    cache = getattr(view, "_heights_raw", None)
+    if cache is None or cache[0] != key:
+        z = view.z.ravel()
+        ok = z > 0
+        zk = np.compress(ok, z)
+        P = np.stack([np.compress(ok, view.rx.ravel()) * zk, np.compress(ok, view.ry.ravel()) * zk, zk], axis=1)
+        cache = view._heights_raw = (key, P, P @ up, np.flatnonzero(ok))
+    P, ph, idx = cache[1], cache[2], cache[3]
+    level = np.abs(ph - h_top) < 0.5 * tol
+    if level.sum() < 30:
+        return D
+    Q = np.compress(level, P, axis=0)
+    behind = (face_c - Q) @ n_out
+    inner = np.abs((Q - face_c) @ lat) < 0.6 * half_w
+    ext = max(2.0 * spacing, 0.06)
+    a0 = D + 0.25 * spacing
+    past = inner & (behind > a0) & (behind < a0 + ext)
+    n_past = int(past.sum())
+    if n_past < 4 or n_past < 0.2 * int((inner & (behind > D - ext) & (behind < D)).sum()):
+        return D
+    # the image pixels over that stretch: mostly dropouts (a top seen whole keeps its run)
+    v, u = np.divmod(np.compress(level, idx)[past], view.w)
+    if np.mean(view.z[int(v.min()):int(v.max()) + 1, int(u.min()):int(u.max()) + 1] <= 0) <= 0.3:
+        return D
+    b = np.sort(behind[inner & (behind > D - ext) & (behind < D + 2.5)])
+    gaps = np.flatnonzero(np.diff(b) > ext)
+    end = float(b[gaps[0]]) if len(gaps) else float(b[-1])
+    return max(D, end + 0.5 * spacing)
 
 
 def _rim_width(view, face_c, n_out, lat, half_w, up, face_h, resume=0):
@@ -2203,6 +2248,116 @@ def _refuse_other_pitch(R, placements, widths):
     return [p for j, p in enumerate(placements) if j not in drop]
 
 
+def _groove_seams(R, length=0.1, width=0.008, nsig=4.0):
+    """Seams from the depth alone, overhead views: touching cartons (no gap, or one too narrow
+    to see into) meet in a shallow groove of their rounded or chamfered top edges, a few mm deep,
+    which single pixels do not resolve from the noise but a line of them does. The on-plane
+    depth residual of the raster (``R.dz``, behind the plane positive) is averaged along each
+    raster axis over ``length`` (m); a cell whose average lies, across the line, above the mean
+    of the averages ``width`` (m) either side by more than ``nsig`` robust deviations (MAD of that
+    measure over the layer) and is a local maximum there is a groove cell. Returns the groove
+    cells (a raster mask) or None."""
+    dz = R.dz
+    m = np.isfinite(dz)
+    if m.sum() < 200:
+        return None
+    wgt = m.astype(np.float32)
+    val = np.where(m, dz, 0).astype(np.float32)
+    n_len = max(5, int(round(length / R.g)) | 1)
+    k = max(2, int(math.ceil(width / R.g)) + 1)
+    grooves = np.zeros(dz.shape, bool)
+    for axis in (0, 1):
+        ks = (n_len, 1) if axis == 0 else (1, n_len)
+        sv = cv2.boxFilter(val, -1, ks, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        sw = cv2.boxFilter(wgt, -1, ks, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a = np.where(sw > 0.8 * n_len, sv / sw, np.nan)
+        ap = np.pad(a, [(k, k), (0, 0)] if axis == 0 else [(0, 0), (k, k)], constant_values=np.nan)
+
+        def sh(d):
+            return ap[k + d:k + d + a.shape[0], :] if axis == 0 else ap[:, k + d:k + d + a.shape[1]]
+        ridge = a - 0.5 * (sh(k) + sh(-k))
+        fin = np.isfinite(ridge)
+        if fin.sum() < 100:
+            continue
+        r = ridge[fin]
+        mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        with np.errstate(invalid="ignore"):
+            grooves |= fin & (np.nan_to_num(ridge) > nsig * mad) & (a >= sh(1)) & (a >= sh(-1))
+    return grooves if grooves.any() else None
+
+
+def _groove_crossed(grooves, p, frac=0.5):
+    """Whether groove cells run straight across placement ``p``'s interior: a raster column
+    (row) at least 15 % of the face's width (height) and 3 cells inside its sides, with groove
+    cells (one cell either side) over ``frac`` of its height (width): a seam through the face."""
+    x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
+    blk = grooves[max(0, y):y + wy, max(0, x):x + wx].astype(np.uint8)
+    if blk.size == 0:
+        return False
+    mx, my = max(3, int(0.15 * wx)), max(3, int(0.15 * wy))
+    col = cv2.dilate(blk, np.ones((1, 3), np.uint8)).sum(axis=0)[mx:wx - mx]
+    row = cv2.dilate(blk, np.ones((3, 1), np.uint8)).sum(axis=1)[my:wy - my]
+    return bool((col >= frac * wy).any() or (row >= frac * wx).any())
+
+
+def _retile_on_grooves(R, options, o, face_areas, placements):
+    """Overhead views: the layer tiled again with the depth grooves between touching cartons as
+    seams (``_groove_seams``, added to the colour seams), when the tiling without them is
+    contradicted or incomplete: its seamless region was refused for plane area left unexplained,
+    a groove line runs straight across one of its faces (faces laid half a carton off), or it
+    leaves plane area of more than a face uncovered with grooves in it (nothing anchored the
+    faces where the true seams are, e.g. a layer running out of the image). As in the first
+    tiling, when the new one mixes both orientations and leaves area unexplained, each
+    orientation alone is tried. The new tiling is taken when it leaves no area unexplained and
+    places more faces (as many: with fewer crossed by a groove); else the first one stands.
+    Returns the placements."""
+    refused = getattr(R, "unexplained", None) is not None
+    on = R.status == R.ON
+    covered = np.zeros(on.shape, bool)
+    for p in placements:
+        covered[max(0, p["y"]):p["y"] + p["wy"], max(0, p["x"]):p["x"] + p["wx"]] = True
+    a_min = min(op[0] * op[1] for op in options)
+    open_area = int((on & ~covered).sum()) > a_min
+    if not (refused or open_area or placements):
+        return placements
+    grooves = _groove_seams(R)
+    if grooves is None:
+        return placements
+    # grooves away from the gaps seen into (free cells: the seams there are known already) are
+    # the new evidence; uncovered plane area, or a refused region, is tiled again only with at
+    # least a face side's length of them (in that area): else nothing new anchors faces there
+    # (most uncovered area is a lower layer's strip beside the boxes above)
+    side_min = min(min(op[0], op[1]) for op in options)
+    fresh = grooves & ~(cv2.dilate((R.status == R.FREE).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+    open_area = open_area and int((fresh & on & ~covered).sum()) >= side_min
+    refused = refused and int(fresh.sum()) >= side_min
+    n_cross = sum(_groove_crossed(grooves, p) for p in placements)
+    if not (refused or open_area or n_cross):
+        return placements
+    first = (R.seam, getattr(R, "unexplained", None), getattr(R, "all_placements", None))
+    R.seam = grooves if R.seam is None else (R.seam | grooves)
+    R.unexplained = None
+    alt = _tile(R, options, dict(o, _front=False), face_areas)
+    kinds = sorted({op[2] for op in options})
+    if getattr(R, "unexplained", None) is not None and len(kinds) == 2:
+        best = None
+        for tg in kinds:
+            R.unexplained = None
+            one = _tile(R, [op for op in options if op[2] == tg], dict(o, _front=False, _one_kind=True), face_areas)
+            if getattr(R, "unexplained", None) is None and one and (best is None or len(one) > len(best)):
+                best = one
+        if best is not None:
+            alt = best
+            R.unexplained = None
+    if getattr(R, "unexplained", None) is None and alt:
+        c_alt = sum(_groove_crossed(grooves, p) for p in alt)
+        if len(alt) > len(placements) or (len(alt) == len(placements) and c_alt < n_cross):
+            return alt
+    R.seam, R.unexplained, R.all_placements = first
+    return placements
+
+
 def _row_extent(R, centres, face_h):
     """Seen extent (m) of a wall row along the raster's x: the run of columns mostly on the
     plane over the middle 70 % of the row's height, seams of up to 1.5 cm bridged, that holds
@@ -2345,6 +2500,8 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         R.unexplained, R.all_placements = first
         if best is not None:
             placements = best
+    if kind == "top" and not o.get("_no_grooves"):
+        placements = _retile_on_grooves(R, options, o, face_areas, placements)
     if decided and not placements:
         # the wall's orientation, judged from the whole top seen behind it, leaves no face to
         # place (a partial layer: tops of several depths behind faces set back from each other):
