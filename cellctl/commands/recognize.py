@@ -41,9 +41,11 @@ def _fail(args, msg: str, code: int = 2) -> int:
     return fail("recognize", msg, code, as_json=args.json)
 
 
-def _n_tables(model) -> int:
-    """PPF tables built for ``model`` (the part of it worth caching)."""
-    return sum(1 for k in model._cache if isinstance(k, tuple) and k[0] == "ppf")
+def _n_tables(model) -> tuple:
+    """What of ``model``'s prepared parts ``save_model`` stores (the PPF tables built, the near
+    symmetries, the solid): the cache entry is written again when a call added one."""
+    return (sum(1 for k in model._cache if isinstance(k, tuple) and k[0] == "ppf"),
+            "near_sym" in model._cache, "interior" in model._cache)
 
 
 def _cache_path(args, params):
@@ -114,7 +116,7 @@ def run(args) -> int:
             log.info("prepared model from the cache %s", cache)
         except (OSError, ValueError, KeyError) as e:
             log.warning("model cache entry %s unreadable (%s); preparing the model again", cache, e)
-    tables = _n_tables(model) if model is not None else -1
+    tables = _n_tables(model) if model is not None else None
     try:
         with vio.quiet_stdout():
             if model is None and mesh is not None:
