@@ -1836,18 +1836,26 @@ def _front_orientation(view, pts, n, c, up, e1, s, depth_off):
     return decision.pop() if len(decision) == 1 else None
 
 
-def _view_heights(view, up):
-    """Valid points of the median-filtered depth (camera frame; no flying pixels) and their
-    heights along ``up`` (cached per view)."""
+def _heights_of(view, up, raw: bool = False):
+    """Valid points of the median-filtered depth (camera frame; no flying pixels), or of the raw
+    depth with ``raw``, their heights along ``up`` and their pixel indices (cached per view)."""
+    attr = "_heights_raw" if raw else "_heights_m"
     key = tuple(np.round(up, 12))
-    cache = getattr(view, "_heights_m", None)
+    cache = getattr(view, attr, None)
     if cache is None or cache[0] != key:
-        zm = view.zm.ravel()
-        ok = zm > 0
-        zk = np.compress(ok, zm)
+        z = (view.z if raw else view.zm).ravel()
+        ok = z > 0
+        zk = np.compress(ok, z)
         P = np.stack([np.compress(ok, view.rx.ravel()) * zk, np.compress(ok, view.ry.ravel()) * zk, zk], axis=1)
-        cache = view._heights_m = (key, P, P @ up)
-    return cache[1], cache[2]
+        cache = (key, P, P @ up, np.flatnonzero(ok))
+        setattr(view, attr, cache)
+    return cache[1], cache[2], cache[3]
+
+
+def _view_heights(view, up):
+    """Valid points of the median-filtered depth and their heights along ``up``."""
+    P, h, _ = _heights_of(view, up)
+    return P, h
 
 
 def _flying_tail(bh, hk, i_end):
@@ -1955,15 +1963,7 @@ def _top_runs_on_raw(view, face_c, n_out, lat, half_w, up, h_top, tol, D, spacin
     30 % dropouts (raw depth 0), the run is continued over those raw points up to the first gap
     wider than that stretch, and its end (plus half a sample) is returned; else ``D``. No
     return behind the stack gives no raw point."""
-    key = tuple(np.round(up, 12))
-    cache = getattr(view, "_heights_raw", None)
-    if cache is None or cache[0] != key:
-        z = view.z.ravel()
-        ok = z > 0
-        zk = np.compress(ok, z)
-        P = np.stack([np.compress(ok, view.rx.ravel()) * zk, np.compress(ok, view.ry.ravel()) * zk, zk], axis=1)
-        cache = view._heights_raw = (key, P, P @ up, np.flatnonzero(ok))
-    P, ph, idx = cache[1], cache[2], cache[3]
+    P, ph, idx = _heights_of(view, up, raw=True)
     level = np.abs(ph - h_top) < 0.5 * tol
     if level.sum() < 30:
         return D
