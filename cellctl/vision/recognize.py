@@ -1618,6 +1618,14 @@ def _symmetry_cost(model: PreparedModel, scene: PreparedScene, poses: list) -> n
     the surface, so the points there cost each pose about the same, noise included; the sums
     differ by what the symmetry-breaking features (a hole, a keyway, a key) explain: the scene
     seen into a hole where a wrong pose has material, material where it has the hole."""
+    # a pose's cost depends only on the points around ``poses[0]`` and on the pose: the costs
+    # are kept per (first pose, pose) for the ``recognize`` call (``_pose_memo``), since the
+    # rival decisions score the kept pose and its turns again
+    memo = _pose_memo(model, scene, "symmetry_cost")
+    head = poses[0].tobytes()
+    keys = [head + T.tobytes() for T in poses]
+    if memo is not None and all(k in memo for k in keys):
+        return np.array([memo[k] for k in keys])
     c = poses[0][:3, :3] @ model.centre + poses[0][:3, 3]
     idx = np.asarray(scene.fine_tree.query_ball_point(c, r=_model_radius(model) + model.step), dtype=np.int64)
     out = np.zeros(len(poses))
@@ -1627,12 +1635,17 @@ def _symmetry_cost(model: PreparedModel, scene: PreparedScene, poses: list) -> n
     cap = model.step
     tree = _dense_tree(model)
     for k, T in enumerate(poses):
+        if memo is not None and keys[k] in memo:
+            out[k] = memo[keys[k]]
+            continue
         q = (Q - T[:3, 3]) @ T[:3, :3]
         d, j = tree.query(q, k=1, distance_upper_bound=cap)
         ok = j < len(model.dense)
         e = np.full(len(q), cap)
         e[ok] = np.minimum(np.abs(np.einsum("ij,ij->i", q[ok] - model.dense[j[ok]], model.dense_normals[j[ok]])), cap)
         out[k] = float((e * e).sum()) / (cap * cap)
+        if memo is not None:
+            memo[keys[k]] = out[k]
     return out
 
 
