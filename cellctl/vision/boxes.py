@@ -2301,6 +2301,138 @@ def _groove_crossed(grooves, p, frac=0.5):
     return bool((col >= frac * wy).any() or (row >= frac * wx).any())
 
 
+def _line_cells(free, on, length, frac):
+    """Cells of dotted seam lines along a raster axis: free cells with plane cells on both sides
+    across the line (within 2 cells: a gap between two cartons, not the layer's outer edge),
+    averaged along that axis over ``length`` cells, at least ``frac`` and a local maximum across
+    it (a gap of a few mm seen into by every few pixels only)."""
+    out = np.zeros(free.shape, bool)
+    on8 = on.astype(np.uint8)
+    for axis in (0, 1):
+        # plane within 2 cells on each side across the line
+        k1 = np.zeros((5, 1) if axis == 0 else (1, 5), np.uint8)
+        k2 = k1.copy()
+        if axis == 0:
+            k1[:2, 0] = 1
+            k2[3:, 0] = 1
+        else:
+            k1[0, :2] = 1
+            k2[0, 3:] = 1
+        side1 = cv2.dilate(on8, k1, anchor=(0, 2) if axis == 0 else (2, 0)) > 0
+        side2 = cv2.dilate(on8, k2, anchor=(0, 2) if axis == 0 else (2, 0)) > 0
+        thin = (free & side1 & side2).astype(np.float32)
+        ks = (length, 1) if axis == 0 else (1, length)
+        a = cv2.boxFilter(thin, -1, ks, borderType=cv2.BORDER_CONSTANT)
+        ap = np.pad(a, [(1, 1), (0, 0)] if axis == 0 else [(0, 0), (1, 1)])
+        lo = ap[:-2, :] if axis == 0 else ap[:, :-2]
+        hi = ap[2:, :] if axis == 0 else ap[:, 2:]
+        out |= (a >= frac) & (a >= lo) & (a >= hi)
+    return out
+
+
+def _refuse_by_carton_region(R, options, placements):
+    """Overhead views: a layer whose tiling was refused for plane area left unexplained (a
+    carton of another size in it) loses every face of its seamless region (``_tile``). Where
+    the region is cut into cartons by seams seen only every few pixels (a gap of a few mm:
+    dotted lines of free cells, which do not disconnect the region) or by depth grooves, only
+    the faces of the cut-out parts holding unexplained area are refused: a seam line (free
+    cells over at least 20 % of a 10 cm run along a raster axis, or a groove) is a carton
+    boundary, so a bigger carton tiled by a requested face keeps its strip and is refused, and
+    its neighbours across the seam stand. A face is kept only when it lies in one such part and
+    the part is not more than 15 % larger than the face (the part is its carton). When that keeps
+    no more faces, and the unexplained area is one compact patch no bigger than a face
+    (``_compact_foreign``: one foreign carton or a stray object), the faces clear of the patch
+    whose place outer edges or seams fix along both axes are kept (``_anchored_away_from``).
+    Either way the faces are kept only with a compact patch: a layer of cartons all of another
+    size leaves strips beside many faces and stays refused whole. Returns the placements (the
+    refused tiling's faces kept so) or the given ones."""
+    bad = getattr(R, "unexplained", None)
+    allp = getattr(R, "all_placements", None)
+    if bad is None or not allp or len(placements) >= len(allp):
+        return placements
+    ids = {id(q) for q in allp}
+    if not all(id(p) in ids for p in placements):
+        return placements                     # the placements are another tiling's
+    n_len = max(5, int(round(0.1 / R.g)) | 1)
+    free = R.status == R.FREE
+    barrier = free | _line_cells(free, R.status == R.ON, n_len, 0.2)
+    grooves = _groove_seams(R)
+    if grooves is not None:
+        barrier |= grooves
+    barrier = cv2.dilate(barrier.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    solid = ((R.status == R.ON) & ~barrier).astype(np.uint8)
+    ncs, clab = cv2.connectedComponents(solid, connectivity=4)
+    bad_d = cv2.dilate(bad.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    bad_labels = set(np.unique(clab[bad_d & (clab > 0)]).tolist())
+    areas = np.bincount(clab.ravel(), minlength=ncs)
+    keep = []
+    for p in allp:
+        blk = clab[max(0, p["y"]):p["y"] + p["wy"], max(0, p["x"]):p["x"] + p["wx"]]
+        labs, cnts = np.unique(blk[blk > 0], return_counts=True)
+        if not len(labs):
+            continue
+        main = int(labs[np.argmax(cnts)])
+        # the face must lie in one part (90 % of its cells off the seam lines: a seam line across
+        # it means the cut does not fit it), and the part must be that face's carton alone (at
+        # most 15 % larger than the face: a part of two cartons, or a carton with a strip too
+        # narrow to count as unexplained, stays refused)
+        if main in bad_labels or cnts.max() < 0.9 * cnts.sum() or areas[main] > 1.15 * p["wx"] * p["wy"]:
+            continue
+        keep.append(p)
+    if len(keep) <= len(placements) and _compact_foreign(bad, R, options):
+        keep = _anchored_away_from(bad, R, allp, grooves)
+    if len(keep) <= len(placements) or not _compact_foreign(bad, R, options):
+        return placements
+    return keep
+
+
+def _anchored_away_from(bad, R, allp, grooves):
+    """The faces of a refused tiling that lie clear of its unexplained patch (by two cells) and
+    whose place is fixed by what is seen: on one side along each raster axis at least half the
+    edge borders seen free space, the raster's border or a groove (the layer's outer edge or a
+    seam), so the tiling did not have to guess where they stand."""
+    st = R.status
+    edge = (st == R.FREE) | (st == R.OUT)
+    if grooves is not None:
+        edge = edge | grooves
+    ny, nx = st.shape
+    edge = np.pad(edge, 1, constant_values=True)
+    near = cv2.dilate(bad.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    keep = []
+    for p in allp:
+        x, y, wx, wy = p["x"], p["y"], p["wx"], p["wy"]
+        if near[max(0, y):y + wy, max(0, x):x + wx].any():
+            continue
+        # +1: the padding; the strips one to two cells outside each side
+        xs, ys = slice(max(0, y) + 1, min(ny, y + wy) + 1), slice(max(0, x) + 1, min(nx, x + wx) + 1)
+        def frac(a):
+            return float(a.any(axis=0 if a.shape[0] <= 2 else 1).mean()) if a.size else 1.0
+        left = frac(edge[xs, max(0, x - 1):max(0, x) + 1])
+        right = frac(edge[xs, min(nx, x + wx) + 1:min(nx, x + wx) + 3])
+        top = frac(edge[max(0, y - 1):max(0, y) + 1, ys])
+        bot = frac(edge[min(ny, y + wy) + 1:min(ny, y + wy) + 3, ys])
+        if max(left, right) >= 0.5 and max(top, bot) >= 0.5:
+            keep.append(p)
+    return keep
+
+
+def _compact_foreign(bad, R, options):
+    """The plane area a refused tiling left unexplained is one compact patch no bigger than a
+    face: one connected part (gaps of a cell bridged), of at most one face's area, whose extent
+    fits within the face's long side both ways (one foreign carton or a stray object in a layer
+    of requested cartons). A layer of cartons all of another size leaves a strip beside many of
+    its faces (several parts, or one long one) and stays refused whole."""
+    m = cv2.dilate(bad.astype(np.uint8), np.ones((3, 3), np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n != 2:
+        return False
+    nom = [op for op in options if not op[4]]
+    a_max = max(op[0] * op[1] for op in nom)
+    l_max = max(max(op[0], op[1]) for op in nom)
+    return (int(bad.sum()) <= a_max and stats[1, cv2.CC_STAT_WIDTH] <= l_max + 2
+            and stats[1, cv2.CC_STAT_HEIGHT] <= l_max + 2)
+
+
 def _retile_on_grooves(R, options, o, face_areas, placements):
     """Overhead views: the layer tiled again with the depth grooves between touching cartons as
     seams (``_groove_seams``, added to the colour seams), when the tiling without them is
@@ -2502,6 +2634,7 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
             placements = best
     if kind == "top" and not o.get("_no_grooves"):
         placements = _retile_on_grooves(R, options, o, face_areas, placements)
+        placements = _refuse_by_carton_region(R, options, placements)
     if decided and not placements:
         # the wall's orientation, judged from the whole top seen behind it, leaves no face to
         # place (a partial layer: tops of several depths behind faces set back from each other):
