@@ -68,14 +68,6 @@ def check_writable(path, *, directory: bool = False) -> str | None:
     return None
 
 
-def check_cloud_file(path) -> None:
-    """Refuse a truncated or inconsistent PLY / PCD file before any work (``vision.io.check_file``:
-    CloudIOError); missing files are left to the reader."""
-    from cellctl.vision.io import check_file
-
-    check_file(path)
-
-
 def occupied_cells(P, cell: float, enough: int) -> int:
     """Cells of side ``cell`` that the points ``P`` (N x 3) occupy: a scene in fewer cells of a
     method's sampling step than it needs cannot hold the part. Counted for clouds under 1000 points

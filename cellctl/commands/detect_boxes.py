@@ -128,11 +128,9 @@ def _run(args) -> int:
     T_bc = read_extrinsics(args.cam_to_base) if args.cam_to_base else None
     opts = {"view": args.view}
     if args.cloud:
-        from cellctl.commands import check_cloud_file
         from cellctl.vision.io import CloudIOError, read_cloud
 
         try:
-            check_cloud_file(args.cloud)
             cloud = read_cloud(args.cloud)
         except CloudIOError as e:
             raise BadInput(str(e)) from None

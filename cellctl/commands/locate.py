@@ -72,13 +72,11 @@ def run(args) -> int:
 def locate_files(model_path, scene_path, *, units: str = "auto", seed: int = 0, cache_dir=None):
     """Read a model and a scene file and locate the model. Returns (LocateResult, info dict).
     Raises io.CloudIOError for bad input, ValueError when no pose can be computed."""
-    from cellctl.commands import check_cloud_file, occupied_cells
+    from cellctl.commands import occupied_cells
     from cellctl.vision.io import CloudIOError, quiet_stdout, read_cloud
     from cellctl.vision.models import ModelLibrary
     from cellctl.vision.register import LocateOptions, locate, prepare_fine_model
 
-    check_cloud_file(model_path)
-    check_cloud_file(scene_path)
     lib = ModelLibrary(cache_dir)
     tpl = lib.template(model_path, units=units)
     scene = read_cloud(scene_path, units=units)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import time
 
-from cellctl.commands import check_cloud_file, emit_json, fail, finite
+from cellctl.commands import emit_json, fail, finite
 
 
 def add_arguments(p) -> None:
@@ -26,7 +26,6 @@ def run(args) -> int:
     if args.largest_cluster is not None and not (finite(args.largest_cluster) and args.largest_cluster > 0):
         return _fail(args, "--largest-cluster must be > 0 (metres)")
     try:
-        check_cloud_file(args.cloud)
         with vio.quiet_stdout():
             cloud = vio.read_cloud(args.cloud, args.units)
     except vio.CloudIOError as e:

@@ -34,7 +34,7 @@ def run(args) -> int:
     if not str(args.out).lower().endswith((".ply", ".pcd")):
         print("cellctl merge-views: --out must end in .ply or .pcd", file=sys.stderr)
         return 2
-    from cellctl.commands import check_cloud_file, check_writable, emit_json, finite
+    from cellctl.commands import check_writable, emit_json, finite
 
     for name in ("voxel", "out_voxel"):
         v = getattr(args, name)
@@ -54,8 +54,6 @@ def run(args) -> int:
         return 2
     t0 = time.perf_counter()
     try:
-        for v in args.views:
-            check_cloud_file(v)
         views = [read_cloud(v, units=args.units) for v in args.views]
     except CloudIOError as e:
         print(f"cellctl merge-views: {e}", file=sys.stderr)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from cellctl.commands import check_cloud_file, check_writable, emit_json, fail, finite
+from cellctl.commands import check_writable, emit_json, fail, finite
 
 
 def add_arguments(p) -> None:
@@ -40,7 +40,6 @@ def run(args) -> int:
     if why:
         return _fail(args, f"--out {why}")
     try:
-        check_cloud_file(args.cloud)
         with vio.quiet_stdout():
             cloud = vio.read_cloud(args.cloud, args.units)
     except vio.CloudIOError as e:

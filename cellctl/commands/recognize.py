@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from cellctl.commands import check_cloud_file, emit_json, fail, finite, occupied_cells
+from cellctl.commands import emit_json, fail, finite, occupied_cells
 
 log = logging.getLogger("cellctl.recognize")
 
@@ -89,8 +89,6 @@ def run(args) -> int:
         except ValueError:
             return _fail(args, "--viewpoint must be x,y,z in metres")
     try:
-        check_cloud_file(args.model)
-        check_cloud_file(args.scene)
         with vio.quiet_stdout():
             cloud, mesh = vio.read_model(args.model, args.model_units or args.units)
             scene = vio.read_cloud(args.scene, args.scene_units or args.units)

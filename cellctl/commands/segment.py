@@ -5,7 +5,7 @@ import re
 import time
 from pathlib import Path
 
-from cellctl.commands import check_cloud_file, check_writable, dumps, emit_json, fail, finite
+from cellctl.commands import check_writable, dumps, emit_json, fail, finite
 
 
 def add_arguments(p) -> None:
@@ -75,7 +75,6 @@ def run(args) -> int:
     if why:
         return _fail(args, f"--out {why}")
     try:
-        check_cloud_file(args.scene)
         with vio.quiet_stdout():
             cloud = vio.read_cloud(args.scene, args.units)
     except vio.CloudIOError as e:
