@@ -1491,9 +1491,12 @@ def _model_axes(model: PreparedModel) -> np.ndarray:
 def _model_box(model: PreparedModel):
     """Edge directions (rows) and centre of the model's minimal box: a CAD part's symmetry axes."""
     if "box" not in model._cache:
-        from cellctl.vision.measure import caliper_box
+        from cellctl.vision.measure import caliper_box, pca_box
 
-        box = caliper_box(model.points, max_faces=100)
+        try:
+            box = caliper_box(model.points, max_faces=100)
+        except (QhullError, ValueError):      # a flat model (a plate's single face) has no 3D hull
+            box = pca_box(model.points)
         model._cache["box"] = (box.axes.T.copy(), box.centre.copy())
     return model._cache["box"]
 

@@ -309,3 +309,13 @@ def test_negative_comma_lists_are_option_values(capsys, tmp_path):
     rc, out, err = run_cli(capsys, "recognize", "--model", _box_model(tmp_path), "--scene", scene,
                            "--viewpoint", "-0.2,-0.5,0.7", "--json", "--no-cache")
     assert rc in (0, 3) and "expected one argument" not in err
+
+
+def test_flat_model_cloud_is_no_internal_error(capsys, tmp_path):
+    """A model that is one flat patch (no 3D hull) is recognised or not, but never exit 1."""
+    rng = np.random.default_rng(3)
+    flat = np.c_[rng.uniform(0, 0.05, (40, 2)), np.zeros(40)]
+    scene = np.r_[flat + [0.1, 0.0, 0.8], rng.uniform(-0.2, 0.2, (800, 3)) + [0, 0, 0.9]]
+    rc, out, err = run_cli(capsys, "recognize", "--model", _ply(tmp_path / "m.ply", flat), "--scene",
+                           _ply(tmp_path / "s.ply", scene), "--json", "--no-cache")
+    assert rc in (0, 3) and "internal error" not in err
