@@ -336,6 +336,7 @@ def main(argv=None) -> int:
     wanted = args.sets.split(",")
     sets = [(n, g) for n, g in sets if any(w in n for w in wanted)]
     rows, crit_rows, work_rows = [], [], []
+    n_same = [0, 0]    # scenes where ours and base return the same poses (to 9 decimals), scenes run by both
     counters = {}
     if args.count_work:
         from cellctl.vision import recognize as ours_rec
@@ -348,6 +349,7 @@ def main(argv=None) -> int:
                    "dist": [], "crit": [],
                    "work": dict.fromkeys(("icp", "verify", "votes", "icp_run", "verify_run"), 0)} for m in methods}
         for case_name, model, pts, vp, truth, vis, base_model in gen():
+            poses = {}
             for m in methods:
                 cnt = counters.get(m)
                 if cnt is not None:
@@ -368,6 +370,8 @@ def main(argv=None) -> int:
                 else:
                     raise SystemExit(f"unknown method {m}")
                 cpu = time.process_time() - c0
+                if m in ("ours", "base"):
+                    poses[m] = [np.round(T, 9).tolist() for T in found]
                 r = match(found, truth, model.centre, model.diameter, vis)
                 a = agg[m]
                 work = ""
@@ -395,6 +399,9 @@ def main(argv=None) -> int:
                       f"strict={r['tp_strict']}/{r['n_want']} loose={r['tp_loose']}/{r['n_want']} fp={r['fp']} "
                       f"{dt * 1000:.0f} ms (cpu {cpu * 1000:.0f} ms){crit}{work} load {os.getloadavg()[0]:.1f}",
                       file=sys.stderr, flush=True)
+            if len(poses) == 2:
+                n_same[0] += poses["ours"] == poses["base"]
+                n_same[1] += 1
         for m in methods:
             a = agg[m]
             if a["crit"]:
@@ -423,6 +430,8 @@ def main(argv=None) -> int:
             lines.append(f"\nmedian time ours / {m} per set: "
                          + ", ".join(f"{a / b:.2f}" for a, b in zip(t_o, t_m))
                          + "; median CPU ours / " + m + ": " + ", ".join(f"{a / b:.2f}" for a, b in zip(c_o, c_m)))
+    if n_same[1]:
+        lines.append(f"\nours and base: {n_same[1] - n_same[0]} of {n_same[1]} scenes differ (poses to 9 decimals)")
     if args.critical_path:
         lines.append("\nmedian critical-path estimate (ms) on " + str(args.workers) + " threads: " + "; ".join(
             f"{set_name} {m} {float(np.median(c)) * 1000:.0f}" for set_name, m, c in crit_rows))

@@ -435,14 +435,28 @@ def _search_set(fine, model: PreparedModel, params: RecognitionParams, vp: np.nd
     # Open3D's normals do not depend on its thread count (checked): they may use the workers
     o3d.utility.set_max_threads(max(1, params.workers))
     try:
-        AN = _unit(np.asarray(estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A)),
-                                               radius=2 * step, max_nn=40, orient="viewpoint", viewpoint=vp).normals))
+        order = _spatial_order(A, 8.0 * step)
+        AN = np.empty_like(A)
+        AN[order] = _unit(np.asarray(estimate_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A[order])),
+                                                      radius=2 * step, max_nn=40, orient="viewpoint",
+                                                      viewpoint=vp).normals))
     finally:
         o3d.utility.set_max_threads(1)
     # remove support planes (floor, table, bin walls) from the search set: connected planar
     # patches wider than the model cannot be one of its faces
     keep, planes = _support_planes(A, model, params)
     return A, AN, keep, planes
+
+
+def _spatial_order(P: np.ndarray, cell: float) -> np.ndarray:
+    """A permutation of the points ``P`` that lists them cell by cell (cubes of edge ``cell``).
+    A voxel grid hands its points out in hash order, so the neighbours of consecutive points lie
+    all over memory; Open3D's normal of a point depends only on its neighbours (found by
+    distance, whatever the order of the cloud), so the normals estimated on the points in this
+    order and put back are the same bit for bit, in about a quarter of the time on a full frame
+    (192 k points of the audit's nut_101: 2.6 -> 0.6 s CPU)."""
+    ijk = np.floor((P - P.min(0)) / cell).astype(np.int64)
+    return np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
 
 
 def _back_planes(planes: list, A: np.ndarray, fine_pts: np.ndarray, vp: np.ndarray, step: float) -> list:
@@ -1348,7 +1362,9 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
         # next round searches what the instances found so far leave unexplained
         placed = np.concatenate([model.dense @ a.T[:3, :3].T + a.T[:3, 3] for a in sel.accepted])
         ptree = cKDTree(placed, balanced_tree=False)   # only its distances are used
-        d, _ = ptree.query(search.points, k=1)
+        # bounded: a point farther than 1.5 steps only needs to be known as far (the unbounded
+        # query walked the tree for every far point: ~0.45 s per round on a 640 x 480 nut scene)
+        d, _ = ptree.query(search.points, k=1, distance_upper_bound=2.0 * model.step)
         rest = d > 1.5 * model.step
         if rest.sum() < max(20, 0.1 * len(model.points)):
             break
