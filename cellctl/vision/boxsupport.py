@@ -16,6 +16,13 @@ beside a free edge) and decides, per side:
 - ``hidden`` (a neighbour or occluder at the top's height), ``unseen`` (too few points),
   ``unclear`` (no dominant surface level, or a shorter neighbour).
 
+A carton is solid: given a depth image, no ray of the camera can pass through the box's volume
+and return from a surface behind it. A box into whose inner volume (shrunk by 2 cm on every side:
+pose errors, edge noise, flying pixels) more than 2 % of the rays run on to a surface behind is
+rejected whatever its sides show (e.g. an empty pallet's deck tiled as the tops of flat cartons
+standing on its bottom boards, seen from the front: the fork openings under the deck show the
+floor through the claimed cartons).
+
 A box with any ``support`` or ``consistent`` side is kept; a box with only ``penetrates`` or
 ``floating`` evidence is rejected. Boxes whose sides are all hidden (interior boxes of a layer)
 follow their layer: a layer (touching boxes with the same top height) none of whose boxes shows
@@ -41,6 +48,9 @@ DEFAULTS = {
     "stack_prior": True,           # layers with no side seen: bottom = k H above the floor or a pallet (base frame only)
     "min_floating_sides": 2,       # floating sides (of a box, or of its layer) needed to reject
     "max_points": 40000,          # depth images are subsampled to about this many points
+    "solid_margin": 0.02,          # a box's inner volume: the box shrunk by this on every side (m)
+    "see_through_frac": 0.02,      # rays into the inner volume that reach a surface behind it: more rejects
+    "see_through_min": 20,         # ... and at least this many of them (a box sampled with at most ~2500 rays)
 }
 
 
@@ -83,6 +93,42 @@ def _points_from_depth(depth, intr, max_points):
     v, u = v * step, u * step
     zz = np.compress(ok.ravel(), zz.ravel()).astype(np.float64)
     return np.stack([(u - intr.cx) / intr.fx * zz, (v - intr.cy) / intr.fy * zz, zz], 1)
+
+
+def _see_through(T_cam_box, size, depth, intr, margin, max_px=2500):
+    """Rays of the depth image through the box (pose ``T_cam_box`` in the camera frame) shrunk by
+    ``margin``: (rays whose measured point lies more than 1 cm past their entry into that inner
+    volume, valid rays that enter it). Sampled with a stride to at most about ``max_px`` pixels."""
+    half = 0.5 * np.asarray(size, float) - margin
+    if np.any(half <= 0.005):
+        return 0, 0
+    R, c = T_cam_box[:3, :3], T_cam_box[:3, 3]
+    X = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float) * half @ R.T + c
+    if np.any(X[:, 2] <= 0.05):
+        return 0, 0
+    u = intr.fx * X[:, 0] / X[:, 2] + intr.cx
+    v = intr.fy * X[:, 1] / X[:, 2] + intr.cy
+    u0, u1 = max(0, int(math.floor(u.min()))), min(intr.width - 1, int(math.ceil(u.max())))
+    v0, v1 = max(0, int(math.floor(v.min()))), min(intr.height - 1, int(math.ceil(v.max())))
+    if u1 < u0 or v1 < v0:
+        return 0, 0
+    st = max(1, math.ceil(math.sqrt((u1 - u0 + 1) * (v1 - v0 + 1) / max_px)))
+    vv, uu = np.mgrid[v0:v1 + 1:st, u0:u1 + 1:st]
+    zz = np.asarray(depth[vv, uu], dtype=np.float64)
+    ok = np.isfinite(zz) & (zz > 0)
+    uu, vv, zz = uu[ok], vv[ok], zz[ok]
+    P = np.stack([(uu - intr.cx) / intr.fx * zz, (vv - intr.cy) / intr.fy * zz, zz], 1)
+    # the segment camera -> measured point, in box coordinates (slab test)
+    o = -(c @ R)
+    dv = _mul(P - c, R) - o
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dv
+        t1, t2 = (-half - o) * inv, (half - o) * inv
+    t_in = np.nanmax(np.minimum(t1, t2), axis=1)
+    t_out = np.nanmin(np.maximum(t1, t2), axis=1)
+    hit = t_out > np.maximum(t_in, 0.0)
+    through = hit & ((1.0 - t_in) * np.linalg.norm(dv, axis=1) > 0.01)
+    return int(np.count_nonzero(through)), int(np.count_nonzero(hit))
 
 
 def _ground_height(h, frac):
@@ -283,7 +329,16 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         if measured[i]:
             verdicts[i] = [x for x in verdicts[i] if x[1] != "floating"]
             off_floor.pop(i, None)
-    good = [any(x[1] in ("support", "consistent") for x in v) for v in verdicts]
+    # a solid box: rays of the depth image that run through its inner volume to a surface behind
+    see: dict[int, tuple[int, int]] = {}
+    if points is None:
+        T_cb = np.linalg.inv(np.asarray(T_base_camera, float)) if T_base_camera is not None else np.eye(4)
+        z = np.asarray(depth)
+        for i, d in enumerate(dets):
+            n_t, n_h = _see_through(T_cb @ np.asarray(d.T, float), sizes[i], z, intr, o["solid_margin"])
+            if n_t >= o["see_through_min"] and n_t > o["see_through_frac"] * n_h:
+                see[i] = (n_t, n_h)
+    good = [any(x[1] in ("support", "consistent") for x in v) and i not in see for i, v in enumerate(verdicts)]
     n_bad = [sum(x[1] in ("penetrates", "floating") for x in v) for v in verdicts]
     strong = [any(x[1] == "penetrates" for x in v) or nb >= o["min_floating_sides"]
               for v, nb in zip(verdicts, n_bad)]
@@ -308,6 +363,9 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
             # no side seen: the layer's height above the floor must still fit a stack of such boxes
             explain[i] = (f"its bottom would be {off_floor[i]:.3f} m above the floor, which is no whole "
                           f"number of {sizes[i][2]:.3f} m box heights on the floor or on a pallet")
+    for i, (n_t, n_h) in see.items():
+        reason[i] = (f"{n_t} of the {n_h} sampled rays into its inner volume reach a surface behind it: "
+                     f"no solid box stands there")
     # layers: touching boxes with the same top height share their outer sides' evidence
     n = len(dets)
     parent = list(range(n))
