@@ -1028,6 +1028,7 @@ class _Selection:
         self.claimed = np.zeros(len(scene.all_points), dtype=bool)
         self.accepted: list[_Candidate] = []
         self._overlaps: dict = {}      # pose pair (bytes of both) -> _overlap's answer
+        self._inside: dict = {}        # pose pair -> _solid_inside's answer
 
     def conflicts(self, c: _Candidate, others) -> bool:
         """Same instance as one of ``others``: its explained points already 30% claimed, or its
@@ -1048,10 +1049,12 @@ class _Selection:
         shared = np.intersect1d(a.chk.support, b.chk.support, assume_unique=True)
         if len(shared) > 0.3 * min(len(a.chk.support), len(b.chk.support)):
             return True
-        ov = self._overlap(a, b)
-        if ov == 2:
-            return True
-        return ov == 1 and not (self._holds(a, len(shared)) and self._holds(b, len(shared)))
+        if self._holds(a, len(shared)) and self._holds(b, len(shared)):
+            # both hold on their own evidence: only a solid inside the other conflicts, so the
+            # surfaces' cut-into test (``_cut_into`` both ways, most of ``_overlap``'s work) is
+            # not needed for the answer
+            return self._solid_inside(a, b)
+        return self._overlap(a, b) >= 1
 
     def _holds(self, c: _Candidate, shared: int) -> bool:
         """``c`` passes ``min_score`` on its own evidence: its score without the clutter term,
@@ -1059,6 +1062,20 @@ class _Selection:
         explain too."""
         n = len(c.chk.support)
         return n > 0 and c.chk.base() * (1.0 - shared / n) >= self.params.min_score
+
+    def _solid_inside(self, a: _Candidate, b: _Candidate) -> bool:
+        """``_overlap(a, b) == 2`` (more than half of one solid inside the other), without the
+        cut-into test when the pair is not cached yet; cached per pair of pose values."""
+        key = (a.T.tobytes(), b.T.tobytes())
+        hit = self._overlaps.get(key)
+        if hit is not None:
+            return hit == 2
+        inside = self._inside.get(key)
+        if inside is None:
+            m = self.model
+            inside = _interpenetrate(m, a.T, b.T) or _interpenetrate(m, b.T, a.T)
+            self._inside[key] = self._inside[(key[1], key[0])] = inside
+        return inside
 
     def _overlap(self, a: _Candidate, b: _Candidate) -> int:
         """0: apart; 1: surfaces cut into each other (``_cut_into`` either way); 2: more than
@@ -1068,7 +1085,7 @@ class _Selection:
         hit = self._overlaps.get(key)
         if hit is None:
             m = self.model
-            if _interpenetrate(m, a.T, b.T) or _interpenetrate(m, b.T, a.T):
+            if self._solid_inside(a, b):
                 hit = 2
             else:
                 hit = int(_cut_into(m, a.T, b.T) or _cut_into(m, b.T, a.T))
