@@ -13,6 +13,10 @@ beside a free edge) and decides, per side:
   tiled as box tops);
 - ``floating``: the surface beside is lower than the bottom by an amount no support explains —
   the carton is taller than H (e.g. a 0.35 m carton reported as a 0.25 m one);
+- ``step``: the surface beside is the top of another detected box, lower by more than the
+  tolerance and less than H, and no touching detected box shares this box's top height: two
+  boxes of height H side by side on one stacking surface cannot differ so, and this one is the
+  odd one out (a taller carton among requested ones); counted with the floating sides;
 - ``hidden`` (a neighbour or occluder at the top's height), ``unseen`` (too few points),
   ``unclear`` (no dominant surface level, or a shorter neighbour).
 
@@ -23,8 +27,10 @@ rejected whatever its sides show (e.g. an empty pallet's deck tiled as the tops 
 standing on its bottom boards, seen from the front: the fork openings under the deck show the
 floor through the claimed cartons).
 
-A box with any ``support`` or ``consistent`` side is kept; a box with only ``penetrates`` or
-``floating`` evidence is rejected. Boxes whose sides are all hidden (interior boxes of a layer)
+A box with a ``support`` side is kept, so is one with ``consistent`` sides unless at least
+``min_floating_sides`` sides, and more than the consistent ones, are ``floating`` or ``step``
+(the hidden stack that makes a side consistent is indirect evidence); a box with only
+``penetrates``, ``floating`` or ``step`` evidence is rejected. Boxes whose sides are all hidden (interior boxes of a layer)
 follow their layer: a layer (touching boxes with the same top height) none of whose boxes shows
 a good side, and in which at least one box was rejected, is rejected as a whole.
 """
@@ -309,6 +315,21 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
                     < 0.5 * (math.hypot(*sz[:2]) + math.hypot(*sizes[j][:2]))
                     for j in range(len(dets)))
         v = _side_verdicts(Ploc, Hw.take(near), sz, o, tol, ground, below)
+        # a side that drops onto the top of another detected box by less than H (and more than the
+        # tolerance): two boxes of height H side by side whose bottoms differ by that much, on
+        # one stacking surface, cannot both be of the requested size ("step"). It tells against
+        # this box only when no touching detected box shares its top height (the odd one out:
+        # a taller carton among requested ones; beside a shorter carton tiled as a requested
+        # top, the requested boxes around it share their level and that one is the odd one)
+        def touching(j, c=c, sz=sz):
+            return (np.linalg.norm((centres[j] - c) - ((centres[j] - c) @ up) * up)
+                    <= 0.5 * (max(sz[:2]) + max(sizes[j][:2])) + 0.03)
+
+        alone = not any(j != i and abs(tops[j] - tops[i]) <= tol and touching(j) for j in range(len(dets)))
+        for s_i, (name, verdict, drop) in enumerate(v):
+            if alone and verdict == "unclear" and drop is not None and tol < drop < sz[2] - tol and any(
+                    j != i and abs(tops[j] - (tops[i] - drop)) <= tol and touching(j) for j in range(len(dets))):
+                v[s_i] = (name, "step", drop)
         verdicts.append(v)
         # bottom height above the floor: a whole number of box heights, on the floor or on a pallet
         lift = None if ground is None else bottoms[i] - ground
@@ -327,7 +348,7 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
     measured = [bool(getattr(d, "info", None) and d.info.get("height_measured")) for d in dets]
     for i in range(len(dets)):
         if measured[i]:
-            verdicts[i] = [x for x in verdicts[i] if x[1] != "floating"]
+            verdicts[i] = [x for x in verdicts[i] if x[1] not in ("floating", "step")]
             off_floor.pop(i, None)
     # a solid box: rays of the depth image that run through its inner volume to a surface behind
     see: dict[int, tuple[int, int]] = {}
@@ -338,8 +359,17 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
             n_t, n_h = _see_through(T_cb @ np.asarray(d.T, float), sizes[i], z, intr, o["solid_margin"])
             if n_t >= o["see_through_min"] and n_t > o["see_through_frac"] * n_h:
                 see[i] = (n_t, n_h)
-    good = [any(x[1] in ("support", "consistent") for x in v) and i not in see for i, v in enumerate(verdicts)]
-    n_bad = [sum(x[1] in ("penetrates", "floating") for x in v) for v in verdicts]
+    # a side "consistent" only through a stack hidden under the box is indirect evidence: it does
+    # not outweigh more sides (at least min_floating_sides) whose drop no box of height H explains
+    def _good(v):
+        if any(x[1] == "support" for x in v):
+            return True
+        n_c = sum(x[1] == "consistent" for x in v)
+        n_f = sum(x[1] in ("floating", "step") for x in v)
+        return n_c > 0 and n_f < max(o["min_floating_sides"], n_c + 1)
+
+    good = [_good(v) and i not in see for i, v in enumerate(verdicts)]
+    n_bad = [sum(x[1] in ("penetrates", "floating", "step") for x in v) for v in verdicts]
     strong = [any(x[1] == "penetrates" for x in v) or nb >= o["min_floating_sides"]
               for v, nb in zip(verdicts, n_bad)]
     reason: dict[int, str] = {}
@@ -347,13 +377,16 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
     for i, v in enumerate(verdicts):
         if good[i]:
             continue
-        bad = [x for x in v if x[1] in ("penetrates", "floating")]
+        bad = [x for x in v if x[1] in ("penetrates", "floating", "step")]
         if bad:
-            name, verdict, drop = min(bad, key=lambda x: x[1] != "penetrates")
+            name, verdict, drop = min(bad, key=lambda x: (x[1] != "penetrates", x[1] != "floating"))
             h = sizes[i][2]
             if verdict == "penetrates":
                 explain[i] = (f"the floor is seen {drop:.3f} m below the top beside side {name}: a box "
                               f"{h:.3f} m high would reach {h - drop:.3f} m through it")
+            elif verdict == "step":
+                explain[i] = (f"beside side {name} the top of another box is {drop:.3f} m lower: boxes "
+                              f"{h:.3f} m high standing side by side cannot differ by that much")
             else:
                 explain[i] = (f"the surface beside side {name} is {drop:.3f} m below the top; a box "
                               f"{h:.3f} m high would float {drop - h:.3f} m above it (the carton is taller)")
