@@ -2868,7 +2868,12 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     P = P[fin]
     if len(P) < 100:
         return []
-    camera_like = T_base_cloud is None and np.mean(P[:, 2] > 0.05) > 0.95
+    # a cloud in a camera frame (nearly all z > 0; with T_base_cloud, a frame whose z axis does not
+    # point up into the cell, as the contract's --cloud with --cam-to-base gives) is rendered from
+    # that camera, so a front view keeps its front faces; any other cloud (a base-frame scan) is
+    # rendered from above
+    looks_down = T_base_cloud is None or float(np.asarray(T_base_cloud, float)[2, 2]) < 0.3
+    camera_like = looks_down and np.mean(P[:, 2] > 0.05) > 0.95
     if camera_like:
         T_cloud_virt = np.eye(4)
     else:
@@ -2950,6 +2955,6 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     opts.setdefault("max_width", 100000)
     opts.setdefault("_unknown_free", True)     # a rendered cloud has holes where nothing was seen
     if camera_like:
-        return detect_boxes(depth, intr, (L, W, H), **opts)
+        return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_base_cloud, **opts)
     T_out = T_cloud_virt if T_base_cloud is None else np.asarray(T_base_cloud, float) @ T_cloud_virt
     return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_out, **opts)

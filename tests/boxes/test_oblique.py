@@ -55,3 +55,18 @@ def test_oblique_cloud_in_camera_frame_without_pose(oblique):
     assert all(d.frame == "camera" for d in dets)
     err = _errors([(T_bc @ d.T)[:3, 3] for d in dets], tops)
     assert np.all(err < 0.015), err
+
+
+def test_front_view_cloud_with_pose_keeps_front_faces(synth):
+    """--cloud with --cam-to-base from a camera in front of the stack: the camera-frame cloud is
+    rendered from its own camera, not from above (which sees no front face: it found none)."""
+    rng = np.random.default_rng(9)
+    sc = synth.make_scene(rng, kind="stack", view="front")
+    P = depth_to_points(sc.depth, sc.intr).astype(np.float64)
+    P = P[P[:, 2] > 0]
+    dets = detect_boxes_in_cloud(P, sc.box_size, T_base_cloud=sc.T_base_camera)
+    ref = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    required = [b for b in sc.boxes if b.visible >= 0.6]
+    assert len(ref) >= len(required) > 0
+    err = _errors([d.T[:3, 3] for d in dets], [e.T for e in ref])
+    assert np.all(err < 0.01), err
