@@ -1566,11 +1566,13 @@ def _up_in_camera(T_base_camera):
     return np.asarray(T_base_camera, float)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
-def _gravity_frame(depth_m, intr: Intrinsics, o) -> np.ndarray:
+def _gravity_frame(depth_m, intr: Intrinsics, o, floor_share=None) -> np.ndarray | None:
     """Rotation camera -> a z-up frame for a camera of unknown pose looking at a wall of boxes:
     up is the mean normal of the surfaces facing within 40 deg of the image's up (or down)
     direction (floor, pallet, box tops) when there are enough of them, else the image's up
-    direction; then made perpendicular to the box fronts."""
+    direction; then made perpendicular to the box fronts. With ``floor_share``, None unless more
+    than that share of the valid pixels faces that way (a camera looking down at a floor in front
+    of it, not down onto the stack)."""
     view = _View(np.asarray(depth_m), intr, o)
     # upward surfaces are seen whenever the camera is above them, downward ones hardly ever: of
     # the image's up and down directions, the one more surface faces is up (a camera mounted
@@ -1582,6 +1584,8 @@ def _gravity_frame(depth_m, intr: Intrinsics, o) -> np.ndarray:
     if cand_dn.sum() > cand.sum():
         img_up, cand = -img_up, cand_dn
     up = img_up
+    if floor_share is not None and cand.sum() <= floor_share * view.nvalid.sum():
+        return None
     if cand.sum() > 0.02 * view.nvalid.sum() and cand.sum() > 200:
         up = _dominant_dir(view.n, cand, img_up, 25.0)
         up = _dominant_dir(view.n, cand, up, 12.0)
@@ -1617,16 +1621,6 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     if unknown:
         raise ValueError(f"unknown detect_boxes options: {', '.join(sorted(unknown))}")
     o.update(opts)
-    if T_base_camera is None and o["view"] == "front":
-        # front faces asked for without a camera pose: "up" from the floor / top faces seen
-        # (``_gravity_frame``); detect in that frame and hand the poses back in the camera frame
-        T_level = np.eye(4)
-        T_level[:3, :3] = _gravity_frame(depth_m, intr, o)
-        dets = detect_boxes(depth_m, intr, box_size, T_base_camera=T_level, color=color, intensity=intensity, **opts)
-        for d in dets:
-            d.T = np.linalg.inv(T_level) @ d.T
-            d.frame = "camera"
-        return dets
     L, W, H = check_box_size(box_size)
     depth = np.asarray(depth_m)
     if depth.ndim != 2:
@@ -1640,6 +1634,26 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     gray = color if color is not None else intensity
     if gray is not None and np.asarray(gray).shape[:2] != depth.shape:
         raise ValueError("color/intensity image size does not match the depth image")
+    R_level = None
+    if T_base_camera is None and o["view"] == "front":
+        R_level = _gravity_frame(depth_m, intr, o)
+    elif T_base_camera is None and o["view"] == "auto":
+        # no camera pose and no view named: a camera whose image is mostly floor and box tops
+        # seen from the side (more than 15 % of the surfaces face the image's up direction;
+        # looking down onto a stack, even tilted 30 deg, it is under 5 %) looks at the stack from
+        # the front, as a mobile manipulator does; "up" is then taken from that floor, and the
+        # view decided in that frame as with a known pose (front faces, and tops when seen)
+        R_level = _gravity_frame(depth_m, intr, o, floor_share=0.15)
+    if R_level is not None:
+        # "up" from the floor / top faces seen (``_gravity_frame``); detect in that frame and hand
+        # the poses back in the camera frame
+        T_level = np.eye(4)
+        T_level[:3, :3] = R_level
+        dets = detect_boxes(depth_m, intr, box_size, T_base_camera=T_level, color=color, intensity=intensity, **opts)
+        for d in dets:
+            d.T = np.linalg.inv(T_level) @ d.T
+            d.frame = "camera"
+        return dets
     T_bc = None
     if T_base_camera is not None:
         T_bc = np.asarray(T_base_camera, float)
