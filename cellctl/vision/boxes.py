@@ -2851,6 +2851,24 @@ def _fit_pinhole(uv, P):
     return float(fx), float(fy), float(cx), float(cy)
 
 
+def _central_window(A, n):
+    """The points of A (N x 2) in a square window about their median holding about ``n`` of them
+    (all of A when it is small): the nearest-neighbour spacing measured there is that of the whole
+    cloud at its full density, for a fraction of the KD-tree cost of a million-point cloud."""
+    if len(A) <= 2 * n:
+        return A
+    sub = A[:: max(1, len(A) // 20000)]
+    m = np.median(sub, axis=0)
+    lo, hi = np.percentile(sub, 2, axis=0), np.percentile(sub, 98, axis=0)
+    half = 0.5 * math.sqrt(max(float(np.prod(hi - lo)), 1e-12) * n / len(A))
+    for _ in range(6):
+        win = A[np.all(np.abs(A - m) <= half, axis=1)]
+        if len(win) >= n // 2:
+            return win
+        half *= 1.6
+    return A
+
+
 def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None, resolution=None,
                           **opts) -> list[BoxDetection]:
     """Detect boxes of ``box_size`` (L, W, H metres) in a point cloud (N x 3, metres).
@@ -2907,8 +2925,11 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
         T_base_virt[:3, 3] = [ctr[0], ctr[1], hi[2] + height]
         floor_z = float(hi[2] + height - lo[2])     # the lowest surface's depth in the virtual view
         T_cloud_virt = np.linalg.inv(T_bc) @ T_base_virt
-    Tv = np.linalg.inv(T_cloud_virt)
-    Q = P @ Tv[:3, :3].T + Tv[:3, 3]
+    if camera_like:
+        Q = P                                   # rendered from the cloud's own frame
+    else:
+        Tv = np.linalg.inv(T_cloud_virt)
+        Q = P @ Tv[:3, :3].T + Tv[:3, 3]
     Q = Q[Q[:, 2] > 0.05]
     if len(Q) < 100:
         return []
@@ -2931,7 +2952,7 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
         # spacing (a back-projected depth image gets its own pixel grid back), not twice the
         # metric spacing at the median range (which halves an oblique scan's resolution)
         from scipy.spatial import cKDTree
-        A = np.stack([ax, ay], 1)
+        A = _central_window(np.stack([ax, ay], 1), 60000)
         dd, _ = cKDTree(A).query(A[:: max(1, len(A) // 20000)], k=2)
         f = 1.0 / max(1.2 * float(np.median(dd[:, 1])), 1e-6)
     if Qs is not Q:
