@@ -38,7 +38,7 @@ DEFAULTS = {
     "level_frac": 0.2,             # fraction of band points a surface level needs to count
     "ground_frac": 0.03,           # fraction of all points the floor's height bin needs
     "pallet_height": (0.10, 0.17),  # pallet heights (noise included) under a stack whose deck is hidden (m)
-    "stack_prior": True,           # layers with no side seen: bottom = k H above the floor or a pallet (base frame only)
+    "stack_prior": True,           # layers with no side seen: bottom = k H above the floor or a pallet
     "min_floating_sides": 2,       # floating sides (of a box, or of its layer) needed to reject
     "max_points": 40000,          # depth images are subsampled to about this many points
 }
@@ -266,7 +266,7 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         verdicts.append(v)
         # bottom height above the floor: a whole number of box heights, on the floor or on a pallet
         lift = None if ground is None else bottoms[i] - ground
-        if lift is not None and o["stack_prior"] and T_base_camera is not None and not below:
+        if lift is not None and o["stack_prior"] and not below:
             ks = range(int(max(lift, 0.0) // sz[2]) + 2)
             pal_lo, pal_hi = o["pallet_height"]
             if not any(abs(lift - k * sz[2]) <= tol or pal_lo <= lift - k * sz[2] <= pal_hi for k in ks):
