@@ -255,6 +255,31 @@ def _dominant_dir(n, cand, init, thr_deg=20.0):
     return d
 
 
+def _top_normal(n, cand):
+    """Without a camera pose: the normal of the tops (and the floor they parallel) among the
+    camera-facing normals ``cand``: the most supported of the modes found from straight ahead and
+    from eight directions 35 deg off it (from straight ahead alone, an oblique camera's mode
+    seeking ends on the box sides that face it)."""
+    N = np.compress(np.ravel(cand), n.reshape(-1, 3), axis=0)
+    if len(N) > 40000:
+        N = N[:: len(N) // 40000 + 1]
+    c12 = math.cos(math.radians(12.0))
+    best, best_count = None, -1
+    inits = [np.array([0.0, 0.0, -1.0])]
+    s35, c35 = math.sin(math.radians(35.0)), math.cos(math.radians(35.0))
+    inits += [np.array([s35 * math.cos(a), s35 * math.sin(a), -c35]) for a in np.arange(8) * (math.pi / 4)]
+    for k, d0 in enumerate(inits):
+        d = _dominant_dir(n, cand, d0, 25.0)
+        d = _dominant_dir(n, cand, d, 12.0)
+        count = int(np.count_nonzero(N @ d > c12))
+        # straight ahead wins ties (the overhead view's answer before the other starts existed)
+        if count > best_count * (1.0 if k == 0 else 1.05):
+            best, best_count = d, count
+        if k == 0 and count > 0.5 * len(N):
+            break                       # most of what faces the camera is this one plane direction
+    return best
+
+
 # ----------------------------------------------------------------------------- layer planes
 
 @dataclass
@@ -1698,9 +1723,7 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
         cand = view.nvalid & (view.n[..., 2] < -0.3)
         if cand.sum() < 100:
             return []
-        d = _dominant_dir(view.n, cand, np.array([0.0, 0.0, -1.0]), 25.0)
-        d = _dominant_dir(view.n, cand, d, 12.0)
-        jobs.append(("top", d))
+        jobs.append(("top", _top_normal(view.n, cand)))
 
     dets: list[BoxDetection] = []
     for kind, d_face in jobs:

@@ -70,3 +70,15 @@ def test_front_view_cloud_with_pose_keeps_front_faces(synth):
     assert len(ref) >= len(required) > 0
     err = _errors([d.T[:3, 3] for d in dets], [e.T for e in ref])
     assert np.all(err < 0.01), err
+
+
+def test_oblique_depth_without_pose(oblique):
+    """A depth image from the oblique camera without its pose: "up" is the most supported
+    camera-facing normal direction (tops and floor), not the box sides that face the camera
+    nearly straight on (it found no box)."""
+    depth, intr, T_bc, tops = oblique
+    dets = detect_boxes(depth, intr, SIZE)
+    assert all(d.frame == "camera" for d in dets)
+    err = _errors([(T_bc @ d.T)[:3, 3] for d in dets], tops)
+    assert np.all(err < 0.015), err
+    assert len(dets) <= len(tops) + 4
