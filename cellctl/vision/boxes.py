@@ -2874,6 +2874,63 @@ def _fit_pinhole(uv, P):
     return float(fx), float(fy), float(cx), float(cy)
 
 
+def _grid_axis(a):
+    """(f, c) with a * f + c an integer pixel index (within 0.05) for the values ``a`` (x/z or y/z
+    of camera-frame points) when they lie on the column (row) lines of a pinhole camera's pixel
+    grid, as a back-projected depth image's do; else None."""
+    s = np.sort(a)
+    if len(s) < 1000:
+        return None
+    gaps = np.diff(s)
+    span = float(s[-1] - s[0])
+    if not span > 0:
+        return None
+    # clusters: runs of values closer than a thousandth of the span (a column's points agree to
+    # float precision; columns are a pixel, a few thousandths of the span, apart)
+    starts = np.r_[0, np.flatnonzero(gaps > 1e-3 * span / 2) + 1]
+    if not 20 <= len(starts) <= 20000:
+        return None
+    centres = np.add.reduceat(s, starts) / np.diff(np.r_[starts, len(s)])
+    dc = np.diff(centres)
+    pitch = float(np.median(dc))
+    k = np.rint(dc / pitch)
+    if pitch <= 0 or np.any(k < 1) or np.max(np.abs(dc - k * pitch)) > 0.1 * pitch:
+        return None
+    n = np.r_[0.0, np.cumsum(k)]
+    pitch, a0 = np.polyfit(n, centres, 1)
+    if not pitch > 0 or np.max(np.abs(centres - (pitch * n + a0))) > 0.02 * pitch:
+        return None
+    return 1.0 / pitch, -a0 / pitch
+
+
+def _pixel_grid_image(Q):
+    """A camera-frame cloud (N x 3, z > 0) that is a back-projected depth image, put back on its
+    pixel grid: (depth image, Intrinsics) with the points' own fx, fy, cx, cy (the image cropped to
+    the pixels seen), or None when the points are not on a pinhole grid (a scan, merged views, an
+    undistorted or resampled cloud) or two of them fall into one pixel."""
+    ax, ay = Q[:, 0] / Q[:, 2], Q[:, 1] / Q[:, 2]
+    sub = slice(None, None, max(1, len(Q) // 50000))
+    gx, gy = _grid_axis(ax[sub]), _grid_axis(ay[sub])
+    if gx is None or gy is None:
+        return None
+    (fx, cx), (fy, cy) = gx, gy
+    uf, vf = ax * fx + cx, ay * fy + cy
+    u, v = np.rint(uf), np.rint(vf)
+    if np.mean((np.abs(uf - u) < 0.05) & (np.abs(vf - v) < 0.05)) < 0.999:
+        return None
+    u0, v0 = int(u.min()), int(v.min())
+    u, v = (u - u0).astype(np.int64), (v - v0).astype(np.int64)
+    w, h = int(u.max()) + 1, int(v.max()) + 1
+    if w * h > 4096 * 4096:
+        return None
+    lin = v * w + u
+    if np.bincount(lin, minlength=w * h).max() > 1:
+        return None
+    depth = np.zeros((h, w), np.float32)
+    depth.reshape(-1)[lin] = Q[:, 2]
+    return depth, Intrinsics(w, h, float(fx), float(fy), float(cx - u0), float(cy - v0))
+
+
 def _central_window(A, n):
     """The points of A (N x 2) in a square window about their median holding about ``n`` of them
     (all of A when it is small): the nearest-neighbour spacing measured there is that of the whole
@@ -2956,6 +3013,12 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     Q = Q[Q[:, 2] > 0.05]
     if len(Q) < 100:
         return []
+    if camera_like and resolution is None:
+        # a back-projected depth image (an unorganized PLY / PCD exported by a depth camera) gets
+        # its exact pixel grid back and is detected as that depth image
+        grid = _pixel_grid_image(Q)
+        if grid is not None:
+            return detect_boxes(grid[0], grid[1], (L, W, H), T_base_camera=T_base_cloud, **opts)
     # the pitch is set on the points above the floor (the boxes) when there are enough: an
     # oblique scan samples the far floor sparsely, and the tops lie nearer the virtual camera
     above = np.zeros(len(Q), bool) if camera_like else Q[:, 2] < floor_z - 0.05

@@ -82,3 +82,23 @@ def test_oblique_depth_without_pose(oblique):
     err = _errors([(T_bc @ d.T)[:3, 3] for d in dets], tops)
     assert np.all(err < 0.015), err
     assert len(dets) <= len(tops) + 4
+
+
+def test_back_projected_cloud_is_put_back_on_its_pixel_grid(oblique):
+    """An unorganized cloud that is a back-projected depth image (points shuffled) gets its
+    camera's pixel grid back and gives the depth image's own detections; the same cloud moved off
+    the grid (0.3 px jitter) is rendered instead and still finds the tops."""
+    depth, intr, T_bc, tops = oblique
+    P = depth_to_points(depth, intr).astype(np.float64)
+    P = P[P[:, 2] > 0]
+    P = P[np.random.default_rng(0).permutation(len(P))]
+    ref = detect_boxes(depth, intr, SIZE, T_base_camera=T_bc)
+    dets = detect_boxes_in_cloud(P, SIZE, T_base_cloud=T_bc)
+    assert len(dets) == len(ref) > 0
+    for d in dets:
+        assert min(np.abs(d.T - e.T).max() for e in ref) < 1e-5
+    J = P.copy()
+    J[:, :2] += np.random.default_rng(1).normal(0, 0.3 / intr.fx, (len(J), 2)) * J[:, 2:3]
+    jit = detect_boxes_in_cloud(J, SIZE, T_base_cloud=T_bc)
+    err = _errors([d.T[:3, 3] for d in jit], tops)
+    assert np.all(err < 0.015), err
