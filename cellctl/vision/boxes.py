@@ -255,6 +255,31 @@ def _dominant_dir(n, cand, init, thr_deg=20.0):
     return d
 
 
+def _top_normal(n, cand):
+    """Without a camera pose: the normal of the tops (and the floor they parallel) among the
+    camera-facing normals ``cand``: the most supported of the modes found from straight ahead and
+    from eight directions 35 deg off it (from straight ahead alone, an oblique camera's mode
+    seeking ends on the box sides that face it)."""
+    N = np.compress(np.ravel(cand), n.reshape(-1, 3), axis=0)
+    if len(N) > 40000:
+        N = N[:: len(N) // 40000 + 1]
+    c12 = math.cos(math.radians(12.0))
+    best, best_count = None, -1
+    inits = [np.array([0.0, 0.0, -1.0])]
+    s35, c35 = math.sin(math.radians(35.0)), math.cos(math.radians(35.0))
+    inits += [np.array([s35 * math.cos(a), s35 * math.sin(a), -c35]) for a in np.arange(8) * (math.pi / 4)]
+    for k, d0 in enumerate(inits):
+        d = _dominant_dir(n, cand, d0, 25.0)
+        d = _dominant_dir(n, cand, d, 12.0)
+        count = int(np.count_nonzero(N @ d > c12))
+        # straight ahead wins ties (the overhead view's answer before the other starts existed)
+        if count > best_count * (1.0 if k == 0 else 1.05):
+            best, best_count = d, count
+        if k == 0 and count > 0.5 * len(N):
+            break                       # most of what faces the camera is this one plane direction
+    return best
+
+
 # ----------------------------------------------------------------------------- layer planes
 
 @dataclass
@@ -1566,11 +1591,13 @@ def _up_in_camera(T_base_camera):
     return np.asarray(T_base_camera, float)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
-def _gravity_frame(depth_m, intr: Intrinsics, o) -> np.ndarray:
+def _gravity_frame(depth_m, intr: Intrinsics, o, floor_share=None) -> np.ndarray | None:
     """Rotation camera -> a z-up frame for a camera of unknown pose looking at a wall of boxes:
     up is the mean normal of the surfaces facing within 40 deg of the image's up (or down)
     direction (floor, pallet, box tops) when there are enough of them, else the image's up
-    direction; then made perpendicular to the box fronts."""
+    direction; then made perpendicular to the box fronts. With ``floor_share``, None unless more
+    than that share of the valid pixels faces that way (a camera looking down at a floor in front
+    of it, not down onto the stack)."""
     view = _View(np.asarray(depth_m), intr, o)
     # upward surfaces are seen whenever the camera is above them, downward ones hardly ever: of
     # the image's up and down directions, the one more surface faces is up (a camera mounted
@@ -1582,6 +1609,8 @@ def _gravity_frame(depth_m, intr: Intrinsics, o) -> np.ndarray:
     if cand_dn.sum() > cand.sum():
         img_up, cand = -img_up, cand_dn
     up = img_up
+    if floor_share is not None and cand.sum() <= floor_share * view.nvalid.sum():
+        return None
     if cand.sum() > 0.02 * view.nvalid.sum() and cand.sum() > 200:
         up = _dominant_dir(view.n, cand, img_up, 25.0)
         up = _dominant_dir(view.n, cand, up, 12.0)
@@ -1617,16 +1646,6 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     if unknown:
         raise ValueError(f"unknown detect_boxes options: {', '.join(sorted(unknown))}")
     o.update(opts)
-    if T_base_camera is None and o["view"] == "front":
-        # front faces asked for without a camera pose: "up" from the floor / top faces seen
-        # (``_gravity_frame``); detect in that frame and hand the poses back in the camera frame
-        T_level = np.eye(4)
-        T_level[:3, :3] = _gravity_frame(depth_m, intr, o)
-        dets = detect_boxes(depth_m, intr, box_size, T_base_camera=T_level, color=color, intensity=intensity, **opts)
-        for d in dets:
-            d.T = np.linalg.inv(T_level) @ d.T
-            d.frame = "camera"
-        return dets
     L, W, H = check_box_size(box_size)
     depth = np.asarray(depth_m)
     if depth.ndim != 2:
@@ -1640,6 +1659,26 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     gray = color if color is not None else intensity
     if gray is not None and np.asarray(gray).shape[:2] != depth.shape:
         raise ValueError("color/intensity image size does not match the depth image")
+    R_level = None
+    if T_base_camera is None and o["view"] == "front":
+        R_level = _gravity_frame(depth_m, intr, o)
+    elif T_base_camera is None and o["view"] == "auto":
+        # no camera pose and no view named: a camera whose image is mostly floor and box tops
+        # seen from the side (more than 15 % of the surfaces face the image's up direction;
+        # looking down onto a stack, even tilted 30 deg, it is under 5 %) looks at the stack from
+        # the front, as a mobile manipulator does; "up" is then taken from that floor, and the
+        # view decided in that frame as with a known pose (front faces, and tops when seen)
+        R_level = _gravity_frame(depth_m, intr, o, floor_share=0.15)
+    if R_level is not None:
+        # "up" from the floor / top faces seen (``_gravity_frame``); detect in that frame and hand
+        # the poses back in the camera frame
+        T_level = np.eye(4)
+        T_level[:3, :3] = R_level
+        dets = detect_boxes(depth_m, intr, box_size, T_base_camera=T_level, color=color, intensity=intensity, **opts)
+        for d in dets:
+            d.T = np.linalg.inv(T_level) @ d.T
+            d.frame = "camera"
+        return dets
     T_bc = None
     if T_base_camera is not None:
         T_bc = np.asarray(T_base_camera, float)
@@ -1684,9 +1723,7 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
         cand = view.nvalid & (view.n[..., 2] < -0.3)
         if cand.sum() < 100:
             return []
-        d = _dominant_dir(view.n, cand, np.array([0.0, 0.0, -1.0]), 25.0)
-        d = _dominant_dir(view.n, cand, d, 12.0)
-        jobs.append(("top", d))
+        jobs.append(("top", _top_normal(view.n, cand)))
 
     dets: list[BoxDetection] = []
     for kind, d_face in jobs:
@@ -2837,6 +2874,81 @@ def _fit_pinhole(uv, P):
     return float(fx), float(fy), float(cx), float(cy)
 
 
+def _grid_axis(a):
+    """(f, c) with a * f + c an integer pixel index (within 0.05) for the values ``a`` (x/z or y/z
+    of camera-frame points) when they lie on the column (row) lines of a pinhole camera's pixel
+    grid, as a back-projected depth image's do; else None."""
+    s = np.sort(a)
+    if len(s) < 1000:
+        return None
+    gaps = np.diff(s)
+    span = float(s[-1] - s[0])
+    if not span > 0:
+        return None
+    # clusters: runs of values closer than a thousandth of the span (a column's points agree to
+    # float precision; columns are a pixel, a few thousandths of the span, apart)
+    starts = np.r_[0, np.flatnonzero(gaps > 1e-3 * span / 2) + 1]
+    if not 20 <= len(starts) <= 20000:
+        return None
+    centres = np.add.reduceat(s, starts) / np.diff(np.r_[starts, len(s)])
+    dc = np.diff(centres)
+    pitch = float(np.median(dc))
+    k = np.rint(dc / pitch)
+    if pitch <= 0 or np.any(k < 1) or np.max(np.abs(dc - k * pitch)) > 0.1 * pitch:
+        return None
+    n = np.r_[0.0, np.cumsum(k)]
+    pitch, a0 = np.polyfit(n, centres, 1)
+    if not pitch > 0 or np.max(np.abs(centres - (pitch * n + a0))) > 0.02 * pitch:
+        return None
+    return 1.0 / pitch, -a0 / pitch
+
+
+def _pixel_grid_image(Q):
+    """A camera-frame cloud (N x 3, z > 0) that is a back-projected depth image, put back on its
+    pixel grid: (depth image, Intrinsics) with the points' own fx, fy, cx, cy (the image cropped to
+    the pixels seen), or None when the points are not on a pinhole grid (a scan, merged views, an
+    undistorted or resampled cloud) or two of them fall into one pixel."""
+    ax, ay = Q[:, 0] / Q[:, 2], Q[:, 1] / Q[:, 2]
+    sub = slice(None, None, max(1, len(Q) // 50000))
+    gx, gy = _grid_axis(ax[sub]), _grid_axis(ay[sub])
+    if gx is None or gy is None:
+        return None
+    (fx, cx), (fy, cy) = gx, gy
+    uf, vf = ax * fx + cx, ay * fy + cy
+    u, v = np.rint(uf), np.rint(vf)
+    if np.mean((np.abs(uf - u) < 0.05) & (np.abs(vf - v) < 0.05)) < 0.999:
+        return None
+    u0, v0 = int(u.min()), int(v.min())
+    u, v = (u - u0).astype(np.int64), (v - v0).astype(np.int64)
+    w, h = int(u.max()) + 1, int(v.max()) + 1
+    if w * h > 4096 * 4096:
+        return None
+    lin = v * w + u
+    if np.bincount(lin, minlength=w * h).max() > 1:
+        return None
+    depth = np.zeros((h, w), np.float32)
+    depth.reshape(-1)[lin] = Q[:, 2]
+    return depth, Intrinsics(w, h, float(fx), float(fy), float(cx - u0), float(cy - v0))
+
+
+def _central_window(A, n):
+    """The points of A (N x 2) in a square window about their median holding about ``n`` of them
+    (all of A when it is small): the nearest-neighbour spacing measured there is that of the whole
+    cloud at its full density, for a fraction of the KD-tree cost of a million-point cloud."""
+    if len(A) <= 2 * n:
+        return A
+    sub = A[:: max(1, len(A) // 20000)]
+    m = np.median(sub, axis=0)
+    lo, hi = np.percentile(sub, 2, axis=0), np.percentile(sub, 98, axis=0)
+    half = 0.5 * math.sqrt(max(float(np.prod(hi - lo)), 1e-12) * n / len(A))
+    for _ in range(6):
+        win = A[np.all(np.abs(A - m) <= half, axis=1)]
+        if len(win) >= n // 2:
+            return win
+        half *= 1.6
+    return A
+
+
 def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None, resolution=None,
                           **opts) -> list[BoxDetection]:
     """Detect boxes of ``box_size`` (L, W, H metres) in a point cloud (N x 3, metres).
@@ -2868,7 +2980,12 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     P = P[fin]
     if len(P) < 100:
         return []
-    camera_like = T_base_cloud is None and np.mean(P[:, 2] > 0.05) > 0.95
+    # a cloud in a camera frame (nearly all z > 0; with T_base_cloud, a frame whose z axis does not
+    # point up into the cell, as the contract's --cloud with --cam-to-base gives) is rendered from
+    # that camera, so a front view keeps its front faces; any other cloud (a base-frame scan) is
+    # rendered from above
+    looks_down = T_base_cloud is None or float(np.asarray(T_base_cloud, float)[2, 2]) < 0.3
+    camera_like = looks_down and np.mean(P[:, 2] > 0.05) > 0.95
     if camera_like:
         T_cloud_virt = np.eye(4)
     else:
@@ -2888,11 +3005,20 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
         T_base_virt[:3, 3] = [ctr[0], ctr[1], hi[2] + height]
         floor_z = float(hi[2] + height - lo[2])     # the lowest surface's depth in the virtual view
         T_cloud_virt = np.linalg.inv(T_bc) @ T_base_virt
-    Tv = np.linalg.inv(T_cloud_virt)
-    Q = P @ Tv[:3, :3].T + Tv[:3, 3]
+    if camera_like:
+        Q = P                                   # rendered from the cloud's own frame
+    else:
+        Tv = np.linalg.inv(T_cloud_virt)
+        Q = P @ Tv[:3, :3].T + Tv[:3, 3]
     Q = Q[Q[:, 2] > 0.05]
     if len(Q) < 100:
         return []
+    if camera_like and resolution is None:
+        # a back-projected depth image (an unorganized PLY / PCD exported by a depth camera) gets
+        # its exact pixel grid back and is detected as that depth image
+        grid = _pixel_grid_image(Q)
+        if grid is not None:
+            return detect_boxes(grid[0], grid[1], (L, W, H), T_base_camera=T_base_cloud, **opts)
     # the pitch is set on the points above the floor (the boxes) when there are enough: an
     # oblique scan samples the far floor sparsely, and the tops lie nearer the virtual camera
     above = np.zeros(len(Q), bool) if camera_like else Q[:, 2] < floor_z - 0.05
@@ -2912,7 +3038,7 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
         # spacing (a back-projected depth image gets its own pixel grid back), not twice the
         # metric spacing at the median range (which halves an oblique scan's resolution)
         from scipy.spatial import cKDTree
-        A = np.stack([ax, ay], 1)
+        A = _central_window(np.stack([ax, ay], 1), 60000)
         dd, _ = cKDTree(A).query(A[:: max(1, len(A) // 20000)], k=2)
         f = 1.0 / max(1.2 * float(np.median(dd[:, 1])), 1e-6)
     if Qs is not Q:
@@ -2950,6 +3076,6 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     opts.setdefault("max_width", 100000)
     opts.setdefault("_unknown_free", True)     # a rendered cloud has holes where nothing was seen
     if camera_like:
-        return detect_boxes(depth, intr, (L, W, H), **opts)
+        return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_base_cloud, **opts)
     T_out = T_cloud_virt if T_base_cloud is None else np.asarray(T_base_cloud, float) @ T_cloud_virt
     return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_out, **opts)

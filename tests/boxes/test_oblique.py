@@ -55,3 +55,50 @@ def test_oblique_cloud_in_camera_frame_without_pose(oblique):
     assert all(d.frame == "camera" for d in dets)
     err = _errors([(T_bc @ d.T)[:3, 3] for d in dets], tops)
     assert np.all(err < 0.015), err
+
+
+def test_front_view_cloud_with_pose_keeps_front_faces(synth):
+    """--cloud with --cam-to-base from a camera in front of the stack: the camera-frame cloud is
+    rendered from its own camera, not from above (which sees no front face: it found none)."""
+    rng = np.random.default_rng(9)
+    sc = synth.make_scene(rng, kind="stack", view="front")
+    P = depth_to_points(sc.depth, sc.intr).astype(np.float64)
+    P = P[P[:, 2] > 0]
+    dets = detect_boxes_in_cloud(P, sc.box_size, T_base_cloud=sc.T_base_camera)
+    ref = detect_boxes(sc.depth, sc.intr, sc.box_size, T_base_camera=sc.T_base_camera)
+    required = [b for b in sc.boxes if b.visible >= 0.6]
+    assert len(ref) >= len(required) > 0
+    err = _errors([d.T[:3, 3] for d in dets], [e.T for e in ref])
+    assert np.all(err < 0.01), err
+
+
+def test_oblique_depth_without_pose(oblique):
+    """A depth image from the oblique camera without its pose: "up" is the most supported
+    camera-facing normal direction (tops and floor), not the box sides that face the camera
+    nearly straight on (it found no box)."""
+    depth, intr, T_bc, tops = oblique
+    dets = detect_boxes(depth, intr, SIZE)
+    assert all(d.frame == "camera" for d in dets)
+    err = _errors([(T_bc @ d.T)[:3, 3] for d in dets], tops)
+    assert np.all(err < 0.015), err
+    assert len(dets) <= len(tops) + 4
+
+
+def test_back_projected_cloud_is_put_back_on_its_pixel_grid(oblique):
+    """An unorganized cloud that is a back-projected depth image (points shuffled) gets its
+    camera's pixel grid back and gives the depth image's own detections; the same cloud moved off
+    the grid (0.3 px jitter) is rendered instead and still finds the tops."""
+    depth, intr, T_bc, tops = oblique
+    P = depth_to_points(depth, intr).astype(np.float64)
+    P = P[P[:, 2] > 0]
+    P = P[np.random.default_rng(0).permutation(len(P))]
+    ref = detect_boxes(depth, intr, SIZE, T_base_camera=T_bc)
+    dets = detect_boxes_in_cloud(P, SIZE, T_base_cloud=T_bc)
+    assert len(dets) == len(ref) > 0
+    for d in dets:
+        assert min(np.abs(d.T - e.T).max() for e in ref) < 1e-5
+    J = P.copy()
+    J[:, :2] += np.random.default_rng(1).normal(0, 0.3 / intr.fx, (len(J), 2)) * J[:, 2:3]
+    jit = detect_boxes_in_cloud(J, SIZE, T_base_cloud=T_bc)
+    err = _errors([d.T[:3, 3] for d in jit], tops)
+    assert np.all(err < 0.015), err
