@@ -26,6 +26,7 @@ from scipy.ndimage import maximum_filter, minimum_filter
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cellctl.vision import recognize_ppf as ppf
+from cellctl.vision import recognize_roll as roll
 from cellctl.vision import recognize_shot as shot
 from cellctl.vision.preprocess import estimate_normals, open3d_threads, voxel_down
 
@@ -112,7 +113,8 @@ class PreparedModel:
         return self
 
 
-MODEL_CACHE_VERSION = 3   # 2: the near-symmetries (_near_symmetries) are stored; 3: the solid (_interior)
+MODEL_CACHE_VERSION = 4   # 2: the near-symmetries (_near_symmetries) are stored; 3: the solid (_interior);
+#                           4: the roll axis and its band surface (recognize_roll.roll_axis)
 
 
 def save_model(model: PreparedModel, path) -> None:
@@ -127,6 +129,8 @@ def save_model(model: PreparedModel, path) -> None:
               "meta": np.array([model.diameter, model.step, model.view_fraction, float(model.oriented)])}
     if "near_sym" in model._cache:
         arrays["near_sym"] = model._cache["near_sym"]
+    if "roll_axis" in model._cache:
+        arrays.update(roll.axis_arrays(model._cache["roll_axis"]))
     if "interior" in model._cache:
         occ, lo, cell, cells = model._cache["interior"]
         arrays.update({"interior_occ": occ, "interior_lo": lo, "interior_cell": np.array([cell]),
@@ -154,6 +158,8 @@ def load_model(path) -> PreparedModel:
                               oriented=bool(oriented), view_fraction=view_fraction)
         if "near_sym" in z:
             model._cache["near_sym"] = np.array(z["near_sym"], dtype=np.float64).reshape(-1, 4, 4)
+        if "roll_axis" in z:
+            model._cache["roll_axis"] = roll.axis_from_arrays(z)
         if "interior_occ" in z:
             model._cache["interior"] = (np.array(z["interior_occ"], dtype=bool), np.array(z["interior_lo"]),
                                         float(z["interior_cell"][0]), np.array(z["interior_cells"]))
@@ -233,9 +239,12 @@ def prepare_model(points: np.ndarray | None = None, normals: np.ndarray | None =
     phi, th = np.arccos(1 - 2 * k / 64), np.pi * (1 + 5 ** 0.5) * k
     dirs = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
     view_fraction = float(np.percentile(((_unit(np.asarray(fine.normals)) @ dirs.T) > 0.05).mean(0), 80))
-    return PreparedModel(view_fraction=max(view_fraction, 0.05), points=pts, normals=nrm, dense=np.asarray(fine.points),
-                         dense_normals=_unit(np.asarray(fine.normals)), diameter=diam, step=step,
-                         centre=pts.mean(0), oriented=mesh is not None)
+    model = PreparedModel(view_fraction=max(view_fraction, 0.05), points=pts, normals=nrm, dense=np.asarray(fine.points),
+                          dense_normals=_unit(np.asarray(fine.normals)), diameter=diam, step=step,
+                          centre=pts.mean(0), oriented=mesh is not None)
+    if pcd.has_normals():   # the surface finer than the step, for the roll search (recognize_roll)
+        model._cache["surface"] = roll.surface_sample(np.asarray(pcd.points), np.asarray(pcd.normals), step)
+    return model
 
 
 def _unit(n: np.ndarray) -> np.ndarray:
@@ -1281,10 +1290,13 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
         if m not in METHODS:
             raise ValueError(f"unknown recognition method {m!r}; known: {', '.join(METHODS)}")
     scene.__dict__["_memo"] = (model, {})     # per-pose results of this call (_pose_memo)
+    if scene_points is not None:
+        scene.__dict__["_raw"] = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)   # (_roll_instances)
     try:
         return _search(model, scene, params, max_instances, t0)
     finally:
         scene.__dict__.pop("_memo", None)
+        scene.__dict__.pop("_raw", None)
 
 
 def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParams, max_instances: int | None,
@@ -1380,11 +1392,46 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
     if params.icp:
         _final_rivals(model, scene, sel, pool, rivals)
     scores = sel.prune(pool)
+    if params.icp and acc:
+        _roll_instances(model, scene, acc, params.workers)
     out = [Instance(a.T, s, a.chk.fitness, a.chk.rmse, a.method, len(a.chk.support), a.chk.vfrac)
            for a, s in zip(acc, scores)]
     out.sort(key=lambda x: -x.score)
     log.info("recognize: %d instances in %.0f ms", len(out), 1000 * (time.perf_counter() - t0))
     return out
+
+
+def _roll_instances(model: PreparedModel, scene: PreparedScene, acc: list[_Candidate], workers: int = 1) -> None:
+    """A part with a near-continuous symmetry (a solid of revolution with a key, a flat or a notch:
+    ``recognize_roll.roll_axis``) gets, per instance, the roll about its axis that the scene
+    points in the feature's band support best (``recognize_roll.roll_pose``, on the scene as
+    given, not the sampled one: the feature is often no wider than the sampling step); the
+    instance's pose and check follow, its context score is kept (the roll moves only the
+    feature, which the score hardly sees)."""
+    if len(_near_symmetries(model)) == 0:
+        return
+    axes, mid = _model_box(model)
+    axis = roll.roll_axis(model, axes, mid)
+    if axis is None:
+        return
+    P = scene.__dict__.get("_raw")
+    P = scene.fine if P is None else P
+    b, reach = roll.band_ball(axis)
+    C = np.array([a.T[:3, :3] @ b + a.T[:3, 3] for a in acc])
+    P = P[np.all((P >= C.min(0) - reach) & (P <= C.max(0) + reach), axis=1)]
+    P = P[np.argsort(P[:, 0], kind="stable")]
+    roll.roll_tree(model, axis)
+
+    def one(k):
+        lo, hi = np.searchsorted(P[:, 0], [C[k, 0] - reach, C[k, 0] + reach])
+        near = P[lo:hi][((P[lo:hi] - C[k]) ** 2).sum(1) < reach * reach]
+        return roll.roll_pose(model, acc[k].T, near, axis, eye=scene.viewpoint)
+
+    for a, res in zip(acc, _map(one, list(range(len(acc))), workers)):
+        if res is not None:
+            a.T = res[0]
+            a.chk = _verify(model, scene, a.T)
+            a.centre = a.T[:3, :3] @ model.centre + a.T[:3, 3]
 
 
 def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: PreparedScene, todo: list,
@@ -1611,6 +1658,8 @@ def _near_symmetries(model: PreparedModel) -> np.ndarray:
             keep.append(k)
     out = out[keep]
     model._cache["near_sym"] = out
+    if len(out):
+        roll.roll_axis(model, axes, mid)   # whether they are rolls of a near-continuous symmetry
     return out
 
 
