@@ -131,6 +131,8 @@ def save_model(model: PreparedModel, path) -> None:
         arrays["near_sym"] = model._cache["near_sym"]
     if "roll_axis" in model._cache:
         arrays.update(roll.axis_arrays(model._cache["roll_axis"]))
+    if "turn_feat" in model._cache:
+        arrays.update(roll.feature_arrays(model._cache["turn_feat"]))
     if "interior" in model._cache:
         occ, lo, cell, cells = model._cache["interior"]
         arrays.update({"interior_occ": occ, "interior_lo": lo, "interior_cell": np.array([cell]),
@@ -160,6 +162,8 @@ def load_model(path) -> PreparedModel:
             model._cache["near_sym"] = np.array(z["near_sym"], dtype=np.float64).reshape(-1, 4, 4)
         if "roll_axis" in z:
             model._cache["roll_axis"] = roll.axis_from_arrays(z)
+        if "turn_feat_meta" in z:
+            model._cache["turn_feat"] = roll.feature_from_arrays(z)
         if "interior_occ" in z:
             model._cache["interior"] = (np.array(z["interior_occ"], dtype=bool), np.array(z["interior_lo"]),
                                         float(z["interior_cell"][0]), np.array(z["interior_cells"]))
@@ -1291,7 +1295,7 @@ def _recognize(model: PreparedModel, scene_points: np.ndarray | None = None, *,
             raise ValueError(f"unknown recognition method {m!r}; known: {', '.join(METHODS)}")
     scene.__dict__["_memo"] = (model, {})     # per-pose results of this call (_pose_memo)
     if scene_points is not None:
-        scene.__dict__["_raw"] = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)   # (_roll_instances)
+        scene.__dict__["_raw"] = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)   # (_fine_turns)
     try:
         return _search(model, scene, params, max_instances, t0)
     finally:
@@ -1393,7 +1397,7 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
         _final_rivals(model, scene, sel, pool, rivals)
     scores = sel.prune(pool)
     if params.icp and acc:
-        _roll_instances(model, scene, acc, params.workers)
+        _fine_turns(model, scene, acc, params.workers)
     out = [Instance(a.T, s, a.chk.fitness, a.chk.rmse, a.method, len(a.chk.support), a.chk.vfrac)
            for a, s in zip(acc, scores)]
     out.sort(key=lambda x: -x.score)
@@ -1401,35 +1405,47 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
     return out
 
 
-def _roll_instances(model: PreparedModel, scene: PreparedScene, acc: list[_Candidate], workers: int = 1) -> None:
-    """A part with a near-continuous symmetry (a solid of revolution with a key, a flat or a notch:
-    ``recognize_roll.roll_axis``) gets, per instance, the roll about its axis that the scene
-    points in the feature's band support best (``recognize_roll.roll_pose``, on the scene as
-    given, not the sampled one: the feature is often no wider than the sampling step); the
-    instance's pose and check follow, its context score is kept (the roll moves only the
-    feature, which the score hardly sees)."""
-    if len(_near_symmetries(model)) == 0:
+def _fine_turns(model: PreparedModel, scene: PreparedScene, acc: list[_Candidate], workers: int = 1) -> None:
+    """The last word on a near-symmetric part's turn, from the scene as given (not the sampled
+    one: a key, a hole or a keyway is often no wider than the sampling step) and the model's
+    surface at a sixth of the step (``recognize_roll``). A part with a near-continuous symmetry
+    (a solid of revolution with a key, a flat or a notch: ``roll_axis``) gets, per instance, the
+    roll about its axis that the scene points in the feature's band support best (``roll_pose``);
+    a part with discrete ones (a gear's tooth turns and flips) the turn that the scene points
+    near the features support best (``best_turn``). The instance's pose and check follow, its
+    context score is kept (the turn moves only the features, which the score hardly sees)."""
+    S = _near_symmetries(model)
+    if len(S) == 0:
         return
     axes, mid = _model_box(model)
     axis = roll.roll_axis(model, axes, mid)
-    if axis is None:
+    feat = None if axis else roll.turn_features(model, S)
+    if not axis and not feat:
         return
     P = scene.__dict__.get("_raw")
     P = scene.fine if P is None else P
-    b, reach = roll.band_ball(axis)
+    if axis:
+        b, reach = roll.band_ball(axis)
+        roll.roll_tree(model, axis)
+    else:
+        b, reach = model.centre, _model_radius(model) + model.step
+        roll._feature_trees(model, feat)
     C = np.array([a.T[:3, :3] @ b + a.T[:3, 3] for a in acc])
     P = P[np.all((P >= C.min(0) - reach) & (P <= C.max(0) + reach), axis=1)]
     P = P[np.argsort(P[:, 0], kind="stable")]
-    roll.roll_tree(model, axis)
 
     def one(k):
         lo, hi = np.searchsorted(P[:, 0], [C[k, 0] - reach, C[k, 0] + reach])
         near = P[lo:hi][((P[lo:hi] - C[k]) ** 2).sum(1) < reach * reach]
-        return roll.roll_pose(model, acc[k].T, near, axis, eye=scene.viewpoint)
+        if axis:
+            res = roll.roll_pose(model, acc[k].T, near, axis, eye=scene.viewpoint)
+            return None if res is None else res[0]
+        res = roll.best_turn(model, acc[k].T, near, S, feat, eye=scene.viewpoint)
+        return None if res is None else acc[k].T @ S[res[0]]
 
-    for a, res in zip(acc, _map(one, list(range(len(acc))), workers)):
-        if res is not None:
-            a.T = res[0]
+    for a, T in zip(acc, _map(one, list(range(len(acc))), workers)):
+        if T is not None:
+            a.T = T
             a.chk = _verify(model, scene, a.T)
             a.centre = a.T[:3, :3] @ model.centre + a.T[:3, 3]
 
@@ -1658,8 +1674,8 @@ def _near_symmetries(model: PreparedModel) -> np.ndarray:
             keep.append(k)
     out = out[keep]
     model._cache["near_sym"] = out
-    if len(out):
-        roll.roll_axis(model, axes, mid)   # whether they are rolls of a near-continuous symmetry
+    if len(out) and not roll.roll_axis(model, axes, mid):   # rolls of a near-continuous symmetry?
+        roll.turn_features(model, out)     # where the turns differ (_fine_turns)
     return out
 
 

@@ -271,3 +271,113 @@ def roll_pose(model, T: np.ndarray, scene_pts: np.ndarray, axis, eye=None, max_p
     F[:3, :3] = _turn(a, th)
     F[:3, 3] = mid - F[:3, :3] @ mid
     return T @ F, gain
+
+
+# Discrete near-symmetries (a gear's tooth turns and flips, a plate's quarter turns): the turn of
+# an instance that the feature points support best, with the same cost as the roll.
+
+def turn_features(model, turns: np.ndarray):
+    """Where the model's near-symmetric ``turns`` (K x 4 x 4, model frame) and the model differ:
+    (feature points: the turned surface's points off the surface and the surface's points the
+    turned surface misses, over every turn; the fine surface near them and under every turn of
+    them, its normals, the along-surface tolerance), or False when the turns leave no such point
+    (exact symmetries). From ``model._cache["surface"]`` (``surface_sample``) or the dense model.
+    Cached on the model (and stored by ``save_model``)."""
+    hit = model._cache.get("turn_feat")
+    if hit is not None:
+        return hit
+    step = model.step
+    sp, sn = model._cache.get("surface", (model.dense, model.dense_normals))
+    spacing = (0.25 if "surface" in model._cache else 0.5) * step
+    cap = 0.5 * step
+    tree = cKDTree(sp)
+    D = []
+
+    def patches(X):
+        # a feature is a patch: stray samples moved off (a sparse spot of the sample) are not
+        if len(X) < 5:
+            return X[:0]
+        cnt = cKDTree(X).query_ball_point(X, r=3.0 * spacing, return_length=True)
+        return X[cnt >= 5]
+
+    for F in turns:
+        Q = sp @ F[:3, :3].T + F[:3, 3]
+        D.append(patches(Q[_surf_dist(tree, sp, sn, Q, cap, spacing) > 0.25 * step]))
+        Fi = np.linalg.inv(F)
+        D.append(patches(sp[_surf_dist(tree, sp, sn, sp @ Fi[:3, :3].T + Fi[:3, 3], cap, spacing) > 0.25 * step]))
+    D = np.concatenate(D) if D else np.zeros((0, 3))
+    if len(D):
+        # one point per cell of half the tolerance (the turns' features overlap)
+        _, first = np.unique(np.floor(D / (0.5 * spacing)).astype(np.int64), axis=0, return_index=True)
+        D = D[np.sort(first)]
+    if len(D) < 5:
+        model._cache["turn_feat"] = False
+        return False
+    # the surface a scene point near a feature can reach under any turn
+    back = np.concatenate([D] + [D @ np.linalg.inv(F)[:3, :3].T + np.linalg.inv(F)[:3, 3] for F in turns])
+    d, _ = cKDTree(back).query(sp, k=1, distance_upper_bound=2.0 * cap + spacing)
+    keep = d < 2.0 * cap + spacing
+    out = (D, sp[keep].copy(), sn[keep].copy(), spacing)
+    model._cache["turn_feat"] = out
+    return out
+
+
+def feature_arrays(feat) -> dict:
+    """``turn_features``' result (or False) as arrays for ``save_model``."""
+    if feat is False:
+        return {"turn_feat_meta": np.zeros(0)}
+    D, sp, sn, spacing = feat
+    return {"turn_feat_meta": np.array([spacing]), "turn_feat_points": D,
+            "turn_feat_surface": np.concatenate([sp, sn], 1)}
+
+
+def feature_from_arrays(z):
+    """The inverse of ``feature_arrays`` (``z``: the loaded file)."""
+    v = np.array(z["turn_feat_meta"], dtype=np.float64)
+    if len(v) == 0:
+        return False
+    S = np.array(z["turn_feat_surface"], dtype=np.float64).reshape(-1, 6)
+    return (np.array(z["turn_feat_points"], dtype=np.float64).reshape(-1, 3), S[:, :3].copy(), S[:, 3:].copy(),
+            float(v[0]))
+
+
+def _feature_trees(model, feat):
+    t = model._cache.get("turn_feat_trees")
+    if t is None:
+        t = model._cache["turn_feat_trees"] = (cKDTree(feat[0]), cKDTree(feat[1]))
+    return t
+
+
+def best_turn(model, T: np.ndarray, scene_pts: np.ndarray, turns: np.ndarray, feat, eye=None,
+              max_points: int = 800):
+    """Of pose ``T`` and its near-symmetric turns ``T @ turns[k]``, the one the scene points
+    ``scene_pts`` (scene frame, near the instance) within half a step of a feature point
+    (``turn_features``) support best, by the roll's cost (soft count of points not explained
+    along their camera ray from ``eye``, or by distance without it, by the fine surface): (k,
+    cost saved over ``T``) or None when no turn is better by more than ``_MARGIN``."""
+    D, sp, sn, spacing = feat
+    step = model.step
+    cap, s = 0.5 * step, step / 6.0
+    dtree, stree = _feature_trees(model, feat)
+    q = (np.asarray(scene_pts, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
+    d, _ = dtree.query(q, k=1, distance_upper_bound=cap)
+    q = q[d < cap]
+    if len(q) < 5:
+        return None
+    if len(q) > max_points:
+        q = q[np.linspace(0, len(q) - 1, max_points).astype(int)]
+    eye_m = None if eye is None else T[:3, :3].T @ (np.asarray(eye, dtype=np.float64) - T[:3, 3])
+    Fs = np.concatenate([np.eye(4)[None], turns])
+    Fi = np.linalg.inv(Fs)
+    # the model turned by F sees the scene points (and the camera) turned by F^-1; all in one query
+    Q = (np.einsum("kij,nj->kni", Fi[:, :3, :3], q) + Fi[:, None, :3, 3]).reshape(-1, 3)
+    if eye_m is None:
+        e = _pp_cost(stree, sp, sn, Q, cap, spacing)
+    else:
+        E = np.repeat(Fi[:, :3, :3] @ eye_m + Fi[:, :3, 3], len(q), axis=0)
+        e = _ray_cost(stree, sp, sn, Q, E, cap, spacing)
+    c = (1.0 - np.exp(-0.5 * (e / s) ** 2)).reshape(len(Fs), len(q)).sum(1)
+    k = int(np.argmin(c))
+    if k == 0 or c[0] - c[k] <= _MARGIN:
+        return None
+    return k - 1, float(c[0] - c[k])

@@ -101,3 +101,23 @@ def test_model_file_keeps_roll_axis(shaft, tmp_path):
     m = rec.prepare_model(mesh=cad_part()).warm()
     rec.save_model(m, f)
     assert "roll_axis" not in rec.load_model(f)._cache   # no near-symmetry: never looked for
+
+
+def test_model_file_keeps_turn_features(tmp_path):
+    """A part with discrete near-symmetries (the plate with an off-centre hole: quarter turns and
+    flips) has no roll axis; the points where its turns differ from it (the hole and its images)
+    and the fine surface there are stored in the model's file like the roll axis."""
+    from test_recognize_symmetry import holed_plate
+
+    model = rec.prepare_model(mesh=holed_plate()).warm()
+    assert model._cache["roll_axis"] is False
+    D, sp, sn, spacing = model._cache["turn_feat"]
+    # every feature point lies at the hole or at one of its images under the turns
+    holes = np.array([[x, y] for x in (0.016, -0.016) for y in (0.012, -0.012)]
+                     + [[y, x] for x in (0.016, -0.016) for y in (0.012, -0.012)])
+    d = np.min(np.linalg.norm((D[:, None, :2] - model.centre[:2]) - holes[None], axis=2), axis=1)
+    assert np.all(d < 0.004 + model.step), f"feature points {np.sum(d >= 0.004 + model.step)} away from the holes"
+    f = tmp_path / "plate.npz"
+    rec.save_model(model, f)
+    back = rec.load_model(f)
+    assert all(np.array_equal(x, y) for x, y in zip(model._cache["turn_feat"], back._cache["turn_feat"]))
