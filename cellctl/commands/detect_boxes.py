@@ -138,8 +138,12 @@ def _run(args) -> int:
         organized = None
         if cloud.organized_shape is not None and cloud.grid_index is not None:
             organized = (*cloud.organized_shape, cloud.grid_index)
-        dets = detect_boxes_in_cloud(cloud.points, size, T_base_cloud=T_bc, organized=organized, **opts)
-        scene = {"points": cloud.points}
+        image = {}
+        dets = detect_boxes_in_cloud(cloud.points, size, T_base_cloud=T_bc, organized=organized,
+                                     image_out=image, **opts)
+        # a cloud seen from its own camera is checked on that camera's rays (a carton that rays
+        # run through is no carton), as a depth image is; any other on its points
+        scene = {"depth": image["depth"], "intr": image["intr"]} if image else {"points": cloud.points}
     else:
         depth = read_depth_png(args.depth)
         intr = read_intrinsics(args.intrinsics)

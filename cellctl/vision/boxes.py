@@ -2950,7 +2950,7 @@ def _central_window(A, n):
 
 
 def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None, resolution=None,
-                          **opts) -> list[BoxDetection]:
+                          image_out=None, **opts) -> list[BoxDetection]:
     """Detect boxes of ``box_size`` (L, W, H metres) in a point cloud (N x 3, metres).
 
     ``organized``: optional (height, width, grid_index) of an organized camera-frame cloud (e.g. an
@@ -2960,6 +2960,9 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     else straight down from above the cloud along the base's -z. ``T_base_cloud`` (4x4) maps the
     cloud's frame to the robot base (z up); poses are then in the base frame, else in the cloud's
     frame. ``resolution``: virtual pixel pitch (m) at the median range, default the point spacing.
+    ``image_out``: an optional dict that receives ``depth`` and ``intr`` of the image detected on
+    when it is one seen from the cloud's own camera (organized, back-projected or rendered from
+    the cloud's origin), so its rays can serve the support check; left empty otherwise.
     """
     L, W, H = check_box_size(box_size)
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -2976,6 +2979,8 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
             depth = np.zeros((h, w), np.float32)
             depth.reshape(-1)[idx] = np.where(P[:, 2] > 0, P[:, 2], 0)
             intr = Intrinsics(int(w), int(h), fx, fy, cx, cy)
+            if image_out is not None:
+                image_out.update(depth=depth, intr=intr)
             return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_base_cloud, **opts)
     P = P[fin]
     if len(P) < 100:
@@ -3018,6 +3023,8 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
         # its exact pixel grid back and is detected as that depth image
         grid = _pixel_grid_image(Q)
         if grid is not None:
+            if image_out is not None:
+                image_out.update(depth=grid[0], intr=grid[1])
             return detect_boxes(grid[0], grid[1], (L, W, H), T_base_camera=T_base_cloud, **opts)
     # the pitch is set on the points above the floor (the boxes) when there are enough: an
     # oblique scan samples the far floor sparsely, and the tops lie nearer the virtual camera
@@ -3076,6 +3083,8 @@ def detect_boxes_in_cloud(points, box_size, *, T_base_cloud=None, organized=None
     opts.setdefault("max_width", 100000)
     opts.setdefault("_unknown_free", True)     # a rendered cloud has holes where nothing was seen
     if camera_like:
+        if image_out is not None:
+            image_out.update(depth=depth, intr=intr)
         return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_base_cloud, **opts)
     T_out = T_cloud_virt if T_base_cloud is None else np.asarray(T_base_cloud, float) @ T_cloud_virt
     return detect_boxes(depth, intr, (L, W, H), T_base_camera=T_out, **opts)

@@ -93,3 +93,33 @@ def test_solid_box_not_refused(synth):
         assert min(np.linalg.norm(g - c) for g in got) < 0.02, f"carton at {np.round(c, 3)} not found"
     for g in got:
         assert min(np.linalg.norm(g - c) for c in cents) < 0.02, f"false box at {np.round(g, 3)}"
+
+
+@pytest.mark.parametrize("seed,view", [(0, "front_long"), (4, "front_short")])
+def test_no_box_on_an_empty_pallet_given_as_a_cloud(synth, seed, view, tmp_path):
+    """The same empty pallets as camera-frame clouds through the command line (``--cloud`` with
+    and without ``--cam-to-base``): the support check runs on the cloud's own camera rays, so the
+    see-through test holds for clouds as for depth images."""
+    import contextlib
+    import io
+    import json
+
+    import open3d as o3d
+
+    from cellctl import cli
+    from cellctl.frame import depth_to_points
+
+    depth, intr, T_bc = _empty_scene(synth, seed, view)
+    P = depth_to_points(depth, intr).astype(np.float64)
+    P = P[P[:, 2] > 0]
+    ply = tmp_path / "empty.ply"
+    o3d.io.write_point_cloud(str(ply), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P)))
+    extr = tmp_path / "extr.json"
+    extr.write_text(json.dumps({"T_base_camera": T_bc.tolist()}))
+    for size in SIZES:
+        for pose in ([], ["--cam-to-base", str(extr)]):
+            buf = io.StringIO()
+            with contextlib.redirect_stdout(buf):
+                rc = cli.main(["detect-boxes", "--cloud", str(ply), "--box-size", *map(str, size), *pose, "--json"])
+            assert rc == 0
+            assert json.loads(buf.getvalue())["boxes"] == [], (size, pose)
