@@ -2885,9 +2885,9 @@ def _grid_axis(a):
     span = float(s[-1] - s[0])
     if not span > 0:
         return None
-    # clusters: runs of values closer than a thousandth of the span (a column's points agree to
-    # float precision; columns are a pixel, a few thousandths of the span, apart)
-    starts = np.r_[0, np.flatnonzero(gaps > 1e-3 * span / 2) + 1]
+    # clusters: runs of values closer than 2e-5 of the span (a column's points agree to float
+    # precision, ~1e-7; columns are a pixel apart, over 5e-5 of the span up to 20000 columns)
+    starts = np.r_[0, np.flatnonzero(gaps > 2e-5 * span) + 1]
     if not 20 <= len(starts) <= 20000:
         return None
     centres = np.add.reduceat(s, starts) / np.diff(np.r_[starts, len(s)])

@@ -102,3 +102,25 @@ def test_back_projected_cloud_is_put_back_on_its_pixel_grid(oblique):
     jit = detect_boxes_in_cloud(J, SIZE, T_base_cloud=T_bc)
     err = _errors([d.T[:3, 3] for d in jit], tops)
     assert np.all(err < 0.015), err
+
+
+@pytest.mark.parametrize("w,h,f", [(640, 480, 457.0), (2048, 1536, 1800.0)])
+def test_pixel_grid_recovered_at_any_resolution(w, h, f):
+    """The pixel grid of a back-projected depth image (float32 points, 20 % invalid pixels, fx !=
+    fy) is recovered exactly also for a 2048-column camera, whose columns lie closer than the
+    first clustering threshold (5e-4 of the span) and were merged: no grid, rendered instead."""
+    from cellctl.vision.boxes import _pixel_grid_image
+
+    rng = np.random.default_rng(0)
+    intr = Intrinsics(w, h, f, f * 1.01, w / 2 - 0.3, h / 2 + 0.7)
+    z = (1.5 + 0.3 * rng.random((h, w))).astype(np.float32)
+    z[rng.random((h, w)) < 0.2] = 0
+    z[0, 0] = z[-1, -1] = 1.6                  # the corners valid: the image spans the whole grid
+    P = depth_to_points(z, intr).astype(np.float32).astype(np.float64)
+    grid = _pixel_grid_image(P[P[:, 2] > 0])
+    assert grid is not None
+    depth, got = grid
+    assert (got.width, got.height) == (w, h)
+    assert abs(got.fx - intr.fx) < 1e-3 and abs(got.fy - intr.fy) < 1e-3
+    assert abs(got.cx - intr.cx) < 1e-3 and abs(got.cy - intr.cy) < 1e-3
+    assert np.array_equal(depth, z)
