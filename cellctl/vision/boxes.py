@@ -240,12 +240,18 @@ def _fit_plane(P, iters=2):
     return n, float(n @ m), float(np.sqrt(np.mean(r ** 2))), keep
 
 
-def _dominant_dir(n, cand, init, thr_deg=20.0):
-    """Mean direction of the normals in ``cand`` near ``init`` (mode seeking)."""
-    d = np.asarray(init, float)
+def _cand_normals(n, cand):
+    """The normals of ``n`` (H x W x 3) where ``cand``, subsampled to at most ~40000."""
     N = np.compress(np.ravel(cand), n.reshape(-1, 3), axis=0)
-    if len(N) > 40000:
-        N = N[:: len(N) // 40000 + 1]
+    return N[:: len(N) // 40000 + 1] if len(N) > 40000 else N
+
+
+def _dominant_dir(n, cand, init, thr_deg=20.0, N=None):
+    """Mean direction of the normals in ``cand`` near ``init`` (mode seeking); ``N``: those
+    normals already taken (``_cand_normals``)."""
+    d = np.asarray(init, float)
+    if N is None:
+        N = _cand_normals(n, cand)
     for _ in range(6):
         sel = N @ d > math.cos(math.radians(thr_deg))
         if sel.sum() < 20:
@@ -260,17 +266,15 @@ def _top_normal(n, cand):
     camera-facing normals ``cand``: the most supported of the modes found from straight ahead and
     from eight directions 35 deg off it (from straight ahead alone, an oblique camera's mode
     seeking ends on the box sides that face it)."""
-    N = np.compress(np.ravel(cand), n.reshape(-1, 3), axis=0)
-    if len(N) > 40000:
-        N = N[:: len(N) // 40000 + 1]
+    N = _cand_normals(n, cand)
     c12 = math.cos(math.radians(12.0))
     best, best_count = None, -1
     inits = [np.array([0.0, 0.0, -1.0])]
     s35, c35 = math.sin(math.radians(35.0)), math.cos(math.radians(35.0))
     inits += [np.array([s35 * math.cos(a), s35 * math.sin(a), -c35]) for a in np.arange(8) * (math.pi / 4)]
     for k, d0 in enumerate(inits):
-        d = _dominant_dir(n, cand, d0, 25.0)
-        d = _dominant_dir(n, cand, d, 12.0)
+        d = _dominant_dir(n, cand, d0, 25.0, N)
+        d = _dominant_dir(n, cand, d, 12.0, N)
         count = int(np.count_nonzero(N @ d > c12))
         # straight ahead wins ties (the overhead view's answer before the other starts existed)
         if count > best_count * (1.0 if k == 0 else 1.05):

@@ -137,6 +137,13 @@ def _see_through(T_cam_box, size, depth, intr, margin, max_px=2500):
     return int(np.count_nonzero(through)), int(np.count_nonzero(hit))
 
 
+def _touching(ci, cj, si, sj, up) -> bool:
+    """Two boxes (centres, sizes) whose footprints touch: horizontal distance of the centres
+    within half their longer sides each, plus 3 cm."""
+    dv = cj - ci
+    return bool(np.linalg.norm(dv - (dv @ up) * up) <= 0.5 * (max(si[:2]) + max(sj[:2])) + 0.03)
+
+
 def _ground_height(h, frac):
     """Height of the lowest horizontal surface holding at least ``frac`` of the points (1 cm bins)."""
     if len(h) < 100:
@@ -321,9 +328,8 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
         # this box only when no touching detected box shares its top height (the odd one out:
         # a taller carton among requested ones; beside a shorter carton tiled as a requested
         # top, the requested boxes around it share their level and that one is the odd one)
-        def touching(j, c=c, sz=sz):
-            return (np.linalg.norm((centres[j] - c) - ((centres[j] - c) @ up) * up)
-                    <= 0.5 * (max(sz[:2]) + max(sizes[j][:2])) + 0.03)
+        def touching(j, i=i):
+            return _touching(centres[i], centres[j], sizes[i], sizes[j], up)
 
         alone = not any(j != i and abs(tops[j] - tops[i]) <= tol and touching(j) for j in range(len(dets)))
         for s_i, (name, verdict, drop) in enumerate(v):
@@ -414,9 +420,7 @@ def verify_support(detections, depth=None, intr=None, *, points=None, T_base_cam
             tol = max(o["tol"], 3.0 * _sigma(float(np.linalg.norm(centres[i] - cam))))
             if abs(tops[i] - tops[j]) > tol:
                 continue
-            dv = centres[j] - centres[i]
-            dh = np.linalg.norm(dv - (dv @ up) * up)
-            if dh <= 0.5 * (max(sizes[i][:2]) + max(sizes[j][:2])) + 0.03:
+            if _touching(centres[i], centres[j], sizes[i], sizes[j], up):
                 parent[find(i)] = find(j)
     comps: dict[int, list[int]] = {}
     for i in range(n):

@@ -1462,7 +1462,7 @@ def _fine_turns(model: PreparedModel, scene: PreparedScene, acc: list[_Candidate
         roll.roll_tree(model, axis)
     else:
         b, reach = model.centre, _model_radius(model) + model.step
-        roll._feature_trees(model, feat)
+        roll.feature_trees(model, feat)
     C = np.array([a.T[:3, :3] @ b + a.T[:3, 3] for a in acc])
     P = P[np.all((P >= C.min(0) - reach) & (P <= C.max(0) + reach), axis=1)]
     P = P[np.argsort(P[:, 0], kind="stable")]

@@ -98,6 +98,30 @@ def surface_sample(points: np.ndarray, normals: np.ndarray, step: float):
     return np.asarray(pcd.points).copy(), n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def _fine_surface(model):
+    """The surface the roll and turn searches score against: ``model._cache["surface"]``
+    (``surface_sample``) or the dense model, with its along-surface tolerance."""
+    if "surface" in model._cache:
+        sp, sn = model._cache["surface"]
+        return sp, sn, 0.25 * model.step
+    return model.dense, model.dense_normals, 0.5 * model.step
+
+
+def _patch_mask(X: np.ndarray, spacing: float) -> np.ndarray:
+    """Which points of ``X`` lie in a patch (5 or more of them within 3 x ``spacing``): a feature
+    is a patch, a few stray samples moved off (a sparse spot of the sample) are not."""
+    cnt = cKDTree(X).query_ball_point(X, r=3.0 * spacing, return_length=True)
+    return cnt >= 5
+
+
+def _soft_cost(tree, sp, sn, Q, E, cap, spacing, s, k=4):
+    """Per point of ``Q``: a Gaussian kernel (width ``s``) of its distance to the surface ``sp`` /
+    ``sn``, along its camera ray from ``E`` (one eye per point) or, with ``E`` None, to the
+    surface: 1 for a point the surface does not explain, 0 for one on it (soft count)."""
+    e = _pp_cost(tree, sp, sn, Q, cap, spacing) if E is None else _ray_cost(tree, sp, sn, Q, E, cap, spacing, k)
+    return 1.0 - np.exp(-0.5 * (e / s) ** 2)
+
+
 def roll_axis(model, axes: np.ndarray, mid: np.ndarray):
     """The model's near-continuous symmetry: (unit axis, point on it, band cells, cell size,
     surface points, surface normals) or None. ``axes`` (rows) and ``mid``: the edge directions
@@ -128,8 +152,7 @@ def roll_axis(model, axes: np.ndarray, mid: np.ndarray):
         model._cache["roll_axis"] = False
         return None
     a = found
-    sp, sn = model._cache.get("surface", (model.dense, model.dense_normals))
-    spacing = (0.25 if "surface" in model._cache else 0.5) * step
+    sp, sn, spacing = _fine_surface(model)
     stree = cKDTree(sp)
     cap = 0.5 * step
     # (most turns: a sampling gap or a stray sample moves off for one turn or two)
@@ -140,9 +163,7 @@ def roll_axis(model, axes: np.ndarray, mid: np.ndarray):
         n_off += e > 0.25 * step
     off = n_off > len(turns) // 2
     if off.sum() > 4:
-        # a feature is a patch: a few stray samples moved off (a sparse spot of the sample) are not
-        cnt = cKDTree(sp[off]).query_ball_point(sp[off], r=3.0 * spacing, return_length=True)
-        off[np.flatnonzero(off)[cnt < 5]] = False
+        off[np.flatnonzero(off)[~_patch_mask(sp[off], spacing)]] = False
     if not off.any() or off.mean() > 0.3:
         # no feature (a plain solid of revolution: every roll is the same pose) or no small one
         model._cache["roll_axis"] = False
@@ -245,12 +266,8 @@ def roll_pose(model, T: np.ndarray, scene_pts: np.ndarray, axis, eye=None, max_p
         # all rolls in one query
         Rs = np.stack([_turn(a, -th) for th in ths])
         Q = np.einsum("kij,nj->kni", Rs, pts).reshape(-1, 3) + mid
-        if eye_m is None:
-            e = _pp_cost(tree, sp, sn, Q, cap, spacing)
-        else:
-            E = np.repeat(Rs @ eye_m, len(pts), axis=0) + mid
-            e = _ray_cost(tree, sp, sn, Q, E, cap, spacing, kk)
-        return (1.0 - np.exp(-0.5 * (e / s) ** 2)).reshape(len(ths), len(pts)).sum(1)
+        E = None if eye_m is None else np.repeat(Rs @ eye_m, len(pts), axis=0) + mid
+        return _soft_cost(tree, sp, sn, Q, E, cap, spacing, s, kk).reshape(len(ths), len(pts)).sum(1)
 
     ths = np.radians(np.arange(-180.0, 180.0, 6.0))
     th = float(ths[int(np.argmin(costs(ths, qc, 2)))])
@@ -287,18 +304,13 @@ def turn_features(model, turns: np.ndarray):
     if hit is not None:
         return hit
     step = model.step
-    sp, sn = model._cache.get("surface", (model.dense, model.dense_normals))
-    spacing = (0.25 if "surface" in model._cache else 0.5) * step
+    sp, sn, spacing = _fine_surface(model)
     cap = 0.5 * step
     tree = cKDTree(sp)
     D = []
 
     def patches(X):
-        # a feature is a patch: stray samples moved off (a sparse spot of the sample) are not
-        if len(X) < 5:
-            return X[:0]
-        cnt = cKDTree(X).query_ball_point(X, r=3.0 * spacing, return_length=True)
-        return X[cnt >= 5]
+        return X[:0] if len(X) < 5 else X[_patch_mask(X, spacing)]
 
     for F in turns:
         Q = sp @ F[:3, :3].T + F[:3, 3]
@@ -341,7 +353,8 @@ def feature_from_arrays(z):
             float(v[0]))
 
 
-def _feature_trees(model, feat):
+def feature_trees(model, feat):
+    """KD-trees of the feature points and of their surface (built once per model)."""
     t = model._cache.get("turn_feat_trees")
     if t is None:
         t = model._cache["turn_feat_trees"] = (cKDTree(feat[0]), cKDTree(feat[1]))
@@ -358,7 +371,7 @@ def best_turn(model, T: np.ndarray, scene_pts: np.ndarray, turns: np.ndarray, fe
     D, sp, sn, spacing = feat
     step = model.step
     cap, s = 0.5 * step, step / 6.0
-    dtree, stree = _feature_trees(model, feat)
+    dtree, stree = feature_trees(model, feat)
     q = (np.asarray(scene_pts, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
     d, _ = dtree.query(q, k=1, distance_upper_bound=cap)
     q = q[d < cap]
@@ -371,12 +384,8 @@ def best_turn(model, T: np.ndarray, scene_pts: np.ndarray, turns: np.ndarray, fe
     Fi = np.linalg.inv(Fs)
     # the model turned by F sees the scene points (and the camera) turned by F^-1; all in one query
     Q = (np.einsum("kij,nj->kni", Fi[:, :3, :3], q) + Fi[:, None, :3, 3]).reshape(-1, 3)
-    if eye_m is None:
-        e = _pp_cost(stree, sp, sn, Q, cap, spacing)
-    else:
-        E = np.repeat(Fi[:, :3, :3] @ eye_m + Fi[:, :3, 3], len(q), axis=0)
-        e = _ray_cost(stree, sp, sn, Q, E, cap, spacing)
-    c = (1.0 - np.exp(-0.5 * (e / s) ** 2)).reshape(len(Fs), len(q)).sum(1)
+    E = None if eye_m is None else np.repeat(Fi[:, :3, :3] @ eye_m + Fi[:, :3, 3], len(q), axis=0)
+    c = _soft_cost(stree, sp, sn, Q, E, cap, spacing, s).reshape(len(Fs), len(q)).sum(1)
     k = int(np.argmin(c))
     if k == 0 or c[0] - c[k] <= _MARGIN:
         return None
