@@ -33,13 +33,18 @@ COMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; with ``only`` (a command name) every command is listed but only that
+    command's module is imported and its arguments added (``main`` parses one command, and the
+    other modules' imports, e.g. the config schema, cost start-up time)."""
     p = argparse.ArgumentParser(prog="cellctl", description="robot cell controller")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging on stderr")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod, help_) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_, description=help_)
         sp.set_defaults(_module=mod)
+        if only is not None and name != only:
+            continue
         try:
             m = importlib.import_module(f"cellctl.commands.{mod}")
         except ModuleNotFoundError as e:
@@ -56,6 +61,57 @@ def build_parser() -> argparse.ArgumentParser:
 _NEGATIVE_LIST = re.compile(r"^-\.?[0-9][^,]*(,[^,]*)+$")
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The command ``argv`` names (its first word after the global ``-v`` options), or None
+    (help, no command, an unknown word or option: the whole parser then reports it)."""
+    for a in argv:
+        if re.fullmatch(r"-v+|--verbose", a):
+            continue
+        return a if a in COMMANDS else None
+    return None
+
+
+def _defer_open3d_plotly() -> None:
+    """Open3D's package import loads its plotly viewer (``open3d.visualization.draw_plotly``,
+    which imports plotly and dash: about 0.4-0.6 s of a command's start) although no command
+    draws. Before Open3D is imported, a stand-in module takes its place whose three functions
+    import the real module when first called, so the viewer still works."""
+    name = "open3d.visualization.draw_plotly"
+    if "open3d" in sys.modules or name in sys.modules:
+        return
+    import types
+
+    stub = types.ModuleType(name)
+
+    def real():
+        if sys.modules.get(name) is not stub:
+            return sys.modules[name]
+        del sys.modules[name]
+        vis = sys.modules.get("open3d.visualization")
+        bound = getattr(vis, "draw_plotly", None)
+        mod = importlib.import_module(name)
+        if vis is not None and bound is not None:
+            vis.draw_plotly = bound   # the import binds the module there; Open3D binds the function
+        return mod
+
+    def forward(fn):
+        def call(*a, **k):
+            return getattr(real(), fn)(*a, **k)
+        call.__name__ = call.__qualname__ = fn
+        return call
+
+    for fn in ("get_plotly_fig", "draw_plotly", "draw_plotly_server"):
+        setattr(stub, fn, forward(fn))
+
+    def attr(a):
+        if a.startswith("__"):
+            raise AttributeError(a)
+        return getattr(real(), a)
+
+    stub.__getattr__ = attr
+    sys.modules[name] = stub
+
+
 def _attach_negative_lists(argv: list[str]) -> list[str]:
     out: list[str] = []
     for a in argv:
@@ -67,8 +123,10 @@ def _attach_negative_lists(argv: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(_attach_negative_lists(list(sys.argv[1:] if argv is None else argv)))
+    argv = _attach_negative_lists(list(sys.argv[1:] if argv is None else argv))
+    _defer_open3d_plotly()
+    parser = build_parser(only=_command_of(argv))
+    args = parser.parse_args(argv)
     logging.basicConfig(stream=sys.stderr, level=logging.WARNING - 10 * min(args.verbose, 2),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not args.command:
