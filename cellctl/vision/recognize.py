@@ -22,7 +22,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import maximum_filter, minimum_filter
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cellctl.vision import recognize_ppf as ppf
@@ -326,7 +325,7 @@ class _ZBuffer:
         img = np.full(self.shape, np.inf)
         np.minimum.at(img, (iu - self.u0, iv - self.v0), r)
         self.raw = img
-        self.img = minimum_filter(img, size=3, mode="constant", cval=np.inf)
+        self.img = _min3(img)
         return self
 
     def lookup(self, pts: np.ndarray):
@@ -555,7 +554,7 @@ def _verification_set(fine_pts: np.ndarray, vp: np.ndarray, step: float):
             # (a bin straddling a depth edge, or a steep face within one bin, holds points far
             # behind its nearest in a true single view; the bins beside it show that far side)
             near = np.where(np.isfinite(zb.raw), zb.raw, -np.inf)
-            far = maximum_filter(near, size=3, mode="constant", cval=-np.inf)
+            far = -_min3(-near)   # 3 x 3 maximum, -inf outside (scipy.ndimage not imported: start-up)
             hidden = float(np.mean(r > far[iu - zb.u0, iv - zb.v0] + 3 * step))
             if hidden < 0.1:
                 zbuf = zb
