@@ -506,6 +506,7 @@ def _rs(I, ya, yb, xa, xb, dy0, dx0, dy1, dx1):
 
 _CUT_FRAC = 0.25     # overhead: share of a top's width a seen cut of the other orientation needs
 _CUT_TOL = 4         # cells either side of that cut's nominal position
+_LINE_FRAC = 0.2     # overhead: share of a side along which a line of free cells (a seam) bounds it
 
 
 def _tile(R: _Raster, options, opts, face_areas):
@@ -539,6 +540,18 @@ def _tile(R: _Raster, options, opts, face_areas):
     nfree = cv2.boxFilter(freeP.astype(np.float32), -1, (3, 3), normalize=False)
     hardfree = (freeP > 0) & (nfree >= 3)
     seamP = P(R.seam & ~free) if R.seam is not None else None
+    # overhead: free cells as lines along the sides. A seam between touching cartons seen from
+    # afar is a dotted line one cell wide (single pixels into a gap of a few mm): it fills at
+    # most half of a side's band, so it bounds nothing by area; counted as a line (a free cell
+    # anywhere across three cells, along _LINE_FRAC of the side) it does. Only in a second
+    # tiling of a layer the first one left open (``_retile_on_lines``)
+    I_lny = I_lnx = None
+    if opts.get("_seam_lines", False) and not opts.get("_front", False):
+        fy_, fx_ = freeP.copy(), freeP.copy()
+        for k in range(1, bw + 1):
+            fy_[:-k] |= freeP[k:]
+            fx_[:, :-k] |= freeP[:, k:]
+        I_lny, I_lnx = _integral(fy_), _integral(fx_)
     taken = np.zeros_like(onP)
     I_on, I_free, I_neut = _integral(onP), _integral(freeP), _integral(neutP)
     I_seam = _integral(seamP) if seamP is not None else None
@@ -737,6 +750,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         side = []
         sbound = []
         occ_side = []
+        lines = []
         for si, (dy0, dx0, dy1, dx1) in enumerate(sides_off(wx, wy)):
             tot = (dy1 - dy0) * (dx1 - dx0)
             if foot:
@@ -746,6 +760,19 @@ def _tile(R: _Raster, options, opts, face_areas):
             bd = _rs(I_free, ya, yb, xa, xb, dy0, dx0, dy1, dx1).astype(np.float32)
             if I_seam is not None:
                 bd = bd + np.float32(0.5) * _rs(I_seam, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
+            if I_lny is not None:
+                # a free cell anywhere across the band and the face's own outermost cell (three
+                # cells: a dotted seam a little oblique to the raster, a face a cell longer or
+                # shorter than the carton), counted along the side
+                if si < 2:
+                    r0_ = dy0 if si == 0 else dy0 - 1
+                    ln = _rs(I_lny, ya, yb, xa, xb, r0_, dx0, r0_ + 1, dx1)
+                    n_ln = dx1 - dx0
+                else:
+                    c0_ = dx0 if si == 2 else dx0 - 1
+                    ln = _rs(I_lnx, ya, yb, xa, xb, dy0, c0_, dy1, c0_ + 1)
+                    n_ln = dy1 - dy0
+                lines.append(np.where(ln >= _LINE_FRAC * n_ln, np.float32(0.5 * tot), np.float32(0)))
             if foot:
                 occ = _rs(I_occ, ya, yb, xa, xb, dy0, dx0, dy1, dx1)
                 inner = ((0, 0, 1, wx), (wy - 1, 0, wy, wx), (0, 0, wy, 1), (0, wx - 1, wy, wx))[si]
@@ -787,7 +814,8 @@ def _tile(R: _Raster, options, opts, face_areas):
         if occ_side:
             v95 = vis[sub] >= 0.95
             occ_ax = (v95 & occ_side[0] & occ_side[1], v95 & occ_side[2] & occ_side[3])
-        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, (ya, yb, xa, xb), (by0, bx0), sbound, occ_ax)
+        static[oi] = (vis, np.maximum(cnt, 1), side, base, ok0, vis >= 0.85, (ya, yb, xa, xb), (by0, bx0), sbound, occ_ax,
+                      lines)
         return static[oi]
 
     uncrossed_cache = {}
@@ -841,7 +869,7 @@ def _tile(R: _Raster, options, opts, face_areas):
         ok = vis >= phase_vis[0]
         if not ok.any():
             return out_sc, vis, out_su
-        vis0, cntm0, side0, base0, ok_free, vis85, _, (by0, bx0), sbound, occ_ax = static_terms(oi)
+        vis0, cntm0, side0, base0, ok_free, vis85, _, (by0, bx0), sbound, occ_ax, lines0 = static_terms(oi)
         # nothing placed yet: the taken terms are zero (skipped), and the crossed-seam test
         # waits for the support test (a layer where no position has the support needs none)
         none_taken = not tk_any[0]
@@ -881,16 +909,34 @@ def _tile(R: _Raster, options, opts, face_areas):
                 return np.minimum(bd0[swin], cap[swin])
             return np.minimum(bd0[swin] + _rs(I, ya, yb, xa, xb, *offs[k]), cap[swin])
 
+        def with_lines(bds, swin):
+            """The sides' bounding cells counting a seam line along a side as bounding it."""
+            return [np.maximum(bd, lines0[k][swin]) for k, bd in enumerate(bds)] if lines0 else bds
+
         bds = [bounded(k, I_tkd[0] if partly else I_tk, ya, yb, xa, xb, swin) for k in range(4)]
+        bds_l = with_lines(bds, swin)
         if none_taken:
             # the support is that of these sides: its test first, and the counted sides (second
-            # phase) are not needed where no position has the support
+            # phase) are not needed where no position has the support. Seam lines count for the
+            # test, not for the score (which decides between positions a cell apart, where a
+            # dotted line's count is noise)
             support = (((bds[0] + bds[1]) + bds[2]) + bds[3]) / cntm0[swin]
-            ok &= support >= min_sup
+            ok &= ((((bds_l[0] + bds_l[1]) + bds_l[2]) + bds_l[3]) / cntm0[swin] >= min_sup) if lines0 else (support >= min_sup)
             if not ok.any():
                 return out_sc, vis, out_su
             ok &= uncrossed(oi)[win]
         bnd = [bd >= side0[k][2] for k, bd in enumerate(bds)]
+        if lines0:
+            # a seam line bounds a side of an oblong face when the opposite side is bounded too
+            # (by anything, or a line): the face fits between two seen boundaries. A single
+            # dotted line with an occluder opposite also fits a face of the other orientation laid
+            # into the seen part of partly hidden cartons
+            ln = [lines0[k][swin] > 0 for k in range(4)]
+            if square:
+                # (a square face has no other orientation)
+                bnd = [b | ln[k] for k, b in enumerate(bnd)]
+            else:
+                bnd = [b | (ln[k] & (bnd[k ^ 1] | ln[k ^ 1])) for k, b in enumerate(bnd)]
         for k, sb in enumerate(sbound if partly else ()):
             bnd[k] = bnd[k] | sb[swin]
         for k, c in enumerate(counted_terms(oi) if partly else ()):
@@ -921,9 +967,10 @@ def _tile(R: _Raster, options, opts, face_areas):
                 bds = [bounded(k, I_tk, ya, yb, xa, xb, swin) for k in range(4)]
             else:
                 bds = [bd[cut] for bd in bds]
+            bds_l = with_lines(bds, swin)
             # bd <= cap: where no outline cell can bound (cnt == 0) the support is 0
             support = (((bds[0] + bds[1]) + bds[2]) + bds[3]) / cntm0[swin]
-            ok &= support >= min_sup
+            ok &= ((((bds_l[0] + bds_l[1]) + bds_l[2]) + bds_l[3]) / cntm0[swin] >= min_sup) if lines0 else (support >= min_sup)
         out_sc[sub] = np.where(ok, support + base0[swin], -1.0)
         out_su[sub] = support
         return out_sc, vis, out_su
@@ -932,6 +979,13 @@ def _tile(R: _Raster, options, opts, face_areas):
     fr2 = np.maximum(freeP, np.maximum(np.roll(freeP, 1, 0), np.roll(freeP, 1, 1))).astype(np.int32)
     Ivert = np.concatenate([np.zeros((1, W), np.int32), np.cumsum(fr2, 0)], 0)
     Ihorz = np.concatenate([np.zeros((H, 1), np.int32), np.cumsum(fr2, 1)], 1)
+    # overhead: the same seam lines that bound a side (a free cell across three cells, along
+    # _LINE_FRAC of the extent) refuse a face they run straight through, 4 cells or more inside
+    # its sides (a face laid across the seam between two cartons, the dotted seam of a far camera)
+    Ivln = Ihln = None
+    if I_lny is not None:
+        Ivln = np.concatenate([np.zeros((1, W), np.int32), np.cumsum(fx_.astype(np.int32), 0)], 0)
+        Ihln = np.concatenate([np.zeros((H, 1), np.int32), np.cumsum(fy_.astype(np.int32), 1)], 1)
     # colour seams across the raster's columns / rows (cumulative sums along the line)
     seam_cross = None
     # overhead views: the nominal face's short and long side (cells) per face, for the cut of
@@ -1003,6 +1057,17 @@ def _tile(R: _Raster, options, opts, face_areas):
                 cs = np.zeros((nyy + L, nxx), np.int32)
                 np.cumsum(ssum >= 0.7 * wx, axis=0, out=cs[1:])
                 cross_r |= (cs[L:] - cs[:nyy]) > 0
+        if Ivln is not None:
+            L = max(1, wx - 2 * m - 1)
+            colsum = Ivln[ya + wy:yb + wy, xa + m:xb + m + L - 1] - Ivln[ya:yb, xa + m:xb + m + L - 1]
+            cs = np.zeros((nyy, nxx + L), np.int32)
+            np.cumsum(colsum >= _LINE_FRAC * wy, axis=1, out=cs[:, 1:])
+            cross_c |= (cs[:, L:] - cs[:, :nxx]) > 0
+            L = max(1, wy - 2 * m - 1)
+            rowsum = Ihln[ya + m:yb + m + L - 1, xa + wx:xb + wx] - Ihln[ya + m:yb + m + L - 1, xa:xb]
+            cs = np.zeros((nyy + L, nxx), np.int32)
+            np.cumsum(rowsum >= _LINE_FRAC * wx, axis=0, out=cs[1:])
+            cross_r |= (cs[L:] - cs[:nyy]) > 0
         return cross_c | cross_r
 
     phase_vis = [max(min_vis, 0.95)]
@@ -2474,6 +2539,45 @@ def _compact_foreign(bad, R, options):
             and stats[1, cv2.CC_STAT_HEIGHT] <= l_max + 2)
 
 
+def _retile_on_lines(R, options, o, face_areas, placements):
+    """Overhead views: a layer whose tiling leaves plane area of more than a face uncovered (or
+    was refused for unexplained area) is tiled again with the seams seen as dotted lines of free
+    cells bounding the faces (``_tile``'s seam lines, ``_LINE_FRAC``): lower-layer tops seen
+    between the boxes above, whose sides are the feet of those boxes (which bound nothing for
+    oblong cartons) or seams between touching cartons narrower than a pixel at the camera's
+    range. As for the grooves, the new tiling is taken only when it leaves no area unexplained
+    and places more faces; the first tiling stands wherever it covered the layer (a tiling
+    decided by edges and solid seams is not re-decided by dotted ones). Returns the placements."""
+    refused = getattr(R, "unexplained", None) is not None
+    on = R.status == R.ON
+    covered = np.zeros(on.shape, bool)
+    for p in placements:
+        covered[max(0, p["y"]):p["y"] + p["wy"], max(0, p["x"]):p["x"] + p["wx"]] = True
+    a_min = min(op[0] * op[1] for op in options)
+    if not (refused or int((on & ~covered).sum()) > a_min):
+        return placements
+    first = (getattr(R, "unexplained", None), getattr(R, "all_placements", None))
+    R.unexplained = None
+    o2 = dict(o, _front=False, _seam_lines=True)
+    alt = _tile(R, options, o2, face_areas)
+    kinds = sorted({op[2] for op in options})
+    if getattr(R, "unexplained", None) is not None and len(kinds) == 2:
+        best = None
+        for tg in kinds:
+            R.unexplained = None
+            one = _tile(R, [op for op in options if op[2] == tg], dict(o2, _one_kind=True), face_areas)
+            if getattr(R, "unexplained", None) is None and one and (best is None or len(one) > len(best)):
+                best = one
+        if best is not None:
+            alt = best
+            R.unexplained = None
+    if getattr(R, "unexplained", None) is None and len(alt) > len(placements):
+        R.all_placements = alt
+        return alt
+    R.unexplained, R.all_placements = first
+    return placements
+
+
 def _retile_on_grooves(R, options, o, face_areas, placements):
     """Overhead views: the layer tiled again with the depth grooves between touching cartons as
     seams (``_groove_seams``, added to the colour seams), when the tiling without them is
@@ -2511,13 +2615,16 @@ def _retile_on_grooves(R, options, o, face_areas, placements):
     first = (R.seam, getattr(R, "unexplained", None), getattr(R, "all_placements", None))
     R.seam = grooves if R.seam is None else (R.seam | grooves)
     R.unexplained = None
-    alt = _tile(R, options, dict(o, _front=False), face_areas)
+    # (with the dotted seam lines as in ``_retile_on_lines``: both are the evidence of a second
+    # tiling)
+    alt = _tile(R, options, dict(o, _front=False, _seam_lines=True), face_areas)
     kinds = sorted({op[2] for op in options})
     if getattr(R, "unexplained", None) is not None and len(kinds) == 2:
         best = None
         for tg in kinds:
             R.unexplained = None
-            one = _tile(R, [op for op in options if op[2] == tg], dict(o, _front=False, _one_kind=True), face_areas)
+            one = _tile(R, [op for op in options if op[2] == tg], dict(o, _front=False, _one_kind=True, _seam_lines=True),
+                        face_areas)
             if getattr(R, "unexplained", None) is None and one and (best is None or len(one) > len(best)):
                 best = one
         if best is not None:
@@ -2673,6 +2780,8 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         R.unexplained, R.all_placements = first
         if best is not None:
             placements = best
+    if kind == "top":
+        placements = _retile_on_lines(R, options, o, face_areas, placements)
     if kind == "top" and not o.get("_no_grooves"):
         placements = _retile_on_grooves(R, options, o, face_areas, placements)
         placements = _refuse_by_carton_region(R, options, placements)
