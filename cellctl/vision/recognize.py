@@ -25,6 +25,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter, minimum_filter
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from cellctl.vision import recognize_facing as facing
 from cellctl.vision import recognize_ppf as ppf
 from cellctl.vision import recognize_roll as roll
 from cellctl.vision import recognize_shot as shot
@@ -709,15 +710,18 @@ def _icp_target(model: PreparedModel, scene: PreparedScene, T: np.ndarray):
     return tgt
 
 
-def _icp_stage(model: PreparedModel, tgt, T: np.ndarray, stage: int):
+def _icp_stage(model: PreparedModel, tgt, T: np.ndarray, stage: int, eye: np.ndarray | None = None):
     """One stage of the hypothesis ICP (point-to-plane, Tukey kernel): (T, fitness), fitness the
-    share of the model points with a target point within the stage's distance."""
+    share of the model points with a target point within the stage's distance. With a camera
+    centre ``eye`` and a mesh model, only the model points facing the camera (recognize_facing)."""
     reg = _o3d().pipelines.registration
     dist, it = _ICP_STAGES[stage]
     est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=model.step))
-    res = reg.registration_icp(_icp_source(model), tgt, dist * model.step, T, est,
+    src = facing.facing_source(model, T, eye) if eye is not None and model.oriented else None
+    res = reg.registration_icp(src or _icp_source(model), tgt, dist * model.step, T, est,
                                reg.ICPConvergenceCriteria(max_iteration=it))
-    return np.asarray(res.transformation), float(res.fitness)
+    share = 1.0 if src is None else len(src.points) / len(model.points)   # of all the model points
+    return np.asarray(res.transformation), float(res.fitness) * share
 
 
 def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
@@ -726,7 +730,7 @@ def _icp(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarra
     if tgt is None:
         return T
     for stage in range(len(_ICP_STAGES)):
-        T, _ = _icp_stage(model, tgt, T, stage)
+        T, _ = _icp_stage(model, tgt, T, stage, scene.viewpoint)
     return T
 
 
@@ -1534,7 +1538,7 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
         tgt = _icp_target(model, target, h[0])
         if tgt is None:
             return h[0], None, None
-        T, fit = _icp_stage(model, tgt, h[0], 0)
+        T, fit = _icp_stage(model, tgt, h[0], 0, scene.viewpoint)
         return T, fit, tgt
 
     min_fit = 0.5 * params.min_score * model.view_fraction
@@ -1553,7 +1557,7 @@ def _refine_hypotheses(model: PreparedModel, scene: PreparedScene, target: Prepa
         T, tgt, method, _ = job
         if tgt is not None:
             for stage in range(1, len(_ICP_STAGES)):
-                T, _ = _icp_stage(model, tgt, T, stage)
+                T, _ = _icp_stage(model, tgt, T, stage, scene.viewpoint)
         return T, _verify(model, scene, T, min_base=params.min_score), method
 
     out = _map(cached("fine", fine), fine_todo, params.workers)
