@@ -894,15 +894,40 @@ def _refine_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> n
     return hit.copy()
 
 
+_FINE_ICP = (0.5, 0.3, 2.5, 1.5)   # final ICP: max correspondence distance and Tukey k, in sampling steps
+                                  # and in multiples of the fine scene's noise (the larger of the two)
+
+
+def _fine_noise(scene: PreparedScene) -> float:
+    """The noise of the fine scene's points along their surface normal (metres): the median over
+    500 fixed points of the smallest principal spread of their 24 nearest fine points (on a plane,
+    its noise; once per scene). A narrow final ICP window under noise leaves the pose where the
+    hypothesis left it: a window of 0.5 steps at a noise of 0.37 steps recovered a third of a
+    0.6 mm offset towards the camera."""
+    v = scene.__dict__.get("_fine_noise")
+    if v is None:
+        P = scene.fine
+        k = min(24, len(P))
+        idx = np.random.default_rng(0).choice(len(P), size=min(500, len(P)), replace=False)
+        _, nb = scene.fine_tree.query(P[idx], k=k)
+        Q = P[nb] - P[nb].mean(1, keepdims=True)
+        ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", Q, Q) / k)[:, 0]
+        v = scene.__dict__["_fine_noise"] = float(np.sqrt(max(np.median(ev), 0.0)))
+    return v
+
+
 def _refine_fine_pose(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -> np.ndarray:
     o3d = _o3d()
     c = T[:3, :3] @ model.centre + T[:3, 3]
     near = scene.fine_tree.query_ball_point(c, r=0.6 * model.diameter + 2 * model.step)
     if len(near) < 20:
         return T
+    noise = _fine_noise(scene)
+    win = max(_FINE_ICP[0] * model.step, _FINE_ICP[2] * noise)
+    kernel = max(_FINE_ICP[1] * model.step, _FINE_ICP[3] * noise)
     near = np.sort(np.asarray(near, dtype=np.int64))
     # only scene points that can become correspondences (within two ICP distances of the model)
-    dm, _ = _bounded_nn(model, (scene.fine[near] - T[:3, 3]) @ T[:3, :3], 1.0 * model.step)
+    dm, _ = _bounded_nn(model, (scene.fine[near] - T[:3, 3]) @ T[:3, :3], 2 * win)
     near = near[dm < np.inf]
     if len(near) < 20:
         return T
@@ -917,8 +942,8 @@ def _refine_fine_pose(model: PreparedModel, scene: PreparedScene, T: np.ndarray)
     tgt.normals = o3d.utility.Vector3dVector(mn)
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.fine[near]))
     reg = o3d.pipelines.registration
-    res = reg.registration_icp(src, tgt, 0.5 * model.step, np.linalg.inv(T),
-                               reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.3 * model.step)),
+    res = reg.registration_icp(src, tgt, win, np.linalg.inv(T),
+                               reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel)),
                                reg.ICPConvergenceCriteria(max_iteration=20))
     Tn = np.linalg.inv(np.asarray(res.transformation))
     # keep the refinement only when it stays close (no jump to a neighbour)
