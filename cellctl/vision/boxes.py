@@ -2539,6 +2539,15 @@ def _compact_foreign(bad, R, options):
             and stats[1, cv2.CC_STAT_HEIGHT] <= l_max + 2)
 
 
+def _layer_cover(R, placements):
+    """The layer's plane cells (``ON``) and the cells its placed faces cover (two masks)."""
+    on = R.status == R.ON
+    covered = np.zeros(on.shape, bool)
+    for p in placements:
+        covered[max(0, p["y"]):p["y"] + p["wy"], max(0, p["x"]):p["x"] + p["wx"]] = True
+    return on, covered
+
+
 def _retile_on_lines(R, options, o, face_areas, placements):
     """Overhead views: a layer whose tiling leaves plane area of more than a face uncovered (or
     was refused for unexplained area) is tiled again with the seams seen as dotted lines of free
@@ -2549,10 +2558,7 @@ def _retile_on_lines(R, options, o, face_areas, placements):
     and places more faces; the first tiling stands wherever it covered the layer (a tiling
     decided by edges and solid seams is not re-decided by dotted ones). Returns the placements."""
     refused = getattr(R, "unexplained", None) is not None
-    on = R.status == R.ON
-    covered = np.zeros(on.shape, bool)
-    for p in placements:
-        covered[max(0, p["y"]):p["y"] + p["wy"], max(0, p["x"]):p["x"] + p["wx"]] = True
+    on, covered = _layer_cover(R, placements)
     a_min = min(op[0] * op[1] for op in options)
     if not (refused or int((on & ~covered).sum()) > a_min):
         return placements
@@ -2590,10 +2596,7 @@ def _retile_on_grooves(R, options, o, face_areas, placements):
     places more faces (as many: with fewer crossed by a groove); else the first one stands.
     Returns the placements."""
     refused = getattr(R, "unexplained", None) is not None
-    on = R.status == R.ON
-    covered = np.zeros(on.shape, bool)
-    for p in placements:
-        covered[max(0, p["y"]):p["y"] + p["wy"], max(0, p["x"]):p["x"] + p["wx"]] = True
+    on, covered = _layer_cover(R, placements)
     a_min = min(op[0] * op[1] for op in options)
     open_area = int((on & ~covered).sum()) > a_min
     if not (refused or open_area or placements):

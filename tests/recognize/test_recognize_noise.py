@@ -7,11 +7,10 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
-from conftest import pose_error
+from conftest import on_table, pose_error
 from scipy.spatial.transform import Rotation
 
 from cellctl.vision import recognize as rec
-from cellctl.vision.recognize_synth import render
 
 
 def hex_nut():
@@ -26,23 +25,10 @@ def nuts():
     """Five nuts lying on a table 0.6 m below the camera, turned and tilted up to 9 deg."""
     mesh = hex_nut()
     rng = np.random.default_rng(3)
-    poses, meshes = [], []
-    for x, y in ((-0.10, -0.06), (0.09, -0.07), (-0.08, 0.08), (0.10, 0.07), (0.0, 0.0)):
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_euler("zyx", [rng.uniform(0, 2 * np.pi), rng.uniform(-0.15, 0.15),
-                                                rng.uniform(-0.15, 0.15)]).as_matrix()
-        m = o3d.geometry.TriangleMesh(mesh)
-        m.transform(T)
-        T[:3, 3] = [x, y, -np.asarray(m.vertices)[:, 2].min()]
-        m = o3d.geometry.TriangleMesh(mesh)
-        m.transform(T)
-        poses.append(T)
-        meshes.append(m)
-    K = np.array([[572.4, 0, 320], [0, 572.4, 240], [0, 0, 1.0]])
-    pts, _, _, T_wc = render(meshes, 0.5, K=K, height=0.6, noise=0.0018, rng=rng)
-    T_cw = np.linalg.inv(T_wc)
+    pts, truth = on_table(mesh, ((-0.10, -0.06), (0.09, -0.07), (-0.08, 0.08), (0.10, 0.07), (0.0, 0.0)), rng,
+                          height=0.6, noise=0.0018)
     model = rec.prepare_model(mesh=mesh).warm()
-    return model, rec.prepare_scene(pts, model, viewpoint=(0, 0, 0)), [T_cw @ T for T in poses]
+    return model, rec.prepare_scene(pts, model, viewpoint=(0, 0, 0)), truth
 
 
 def test_fine_icp_recovers_an_offset_under_noise(nuts):

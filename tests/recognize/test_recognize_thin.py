@@ -7,12 +7,12 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
-from conftest import pose_error
+from conftest import on_table, pose_error
 from scipy.spatial.transform import Rotation
 
 from cellctl.vision import recognize as rec
 from cellctl.vision import recognize_facing as facing
-from cellctl.vision.recognize_synth import cad_part, render
+from cellctl.vision.recognize_synth import cad_part
 
 
 def l_bracket():
@@ -32,23 +32,10 @@ def face_on():
     mesh = l_bracket()
     rng = np.random.default_rng(0)
     up = Rotation.from_rotvec([0.0, np.pi / 2, 0.0]).as_matrix()   # model -x towards the camera
-    poses, meshes = [], []
-    for x, y in ((-0.09, -0.05), (0.08, -0.04), (-0.07, 0.08), (0.09, 0.07)):
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_euler("zyx", [rng.uniform(0, 2 * np.pi), rng.uniform(-0.15, 0.15),
-                                                rng.uniform(-0.15, 0.15)]).as_matrix() @ up
-        m = o3d.geometry.TriangleMesh(mesh)
-        m.transform(T)
-        T[:3, 3] = [x, y, -np.asarray(m.vertices)[:, 2].min()]
-        m = o3d.geometry.TriangleMesh(mesh)
-        m.transform(T)
-        poses.append(T)
-        meshes.append(m)
-    K = np.array([[572.4, 0, 320], [0, 572.4, 240], [0, 0, 1.0]])
-    pts, _, _, T_wc = render(meshes, 0.5, K=K, height=0.7, noise=0.0015, rng=rng)
-    T_cw = np.linalg.inv(T_wc)
+    pts, truth = on_table(mesh, ((-0.09, -0.05), (0.08, -0.04), (-0.07, 0.08), (0.09, 0.07)), rng,
+                          height=0.7, noise=0.0015, base=up)
     model = rec.prepare_model(mesh=mesh).warm()
-    return model, pts, [T_cw @ T for T in poses]
+    return model, pts, truth
 
 
 def test_thin_points_only_where_a_wall_is_thin():
