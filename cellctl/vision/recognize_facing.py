@@ -23,10 +23,10 @@ def thin_points(model) -> np.ndarray:
     key = "thin_points"
     if key not in model._cache:
         P, N = model.points, model.normals
+        pairs = cKDTree(P).query_pairs(2.0 * model.step, output_type="ndarray")
+        pairs = pairs[(N[pairs[:, 0]] * N[pairs[:, 1]]).sum(1) < -0.5]
         thin = np.zeros(len(P), dtype=bool)
-        for i, nb in enumerate(cKDTree(P).query_ball_point(P, 2.0 * model.step)):
-            nb = np.asarray(nb, dtype=np.int64)
-            thin[i] = bool(np.any(N[nb] @ N[i] < -0.5))
+        thin[pairs.ravel()] = True
         model._cache[key] = thin
     return model._cache[key]
 
