@@ -25,7 +25,8 @@ smix = 2100-2179 all kinds, both views (added unseen in round 13, built as kmix,
 check of that round's change); tmix = 2200-2279 all kinds, both views (added unseen in round 13
 for the final check of the row-chain change, after smix had been run); umix = 2300-2379 all
 kinds, both views (added unseen in round 14, built as kmix, for the final check of that round's
-change). Scenes are cached in
+change); vmix = 2400-2479 all kinds, both views, and spartial = 2500-2559 partial top vga
+(added unseen in round 19 for the check of that round's change). Scenes are cached in
 DIR/<set>.pkl (default: cellctl-boxes-compare in the temporary directory).
 Old = cellctl/vision/boxes.py + boxsupport.py from `git show REV:...`, loaded as temp modules.
 Counts by bench/boxes.evaluate after the support check, as the bench does.
@@ -78,12 +79,13 @@ def load_rev(rev):
 MIXED = {"held": ("h", 200, 240), "fmix": ("m", 800, 870), "nmix": ("n", 900, 980), "kmix": ("k", 1000, 1080),
          "lmix": ("l", 1300, 1380), "mmix": ("o", 1400, 1480), "nmix2": ("u", 1500, 1580),
          "pmix": ("q", 1700, 1780), "rmix": ("j", 1900, 1980), "smix": ("z", 2100, 2180),
-         "tmix": ("y", 2200, 2280), "umix": ("g", 2300, 2380)}
+         "tmix": ("y", 2200, 2280), "umix": ("g", 2300, 2380), "vmix": ("a", 2400, 2480)}
 # wrong-size cartons, front views
 WRONG_FRONT = {"wrongf": ("w", 400, 430), "fwrongf": ("x", 700, 730), "gwrongf": ("v", 1600, 1660),
                "hwrongf": ("w", 1800, 1860), "iwrongf": ("i", 2000, 2060)}
 # partial top layers, overhead, 640x480
-PARTIAL = {"partial": ("p", 100, 160), "fpartial": ("q", 600, 660), "kpartial": ("r", 1100, 1160)}
+PARTIAL = {"partial": ("p", 100, 160), "fpartial": ("q", 600, 660), "kpartial": ("r", 1100, 1160),
+           "spartial": ("b", 2500, 2560)}
 
 
 def set_specs(name):

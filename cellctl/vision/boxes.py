@@ -2485,9 +2485,14 @@ def _refuse_by_carton_region(R, options, placements):
         if main in bad_labels or cnts.max() < 0.9 * cnts.sum() or areas[main] > 1.15 * p["wx"] * p["wy"]:
             continue
         keep.append(p)
-    if len(keep) <= len(placements) and _compact_foreign(bad, R, options):
-        keep = _anchored_away_from(bad, R, allp, grooves)
-    if len(keep) <= len(placements) or not _compact_foreign(bad, R, options):
+    compact = _compact_foreign(bad, R, options)
+    if compact:
+        # whichever of the two keeps more faces (the cut frees the cartons its seams
+        # disconnect, the anchoring those that seen edges or seams fix)
+        anch = _anchored_away_from(bad, R, allp, grooves)
+        if len(anch) > len(keep):
+            keep = anch
+    if len(keep) <= len(placements) or not compact:
         return placements
     return keep
 
@@ -2503,6 +2508,7 @@ def _anchored_away_from(bad, R, allp, grooves):
         edge = edge | grooves
     ny, nx = st.shape
     edge = np.pad(edge, 1, constant_values=True)
+    free = np.pad(st == R.FREE, 1, constant_values=False)
     near = cv2.dilate(bad.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     keep = []
     for p in allp:
@@ -2513,11 +2519,22 @@ def _anchored_away_from(bad, R, allp, grooves):
         xs, ys = slice(max(0, y) + 1, min(ny, y + wy) + 1), slice(max(0, x) + 1, min(nx, x + wx) + 1)
         def frac(a):
             return float(a.any(axis=0 if a.shape[0] <= 2 else 1).mean()) if a.size else 1.0
+
+        def frac3(a):
+            return float(a.any(axis=0 if a.shape[0] <= 3 else 1).mean()) if a.size else 0.0
         left = frac(edge[xs, max(0, x - 1):max(0, x) + 1])
         right = frac(edge[xs, min(nx, x + wx) + 1:min(nx, x + wx) + 3])
         top = frac(edge[max(0, y - 1):max(0, y) + 1, ys])
         bot = frac(edge[min(ny, y + wy) + 1:min(ny, y + wy) + 3, ys])
-        if max(left, right) >= 0.5 and max(top, bot) >= 0.5:
+        # or seen seams on both sides along the axis: dotted lines of free cells (a gap of a
+        # few mm seen from afar, see _tile's seam lines) across three cells (the face's outer
+        # cell and two beyond) along _LINE_FRAC of each side; the face fits between them
+        lf = frac3(free[xs, max(0, x - 1):max(0, x) + 2])
+        rf = frac3(free[xs, min(nx, x + wx):min(nx, x + wx) + 3])
+        tf = frac3(free[max(0, y - 1):max(0, y) + 2, ys])
+        bf = frac3(free[min(ny, y + wy):min(ny, y + wy) + 3, ys])
+        if ((max(left, right) >= 0.5 or min(lf, rf) >= _LINE_FRAC)
+                and (max(top, bot) >= 0.5 or min(tf, bf) >= _LINE_FRAC)):
             keep.append(p)
     return keep
 
