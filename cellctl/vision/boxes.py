@@ -2057,6 +2057,85 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
     return err, (1.5 * spacing if coarse else max(0.03, spacing))
 
 
+def _side_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h, side):
+    """How far (m) the side face seen beside one front face (``side`` -1 / +1 along ``lat``)
+    runs short of the box depth ``depth`` (m): (shortfall, tolerance), or None when the side is
+    not seen well enough to tell. The camera must stand beside that side (it sees the side face
+    through a gap or past the wall's end). Returns within half a centimetre of the side plane
+    (middle 60 % of the face's height) form a run back from the face's edge, ended by the first
+    gap wider than 3 cm or 1.5 samples along the side (a pixel column steps r^2 / (f c) metres
+    along a side seen from c metres beside its plane at range r). A short run decides only when
+    the rays meeting the side plane between its end and the claimed depth mostly see past the
+    plane (a gap behind a shallower carton: not an occluder in front, not dropouts). A carton of
+    the requested face but less depth (L x 0.8 W x H, its top unseen) shows a short side. Same
+    frames and units as ``_front_depth_error``."""
+    ns = side * lat
+    c = float(-face_c @ ns) - half_w          # the camera's distance beside the side plane
+    if c < 0.05:
+        return None
+    s0 = face_c + ns * half_w
+    corners = np.array([s0 - n_out * bb + up * dh + ns * dl for bb in (0.0, depth + 0.1)
+                        for dh in (-0.3 * face_h, 0.3 * face_h) for dl in (-0.02, 0.02)])
+    if np.any(corners[:, 2] <= 0):
+        return None
+    uu = view.fx * corners[:, 0] / corners[:, 2] + view.cx
+    vv = view.fy * corners[:, 1] / corners[:, 2] + view.cy
+    u0, u1 = int(max(0, np.floor(uu.min()))), int(min(view.w, np.ceil(uu.max()) + 1))
+    v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
+    if u1 - u0 < 3 or v1 - v0 < 3:
+        return None
+    rx = np.broadcast_to(view.rx[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
+    ry = np.broadcast_to(view.ry[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
+    z = view.zm[v0:v1, u0:u1].ravel()
+    valid = z > 0
+    M = np.stack([rx * z, ry * z, z], axis=1) - face_c
+    dl = M @ ns - half_w
+    bh = -(M @ n_out)
+    hh = M @ up
+    on = valid & (np.abs(dl) < 0.015) & (np.abs(hh) < 0.3 * face_h) & (bh > -0.02) & (bh < depth + 0.1)
+    if on.sum() < 15:
+        return None
+    # 1 cm bins along the side holding three returns or more (a stray return or two, the median
+    # filter's mix across the gap, bridges nothing)
+    nb = int(math.ceil((depth + 0.12) / 0.01))
+    kb = np.clip(((bh[on] + 0.02) / 0.01).astype(int), 0, nb - 1)
+    occ = np.flatnonzero(np.bincount(kb, minlength=nb) >= 3)
+    if len(occ) < 3 or occ[0] > 5:
+        return None                           # nothing attached to the face's edge
+    spacing = float(np.median(z[on]) ** 2 / (view.fx * c))
+    if spacing > 0.04:
+        return None
+    gaps = np.flatnonzero(np.diff(occ) * 0.01 > max(0.03, 1.5 * spacing))
+    last = int(occ[gaps[0]]) if len(gaps) else int(occ[-1])
+    e = (last + 1) * 0.01 - 0.02
+    tol = max(0.03, 1.5 * spacing)
+    if e >= depth - tol:
+        return max(0.0, depth - e), tol
+    # the run must end at a gap seen into: returns resume on the side plane beyond it (a surface
+    # behind the gap), and the rays meeting the side's measured plane within the gap return (no
+    # dropout band) and none stops in front of it (no occluder cutting the side short)
+    if not len(gaps):
+        return None
+    resume = int(occ[gaps[0] + 1]) * 0.01 - 0.02
+    run = on & (bh > 0.02) & (bh < e)
+    if run.sum() < 10:
+        return None
+    s0 = s0 + ns * float(np.median(dl[run]))
+    den = rx * ns[0] + ry * ns[1] + ns[2]
+    ok = np.abs(den) > 1e-6
+    zp = np.where(ok, float(ns @ s0) / np.where(ok, den, 1.0), 0.0)
+    X = np.stack([rx * zp, ry * zp, zp], axis=1) - face_c
+    bp, hp = -(X @ n_out), X @ up
+    cross = ok & (zp > 0) & (np.abs(hp) < 0.3 * face_h) & (bp > e + 0.01) & (bp < min(resume, depth) - 0.01)
+    n_cross = int(cross.sum())
+    if n_cross < 10 or np.count_nonzero(cross & valid) < 0.8 * n_cross:
+        return None
+    thr = max(0.02, 3 * _sigma(float(face_c[2])))
+    if np.count_nonzero(cross & valid & (z - zp < -thr)) > 0.2 * n_cross:
+        return None
+    return depth - e, tol
+
+
 def _top_runs_on_raw(view, face_c, n_out, lat, half_w, up, h_top, tol, D, spacing):
     """The depth (m) behind a front face of the top seen behind it, given ``D``, where its
     median-filtered run (``_front_depth_error``) ends: seen at a grazing angle a ToF camera loses
@@ -2910,6 +2989,14 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
                     run = _side_run(view, r["center"], zb, r["f1"], a / 2, b, up, sd, reach)
                     wide = wide or (run is not None and run > max(0.02, 0.06 * a))
             if wide:
+                continue
+            # a side seen (through a gap beside the face) must run back the box's depth
+            short = False
+            for key, sd in (("s-", -1), ("s+", 1)):
+                if key in e and not short:
+                    sf = _side_depth_error(view, r["center"], zb, r["f1"], a / 2, up, depth_off[tag], b, sd)
+                    short = sf is not None and sf[0] > sf[1]
+            if short:
                 continue
             fit = _front_depth_error(view, r["center"], zb, r["f1"], a / 2, up, depth_off[tag], b)
             if fit is not None and fit[0] > fit[1]:
