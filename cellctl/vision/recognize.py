@@ -1768,10 +1768,18 @@ def _symmetry_cost(model: PreparedModel, scene: PreparedScene, poses: list) -> n
             out[k] = memo[keys[k]]
             continue
         q = (Q - T[:3, 3]) @ T[:3, :3]
-        d, j = tree.query(q, k=1, distance_upper_bound=cap)
-        ok = j < len(model.dense)
         e = np.full(len(q), cap)
-        e[ok] = np.minimum(np.abs(np.einsum("ij,ij->i", q[ok] - model.dense[j[ok]], model.dense_normals[j[ok]])), cap)
+        # only the points in the dense model's box grown by the cap can be nearer than the cap
+        # (``_in_box``; the others cost the cap, as the tree's empty answer gave them)
+        box = _in_box(model, q, cap)
+        if box.any():
+            qb = q[box]
+            d, j = tree.query(qb, k=1, distance_upper_bound=cap)
+            ok = j < len(model.dense)
+            eb = np.full(len(qb), cap)
+            eb[ok] = np.minimum(np.abs(np.einsum("ij,ij->i", qb[ok] - model.dense[j[ok]],
+                                                 model.dense_normals[j[ok]])), cap)
+            e[box] = eb
         out[k] = float((e * e).sum()) / (cap * cap)
         if memo is not None:
             memo[keys[k]] = out[k]
@@ -1840,18 +1848,32 @@ def _explained_fine(model: PreparedModel, scene: PreparedScene, T: np.ndarray) -
     scene points that pose accounts for. Points the model's own visibility test calls hidden
     count too: a sliver of a part seen past an edge of its near side is within that test's
     tolerance."""
+    # a pure function of the pose: kept per pose for the call (``_pose_memo``; the rival
+    # decisions and the final re-decision break the ties of the same poses again)
+    memo = _pose_memo(model, scene, "explained")
+    key = T.tobytes()
+    if memo is not None and key in memo:
+        return memo[key]
     c = T[:3, :3] @ model.centre + T[:3, 3]
     cand = np.sort(np.asarray(scene.fine_tree.query_ball_point(c, r=_model_radius(model) + model.step),
                               dtype=np.int64))
     if len(cand) == 0:
         return cand
-    _, jk = _dense_tree(model).query((scene.fine[cand] - T[:3, 3]) @ T[:3, :3], k=8,
-                                     distance_upper_bound=0.5 * model.step)
+    q = (scene.fine[cand] - T[:3, 3]) @ T[:3, :3]
+    # points outside the dense model's box grown by half a step have no model point in reach
+    # (``_in_box``): not queried, the tree's empty answer (index len(dense)) written for them
+    box = _in_box(model, q, 0.5 * model.step)
+    jk = np.full((len(q), 8), len(model.dense), dtype=np.intp)
+    if box.any():
+        _, jk[box] = _dense_tree(model).query(q[box], k=8, distance_upper_bound=0.5 * model.step)
     ok = jk < len(model.dense)
     if scene.viewpoint is not None:
         front = _facing(model.dense, model.dense_normals, T, scene.viewpoint)
         ok &= front[np.where(ok, jk, 0)]
-    return cand[ok.any(1)]
+    out = cand[ok.any(1)]
+    if memo is not None:
+        memo[key] = out
+    return out
 
 
 def _far_from(model: PreparedModel, scene: PreparedScene, idx: np.ndarray, T: np.ndarray) -> int:
