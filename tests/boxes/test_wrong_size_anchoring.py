@@ -82,6 +82,5 @@ def test_faces_clear_of_a_narrower_carton_kept(synth, seed, narrow, shorter, gap
     found, false = _match(dets, boxes)
     requested = sum(1 for _, _, req in boxes if req)
     assert false == 0, f"{false} false boxes (a wrong-size carton reported, or a requested one misplaced)"
-    # the cartons whose place the layer's outer edges or the seams fix; the narrower carton's
-    # neighbours along its width are not fixed (its patch leaves their seam unseen)
+    # the cartons whose place the layer's outer edges or the seams fix (not every one is)
     assert len(found) >= 0.6 * requested, f"{len(found)} of {requested} requested tops found"
