@@ -2060,15 +2060,17 @@ def _front_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h):
 def _side_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h, side):
     """How far (m) the side face seen beside one front face (``side`` -1 / +1 along ``lat``)
     runs short of the box depth ``depth`` (m): (shortfall, tolerance), or None when the side is
-    not seen well enough to tell. The camera must stand beside that side (it sees the side face
-    through a gap or past the wall's end). Returns within half a centimetre of the side plane
-    (middle 60 % of the face's height) form a run back from the face's edge, ended by the first
-    gap wider than 3 cm or 1.5 samples along the side (a pixel column steps r^2 / (f c) metres
-    along a side seen from c metres beside its plane at range r). A short run decides only when
-    the rays meeting the side plane between its end and the claimed depth mostly see past the
-    plane (a gap behind a shallower carton: not an occluder in front, not dropouts). A carton of
-    the requested face but less depth (L x 0.8 W x H, its top unseen) shows a short side. Same
-    frames and units as ``_front_depth_error``."""
+    not seen well enough to tell. The camera must stand at least 5 cm beside that side's plane
+    (it sees the side face through a gap or past the wall's end). Returns within 1.5 cm of the
+    side plane (middle 60 % of the face's height) are binned every 1 cm back from the face's
+    edge (bins of three returns or more: a stray return or two bridges nothing); the run from
+    the edge ends at the first empty stretch wider than 2 cm or a sample along the side (a
+    pixel column steps r^2 / (f c) metres along a side seen from c metres beside its plane at
+    range r; sampled coarser than 4 cm, nothing is decided). A short run decides only when it
+    ends at a gap seen into: returns resume beyond it, and the rays meeting the side's measured
+    plane within the gap return (no dropout band) and none stops in front of it (no occluder
+    cutting the side short). A carton of the requested face but less depth (L x 0.8 W x H, its
+    top unseen) shows a short side. Same frames and units as ``_front_depth_error``."""
     ns = side * lat
     c = float(-face_c @ ns) - half_w          # the camera's distance beside the side plane
     if c < 0.05:
@@ -2105,7 +2107,7 @@ def _side_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h, side)
     spacing = float(np.median(z[on]) ** 2 / (view.fx * c))
     if spacing > 0.04:
         return None
-    gaps = np.flatnonzero(np.diff(occ) * 0.01 > max(0.03, 1.5 * spacing))
+    gaps = np.flatnonzero(np.diff(occ) * 0.01 > max(0.02, spacing))
     last = int(occ[gaps[0]]) if len(gaps) else int(occ[-1])
     e = (last + 1) * 0.01 - 0.02
     tol = max(0.03, 1.5 * spacing)
@@ -2126,7 +2128,7 @@ def _side_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h, side)
     zp = np.where(ok, float(ns @ s0) / np.where(ok, den, 1.0), 0.0)
     X = np.stack([rx * zp, ry * zp, zp], axis=1) - face_c
     bp, hp = -(X @ n_out), X @ up
-    cross = ok & (zp > 0) & (np.abs(hp) < 0.3 * face_h) & (bp > e + 0.01) & (bp < min(resume, depth) - 0.01)
+    cross = ok & (zp > 0) & (np.abs(hp) < 0.3 * face_h) & (bp > e) & (bp < max(min(resume, depth), e + 0.02))
     n_cross = int(cross.sum())
     if n_cross < 10 or np.count_nonzero(cross & valid) < 0.8 * n_cross:
         return None
