@@ -25,7 +25,9 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cellctl.vision import recognize_facing as facing
+from cellctl.vision import recognize_planar as planar
 from cellctl.vision import recognize_ppf as ppf
+from cellctl.vision import recognize_ring as ring
 from cellctl.vision import recognize_roll as roll
 from cellctl.vision import recognize_shot as shot
 from cellctl.vision.preprocess import estimate_normals, open3d_threads, voxel_down
@@ -845,6 +847,9 @@ def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float,
             _, jk = _dense_tree(model).query(q[near][back], k=8, distance_upper_bound=thr)
             ok = jk < len(model.dense)
             close[back] = (ok & front[np.where(ok, jk, 0)]).any(1)
+        c_ = np.flatnonzero(close)   # nor a point whose normal no visible model face near it shares
+        close[c_[ring.off_surface(model, _dense_tree(model), q[near][c_], model.dense_normals[jm[c_]],
+                                  scene.all_normals[cand[c_]] @ T[:3, :3], front, thr)]] = False
     explained = cand[close]
     loose = cand[dm >= 1.5 * thr]
     if len(explained) < 5 or len(loose) == 0:
@@ -854,7 +859,8 @@ def _ring(model: PreparedModel, scene: PreparedScene, P: np.ndarray, thr: float,
     e = explained[j]
     n_e = scene.all_normals[e]
     parallel = np.abs(np.einsum("ij,ij->i", n_e, scene.all_normals[loose])) > 0.9
-    in_plane = np.abs(np.einsum("ij,ij->i", n_e, scene.all_points[loose] - scene.all_points[e])) < thr
+    in_plane = ring.in_plane(model, scene.all_points[loose] - scene.all_points[e],
+                             model.dense_normals[jm[close][j]] @ T[:3, :3].T, n_e, thr, _fine_noise(scene))
     return explained, loose, parallel & in_plane
 
 
@@ -1385,6 +1391,8 @@ def _search(model: PreparedModel, scene: PreparedScene, params: RecognitionParam
             for m in params.methods:
                 th = time.perf_counter()
                 h = gen[m](model, search, params)
+                if m == "ppf" and params.icp:   # faces seen face-on: no PPF peak at their pose
+                    h = h + planar.plane_hypotheses(model, search, others=h)
                 log.info("round %d %s: %d hypotheses in %.0f ms", rnd, m, len(h), 1000 * (time.perf_counter() - th))
                 hyps.extend(h)
         tv = time.perf_counter()
