@@ -12,6 +12,9 @@ true poses with a fitness of 1.0: the instances were lost). A scene point is not
 surface when none of its nearest model points within the inlier distance both faces the camera
 and has a normal within 60 deg of the scene's normal there; like a point within reach of the
 model's back faces only, it is then neither explained nor part of the ring.
+
+Both this and ``in_plane`` apply to thin-walled models only (``thin_walled``); for other models
+the ring test is as before.
 """
 from __future__ import annotations
 
