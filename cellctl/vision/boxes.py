@@ -1362,7 +1362,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
     if u1 - u0 < 3 or v1 - v0 < 3:
         return None
-    Pz = view.points_box(v0, v1, u0, u1)
+    Pz = P_win = view.points_box(v0, v1, u0, u1)
     zc = Pz[:, 2]
     dist = Pz @ n - (n @ o)
     Pz = np.compress((zc > 0) & (np.abs(dist) <= tol_fn(zc)), Pz, axis=0)
@@ -1467,7 +1467,47 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     if tight.sum() >= 30:
         s, t = np.compress(tight, s), np.compress(tight, t)
     edges = {}
+    folds = set()
     phis, wts = [], []
+    side_pts = []
+
+    def fold_at(key, side, ia, ib, along0, off0, reach):
+        """A fold edge: the side face below this edge is seen (camera beside it, above the
+        layer). Its returns lie on the side plane, so the edge is where they are: their median
+        offset from the line ia + ib (along - along0), free of the top's pixel sampling and of
+        the mixed returns at occluding edges, which move the extreme of the top's returns by a
+        pixel or more (outwards on a fold, inwards where the face occludes what is behind).
+        Returns the offset, or None when no such side is seen."""
+        if not side_pts:
+            zw = P_win[:, 2]
+            dz = (P_win @ nb - cb) * (1.0 if cb > 0 else -1.0)     # depth below the face plane
+            keep_w = (zw > 0) & (dz >= np.maximum(0.008, 3.0 * _sigma(zw))) & (dz <= min(0.04, 0.4 * min(a, b)))
+            Pw = np.compress(keep_w, P_win, axis=0)
+            relw = Pw - o
+            side_pts.append((relw @ e1, relw @ e2))
+        sw_, tw_ = side_pts[0]
+        if len(sw_) < 20:
+            return None
+        ax = e1 if key[0] == "s" else e2
+        across, along_w = (sw_, tw_) if key[0] == "s" else (tw_, sw_)
+        mid_w, half_w = (t_c, b / 2) if key[0] == "s" else (s_c, a / 2)
+        at = ia + off0
+        edge_pt = o + (at if key[0] == "s" else s_c) * e1 + (t_c if key[0] == "s" else at) * e2
+        if float(side * ax @ (-edge_pt)) < 0.1 * float(np.linalg.norm(edge_pt)):
+            return None           # the side faces away from the camera (or is seen edge-on)
+        r_w = across - (ia + ib * (along_w - along0))
+        m_w = (np.abs(r_w - off0) <= 0.015) & (np.abs(along_w - mid_w) <= 0.8 * half_w)
+        if m_w.sum() < 20:
+            return None
+        aw = np.compress(m_w, along_w)
+        if float(aw.max() - aw.min()) < 0.8 * half_w:
+            return None           # seen along too little of the side
+        rr = np.compress(m_w, r_w)
+        med = _median(rr)
+        spread = 1.4826 * _median(np.abs(rr - med))
+        if spread > max(0.003, 1.5 * float(_sigma(float(edge_pt[2])))) or abs(med - off0) > reach:
+            return None
+        return float(med)
     # sides: along s (edge lines parallel to e2) and along t (parallel to e1)
     for key, side in (("s-", -1), ("s+", 1), ("t-", -1), ("t+", 1)):
         if key not in offs:
@@ -1502,12 +1542,17 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
         if cnt < 5:
             continue
         edges[key] = ia + side * 0.5 * fp
+        if not front:
+            med = fold_at(key, side, ia, ib, along.mean(), side * 0.5 * fp, 0.01)
+            if med is not None:
+                edges[key] = ia + med
+                folds.add(key)
         phis.append(-math.atan(ib) if key[0] == "s" else math.atan(ib))
         wts.append(cnt)
     phi = float(np.average(phis, weights=wts)) if phis else 0.0
     tol = tol_fn(np.array([z_med]))[0]
     fit = max(0.0, 1.0 - rms / tol)
-    return {"edges": edges, "phi": phi, "n": nb, "c": cb, "rms": rms, "fit": fit}
+    return {"edges": edges, "folds": folds, "phi": phi, "n": nb, "c": cb, "rms": rms, "fit": fit}
 
 
 def _solve_centres(placements, meas, faces, R, front=False, size_tol=0.02):
@@ -1528,9 +1573,14 @@ def _solve_centres(placements, meas, faces, R, front=False, size_tol=0.02):
             row = np.zeros(n)
             row[i] = 1
             rows.append(row); rhs.append(c0); wts.append(0.05)
-            if lo_key in e:
+            # a fold edge (measured on the side face seen below it) fixes the centre with the
+            # size; the opposite edge, an occluding one, is then left out (its returns end a
+            # pixel or more short of it where mixed returns replace the last ones)
+            fo = meas[i].get("folds", ())
+            one_fold = lo_key in e and hi_key in e and ((lo_key in fo) != (hi_key in fo))
+            if lo_key in e and not (one_fold and lo_key not in fo):
                 rows.append(row); rhs.append(e[lo_key] + a / 2); wts.append(1.0)
-            if hi_key in e:
+            if hi_key in e and not (one_fold and hi_key not in fo):
                 rows.append(row); rhs.append(e[hi_key] - a / 2); wts.append(1.0)
         # touching neighbours along this axis: centre distance = half sizes sum + the layer's gap
         # (the median of the gaps measured where both edges of a seam are seen, else 0)
