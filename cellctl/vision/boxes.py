@@ -1342,6 +1342,26 @@ def _robust_line(t, s):
     return a, b, int(keep.sum())
 
 
+def _image_window(view: _View, corners: np.ndarray):
+    """(v0, v1, u0, u1): the image rows and columns (end exclusive, clipped to the image) that
+    hold the projections of ``corners`` (camera frame, all in front of the camera); None when
+    fewer than three rows or columns."""
+    uu = view.fx * corners[:, 0] / corners[:, 2] + view.cx
+    vv = view.fy * corners[:, 1] / corners[:, 2] + view.cy
+    u0, u1 = int(max(0, np.floor(uu.min()))), int(min(view.w, np.ceil(uu.max()) + 1))
+    v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
+    if u1 - u0 < 3 or v1 - v0 < 3:
+        return None
+    return v0, v1, u0, u1
+
+
+def _window_rays(view: _View, v0, v1, u0, u1):
+    """Per pixel of the window, row-major: the ray's x / z and y / z, and the measured depth."""
+    rx = np.broadcast_to(view.rx[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
+    ry = np.broadcast_to(view.ry[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
+    return rx, ry, view.zm[v0:v1, u0:u1].ravel()
+
+
 def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_rects):
     """Refine one placement on raw points; returns a dict with the face frame or None to refuse."""
     g = R.g
@@ -1353,15 +1373,12 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     mg = (max(3, round(0.02 / g)) + 3) * g
     corners = np.array([o + (s_c + da * (a / 2 + mg)) * e1 + (t_c + db * (b / 2 + mg)) * e2
                         for da in (-1, 1) for db in (-1, 1)])
-    Zc = corners[:, 2]
-    if np.any(Zc <= 0):
+    if np.any(corners[:, 2] <= 0):
         return None
-    uu = view.fx * corners[:, 0] / Zc + view.cx
-    vv = view.fy * corners[:, 1] / Zc + view.cy
-    u0, u1 = int(max(0, np.floor(uu.min()))), int(min(view.w, np.ceil(uu.max()) + 1))
-    v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
-    if u1 - u0 < 3 or v1 - v0 < 3:
+    win = _image_window(view, corners)
+    if win is None:
         return None
+    v0, v1, u0, u1 = win
     Pz = P_win = view.points_box(v0, v1, u0, u1)
     zc = Pz[:, 2]
     dist = Pz @ n - (n @ o)
@@ -2130,15 +2147,10 @@ def _side_depth_error(view, face_c, n_out, lat, half_w, up, depth, face_h, side)
                         for dh in (-0.3 * face_h, 0.3 * face_h) for dl in (-0.02, 0.02)])
     if np.any(corners[:, 2] <= 0):
         return None
-    uu = view.fx * corners[:, 0] / corners[:, 2] + view.cx
-    vv = view.fy * corners[:, 1] / corners[:, 2] + view.cy
-    u0, u1 = int(max(0, np.floor(uu.min()))), int(min(view.w, np.ceil(uu.max()) + 1))
-    v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
-    if u1 - u0 < 3 or v1 - v0 < 3:
+    win = _image_window(view, corners)
+    if win is None:
         return None
-    rx = np.broadcast_to(view.rx[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
-    ry = np.broadcast_to(view.ry[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
-    z = view.zm[v0:v1, u0:u1].ravel()
+    rx, ry, z = _window_rays(view, *win)
     valid = z > 0
     M = np.stack([rx * z, ry * z, z], axis=1) - face_c
     dl = M @ ns - half_w
@@ -2306,15 +2318,10 @@ def _side_run(view, face_c, n_out, lat, half_w, face_h, up, side, reach):
                         for dl in (-0.02, reach + 4 * bw) for dh in (-0.3 * face_h, 0.3 * face_h)])
     if np.any(corners[:, 2] <= 0):
         return None
-    uu = view.fx * corners[:, 0] / corners[:, 2] + view.cx
-    vv = view.fy * corners[:, 1] / corners[:, 2] + view.cy
-    u0, u1 = int(max(0, np.floor(uu.min()))), int(min(view.w, np.ceil(uu.max()) + 1))
-    v0, v1 = int(max(0, np.floor(vv.min()))), int(min(view.h, np.ceil(vv.max()) + 1))
-    if u1 - u0 < 3 or v1 - v0 < 3:
+    win = _image_window(view, corners)
+    if win is None:
         return None
-    rx = np.broadcast_to(view.rx[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
-    ry = np.broadcast_to(view.ry[v0:v1, u0:u1], (v1 - v0, u1 - u0)).ravel()
-    z = view.zm[v0:v1, u0:u1].ravel()
+    rx, ry, z = _window_rays(view, *win)
     nz = float(n_out @ face_c)
     den = n_out[0] * rx + n_out[1] * ry + n_out[2]
     ok = np.abs(den) > 1e-6
