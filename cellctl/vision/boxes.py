@@ -511,6 +511,7 @@ _LINE_FRAC = 0.2     # overhead: share of a side along which a line of free cell
 
 def _tile(R: _Raster, options, opts, face_areas):
     """Greedy placement of face rectangles (cells) on the raster -> list of placements."""
+    R.seen_strip = False     # set below: a front wall's strip excused only by what is below / above it
     st = R.status
     on = st == R.ON
     # fill isolated single-cell holes (noise) of the on mask, but never over free cells
@@ -1187,13 +1188,25 @@ def _tile(R: _Raster, options, opts, face_areas):
     nl, lab, stats, _ = cv2.connectedComponentsWithStats(left.astype(np.uint8), connectivity=4)
     bad = np.zeros_like(left)
     amin = min(face_areas) / (R.g * R.g)
-    neutral_d = cv2.dilate(((st == R.OCC) | (st == R.OUT)).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    neutral = ((st == R.OCC) | (st == R.OUT)).astype(np.uint8)
+    neutral_d = cv2.dilate(neutral, np.ones((5, 5), np.uint8)) > 0
+    front_tile = bool(opts.get("_front", False))
+    if front_tile:
+        neutral_h = cv2.dilate(neutral, np.ones((1, 5), np.uint8)) > 0
+        face_h = min(o[1] for o in options if not o[4])
     for i in range(1, nl):
         if stats[i, cv2.CC_STAT_AREA] < 0.08 * amin:
             continue
         comp = lab == i
         if (comp & neutral_d).sum() > 0.02 * comp.sum():
-            continue   # may be an occluded box: explained
+            # may be an occluded box: explained. In a front wall, area seen from a face's lower
+            # to its upper edge with nothing in front of it beside it along its row (only below
+            # or above it: a lower layer or the pallet standing proud) is noted: a tiling that
+            # leaves it may have put one face kind across two of the other (``_detect_on_layer``)
+            if (front_tile and stats[i, cv2.CC_STAT_HEIGHT] >= face_h
+                    and (comp & neutral_h).sum() <= 0.02 * comp.sum()):
+                R.seen_strip = True
+            continue
         bad |= comp
     if bad.any():
         # the whole seamless plane region holding unexplained area is refused: its tiling by the
@@ -2938,6 +2951,24 @@ def _detect_on_layer(view, ly: _Layer, faces, depth_off, d_face, up, kind, o, to
         R.unexplained, R.all_placements = first
         if best is not None:
             placements = best
+    if (kind == "front" and R.seen_strip and getattr(R, "unexplained", None) is None
+            and len({op[2] for op in options}) == 2 and len({q["kind"] for q in placements}) == 2):
+        # front: the tiling mixed the two face kinds and left a strip of the wall seen over a
+        # face's whole height unexplained (excused only by what stands proud below or above it):
+        # a length face put among width faces, across two of them, leaves such a strip. A tiling
+        # with the kind most of the faces have alone replaces it when it leaves no area
+        # unexplained, no such strip, and places more faces (the minority kind alone is not
+        # tried: where 3 L = 4 W it places more faces on a row of length faces)
+        cnt = {}
+        for q in placements:
+            cnt[q["kind"]] = cnt.get(q["kind"], 0) + 1
+        (k1, n1), (k2, n2) = sorted(cnt.items(), key=lambda kv: -kv[1])
+        if n1 > n2:
+            alt = _tile(R, [op for op in options if op[2] == k1], dict(o, _front=True, _one_kind=True), face_areas)
+            clean = getattr(R, "unexplained", None) is None and not R.seen_strip
+            R.unexplained = None
+            if clean and len(alt) > len(placements):
+                placements = alt
     if kind == "top":
         placements = _retile_on_lines(R, options, o, face_areas, placements)
     if kind == "top" and not o.get("_no_grooves"):
