@@ -123,6 +123,8 @@ def _attach_negative_lists(argv: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from cellctl.procs import bind_to_parent
+    bind_to_parent()
     argv = _attach_negative_lists(list(sys.argv[1:] if argv is None else argv))
     _defer_open3d_plotly()
     parser = build_parser(only=_command_of(argv))

@@ -318,6 +318,54 @@ def buffer_array(data: bytes, pixel_format: int, width: int, height: int) -> np.
     return a.astype(dtype.newbyteorder("="), copy=True)
 
 
+class ControlWatch:
+    """Tells whether a device lost its control channel.
+
+    A GigE device's heartbeat thread emits ``control-lost`` from inside Aravis. A Python handler
+    on that signal makes PyGObject wrap the device in that thread, and when the wrapper holds the
+    last reference (the driver let the device go meanwhile) the device is finalized there: its
+    finalizer joins the heartbeat thread from that same thread, and GLib aborts the process. So
+    for GigE devices no handler is connected; the heartbeat's own verdict is read with
+    ``is_controller()``. Other devices (USB3 Vision) get the signal handler, disconnected by
+    ``close()`` before the device is dropped."""
+
+    def __init__(self, dev):
+        A = aravis()
+        self._dev = dev
+        self._gv = isinstance(dev, A.GvDevice)
+        self._flag = False
+        self._hid = None
+        if not self._gv:
+            try:
+                self._hid = dev.connect("control-lost", self._on_lost)
+            except TypeError:
+                self._hid = None
+
+    def _on_lost(self, *_):
+        self._flag = True
+
+    @property
+    def lost(self) -> bool:
+        if self._flag:
+            return True
+        if self._gv and self._dev is not None:
+            try:
+                self._flag = not self._dev.is_controller()
+            except Exception:
+                self._flag = True
+        return self._flag
+
+    def close(self) -> None:
+        """Disconnect the handler and drop the device reference (call before releasing the device)."""
+        if self._hid is not None and self._dev is not None:
+            try:
+                self._dev.disconnect(self._hid)
+            except Exception:
+                pass
+        self._hid = None
+        self._dev = None
+
+
 def release_in_background(*objects) -> None:
     """Drop Aravis objects of a device that stopped answering. Their finalizers wait out GVCP
     timeouts (seconds); run through ctypes in a daemon thread, they do so without holding the GIL.

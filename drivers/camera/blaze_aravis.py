@@ -52,7 +52,7 @@ class BlazeCamera:
         self._info: dict = {}
         self._active = False
         self._acquiring = False
-        self._lost = False
+        self._watch: ac.ControlWatch | None = None
         self._configured = False
         self._intr: Intrinsics | None = None
         self._grid = None
@@ -133,14 +133,10 @@ class BlazeCamera:
         self._cam, self._info = cam, info
         self._dev = cam.get_device()
         self._feats = ac.Features(self._dev)
-        self._lost = False
+        self._watch = ac.ControlWatch(self._dev)
         if isinstance(self._dev, A.GvDevice) and not self._dev.is_controller():
             self._release()
             raise DeviceUnavailable(f"{self._who()}: another application controls the camera")
-        try:
-            self._dev.connect("control-lost", self._on_control_lost)
-        except TypeError:
-            pass
         try:
             self._apply_features()
             self._select_components()
@@ -153,8 +149,9 @@ class BlazeCamera:
             self._release()
             raise
 
-    def _on_control_lost(self, *_):
-        self._lost = True
+    @property
+    def _lost(self) -> bool:
+        return self._watch is not None and self._watch.lost
 
     def _apply_features(self) -> None:
         f = self._feats
@@ -294,6 +291,9 @@ class BlazeCamera:
     def _release(self, gone: bool = False) -> None:
         """Drop the camera. ``gone``: it no longer answers, so skip the stop command and let the
         GVCP timeouts of Aravis' own clean-up run out in a background thread."""
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
         self._stats_before = self._stream_stats()
         if gone:
             self._acquiring = False

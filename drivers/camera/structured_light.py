@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cellctl.drivers.camera import aravis_common as ac
 from cellctl.drivers.camera._common import CameraLifecycle
 from cellctl.errors import DeviceFault, DeviceUnavailable
 from cellctl.frame import Frame, Intrinsics
@@ -240,6 +241,7 @@ class GenICam3DCamera(CameraLifecycle):
         self._intr_source = "none"
         self._info: dict = {}
         self._lost = False
+        self._watch = None
         self._frames = 0
         self._incomplete = 0
         self._timeouts = 0
@@ -343,7 +345,7 @@ class GenICam3DCamera(CameraLifecycle):
         self._cam = self._open()
         self._dev = self._cam.get_device()
         self._lost = False
-        self._dev.connect("control-lost", self._on_control_lost)
+        self._watch = ac.ControlWatch(self._dev)
         serial = self._get("string", "DeviceSerialNumber") or self._get("string", "DeviceID")
         if c.serial and serial != c.serial:
             raise DeviceFault(f"{self.name}: camera at {self._where()} has serial {serial!r}, config says {c.serial!r}")
@@ -410,9 +412,6 @@ class GenICam3DCamera(CameraLifecycle):
                     self._set("ComponentEnable", key in components)
         self._set("ComponentSelector", "Range")   # PixelFormat and Scan3d features below are the range's
 
-    def _on_control_lost(self, *_):
-        self._lost = True
-
     def activate(self) -> None:
         with self._lock:
             self._activate()
@@ -442,7 +441,13 @@ class GenICam3DCamera(CameraLifecycle):
             if self._state == "active":
                 self._state = "configured"
 
+    def _gone(self) -> bool:
+        return self._lost or (self._watch is not None and self._watch.lost)
+
     def _close(self) -> None:
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
         self._stream = None
         self._dev = None
         self._cam = None
@@ -457,7 +462,7 @@ class GenICam3DCamera(CameraLifecycle):
                 pass
         return {"name": self.name, "type": "genicam3d_aravis", "state": self._state, **self._info,
                 "pixel_format": self.cfg.pixel_format, "frames": self._frames, "incomplete_buffers": self._incomplete,
-                "timeouts": self._timeouts, "reconnects": self._reconnects, "connection_lost": self._lost,
+                "timeouts": self._timeouts, "reconnects": self._reconnects, "connection_lost": self._gone(),
                 "intrinsics_source": self._intr_source, "last_invalid_fraction": self._last_invalid,
                 "frames_flagged_invalid": self._flagged, **stats}
 
@@ -466,7 +471,7 @@ class GenICam3DCamera(CameraLifecycle):
         """Next complete frame, taken after the call (older queued frames are dropped). Seconds."""
         with self._lock:
             self._require_active()
-            if self._lost:
+            if self._gone():
                 self._reconnect()
             return self._capture(timeout)
 
@@ -493,9 +498,10 @@ class GenICam3DCamera(CameraLifecycle):
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()
-            if left <= 0 or self._lost:
+            gone = self._gone()
+            if left <= 0 or gone:
                 self._timeouts += 1
-                why = "the camera stopped answering" if self._lost else f"no complete frame within {timeout:.3g} s"
+                why = "the camera stopped answering" if gone else f"no complete frame within {timeout:.3g} s"
                 self._lost = True    # the next capture reconnects (the camera may have restarted)
                 raise DeviceUnavailable(f"{self.name}: {why} ({self._where()})")
             b = stream.timeout_pop_buffer(int(min(left, 0.5) * 1e6))

@@ -195,6 +195,8 @@ def _parse_T(text: str) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> int:
     """Run one simulated structured-light camera in the foreground until SIGINT/SIGTERM."""
+    from cellctl.procs import bind_to_parent
+    bind_to_parent()
     from cellctl.config import ConfigError, SimCameraConfig, load_config
 
     p = argparse.ArgumentParser(prog="sl_camera", description="simulated structured-light camera (GigE Vision)")

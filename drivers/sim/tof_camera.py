@@ -515,6 +515,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from cellctl.procs import bind_to_parent
+    bind_to_parent()
     args = build_parser().parse_args(argv)
     from cellctl.config import ConfigError, load_config
     from cellctl.drivers.sim.tof_noise import ToFNoise

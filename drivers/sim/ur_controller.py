@@ -1130,6 +1130,8 @@ def _world_from_config(path: str | None) -> World:
 
 
 def main(argv=None) -> int:
+    from cellctl.procs import bind_to_parent
+    bind_to_parent()
     p = argparse.ArgumentParser(prog="cellctl sim ur", description=__doc__.splitlines()[0])
     p.add_argument("--host", default="127.0.0.1", help="loopback address to serve on (ports are fixed)")
     p.add_argument("--model", choices=["ur10", "ur10e"], default=None, help="arm model (config sim.ur.model or ur10)")

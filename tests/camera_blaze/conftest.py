@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cellctl.procs import child_env
 
 REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -70,7 +71,8 @@ class FakeBlaze:
         ensure_address(self.host)
         cmd = [PY, "-m", "cellctl.drivers.sim.tof_camera", "--host", self.host, "--serial", self.serial,
                "--config", str(self.config), *self.extra]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+        self.proc = subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, cwd=REPO)
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             r, _, _ = select.select([self.proc.stdout], [], [], 0.5)

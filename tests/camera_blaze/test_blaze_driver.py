@@ -194,6 +194,33 @@ def test_camera_killed_and_restarted_reconnects(fake_blaze):
         c.shutdown()
 
 
+def test_camera_rebooted_between_captures_is_taken_again(fake_blaze):
+    """A camera that restarts between two captures (a power blip) comes back with no controller.
+    The heartbeat's verdict (read without a signal handler, see aravis_common.ControlWatch) makes
+    the next capture report the lost control instead of timing out for ever, and the capture after
+    that reconnects."""
+    fake = fake_blaze("127.0.0.38", "SIMT38", "--no-noise")
+    c = BlazeCamera("b", _cfg(serial="SIMT38", address="127.0.0.38", components=["range"], timeout=3.0))
+    try:
+        c.configure()
+        c.activate()
+        assert c.capture(timeout=5).depth is not None
+        fake.kill()
+        fake.start()
+        errors, frame = [], None
+        for _ in range(4):
+            try:
+                frame = c.capture(timeout=3.0)
+                break
+            except DeviceUnavailable as e:
+                errors.append(str(e))
+        assert frame is not None and np.count_nonzero(frame.depth) > 0, errors
+        assert any("control connection lost" in e for e in errors), errors
+        assert c.status()["reconnects"] == 1
+    finally:
+        c.shutdown()
+
+
 def test_lost_packets_show_in_statistics(fake_blaze):
     fake_blaze("127.0.0.35", "SIMT35", "--no-noise", "--lost-packet-ratio", "0.01")
     c = BlazeCamera("l", _cfg(address="127.0.0.35", components=["range"], timeout=15.0))

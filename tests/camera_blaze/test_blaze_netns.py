@@ -23,11 +23,12 @@ for h in ("127.0.0.2", "127.0.0.3"):
     subprocess.run(["ip", "addr", "add", h + "/32", "dev", "lo"], check=True)
 from cellctl.config import BlazeAravisConfig
 from cellctl.drivers.camera.blaze_aravis import BlazeCamera
+from cellctl.procs import child_env
 cfg_file = sys.argv[1]
 fakes = []
 for h, s in (("127.0.0.2", "NSCAM2"), ("127.0.0.3", "NSCAM3")):
     p = subprocess.Popen([sys.executable, "-m", "cellctl.drivers.sim.tof_camera", "--host", h, "--serial", s,
-                          "--config", cfg_file, "--no-noise"], stdout=subprocess.PIPE, text=True)
+                          "--config", cfg_file, "--no-noise"], env=child_env(), stdout=subprocess.PIPE, text=True)
     fakes.append(p)
 try:
     for p in fakes:

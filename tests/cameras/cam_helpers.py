@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cellctl.procs import child_env
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -97,7 +98,8 @@ class FakeProcess:
         import time
 
         self.argv = argv
-        self.proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        self.proc = subprocess.Popen([sys.executable, *argv], env=child_env(), stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE,
                                      text=True)
         deadline = time.monotonic() + ready_timeout
         while time.monotonic() < deadline:

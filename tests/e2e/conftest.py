@@ -9,6 +9,7 @@ import time
 import pytest
 
 from cellctl.bus import BusClient, free_tcp_port
+from cellctl.procs import child_env
 from tests_e2e_helpers import ensure_free_ur_host
 
 
@@ -29,7 +30,7 @@ class Cell:
         cmd = [sys.executable, "-m", "cellctl", "run"]
         for o in self.overrides:
             cmd += ["--set", o]
-        self.proc = subprocess.Popen(cmd, start_new_session=True)
+        self.proc = subprocess.Popen(cmd, env=child_env(), start_new_session=True)
         self.client = BusClient(self.cell_id, [self.endpoint])
         end = time.monotonic() + timeout
         while time.monotonic() < end:

@@ -13,6 +13,7 @@ import yaml
 
 from cellctl.config import dump_config, load_config
 from cellctl.geometry import rotation_angle
+from cellctl.procs import child_env
 
 HOST = "127.0.0.8"
 BOARD = {"type": "charuco", "squares_x": 7, "squares_y": 5, "square_length": 0.04, "marker_length": 0.03,
@@ -23,7 +24,7 @@ T_TOOL_BOARD = [[1, 0, 0, -0.14], [0, 1, 0, -0.10], [0, 0, 1, 0.005], [0, 0, 0, 
 @contextlib.contextmanager
 def running_sim(cell_yaml):
     """`cellctl sim --config CELL` (fake UR controller + fake ToF camera) while the block runs."""
-    sim = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "--config", str(cell_yaml)],
+    sim = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "--config", str(cell_yaml)], env=child_env(),
                            stdout=subprocess.PIPE, text=True, start_new_session=True)
     try:
         for line in sim.stdout:

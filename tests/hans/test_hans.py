@@ -22,6 +22,7 @@ from cellctl.drivers.robot.hans import HansRobot
 from cellctl.drivers.sim.hans_controller import HansControllerSim, HansServer
 from cellctl.errors import DeviceFault, DeviceUnavailable, MotionRefused
 from cellctl.geometry import hans_pose_to_T
+from cellctl.procs import child_env
 
 WS = WorkspaceConfig(min=[-1.0, -1.0, 0.05], max=[1.0, 1.0, 1.0], tool_cone_deg=45.0, cone_axis=[0, 0, -1])
 
@@ -361,7 +362,7 @@ def test_unknown_command_gets_errorcmd(server, robot):
 
 
 def test_cli_prints_port_and_serves():
-    p = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "hans", "--port", "0"],
+    p = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "hans", "--port", "0"], env=child_env(),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = p.stdout.readline().split()

@@ -20,6 +20,7 @@ from cellctl.drivers.robot.modbus import (HandshakeTimeout, ModbusMotionFailed, 
                                           parse_register_map)
 from cellctl.drivers.sim.modbus_robot import ModbusRobotServer, ModbusRobotSim
 from cellctl.errors import DeviceFault, DeviceUnavailable, MotionRefused
+from cellctl.procs import child_env
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "config" / "examples" / "hans_plc_map.yaml"
@@ -332,7 +333,8 @@ def test_bad_map_refused_before_connecting(tmp_path):
 
 def test_cli_serves_map_and_rejects_bad_map(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "modbus-robot", "--map", str(EXAMPLE), "--port", "0",
-                          "--control-port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          "--control-port", "0"], env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
     try:
         kind, port = p.stdout.readline().split()
         ckind, cport = p.stdout.readline().split()

@@ -13,6 +13,7 @@ from cellctl.drivers.gripper.robotiq_rtu import RobotiqFault, RobotiqGripper
 from cellctl.drivers.sim.robotiq import (FLT_NOT_ACTIVATED, FLT_OVER_TEMPERATURE, FLT_OVERCURRENT, SIM_FAULT_ADDR,
                                          SIM_OBJECT_ADDR, PtyServer, RobotiqSim, TcpServer)
 from cellctl.errors import DeviceFault, DeviceUnavailable, MotionRefused
+from cellctl.procs import child_env
 
 ACT_TIME = 0.2
 
@@ -180,7 +181,7 @@ def test_missing_device_and_bad_url():
 
 
 def _spawn(args):
-    return subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "robotiq", *args],
+    return subprocess.Popen([sys.executable, "-m", "cellctl", "sim", "robotiq", *args], env=child_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

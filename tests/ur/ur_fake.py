@@ -12,6 +12,7 @@ import pytest
 
 from cellctl.config import URConfig, WorkspaceConfig
 from cellctl.drivers.sim.ur_controller import inject
+from cellctl.procs import child_env
 
 
 @dataclass
@@ -30,7 +31,8 @@ class FakeUR:
 
 def start_fake(host: str, model: str = "ur10", extra=()) -> FakeUR:
     proc = subprocess.Popen([sys.executable, "-m", "cellctl.drivers.sim.ur_controller", "--host", host,
-                             "--model", model, *extra], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                             "--model", model, *extra], env=child_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
     ports = {}
     t_end = time.monotonic() + 30
     while time.monotonic() < t_end:
