@@ -164,6 +164,7 @@ class _View:
         self.step = rng > 0.012
         at = np.flatnonzero(self.step)
         self.step.ravel()[at] = rng.ravel().take(at) > 4 * _sigma(zm.ravel().take(at))
+        self.rng = rng
         self.seam = None
         if gray is not None and opts.get("seams", True):
             g = np.asarray(gray)
@@ -294,6 +295,42 @@ class _Layer:
     kind: str              # "top" | "front"
 
 
+def _steps_for(view: _View, seed, d_face):
+    """Depth steps among the seed pixels of faces facing ``d_face``: ``view.step``, where the
+    3 x 3 depth range must also exceed twice the range a plane facing ``d_face`` has there by its
+    slope alone. A top seen obliquely from the front rises by a pixel footprint x tan(angle) per
+    image row (12-25 mm at 2-3 m and 65-70 deg), which the plain test (12 mm, 4 sigma) took for a
+    step on nearly every pixel of it: no seeds, the back rows' tops not found. Where the slope
+    range is under half the plain threshold (a top seen up to about 45 deg off its normal from
+    1.4-2.6 m at VGA) nothing changes."""
+    at = np.flatnonzero(seed & view.step)
+    if not len(at):
+        return view.step
+    v, u = np.divmod(at, view.w)
+    rx, ry = view.rx[0].take(u), view.ry[:, 0].take(v)
+    d = np.asarray(d_face, np.float32)
+    nr = np.abs(d[0] * rx + d[1] * ry + d[2])
+    z = view.zm.ravel().take(at)
+    # over a 3 x 3 window a plane's depth spans 2 (|dz/du| + |dz/dv|), dz/du = -z d_x / (fx d.r)
+    slope = 2.0 * z * (abs(float(d[0])) / view.fx + abs(float(d[1])) / view.fy) / np.maximum(nr, 0.05)
+    thr = np.maximum(0.012, 4 * _sigma(z))
+    # not beyond _SLOPE_MAX_DEG off the face direction: a face seen more obliquely is sampled
+    # too coarsely (a pixel covers over 3 footprints of it) to be tiled and measured
+    steep = nr < _SLOPE_COS * np.sqrt(rx * rx + ry * ry + 1.0)
+    keep = steep | (view.rng.ravel().take(at) > np.maximum(thr, _SLOPE_MARGIN * slope))
+    if keep.all():
+        return view.step
+    out = view.step.copy()
+    out.ravel()[at[~keep]] = False
+    return out
+
+
+_SLOPE_MARGIN = 2.0
+_SLOPE_MAX_DEG = 72.0
+_SLOPE_COS = math.cos(math.radians(_SLOPE_MAX_DEG))
+_GRAZING_COS = math.cos(math.radians(60.0))
+
+
 def _layers(view: _View, d_face, kind, up, opts, face_min_area):
     """Connected seed regions with normals near ``d_face`` -> merged coplanar layer planes."""
     cos_t = math.cos(math.radians(opts["max_tilt_deg"]))
@@ -301,7 +338,8 @@ def _layers(view: _View, d_face, kind, up, opts, face_min_area):
         seed = view.nvalid & ((view.n @ d_face.astype(np.float32)) > cos_t)
     else:
         seed = view.nvalid & ((view.n @ d_face.astype(np.float32)) > cos_t)
-    seed &= ~view.step
+    # tops: a plane seen obliquely is no depth step (front faces keep the plain test)
+    seed &= ~_steps_for(view, seed, d_face) if kind == "top" else ~view.step
     if opts.get("_roi_mask") is not None:
         seed &= opts["_roi_mask"]
     ncomp, lab, stats, _ = cv2.connectedComponentsWithStats(seed.astype(np.uint8), connectivity=4)
@@ -1885,20 +1923,39 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
             depth_off = {"L": W, "W": L}
             face_areas = [L * H, W * H]
         layers = _layers(view, d_face, kind, up, o, min(face_areas))
-        # floor: the lowest plane, when it is large (metric area) and below all the others
-        if kind == "top" and len(layers) > 1:
+        # floor: the lowest plane, when it is large (metric area) and below all the others (a
+        # plane a fifth its size or less within 5 cm above it does not count: the pallet's bottom
+        # boards, 22 mm high, seen from the side). Seen from the side, also when it is the only
+        # top plane (the stack's tops not seen): none is a carton top, and tiling metres of floor
+        # costs time
+        side_view = kind == "top" and up is not None and len(jobs) == 2
+        if kind == "top" and (len(layers) > 1 or (side_view and layers)):
             ref_up = up if up is not None else d_face
             hts, areas = [], []
             for ly in layers:
                 sub = view.points(ly.pix[:: max(1, len(ly.pix) // 500)])
                 hts.append(_median(sub @ ref_up))
                 fpx = _median(sub[:, 2]) / view.fx
-                areas.append(len(ly.pix) * fpx * fpx)
+                # seen from the side, the area on the plane (a pixel covers its footprint / cos
+                # of its incidence there: the floor seen obliquely is larger than its image)
+                if side_view and len(sub):
+                    cosi = np.maximum(np.abs(sub @ ly.n) / np.maximum(np.linalg.norm(sub, axis=1), 1e-9), 0.25)
+                    areas.append(len(ly.pix) * float(np.mean(sub[:, 2] ** 2 / cosi)) / (view.fx * view.fx))
+                else:
+                    areas.append(len(ly.pix) * fpx * fpx)
             hts, areas = np.array(hts), np.array(areas)
             k = int(np.argmin(hts))
-            lower = hts[k] < np.sort(hts)[1] - 0.05
-            if lower and (areas[k] > 1.2 or areas[k] > 0.3 * areas.sum()):
-                layers.pop(k)
+            if len(layers) == 1:
+                # more than the top of a loaded EUR pallet (1.22 x 0.82 m with overhang)
+                if areas[k] > 1.1:
+                    layers.pop(k)
+            else:
+                lower = hts[k] < np.sort(hts)[1] - 0.05
+                if not lower and side_view:
+                    rest = [i for i in range(len(layers)) if i != k and areas[i] > 0.2 * areas[k]]
+                    lower = all(hts[k] < hts[i] - 0.05 for i in rest)
+                if lower and (areas[k] > 1.2 or areas[k] > 0.3 * areas.sum()):
+                    layers.pop(k)
         for ly in layers:
             got = _detect_on_layer(view, ly, faces, depth_off, d_face, up, kind, o, tol_fn, face_areas)
             if kind == "front" and got:
@@ -1912,7 +1969,20 @@ def detect_boxes(depth_m, intr: Intrinsics, box_size, *, T_base_camera=None, col
     # one box seen through two faces (front + top), or placed twice from two layer planes: the
     # better one is kept. Two boxes cannot share space: a box whose volume lies more than a
     # quarter inside a kept one is dropped (sampled on a 4 x 4 x 4 grid of its interior)
-    dets.sort(key=lambda d: -d.score)
+    # In views with front faces, a top seen more than 60 deg off its normal (from the side, over
+    # a front wall; _GRAZING_COS) is sampled over two footprints per pixel along the view: it
+    # comes after every other detection whatever its score, so where it clashes with a front
+    # face the front face (its depth measured across the face) is kept. And in such views, a
+    # top seen more than _SLOPE_MAX_DEG off its normal (at its centre) is not reported: only its
+    # near part had seeds (``_steps_for``), and it was placed up to 5 cm off along the view
+    fronts = any(d.face == "front" for d in dets)
+
+    def top_cos(d):
+        c = np.asarray(d.info["face_centre"], float)
+        return abs(float(d.T[:3, 2] @ c)) / max(float(np.linalg.norm(c)), 1e-9)
+    if fronts:
+        dets = [d for d in dets if d.face != "top" or top_cos(d) >= _SLOPE_COS]
+    dets.sort(key=lambda d: (fronts and d.face == "top" and top_cos(d) < _GRAZING_COS, -d.score))
     half = 0.5 * np.array([L, W, H])
     g4 = (np.arange(4) + 0.5) / 4 - 0.5
     grid = np.stack(np.meshgrid(g4, g4, g4, indexing="ij"), -1).reshape(-1, 3) * (2 * half)
