@@ -1537,6 +1537,8 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     edges = {}
     folds = set()
     phis, wts = [], []
+    ray_c = o + s_c * e1 + t_c * e2
+    ray_c = ray_c / max(float(np.linalg.norm(ray_c)), 1e-9)
     side_pts = []
 
     def fold_at(key, side, ia, ib, along0, off0, reach):
@@ -1609,7 +1611,7 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
         ia, ib, cnt = _robust_line(along - along.mean(), ext)
         if cnt < 5:
             continue
-        edges[key] = ia + side * 0.5 * fp
+        edges[key] = ia + side * 0.5 * _plane_footprint(fp, e1 if key[0] == "s" else e2, nb, ray_c, front)
         if not front:
             med = fold_at(key, side, ia, ib, along.mean(), side * 0.5 * fp, 0.01)
             if med is not None:
@@ -1621,6 +1623,19 @@ def _refine_box(view: _View, R: _Raster, p, dims, layer_n, tol_fn, opts, taken_r
     tol = tol_fn(np.array([z_med]))[0]
     fit = max(0.0, 1.0 - rms / tol)
     return {"edges": edges, "folds": folds, "phi": phi, "n": nb, "c": cb, "rms": rms, "fit": fit}
+
+
+def _plane_footprint(fp, ax, n, ray, front):
+    """Twice the outward shift of an edge line past the extreme returns: the pixel footprint
+    ``fp`` (across the ray; half a pixel outward), or, for a top seen more than 60 deg off its
+    normal (``_GRAZING_COS``), twice the footprint on the plane along the in-plane axis ``ax``
+    across the edge, fp / sqrt(1 - (ax . ray)^2) (about 3 fp along the view at 70 deg): a whole
+    footprint outward, the shortfall round 19 measured on edges seen straight (the half pixel
+    of sampling, and the return lost or mixed beside the edge: 1.1-1.4 footprints), which at
+    that angle is 10-15 mm along the view."""
+    if front or abs(float(n @ ray)) >= _GRAZING_COS:
+        return fp
+    return 2.0 * fp / math.sqrt(max(1.0 - float(ax @ ray) ** 2, 0.1))
 
 
 def _solve_centres(placements, meas, faces, R, front=False, size_tol=0.02):
