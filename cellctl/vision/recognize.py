@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from cellctl.vision import recognize_excuse as excuse
 from cellctl.vision import recognize_facing as facing
 from cellctl.vision import recognize_planar as planar
 from cellctl.vision import recognize_ppf as ppf
@@ -1073,6 +1074,7 @@ class _Selection:
         self.model, self.scene, self.params, self.limit = model, scene, params, limit
         self.claimed_fine = np.zeros(len(scene.fine), dtype=bool)
         self.claimed = np.zeros(len(scene.all_points), dtype=bool)
+        self.claimed_solid = np.zeros(len(scene.all_points), dtype=bool)   # by those not surface pieces
         self.accepted: list[_Candidate] = []
         self._overlaps: dict = {}      # pose pair (bytes of both) -> _overlap's answer
         self._inside: dict = {}        # pose pair -> _solid_inside's answer
@@ -1143,6 +1145,7 @@ class _Selection:
         self.accepted.append(c)
         self.claimed_fine[c.chk.support] = True
         self.claimed[c.chk.explained] = True
+        self.claimed_solid[excuse.excuses(c.chk)] = True
 
     def run(self, pool: list[_Candidate]) -> list[_Candidate]:
         """Accept instances from ``pool`` until none passes; returns the newly accepted.
@@ -1155,7 +1158,7 @@ class _Selection:
         new = []
         while len(self.accepted) < self.limit:
             free = [c for c in pool if c not in self.accepted and not self.conflicts(c, self.accepted)]
-            scored = [(c.chk.score(self.claimed), c) for c in free]
+            scored = [(c.chk.score(self.claims_for(c)), c) for c in free]
             scored = [x for x in scored if x[0] >= ms]
             if not scored:
                 scored = self._optimistic(free)
@@ -1173,10 +1176,10 @@ class _Selection:
         blocked = sorted((c for c in free if c.chk.base() >= ms), key=lambda c: -c.chk.base())[:30]
         out = []
         for a in blocked:
-            m = self.claimed.copy()
+            m = self.claims_for(a).copy()
             for b in free:
                 if b is not a and not self._pair_conflict(a, b):
-                    m[b.chk.explained] = True
+                    m[excuse.excuses(b.chk, a.chk)] = True
             s = a.chk.score(m)
             if s >= ms:
                 out.append((s, a))
@@ -1192,7 +1195,7 @@ class _Selection:
         m = self.claimed_except(k)
         for b in free:
             if not self._pair_conflict(a, b):
-                m[b.chk.explained] = True
+                m[excuse.excuses(b.chk, a.chk)] = True
         return m
 
     def scores(self, pool: list[_Candidate]) -> list[float]:
@@ -1215,17 +1218,24 @@ class _Selection:
         """Recompute the claims from the accepted instances' current poses."""
         self.claimed_fine[:] = False
         self.claimed[:] = False
+        self.claimed_solid[:] = False
         for a in self.accepted:
             self.claimed_fine[a.chk.support] = True
             self.claimed[a.chk.explained] = True
+            self.claimed_solid[excuse.excuses(a.chk)] = True
 
     def claimed_except(self, k: int) -> np.ndarray:
         """all_points explained by the accepted instances other than the k-th."""
         m = np.zeros(len(self.scene.all_points), dtype=bool)
         for j, c in enumerate(self.accepted):
             if j != k:
-                m[c.chk.explained] = True
+                m[excuse.excuses(c.chk, self.accepted[k].chk)] = True
         return m
+
+    def claims_for(self, c: _Candidate) -> np.ndarray:
+        """``claimed`` as it excuses ``c``'s clutter ring (``recognize_excuse``: without the
+        points of the accepted pieces of a larger surface when ``c`` is one)."""
+        return self.claimed_solid if excuse.surface_piece(c.chk) else self.claimed
 
 
 def _interpenetrate(model: PreparedModel, T: np.ndarray, U: np.ndarray, frac: float = 0.5) -> bool:
