@@ -49,10 +49,11 @@ def pose_error(T_est, T_true, centre):
     return np.degrees(rotation_angle(T_est[:3, :3], T_true[:3, :3])), float(np.linalg.norm(c_est - c_true))
 
 
-def on_table(mesh, spots, rng, height: float, noise: float, base=None):
+def on_table(mesh, spots, rng, height: float, noise: float, base=None, clutter=None):
     """``mesh`` laid on a table at each (x, y) of ``spots`` (turned about the vertical at random,
     tilted up to 0.15 rad; ``base`` a rotation applied first), ray-cast by a 640 x 480 camera
-    ``height`` m above with ``noise`` m of depth noise: (camera-frame points, true poses)."""
+    ``height`` m above with ``noise`` m of depth noise: (camera-frame points, true poses).
+    ``clutter(rng)``, if given, returns more meshes (not parts) placed after the parts."""
     import open3d as o3d
     from scipy.spatial.transform import Rotation
 
@@ -72,6 +73,8 @@ def on_table(mesh, spots, rng, height: float, noise: float, base=None):
         m.transform(T)
         poses.append(T)
         meshes.append(m)
+    if clutter is not None:
+        meshes += list(clutter(rng))
     K = np.array([[572.4, 0, 320], [0, 572.4, 240], [0, 0, 1.0]])
     pts, _, _, T_wc = render(meshes, 0.5, K=K, height=height, noise=noise, rng=rng)
     T_cw = np.linalg.inv(T_wc)

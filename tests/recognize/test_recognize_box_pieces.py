@@ -8,43 +8,29 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
-from conftest import pose_error
+from conftest import on_table, pose_error
 from scipy.spatial.transform import Rotation
 from test_recognize_noise import hex_nut
 
 from cellctl.vision import recognize as rec
 from cellctl.vision import recognize_excuse as excuse
-from cellctl.vision.recognize_synth import render
 
 NUTS = ((-0.10, -0.06), (0.09, -0.07), (-0.08, 0.08))
 
 
-def _scene(seed):
-    """Three hex nuts on a table and a 90 x 107 x 107 mm box beside them, 0.7 m below a 640 x 480
-    camera, 1.2 mm noise: (camera-frame points, true nut poses)."""
-    rng = np.random.default_rng(seed)
-    mesh = hex_nut()
-    meshes, poses = [], []
-    for x, y in NUTS:
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_euler("zyx", [rng.uniform(0, 2 * np.pi), rng.uniform(-0.15, 0.15),
-                                                rng.uniform(-0.15, 0.15)]).as_matrix()
-        m = o3d.geometry.TriangleMesh(mesh)
-        m.transform(T)
-        T[:3, 3] = [x, y, -np.asarray(m.vertices)[:, 2].min()]
-        m = o3d.geometry.TriangleMesh(mesh)
-        m.transform(T)
-        meshes.append(m)
-        poses.append(T)
+def _box(rng):
     e = np.array([0.09, 0.107, 0.107])
     box = o3d.geometry.TriangleMesh.create_box(*e)
     box.translate(-e / 2)
     box.rotate(Rotation.from_euler("z", rng.uniform(0, 3)).as_matrix(), center=(0, 0, 0))
     box.translate((0.08 + rng.uniform(-0.01, 0.01), 0.08 + rng.uniform(-0.01, 0.01), e[2] / 2))
-    meshes.append(box)
-    K = np.array([[572.4, 0, 320], [0, 572.4, 240], [0, 0, 1.0]])
-    pts, _, _, T_wc = render(meshes, 0.5, K=K, height=0.7, noise=0.0012, rng=rng)
-    return pts, [np.linalg.inv(T_wc) @ T for T in poses]
+    return [box]
+
+
+def _scene(seed):
+    """Three hex nuts on a table and a 90 x 107 x 107 mm box beside them, 0.7 m below a 640 x 480
+    camera, 1.2 mm noise: (camera-frame points, true nut poses)."""
+    return on_table(hex_nut(), NUTS, np.random.default_rng(seed), 0.7, 0.0012, clutter=_box)
 
 
 def _nut_error(T_est, T_true, centre):
