@@ -27,6 +27,18 @@ def synth():
     return _load_synth()
 
 
+def stack_meshes(synth, stack, T_pallet=None):
+    """A 12 m floor 1 cm under the pallet, the EUR pallet at ``T_pallet`` (identity by default)
+    and the cartons of ``stack`` (``synth.make_stack``'s (T, size, turned) list) as meshes."""
+    import numpy as np
+
+    floor = np.eye(4)
+    floor[2, 3] = -0.01
+    meshes = [synth._box_mesh((12.0, 12.0, 0.02), floor)]
+    meshes += synth._pallet_meshes(np.eye(4) if T_pallet is None else T_pallet)
+    return meshes + [synth._box_mesh(sz, T) for T, sz, _ in stack]
+
+
 def data_dir(name):
     p = DATA / name
     if not p.is_dir():

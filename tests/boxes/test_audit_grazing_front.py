@@ -10,6 +10,7 @@ import pytest
 
 from cellctl.frame import Intrinsics
 from cellctl.vision.boxes import detect_boxes
+from conftest import stack_meshes
 
 SIZE = (0.4, 0.3, 0.25)
 
@@ -31,10 +32,7 @@ def _grazing_dropouts(depth, normals, T_bc, intr, rng, cos_max=0.17, p=0.6):
 def test_top_layer_fronts_found_when_the_far_top_drops_out(synth, seed, dist, height):
     rng = np.random.default_rng(seed)
     stack = synth.make_stack(rng, SIZE, layers=3, interlock=False, gap=0.0)
-    floor = np.eye(4)
-    floor[2, 3] = -0.01
-    meshes = [synth._box_mesh((12.0, 12.0, 0.02), floor)] + synth._pallet_meshes(np.eye(4))
-    meshes += [synth._box_mesh(sz, T) for T, sz, _ in stack]
+    meshes = stack_meshes(synth, stack)
     intr = Intrinsics(640, 480, 580.0, 580.0, 319.5, 239.5)
     # seen from the pallet's short side (-x): width faces (0.3 m), 1.2 m of top behind each
     xs = [T[0, 3] for T, _, _ in stack]

@@ -11,6 +11,7 @@ import pytest
 
 from cellctl.frame import Intrinsics
 from cellctl.vision.boxes import detect_boxes
+from conftest import stack_meshes
 
 
 def _top_angle(T_bc, T_box, size):
@@ -28,10 +29,7 @@ def _top_angle(T_bc, T_box, size):
 def test_back_row_tops_seen_obliquely_are_found(synth, seed, size, side, dist, height, pitch):
     rng = np.random.default_rng(seed)
     stack = synth.make_stack(rng, size, layers=2, interlock=False, gap=0.0)
-    floor = np.eye(4)
-    floor[2, 3] = -0.01
-    meshes = [synth._box_mesh((12.0, 12.0, 0.02), floor)] + synth._pallet_meshes(np.eye(4))
-    meshes += [synth._box_mesh(sz, T) for T, sz, _ in stack]
+    meshes = stack_meshes(synth, stack)
     intr = Intrinsics(640, 480, 580.0, 580.0, 319.5, 239.5)
     ax = 1 if side == "y" else 0
     front = min(T[ax, 3] for T, _, _ in stack) - (size[1] if side == "y" else size[0]) / 2

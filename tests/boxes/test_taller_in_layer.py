@@ -12,6 +12,7 @@ import pytest
 from cellctl.frame import Intrinsics
 from cellctl.vision.boxes import detect_boxes
 from cellctl.vision.boxsupport import verify_support
+from conftest import stack_meshes
 
 SIZE = (0.5, 0.3, 0.12)
 
@@ -26,10 +27,7 @@ def _scene(synth, seed, dh):
     T = stack[k][0].copy()
     T[2, 3] += dh / 2
     stack[k] = (T, (SIZE[0], SIZE[1], SIZE[2] + dh), False)
-    floor = np.eye(4)
-    floor[2, 3] = -0.01
-    meshes = [synth._box_mesh((12.0, 12.0, 0.02), floor)] + synth._pallet_meshes(np.eye(4))
-    meshes += [synth._box_mesh(sz, Tb) for Tb, sz, _ in stack]
+    meshes = stack_meshes(synth, stack)
     intr = Intrinsics(640, 480, 580.0, 580.0, 319.5, 239.5)
     eye = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(2.0, 2.6)])
     T_bc = synth.look_at(eye, np.array([0.0, 0.0, 0.3]), up=(0, 1, 0))
