@@ -2497,6 +2497,40 @@ def _touching_rows(placements, tol_c):
         yield chain
 
 
+_NEST_GAIN = 40.0     # least cost the other tiling's own cuts remove from this one's fit
+_NEST_RATIO = 0.1     # most this tiling's own cuts may remove from the other's fit, as a share of that
+_NEST_CHI = 4.0       # most chi-square per degree of freedom the fit with both tilings' cuts may leave
+
+
+def _other_cuts_nested(prof, cur, alt, tol, c_cur, c_alt):
+    """Whether the other tiling's cuts ``alt`` explain a wall row's depth profile and this one's
+    ``cur`` add nothing to them: the fit with the cuts of both (the shared ones within ``tol``
+    cells taken once) is compared with each alone (``_seam_fit_cost``, BIC-penalised). The other
+    tiling's own cuts must remove at least ``_NEST_GAIN`` from this one's cost, and this one's own
+    cuts at most ``_NEST_RATIO`` of that from the other's: the steps between cartons' face planes
+    at the other cuts are real, those at this tiling's own cuts are not there. Nested models, so
+    noise that inflates both costs alike (cartons not flat) inflates neither gain much. A row whose
+    true tiling mixes both kinds has real steps at cuts of both and is left alone. ``c_cur`` and
+    ``c_alt``: the costs of each alone (None: undecided)."""
+    if c_cur is None or c_alt is None or c_alt >= c_cur:
+        return False
+    own = [a for a in alt if all(abs(a - c) > tol for c in cur)]
+    if not own:
+        return False
+    c_both = _seam_fit_cost(prof, sorted(cur + own))
+    if c_both is None:
+        return False
+    # the fit with both tilings' cuts must leave residuals within twice the noise (chi-square
+    # per degree of freedom, the noise from the column-to-column differences): a profile that no
+    # set of straight faces explains (a carton's face not flat or not seen whole, 2 x 0.6 m
+    # length faces with a reduced chi-square of 11) has steps that do not decide
+    n, nseg = int(np.isfinite(prof).sum()), len(cur) + len(own) + 1
+    if n <= 2 * nseg or c_both - 2 * nseg * math.log(n) > _NEST_CHI * (n - 2 * nseg):
+        return False
+    gain_alt, gain_cur = c_cur - c_both, c_alt - c_both
+    return gain_alt >= _NEST_GAIN and gain_cur <= _NEST_RATIO * gain_alt
+
+
 _SEAM_GAIN = 20.0     # profile gain, in the other tiling's cost per seen column, that backs one seen seam
 
 
@@ -2511,9 +2545,30 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
     if len(width) < 2:
         return placements
     drop = set()
+    mixed = []
     for chain in _touching_rows(placements, tol_c):
         tags = {placements[j]["kind"] for j in chain}
         if len(tags) != 1:
+            # a row tiled with both faces whose extent is a whole number of one kind's faces
+            # (1.0 m = 5 x 0.2 m tiled 0.2 + 0.3 + 0.2 + 0.3): that kind alone is tried by the
+            # nested test only (its cuts explain the profile, the row's own cuts add nothing)
+            x0 = placements[chain[0]]["x"]
+            ext = placements[chain[-1]]["x"] + placements[chain[-1]]["wx"] - x0
+            p0 = placements[chain[0]]
+            r0, r1 = p0["y"] + int(0.15 * p0["wy"]), p0["y"] + int(0.85 * p0["wy"])
+            prof = _row_profile(R, r0, r1, x0, x1=x0 + ext)
+            cur = [placements[j]["x"] - x0 for j in chain[1:]]
+            c_cur = _seam_fit_cost(prof, cur)
+            # the row's gaps (seen or not) taken as even: the other tiling has one per seam too
+            gap_c = max(0.0, (ext - sum(placements[j]["wx"] for j in chain)) / (len(chain) - 1))
+            for other in sorted(width):
+                m = int(round((ext + gap_c) / (width[other] + gap_c)))
+                if m < 2 or abs(ext - m * width[other] - (m - 1) * gap_c) > tol_c:
+                    continue
+                alt = [int(round(k * ext / m)) for k in range(1, m)]
+                if _other_cuts_nested(prof, cur, alt, tol_c, c_cur, _seam_fit_cost(prof, alt)):
+                    mixed.append((chain, other))
+                    break
             continue
         tag = tags.pop()
         other = "W" if tag == "L" else "L"
@@ -2529,7 +2584,8 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
         cur = [placements[j]["x"] - x0 for j in chain[1:]]
         alt = [int(round(k * ext / m)) for k in range(1, m)]
         c_cur, c_alt = _seam_fit_cost(prof, cur), _seam_fit_cost(prof, alt)
-        if c_cur is None or c_alt is None or c_alt > min(c_cur - 10.0, 0.5 * c_cur):
+        if (c_cur is None or c_alt is None or c_alt > min(c_cur - 10.0, 0.5 * c_cur)) \
+                and not _other_cuts_nested(prof, cur, alt, tol_c, c_cur, c_alt):
             # the profile does not decide: seams seen in the raw depth (pixels seeing deep into a
             # gap of a few mm, which the median erases) along the other tiling's cuts and not
             # along this one's do. Half the other cuts seen decide alone; one seen decides with
@@ -2551,6 +2607,16 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
             c = R.o + (s_lo + p["wx"] * g / 2) * R.e1 + (t_lo + p["wy"] * g / 2) * R.e2
             flip.setdefault(other, []).append((c, R.e1, 0.5 * max(depth_off.values())))
             drop.add(j)
+    # mixed rows only where every row decided turns to one face (the wall is tiled again with
+    # that face alone; two kinds would leave the dropped rows untiled)
+    if mixed and len(set(flip) | {k for _, k in mixed}) == 1:
+        for chain, other in mixed:
+            for j in chain:
+                p = placements[j]
+                s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
+                c = R.o + (s_lo + p["wx"] * g / 2) * R.e1 + (t_lo + p["wy"] * g / 2) * R.e2
+                flip.setdefault(other, []).append((c, R.e1, 0.5 * max(depth_off.values())))
+                drop.add(j)
     return [p for j, p in enumerate(placements) if j not in drop]
 
 
