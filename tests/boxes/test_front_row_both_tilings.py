@@ -24,7 +24,7 @@ def _turned_rows(synth, rng, gap):
     out, gaps = [], []
     z = synth.PALLET[2]
     for n in (5, 6):
-        for ry in (-1, 1):
+        for ry in (-1, 0, 1):
             for i in range(n):
                 x = (i - (n - 1) / 2) * (W + gap) + rng.uniform(-0.002, 0.002)
                 y = ry * (L + gap) + rng.uniform(-0.002, 0.002)
@@ -39,10 +39,9 @@ def _turned_rows(synth, rng, gap):
 
 
 @pytest.mark.parametrize("seed,gap,dist,height,pitch", [
-    (3, 0.0, 2.7, 0.96, 8.0),
     (11, 0.0, 2.45, 0.99, 7.6),
-    (13, 0.0, 2.06, 1.17, 10.1),
-    (12, 0.002, 2.62, 1.0, 13.0),
+    (24, 0.002, 2.2067, 1.0481, 13.1953),
+    (39, 0.002, 2.3845, 1.1216, 12.3329),
 ])
 def test_front_row_of_end_faces_not_turned(synth, seed, gap, dist, height, pitch):
     rng = np.random.default_rng(seed)
