@@ -2546,6 +2546,16 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
         return placements
     drop = set()
     mixed = []
+
+    def turn(chain, other):
+        # drop the row's faces and try the other face at each one's centre
+        for j in chain:
+            p = placements[j]
+            s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
+            c = R.o + (s_lo + p["wx"] * g / 2) * R.e1 + (t_lo + p["wy"] * g / 2) * R.e2
+            flip.setdefault(other, []).append((c, R.e1, 0.5 * max(depth_off.values())))
+            drop.add(j)
+
     for chain in _touching_rows(placements, tol_c):
         tags = {placements[j]["kind"] for j in chain}
         if len(tags) != 1:
@@ -2601,22 +2611,12 @@ def _check_row_seams(R, placements, options, faces, flip, up, depth_off, view=No
                 weak = 1 if (c_cur - c_alt) * n_seen >= _SEAM_GAIN * c_alt else 0
             if _thin_seams(view, R, r0, r1, x0, x1, alt, cur, tol_c, min_seen=weak) is not True:
                 continue
-        for j in chain:
-            p = placements[j]
-            s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
-            c = R.o + (s_lo + p["wx"] * g / 2) * R.e1 + (t_lo + p["wy"] * g / 2) * R.e2
-            flip.setdefault(other, []).append((c, R.e1, 0.5 * max(depth_off.values())))
-            drop.add(j)
+        turn(chain, other)
     # mixed rows only where every row decided turns to one face (the wall is tiled again with
     # that face alone; two kinds would leave the dropped rows untiled)
     if mixed and len(set(flip) | {k for _, k in mixed}) == 1:
         for chain, other in mixed:
-            for j in chain:
-                p = placements[j]
-                s_lo, t_lo = R.cell_to_plane(p["x"], p["y"])
-                c = R.o + (s_lo + p["wx"] * g / 2) * R.e1 + (t_lo + p["wy"] * g / 2) * R.e2
-                flip.setdefault(other, []).append((c, R.e1, 0.5 * max(depth_off.values())))
-                drop.add(j)
+            turn(chain, other)
     return [p for j, p in enumerate(placements) if j not in drop]
 
 

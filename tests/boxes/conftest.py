@@ -39,6 +39,20 @@ def stack_meshes(synth, stack, T_pallet=None):
     return meshes + [synth._box_mesh(sz, T) for T, sz, _ in stack]
 
 
+def assert_nothing_false(dets, stack, tol):
+    """Every detection is one of the cartons of ``stack`` (centre within ``tol`` m), none twice."""
+    import numpy as np
+
+    boxes = [T for T, _, _ in stack]
+    hit = []
+    for d in dets:
+        e = [np.linalg.norm(d.T[:3, 3] - T[:3, 3]) for T in boxes]
+        k = int(np.argmin(e))
+        assert e[k] < tol, f"false box at {np.round(d.T[:3, 3], 3)}"
+        hit.append(k)
+    assert len(hit) == len(set(hit))
+
+
 def data_dir(name):
     p = DATA / name
     if not p.is_dir():

@@ -11,7 +11,7 @@ import pytest
 
 from cellctl.frame import Intrinsics
 from cellctl.vision.boxes import detect_boxes
-from conftest import stack_meshes
+from conftest import assert_nothing_false, stack_meshes
 
 
 def _top_angle(T_bc, T_box, size):
@@ -60,11 +60,4 @@ def test_back_row_tops_seen_obliquely_are_found(synth, seed, size, side, dist, h
             c = max(c, abs(float(dets[k].T[:3, 0] @ T[:3, 1])))
         assert c > math.cos(math.radians(10.0))
     # nothing false: every detection is one of the cartons (within 4 cm), none twice
-    boxes = [T for T, _, _ in stack]
-    hit = []
-    for d in dets:
-        e = [np.linalg.norm(d.T[:3, 3] - T[:3, 3]) for T in boxes]
-        k = int(np.argmin(e))
-        assert e[k] < 0.04, f"false box at {np.round(d.T[:3, 3], 3)}"
-        hit.append(k)
-    assert len(hit) == len(set(hit))
+    assert_nothing_false(dets, stack, 0.04)

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from cellctl.frame import Intrinsics
 from cellctl.vision.boxes import detect_boxes
+from conftest import assert_nothing_false
 
 SIZE = (0.3, 0.2, 0.2)
 
@@ -67,11 +68,4 @@ def test_front_row_of_end_faces_not_turned(synth, seed, gap, dist, height, pitch
         # not turned: x along the carton's length (mod 180 deg)
         assert abs(float(dets[k].T[:3, 0] @ T[:3, 0])) > math.cos(math.radians(10.0))
     # nothing false: every detection is one of the cartons (within 3 cm), none twice
-    boxes = [T for T, _, _ in stack]
-    hit = []
-    for d in dets:
-        e = [np.linalg.norm(d.T[:3, 3] - T[:3, 3]) for T in boxes]
-        k = int(np.argmin(e))
-        assert e[k] < 0.03, f"false box at {np.round(d.T[:3, 3], 3)}"
-        hit.append(k)
-    assert len(hit) == len(set(hit))
+    assert_nothing_false(dets, stack, 0.03)
